@@ -1,0 +1,4 @@
+//! `foresight bench …`: measurements of this machine that the project's
+//! targets are stated against.
+
+pub mod bus;

@@ -1,0 +1,474 @@
+//! The headless console: the operator's seat without a screen. It maps
+//! leader states to follower commands (teleop), holds the followers while a
+//! node is down, watches every stream, checks the setup's limits and writes
+//! the rerun recording. The window (when there is one) takes the same seat.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use foresight_core::bus::{topic, Bus, Publisher, SliceSubscriber, StreamStats, Subscriber, WakeListener};
+use foresight_core::clock::now_ns;
+use foresight_core::msg::{arm_flags, ArmCommand, ArmState, ControlMode, FrameHeader, Mode};
+use foresight_core::setup::Setup;
+use foresight_drivers::JointLimits;
+
+use crate::launcher::{Shared, SupervisorEvent};
+use crate::report::{Event, StreamReport, TrackingReport};
+use crate::rrd::RrdLog;
+
+pub struct ConsoleOptions {
+    pub start_ns: u64,
+    pub rrd: Option<PathBuf>,
+}
+
+/// What the console saw, for the report.
+pub struct ConsoleSummary {
+    pub streams: BTreeMap<String, StreamReport>,
+    pub teleop: BTreeMap<String, TrackingReport>,
+    pub events: Vec<Event>,
+    pub failures: Vec<String>,
+}
+
+struct Follower {
+    name: String,
+    limits: JointLimits,
+    states: Subscriber<ArmState>,
+    commands: Publisher<ArmCommand>,
+    latest: Option<ArmState>,
+    hold_reported: bool,
+}
+
+struct Leader {
+    name: String,
+    states: Subscriber<ArmState>,
+    latest: Option<ArmState>,
+}
+
+struct Camera {
+    name: String,
+    frames: SliceSubscriber<FrameHeader>,
+}
+
+struct Pair {
+    leader: usize,
+    follower: usize,
+    tracking: TrackingReport,
+    error_sum: f64,
+}
+
+/// Down intervals of a node: (went down, came back or u64::MAX).
+type Downtime = BTreeMap<String, Vec<(u64, u64)>>;
+
+struct Console {
+    wake: WakeListener,
+    setup: Setup,
+    opts: ConsoleOptions,
+    shared: Arc<Shared>,
+    followers: Vec<Follower>,
+    leaders: Vec<Leader>,
+    cameras: Vec<Camera>,
+    pairs: Vec<Pair>,
+    mode_out: Publisher<ControlMode>,
+    mode: Mode,
+    /// Nodes that died and have not yet been heard from again.
+    down: BTreeSet<String>,
+    /// Restarted nodes: restart time, waiting for their first message.
+    restarted: BTreeMap<String, u64>,
+    downtime: Downtime,
+    /// Tracking is not checked before this time (start-up, after a hold).
+    settle_until_ns: u64,
+    events: Vec<Event>,
+    failures: Vec<String>,
+    rrd: Option<RrdLog>,
+    /// Declared last: dropped after every port made from it.
+    _bus: Bus,
+}
+
+/// Starts the console on its own thread; returns once its subscribers exist,
+/// so no node's first messages are missed.
+pub fn spawn(
+    setup: Setup,
+    shared: Arc<Shared>,
+    opts: ConsoleOptions,
+) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<ConsoleSummary>>> {
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let handle = std::thread::Builder::new().name("console".into()).spawn(move || {
+        let mut console = match Console::new(setup, shared, opts) {
+            Ok(c) => {
+                let _ = ready_tx.send(Ok(()));
+                c
+            }
+            Err(e) => {
+                let _ = ready_tx.send(Err(format!("{e:#}")));
+                return Err(e);
+            }
+        };
+        console.run()
+    })?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => Ok(handle),
+        Ok(Err(e)) => anyhow::bail!("{e}"),
+        Err(_) => anyhow::bail!("the console thread ended during start-up"),
+    }
+}
+
+impl Console {
+    fn new(setup: Setup, shared: Arc<Shared>, opts: ConsoleOptions) -> anyhow::Result<Self> {
+        let bus = Bus::open(setup.name(), "console")?;
+        let mut followers = Vec::new();
+        for a in &setup.arm {
+            let name = a.name.get_ref().clone();
+            followers.push(Follower {
+                limits: JointLimits::new(a.lower.clone(), a.upper.clone()).map_err(anyhow::Error::msg)?,
+                states: bus.subscriber(&topic::arm_state(&name))?,
+                commands: bus.publisher(&topic::arm_command(&name))?,
+                latest: None,
+                hold_reported: false,
+                name,
+            });
+        }
+        let mut leaders = Vec::new();
+        for l in &setup.leader {
+            let name = l.name.get_ref().clone();
+            leaders.push(Leader { states: bus.subscriber(&topic::arm_state(&name))?, latest: None, name });
+        }
+        let mut cameras = Vec::new();
+        for c in &setup.camera {
+            let name = c.name.get_ref().clone();
+            cameras.push(Camera { frames: bus.slice_subscriber(&topic::camera_frame(&name))?, name });
+        }
+        let pairs = setup
+            .teleop
+            .iter()
+            .map(|p| {
+                let leader = leaders.iter().position(|l| &l.name == p.leader.get_ref()).expect("checked by Setup");
+                let follower = followers.iter().position(|f| &f.name == p.follower.get_ref()).expect("checked by Setup");
+                Pair {
+                    leader,
+                    follower,
+                    tracking: TrackingReport {
+                        leader: p.leader.get_ref().clone(),
+                        follower: p.follower.get_ref().clone(),
+                        ..Default::default()
+                    },
+                    error_sum: 0.0,
+                }
+            })
+            .collect();
+        let rrd = match &opts.rrd {
+            Some(path) => Some(RrdLog::create(path, setup.name(), opts.start_ns, setup.rrd.image_hz)?),
+            None => None,
+        };
+        let mode_out = bus.publisher(topic::CONTROL_MODE)?;
+        let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
+        let wake = bus.wake_listener()?;
+        let mut console = Console {
+            _bus: bus,
+            wake,
+            setup,
+            opts,
+            shared,
+            followers,
+            leaders,
+            cameras,
+            pairs,
+            mode_out,
+            mode: Mode::Hold,
+            down: BTreeSet::new(),
+            restarted: BTreeMap::new(),
+            downtime: Downtime::new(),
+            settle_until_ns,
+            events: Vec::new(),
+            failures: Vec::new(),
+            rrd,
+        };
+        let first = if console.pairs.is_empty() { Mode::Hold } else { Mode::Teleop };
+        console.set_mode(first, "run started")?;
+        Ok(console)
+    }
+}
+
+impl Console {
+    fn t_s(&self, t_ns: u64) -> f64 {
+        t_ns.saturating_sub(self.opts.start_ns) as f64 / 1e9
+    }
+
+    fn event(&mut self, t_ns: u64, what: &str, node: &str, detail: &str) {
+        let text = [what, node, detail].iter().filter(|s| !s.is_empty()).copied().collect::<Vec<_>>().join(": ");
+        tracing::info!("{text}");
+        self.events.push(Event {
+            t_s: self.t_s(t_ns),
+            what: what.to_string(),
+            node: node.to_string(),
+            detail: detail.to_string(),
+        });
+        if let Some(rrd) = &self.rrd {
+            if let Err(e) = rrd.event(t_ns, &text) {
+                tracing::warn!("rrd: {e:#}");
+            }
+        }
+    }
+
+    fn set_mode(&mut self, mode: Mode, reason: &str) -> anyhow::Result<()> {
+        self.mode = mode;
+        self.mode_out.publish(ControlMode::new(mode, reason))?;
+        if mode == Mode::Hold {
+            for f in &mut self.followers {
+                f.commands.publish(ArmCommand::hold())?;
+            }
+        }
+        self.event(now_ns(), &format!("mode {}", mode.as_str()), "", reason);
+        Ok(())
+    }
+
+    fn run(&mut self) -> anyhow::Result<ConsoleSummary> {
+        while !self.shared.stopping() {
+            self.wake.wait(Duration::from_millis(5));
+            // Late (or restarted) nodes get the current mode from the history.
+            self.mode_out.update_connections()?;
+            for ev in self.shared.take_events() {
+                self.on_supervisor(ev)?;
+            }
+            self.poll_streams()?;
+        }
+        // Leave the followers holding before their nodes are stopped.
+        if self.mode == Mode::Teleop {
+            self.set_mode(Mode::Hold, "run stopping")?;
+        }
+        self.poll_streams()?;
+        self.summary()
+    }
+
+    fn on_supervisor(&mut self, ev: SupervisorEvent) -> anyhow::Result<()> {
+        match ev {
+            SupervisorEvent::Down { node, at_ns, exit } => {
+                self.event(at_ns, "node down", &node, &exit);
+                self.downtime.entry(node.clone()).or_default().push((at_ns, u64::MAX));
+                self.down.insert(node.clone());
+                self.restarted.remove(&node);
+                if self.mode == Mode::Teleop {
+                    self.set_mode(Mode::Hold, &format!("node `{node}` died"))?;
+                }
+            }
+            SupervisorEvent::Restarted { node, at_ns } => {
+                self.event(at_ns, "node restarted", &node, "");
+                self.restarted.insert(node, at_ns);
+            }
+        }
+        Ok(())
+    }
+
+    /// A message from `node` arrived at `at_ns`: is it back after a restart?
+    fn heard_from(&mut self, node: &str, at_ns: u64) -> anyhow::Result<()> {
+        let Some(&restart_ns) = self.restarted.get(node) else { return Ok(()) };
+        if at_ns < restart_ns {
+            return Ok(());
+        }
+        self.restarted.remove(node);
+        self.down.remove(node);
+        if let Some(last) = self.downtime.get_mut(node).and_then(|v| v.last_mut()) {
+            last.1 = at_ns;
+        }
+        self.event(at_ns, "node back", node, "");
+        if self.down.is_empty() && self.mode == Mode::Hold && !self.pairs.is_empty() && !self.shared.stopping() {
+            self.settle_until_ns = at_ns + (self.setup.checks.settle_s * 1e9) as u64;
+            self.set_mode(Mode::Teleop, "all nodes back")?;
+        }
+        Ok(())
+    }
+
+    fn poll_streams(&mut self) -> anyhow::Result<()> {
+        for i in 0..self.cameras.len() {
+            while let Some(frame) = self.cameras[i].frames.try_recv()? {
+                let h = *frame.header();
+                let now = now_ns();
+                let logged = self.setup.rrd.cameras.as_ref().is_none_or(|c| c.iter().any(|n| n.get_ref() == &self.cameras[i].name));
+                if let (Some(rrd), true) = (&mut self.rrd, logged) {
+                    rrd.image(&self.cameras[i].name, h.header.timestamp_ns, h.width, h.height, frame.bytes())?;
+                }
+                drop(frame);
+                let name = self.cameras[i].name.clone();
+                self.heard_from(&name, now)?;
+            }
+        }
+        for i in 0..self.leaders.len() {
+            let mut fresh = false;
+            while let Some(s) = self.leaders[i].states.try_recv()? {
+                if let Some(rrd) = &self.rrd {
+                    rrd.joints(&self.leaders[i].name, s.header.timestamp_ns, s.positions())?;
+                }
+                self.leaders[i].latest = Some(s);
+                fresh = true;
+            }
+            if fresh {
+                let name = self.leaders[i].name.clone();
+                self.heard_from(&name, now_ns())?;
+                if self.mode == Mode::Teleop {
+                    self.send_teleop(i)?;
+                }
+            }
+        }
+        for i in 0..self.followers.len() {
+            while let Some(s) = self.followers[i].states.try_recv()? {
+                if let Some(rrd) = &self.rrd {
+                    rrd.joints(&self.followers[i].name, s.header.timestamp_ns, s.positions())?;
+                }
+                self.check_follower(i, &s);
+                self.followers[i].latest = Some(s);
+                let name = self.followers[i].name.clone();
+                self.heard_from(&name, now_ns())?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Leader state → follower command, for every pair this leader drives.
+    fn send_teleop(&mut self, leader: usize) -> anyhow::Result<()> {
+        let Some(state) = self.leaders[leader].latest else { return Ok(()) };
+        for p in self.pairs.iter().filter(|p| p.leader == leader) {
+            let mut cmd = ArmCommand::position_target(state.positions());
+            cmd.header.timestamp_ns = state.header.timestamp_ns;
+            self.followers[p.follower].commands.publish(cmd)?;
+        }
+        Ok(())
+    }
+
+    fn check_follower(&mut self, i: usize, s: &ArmState) {
+        let now = now_ns();
+        let f = &mut self.followers[i];
+        if let Some(j) = f.limits.violation(s.positions(), 1e-4) {
+            let msg = format!(
+                "arm `{}` joint {j} at {:.4} rad is outside its limits [{}, {}]",
+                f.name,
+                s.positions()[j],
+                f.limits.lower[j],
+                f.limits.upper[j]
+            );
+            if !self.failures.contains(&msg) {
+                self.failures.push(msg);
+            }
+        }
+        let holding = s.has(arm_flags::HOLD);
+        let past_startup = now > self.opts.start_ns + (self.setup.checks.settle_s * 1e9) as u64;
+        if holding && !f.hold_reported && past_startup {
+            f.hold_reported = true;
+            let name = f.name.clone();
+            self.event(now, "follower holds", &name, "");
+        } else if !holding {
+            f.hold_reported = false;
+        }
+        let settled = now >= self.settle_until_ns && self.mode == Mode::Teleop && self.down.is_empty();
+        for p in self.pairs.iter_mut().filter(|p| p.follower == i) {
+            if holding && past_startup {
+                p.tracking.held_states += 1;
+            }
+            if !settled || holding {
+                continue;
+            }
+            let Some(leader) = self.leaders[p.leader].latest else { continue };
+            let err = leader
+                .positions()
+                .iter()
+                .zip(s.positions())
+                .map(|(a, b)| (a - b).abs() as f64)
+                .fold(0.0, f64::max);
+            p.tracking.samples += 1;
+            p.error_sum += err;
+            p.tracking.max_error_rad = p.tracking.max_error_rad.max(err);
+        }
+    }
+
+    fn publisher_of(&self, stats: &StreamStats) -> String {
+        // Service names end in `<kind>/<node>/<stream>`.
+        let parts: Vec<&str> = stats.service.rsplitn(3, '/').collect();
+        parts.get(1).map(|s| s.to_string()).unwrap_or_default()
+    }
+
+    fn summary(&mut self) -> anyhow::Result<ConsoleSummary> {
+        let now = now_ns();
+        let checks = self.setup.checks.clone();
+        let stall_ns = checks.stall_ms * 1_000_000;
+        let mut all: Vec<(StreamStats, bool)> = Vec::new();
+        all.extend(self.cameras.iter().map(|c| (c.frames.stats().clone(), true)));
+        all.extend(self.leaders.iter().map(|l| (l.states.stats().clone(), false)));
+        all.extend(self.followers.iter().map(|f| (f.states.stats().clone(), false)));
+        let mut streams = BTreeMap::new();
+        let mut failures = std::mem::take(&mut self.failures);
+        for (st, is_camera) in all {
+            let node = self.publisher_of(&st);
+            let down = self.downtime.get(&node).cloned().unwrap_or_default();
+            let excused = |a: u64, b: u64| down.iter().any(|&(d, u)| d <= b && u >= a);
+            if st.messages == 0 {
+                failures.push(format!("stream `{}` never delivered a message", st.service));
+            } else {
+                for &(a, b) in &st.long_gaps {
+                    if b - a > stall_ns && !excused(a, b) {
+                        failures.push(format!(
+                            "stream `{}` stalled for {:.0} ms at t = {:.2} s (limit checks.stall_ms = {})",
+                            st.service,
+                            (b - a) as f64 / 1e6,
+                            self.t_s(a),
+                            checks.stall_ms
+                        ));
+                    }
+                }
+                if now - st.last_ns > stall_ns && !excused(st.last_ns, now) {
+                    failures.push(format!(
+                        "stream `{}` went silent {:.0} ms before the end",
+                        st.service,
+                        (now - st.last_ns) as f64 / 1e6
+                    ));
+                }
+            }
+            if is_camera && st.drops() > checks.max_camera_drops {
+                failures.push(format!(
+                    "camera stream `{}` dropped {} frames (limit checks.max_camera_drops = {})",
+                    st.service,
+                    st.drops(),
+                    checks.max_camera_drops
+                ));
+            }
+            streams.insert(
+                st.service.clone(),
+                StreamReport {
+                    messages: st.messages,
+                    rate_hz: st.rate_hz(),
+                    drops: st.drops(),
+                    latency_us: st.latency.summary(),
+                    age_us: st.age.summary(),
+                    max_gap_ms: st.max_gap_ns as f64 / 1e6,
+                    publisher: node,
+                },
+            );
+        }
+        let mut teleop = BTreeMap::new();
+        for p in &mut self.pairs {
+            if p.tracking.samples > 0 {
+                p.tracking.mean_error_rad = p.error_sum / p.tracking.samples as f64;
+            }
+            if p.tracking.max_error_rad > checks.max_tracking_error as f64 {
+                failures.push(format!(
+                    "follower `{}` trailed leader `{}` by up to {:.3} rad (limit checks.max_tracking_error = {})",
+                    p.tracking.follower, p.tracking.leader, p.tracking.max_error_rad, checks.max_tracking_error
+                ));
+            }
+            let key = format!("{}->{}", p.tracking.leader, p.tracking.follower);
+            teleop.insert(key, std::mem::take(&mut p.tracking));
+        }
+        if let Some(rrd) = self.rrd.take() {
+            rrd.finish()?;
+        }
+        Ok(ConsoleSummary { streams, teleop, events: std::mem::take(&mut self.events), failures })
+    }
+}
+
+impl Drop for Console {
+    fn drop(&mut self) {
+        if let Some(rrd) = self.rrd.take() {
+            let _ = rrd.finish().context("rrd");
+        }
+    }
+}

@@ -1,0 +1,168 @@
+//! `foresight run`: reads the setup, claims it, clears what a crashed run
+//! left, starts one process per node, supervises them, and runs the console
+//! (headless) until the duration ends, a signal arrives or a node is lost.
+
+pub mod lock;
+mod supervisor;
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use foresight_core::bus::{self, Qos};
+use foresight_core::clock::now_ns;
+use foresight_core::msg::FrameHeader;
+use foresight_core::setup::Setup;
+
+use crate::console::{self, ConsoleOptions};
+use crate::report::Report;
+use crate::signals;
+use supervisor::{Outcome, Supervisor};
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// The setup file (TOML), e.g. assets/setups/standin.toml.
+    #[arg(long)]
+    pub setup: PathBuf,
+    /// No window, even when a display is available.
+    #[arg(long)]
+    pub headless: bool,
+    /// Stop after this many seconds (default: run until Ctrl-C).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Write the run's JSON report here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Write a rerun recording (.rrd) of the run here.
+    #[arg(long)]
+    pub rrd: Option<PathBuf>,
+}
+
+/// What the supervisor tells the console.
+#[derive(Debug, Clone)]
+pub enum SupervisorEvent {
+    Down { node: String, at_ns: u64, exit: String },
+    Restarted { node: String, at_ns: u64 },
+}
+
+/// State shared by the supervisor (main thread) and the console thread.
+#[derive(Default)]
+pub struct Shared {
+    stopping: AtomicBool,
+    events: Mutex<VecDeque<SupervisorEvent>>,
+}
+
+impl Shared {
+    pub fn stopping(&self) -> bool {
+        self.stopping.load(Ordering::SeqCst)
+    }
+
+    pub fn push(&self, ev: SupervisorEvent) {
+        self.events.lock().expect("events lock").push_back(ev);
+    }
+
+    pub fn take_events(&self) -> Vec<SupervisorEvent> {
+        self.events.lock().expect("events lock").drain(..).collect()
+    }
+}
+
+/// Everything that can be checked before any process starts.
+fn preflight(setup: &Setup) -> anyhow::Result<()> {
+    let mut total = 0u64;
+    for c in &setup.camera {
+        let bytes = FrameHeader::new(c.width, c.height, foresight_core::PixelFormat::Rgb8).payload_len();
+        total += Qos::FRAMES.publisher_bytes(bytes);
+    }
+    bus::check_shm_room(&format!("setup `{}` ({} cameras)", setup.name(), setup.camera.len()), total)?;
+    std::env::current_exe().context("cannot find the foresight executable to start nodes")?;
+    Ok(())
+}
+
+pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
+    let setup = Setup::load(&args.setup)?;
+    if !args.headless {
+        let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+        if display {
+            tracing::warn!("this build has no window yet; running headless");
+        }
+    }
+    preflight(&setup)?;
+    for path in args.report.iter().chain(args.rrd.iter()) {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+    }
+    let _lock = lock::RunLock::acquire(setup.name())?;
+    let removed = bus::remove_stale(setup.name()).context("cannot remove an earlier run's shared memory")?;
+    if removed.shm_files > 0 || removed.root_dir {
+        tracing::info!("removed {} shared-memory files left by an earlier run of `{}`", removed.shm_files, setup.name());
+    }
+    signals::install();
+
+    let start_ns = now_ns();
+    let started = Instant::now();
+    let shared = Arc::new(Shared::default());
+    let console = console::spawn(setup.clone(), shared.clone(), ConsoleOptions { start_ns, rrd: args.rrd.clone() })?;
+    let mut sup = Supervisor::new(&setup, shared.clone())?;
+    let outcome = match sup.start_all() {
+        Ok(()) => sup.watch(args.duration.map(Duration::from_secs_f64)),
+        Err(e) => Outcome::StartFailed(format!("{e:#}")),
+    };
+    tracing::info!("stopping: {}", outcome.describe());
+
+    // Order matters: the console puts the followers on hold, then nodes stop,
+    // then the console reports what it saw until the end.
+    shared.stopping.store(true, Ordering::SeqCst);
+    let summary = console.join().map_err(|_| anyhow::anyhow!("the console thread panicked"))?;
+    sup.stop_all(Duration::from_secs(3));
+    let leftover = bus::remove_stale(setup.name()).context("cannot remove this run's shared memory")?;
+    tracing::debug!("removed {} shared-memory files at exit", leftover.shm_files);
+
+    let summary = summary?;
+    let mut failures = summary.failures;
+    if let Some(f) = outcome.failure() {
+        failures.insert(0, f);
+    }
+    let mut files = std::collections::BTreeMap::new();
+    if let Some(p) = &args.report {
+        files.insert("report".to_string(), p.display().to_string());
+    }
+    if let Some(p) = &args.rrd {
+        files.insert("rrd".to_string(), p.display().to_string());
+    }
+    let report = Report {
+        ok: failures.is_empty(),
+        setup: setup.name().to_string(),
+        duration_s: started.elapsed().as_secs_f64(),
+        failures,
+        streams: summary.streams,
+        nodes: sup.reports(),
+        teleop: summary.teleop,
+        events: summary.events,
+        files,
+    };
+    if let Some(path) = &args.report {
+        let json = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, json + "\n").with_context(|| format!("cannot write the report {}", path.display()))?;
+    }
+    print_summary(&report);
+    Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
+
+fn print_summary(r: &Report) {
+    eprintln!("run `{}`: {} after {:.1} s", r.setup, if r.ok { "ok" } else { "FAILED" }, r.duration_s);
+    for (name, s) in &r.streams {
+        eprintln!(
+            "  {name:<44} {:>6} msgs {:>7.1} Hz  drops {:<3} latency p50 {:>6.0} µs  p99 {:>6.0} µs",
+            s.messages, s.rate_hz, s.drops, s.latency_us.p50, s.latency_us.p99
+        );
+    }
+    for f in &r.failures {
+        eprintln!("  failed: {f}");
+    }
+}

@@ -1,0 +1,109 @@
+//! `foresight`: one binary for the launcher, every node process, the
+//! benchmarks and the tools.
+
+mod bench;
+mod console;
+mod launcher;
+mod nodes;
+mod report;
+mod rrd;
+mod signals;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "foresight", version, about = "A workstation for bimanual robot arms: teleop, recording, policies")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Start every node of a setup and supervise them.
+    Run(launcher::RunArgs),
+    /// Run one node process (started by `foresight run`).
+    Node {
+        /// arm | leader | camera
+        kind: String,
+        #[arg(long)]
+        setup: PathBuf,
+        #[arg(long)]
+        name: String,
+    },
+    /// Benchmarks; `--json` prints machine-readable results.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Publish→receive latency of camera-sized slices: iceoryx2 vs a Unix socket.
+    Bus {
+        #[arg(long)]
+        json: bool,
+        /// Seconds per transport and size.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
+    /// The sending side of `bench bus` (started by it).
+    #[command(hide = true)]
+    BusSender {
+        #[arg(long)]
+        transport: String,
+        #[arg(long)]
+        width: u32,
+        #[arg(long)]
+        height: u32,
+        #[arg(long)]
+        rate: f64,
+        #[arg(long)]
+        seconds: f64,
+        #[arg(long)]
+        setup_name: String,
+        #[arg(long)]
+        socket: PathBuf,
+    },
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("FORESIGHT_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging();
+    let result = match cli.command {
+        Command::Run(args) => launcher::run(&args),
+        Command::Node { kind, setup, name } => nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS),
+        Command::Bench { which } => match which {
+            BenchCommand::Bus { json, seconds } => {
+                let opts = bench::bus::BusBenchOptions { json, seconds, ..Default::default() };
+                bench::bus::run(&opts).map(|()| ExitCode::SUCCESS)
+            }
+            BenchCommand::BusSender { transport, width, height, rate, seconds, setup_name, socket } => {
+                bench::bus::sender(&transport, width, height, rate, seconds, &setup_name, &socket).map(|()| ExitCode::SUCCESS)
+            }
+        },
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            // One line the user can act on; causes follow on the same line.
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,66 @@
+//! The JSON report of a run: per stream, per node, what was checked, and
+//! the files written. Fields are added freely; the listed ones stay.
+
+use std::collections::BTreeMap;
+
+use foresight_core::stats::LatencySummary;
+use serde::Serialize;
+
+#[derive(Debug, Serialize)]
+pub struct Report {
+    pub ok: bool,
+    pub setup: String,
+    pub duration_s: f64,
+    /// Why `ok` is false (empty when it is true).
+    pub failures: Vec<String>,
+    pub streams: BTreeMap<String, StreamReport>,
+    pub nodes: BTreeMap<String, NodeReport>,
+    pub teleop: BTreeMap<String, TrackingReport>,
+    pub events: Vec<Event>,
+    pub files: BTreeMap<String, String>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct StreamReport {
+    pub messages: u64,
+    pub rate_hz: f64,
+    pub drops: u64,
+    /// Publish → receive.
+    pub latency_us: LatencySummary,
+    /// Measurement (capture) → receive.
+    pub age_us: LatencySummary,
+    pub max_gap_ms: f64,
+    /// The node that publishes it.
+    pub publisher: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct NodeReport {
+    pub kind: String,
+    pub restarts: u32,
+    /// How the node's last process ended: "stopped", "exit code N", "killed by SIGKILL", …
+    pub exit: String,
+    /// Every earlier end, oldest first.
+    pub history: Vec<String>,
+}
+
+#[derive(Debug, Default, Serialize)]
+pub struct TrackingReport {
+    pub leader: String,
+    pub follower: String,
+    /// Follower states compared with the leader (outside settle windows).
+    pub samples: u64,
+    pub max_error_rad: f64,
+    pub mean_error_rad: f64,
+    /// Follower states that reported holding (after start-up).
+    pub held_states: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Event {
+    pub t_s: f64,
+    pub what: String,
+    /// The node it concerns; empty for run-wide events.
+    pub node: String,
+    pub detail: String,
+}

@@ -1,0 +1,355 @@
+//! Bus message types. Every type is `#[repr(C)]`, fixed-size and free of
+//! pointers so that iceoryx2 can hand it between processes in place.
+//! Variable-size payloads (camera frames, imagined frames) travel as `[u8]`
+//! slices with one of the headers below as iceoryx2's user header.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Joints an arm message can carry (ALOHA has 7 per arm, Piper 7, OpenArm 8).
+pub const MAX_JOINTS: usize = 16;
+/// Longest action chunk (ALOHA uses 100).
+pub const MAX_HORIZON: usize = 128;
+/// Widest action (ALOHA: 14 = 2 arms × (6 joints + gripper)).
+pub const MAX_ACTION_DIM: usize = 16;
+
+/// Stamp carried by every message.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::Header")]
+pub struct Header {
+    /// When the content was measured (sensor capture, state read), monotonic ns.
+    pub timestamp_ns: u64,
+    /// When the bus sent it, monotonic ns; set by the publisher.
+    pub publish_ns: u64,
+    /// Per publisher, counting from 0; gaps are drops. Set by the publisher.
+    pub sequence: u64,
+}
+
+/// Implemented by every fixed-size message, so the bus can stamp it.
+pub trait Message: Copy + core::fmt::Debug + ZeroCopySend + 'static {
+    fn header(&self) -> &Header;
+    fn header_mut(&mut self) -> &mut Header;
+}
+
+macro_rules! impl_message {
+    ($($t:ty),*) => {$(
+        impl Message for $t {
+            fn header(&self) -> &Header { &self.header }
+            fn header_mut(&mut self) -> &mut Header { &mut self.header }
+        }
+    )*};
+}
+
+/// Bits of [`ArmState::flags`] and [`ArmCommand::flags`].
+pub mod arm_flags {
+    /// Command: hold the current position. State: the arm is holding.
+    pub const HOLD: u32 = 1 << 0;
+    /// Command: emergency stop. State: the arm is e-stopped (latched).
+    pub const ESTOP: u32 = 1 << 1;
+    /// State: a command was clamped to the joint limits or the step limit.
+    pub const CLAMPED: u32 = 1 << 2;
+    /// State: no fresh command arrived in time; the watchdog holds the arm.
+    pub const WATCHDOG: u32 = 1 << 3;
+    /// State: the arm is enabled (motors powered).
+    pub const ENABLED: u32 = 1 << 4;
+}
+
+/// What an arm measured.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::ArmState")]
+pub struct ArmState {
+    pub header: Header,
+    pub joint_count: u32,
+    /// [`arm_flags`] bits.
+    pub flags: u32,
+    /// rad (grippers: normalised 0 closed … 1 open).
+    pub position: [f32; MAX_JOINTS],
+    pub velocity: [f32; MAX_JOINTS],
+    pub effort: [f32; MAX_JOINTS],
+}
+
+/// What an arm is told to do.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::ArmCommand")]
+pub struct ArmCommand {
+    pub header: Header,
+    pub joint_count: u32,
+    /// [`arm_flags`] bits (`HOLD`, `ESTOP`).
+    pub flags: u32,
+    pub position: [f32; MAX_JOINTS],
+    /// Feed-forward velocity, rad/s.
+    pub velocity: [f32; MAX_JOINTS],
+    /// Feed-forward effort, N·m.
+    pub effort: [f32; MAX_JOINTS],
+}
+
+impl ArmState {
+    pub fn new(positions: &[f32]) -> Self {
+        let mut s = Self {
+            header: Header::default(),
+            joint_count: positions.len().min(MAX_JOINTS) as u32,
+            flags: 0,
+            position: [0.0; MAX_JOINTS],
+            velocity: [0.0; MAX_JOINTS],
+            effort: [0.0; MAX_JOINTS],
+        };
+        s.position[..s.joint_count as usize].copy_from_slice(&positions[..s.joint_count as usize]);
+        s
+    }
+
+    pub fn positions(&self) -> &[f32] {
+        &self.position[..self.joint_count as usize]
+    }
+
+    pub fn has(&self, flag: u32) -> bool {
+        self.flags & flag != 0
+    }
+}
+
+impl ArmCommand {
+    pub fn position_target(positions: &[f32]) -> Self {
+        let n = positions.len().min(MAX_JOINTS);
+        let mut c = Self {
+            header: Header::default(),
+            joint_count: n as u32,
+            flags: 0,
+            position: [0.0; MAX_JOINTS],
+            velocity: [0.0; MAX_JOINTS],
+            effort: [0.0; MAX_JOINTS],
+        };
+        c.position[..n].copy_from_slice(&positions[..n]);
+        c
+    }
+
+    /// A command that tells the arm to hold where it is.
+    pub fn hold() -> Self {
+        let mut c = Self::position_target(&[]);
+        c.flags = arm_flags::HOLD;
+        c
+    }
+
+    pub fn positions(&self) -> &[f32] {
+        &self.position[..self.joint_count as usize]
+    }
+
+    pub fn has(&self, flag: u32) -> bool {
+        self.flags & flag != 0
+    }
+}
+
+/// Pixel layouts of frame payloads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::PixelFormat")]
+pub enum PixelFormat {
+    /// 3 bytes per pixel, R G B, rows top to bottom.
+    Rgb8 = 1,
+    /// 1 byte per pixel.
+    Gray8 = 2,
+}
+
+impl PixelFormat {
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelFormat::Rgb8 => 3,
+            PixelFormat::Gray8 => 1,
+        }
+    }
+}
+
+/// User header of a camera frame; the pixels are the sample's `[u8]` payload.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::FrameHeader")]
+pub struct FrameHeader {
+    pub header: Header,
+    pub width: u32,
+    pub height: u32,
+    pub format: PixelFormat,
+    /// Bytes per row.
+    pub stride: u32,
+}
+
+impl Default for FrameHeader {
+    fn default() -> Self {
+        Self { header: Header::default(), width: 0, height: 0, format: PixelFormat::Rgb8, stride: 0 }
+    }
+}
+
+impl FrameHeader {
+    pub fn new(width: u32, height: u32, format: PixelFormat) -> Self {
+        Self {
+            header: Header::default(),
+            width,
+            height,
+            format,
+            stride: width * format.bytes_per_pixel() as u32,
+        }
+    }
+
+    pub fn payload_len(&self) -> usize {
+        self.stride as usize * self.height as usize
+    }
+}
+
+/// A chunk of future joint targets predicted by the policy.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::ActionChunk")]
+pub struct ActionChunk {
+    pub header: Header,
+    /// Timestamp of the observation (frame + state) this chunk answers.
+    pub observation_ns: u64,
+    /// Time between consecutive actions, ns (20 ms at ALOHA's 50 Hz).
+    pub period_ns: u64,
+    pub horizon: u32,
+    pub action_dim: u32,
+    /// Row `k` is the target for `observation_ns + k·period_ns`.
+    pub actions: [[f32; MAX_ACTION_DIM]; MAX_HORIZON],
+}
+
+impl Default for ActionChunk {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            observation_ns: 0,
+            period_ns: 0,
+            horizon: 0,
+            action_dim: 0,
+            actions: [[0.0; MAX_ACTION_DIM]; MAX_HORIZON],
+        }
+    }
+}
+
+/// User header of the policy's decoded imagined frames; the payload holds
+/// `frames` images of `height × width` one after the other.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::ImaginedHeader")]
+pub struct ImaginedHeader {
+    pub header: Header,
+    /// The observation the imagination starts from.
+    pub observation_ns: u64,
+    /// Time between imagined frames, ns (5 control steps in ALOHA).
+    pub frame_period_ns: u64,
+    pub frames: u32,
+    pub width: u32,
+    pub height: u32,
+    pub format: PixelFormat,
+}
+
+impl Default for ImaginedHeader {
+    fn default() -> Self {
+        Self {
+            header: Header::default(),
+            observation_ns: 0,
+            frame_period_ns: 0,
+            frames: 0,
+            width: 0,
+            height: 0,
+            format: PixelFormat::Rgb8,
+        }
+    }
+}
+
+/// Who drives the followers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::Mode")]
+pub enum Mode {
+    /// Followers track the leaders.
+    Teleop = 1,
+    /// Followers execute the policy's action chunks.
+    Policy = 2,
+    /// Followers hold their position.
+    Hold = 3,
+    /// Emergency stop: latched until an operator clears it.
+    EStop = 4,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Teleop => "teleop",
+            Mode::Policy => "policy",
+            Mode::Hold => "hold",
+            Mode::EStop => "estop",
+        }
+    }
+}
+
+/// A change of control mode, with a short human-readable reason.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::ControlMode")]
+pub struct ControlMode {
+    pub header: Header,
+    pub mode: Mode,
+    reason_len: u32,
+    reason: [u8; 96],
+}
+
+impl ControlMode {
+    pub fn new(mode: Mode, reason: &str) -> Self {
+        let mut bytes = [0u8; 96];
+        // Cut at a char boundary so the reason stays valid UTF-8.
+        let mut n = reason.len().min(bytes.len());
+        while !reason.is_char_boundary(n) {
+            n -= 1;
+        }
+        bytes[..n].copy_from_slice(&reason.as_bytes()[..n]);
+        Self { header: Header::default(), mode, reason_len: n as u32, reason: bytes }
+    }
+
+    pub fn reason(&self) -> &str {
+        let n = (self.reason_len as usize).min(self.reason.len());
+        core::str::from_utf8(&self.reason[..n]).unwrap_or("")
+    }
+}
+
+impl_message!(ArmState, ArmCommand, ActionChunk, ControlMode, FrameHeader, ImaginedHeader);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::{align_of, offset_of, size_of};
+
+    // The layouts are the wire format between processes built from the same
+    // source; they change only on purpose.
+    #[test]
+    fn layouts_are_fixed() {
+        assert_eq!(size_of::<Header>(), 24);
+        assert_eq!(size_of::<ArmState>(), 24 + 8 + 3 * 4 * MAX_JOINTS);
+        assert_eq!(size_of::<ArmCommand>(), size_of::<ArmState>());
+        assert_eq!(offset_of!(ArmState, position), 32);
+        assert_eq!(size_of::<FrameHeader>(), 24 + 16);
+        assert_eq!(size_of::<ActionChunk>(), 24 + 16 + 8 + 4 * MAX_ACTION_DIM * MAX_HORIZON);
+        assert_eq!(size_of::<ControlMode>(), 24 + 8 + 96);
+        assert_eq!(align_of::<ActionChunk>(), 8);
+    }
+
+    #[test]
+    fn arm_state_keeps_only_its_joints() {
+        let s = ArmState::new(&[0.1, 0.2, 0.3]);
+        assert_eq!(s.positions(), &[0.1, 0.2, 0.3]);
+        let too_many = [1.0f32; 20];
+        assert_eq!(ArmState::new(&too_many).joint_count as usize, MAX_JOINTS);
+    }
+
+    #[test]
+    fn control_mode_reason_is_cut_on_a_char_boundary() {
+        let long = "é".repeat(80); // 160 bytes
+        let m = ControlMode::new(Mode::Hold, &long);
+        assert!(m.reason().len() <= 96);
+        assert!(m.reason().chars().all(|c| c == 'é'));
+        assert_eq!(ControlMode::new(Mode::EStop, "key").reason(), "key");
+    }
+
+    #[test]
+    fn frame_payload_length_follows_format() {
+        assert_eq!(FrameHeader::new(640, 480, PixelFormat::Rgb8).payload_len(), 640 * 480 * 3);
+        assert_eq!(FrameHeader::new(64, 48, PixelFormat::Gray8).payload_len(), 64 * 48);
+    }
+}

@@ -1,0 +1,11 @@
+//! Foresight's view of the world outside the process: arms, cameras, the
+//! scripted operators that stand in for people, and the safety layer every
+//! follower goes through. Nothing here knows about the policy.
+
+pub mod arm;
+pub mod camera;
+pub mod safety;
+pub mod scripted;
+
+pub use arm::{Arm, ArmReading, StandinArm};
+pub use safety::{JointLimits, SafetyGate};

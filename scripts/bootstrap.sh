@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Installs what Foresight needs on a fresh Debian machine that has Rust and
+# Python 3: Debian packages (only the missing ones) and a project-local
+# Python virtual environment in .venv. Safe to run again; fast when done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# Debian packages the build, the tests and the run need.
+packages=(pkg-config ca-certificates python3-venv)
+missing=()
+for p in "${packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+# python3-venv is only needed where this python3 cannot make a venv by itself.
+if python3 -m venv --help >/dev/null 2>&1; then
+  missing=("${missing[@]/python3-venv/}")
+fi
+missing=($(printf '%s\n' "${missing[@]}" | grep -v '^$' || true))
+if [ ${#missing[@]} -gt 0 ]; then
+  sudo=""
+  [ "$(id -u)" -ne 0 ] && sudo="sudo"
+  echo "bootstrap: installing Debian packages: ${missing[*]}"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}"
+fi
+
+# Python packages go into .venv, never into the system.
+if [ ! -x .venv/bin/python ]; then
+  echo "bootstrap: creating .venv"
+  python3 -m venv .venv
+fi
+if [ requirements.txt -nt .venv/.installed ]; then
+  if grep -qv '^\s*\(#\|$\)' requirements.txt; then
+    .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
+  fi
+  touch .venv/.installed
+fi
