@@ -288,7 +288,7 @@ fn receive_iceoryx2(bus: &Bus, case: &Case) -> Result<Tally> {
     let mut tally = Tally::default();
     let mut last = None::<u64>;
     while last.is_none_or(|s| s + 1 < total) {
-        if std::env::var_os("SPIN").is_none() { wake.wait(Duration::from_millis(100)); }
+        wake.wait(Duration::from_millis(100));
         while let Some(sample) = subscriber.try_recv().context("cannot receive")? {
             let now = now_ns();
             let h = sample.header().header;
