@@ -80,6 +80,8 @@ struct Console {
     downtime: Downtime,
     /// Tracking is not checked before this time (start-up, after a hold).
     settle_until_ns: u64,
+    /// When teleop may resume after every node came back.
+    resume_at_ns: Option<u64>,
     events: Vec<Event>,
     failures: Vec<String>,
     rrd: Option<RrdLog>,
@@ -181,6 +183,7 @@ impl Console {
             restarted: BTreeMap::new(),
             downtime: Downtime::new(),
             settle_until_ns,
+            resume_at_ns: None,
             events: Vec::new(),
             failures: Vec::new(),
             rrd,
@@ -233,6 +236,7 @@ impl Console {
                 self.on_supervisor(ev)?;
             }
             self.poll_streams()?;
+            self.maybe_resume()?;
         }
         // Leave the followers holding before their nodes are stopped.
         if self.mode == Mode::Teleop {
@@ -249,6 +253,7 @@ impl Console {
                 self.downtime.entry(node.clone()).or_default().push((at_ns, u64::MAX));
                 self.down.insert(node.clone());
                 self.restarted.remove(&node);
+                self.resume_at_ns = None;
                 if self.mode == Mode::Teleop {
                     self.set_mode(Mode::Hold, &format!("node `{node}` died"))?;
                 }
@@ -273,9 +278,24 @@ impl Console {
             last.1 = at_ns;
         }
         self.event(at_ns, "node back", node, "");
-        if self.down.is_empty() && self.mode == Mode::Hold && !self.pairs.is_empty() && !self.shared.stopping() {
-            self.settle_until_ns = at_ns + (self.setup.checks.settle_s * 1e9) as u64;
-            self.set_mode(Mode::Teleop, "all nodes back")?;
+        if self.down.is_empty() {
+            self.resume_at_ns = Some(at_ns + (self.setup.hold_after_restart_s * 1e9) as u64);
+        }
+        Ok(())
+    }
+
+    /// Teleop resumes once every node is back and the hold time has passed.
+    fn maybe_resume(&mut self) -> anyhow::Result<()> {
+        let now = now_ns();
+        match self.resume_at_ns {
+            Some(at) if now >= at && self.down.is_empty() => {
+                self.resume_at_ns = None;
+                if self.mode == Mode::Hold && !self.pairs.is_empty() && !self.shared.stopping() {
+                    self.settle_until_ns = now + (self.setup.checks.settle_s * 1e9) as u64;
+                    self.set_mode(Mode::Teleop, "all nodes back")?;
+                }
+            }
+            _ => {}
         }
         Ok(())
     }

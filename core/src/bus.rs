@@ -1,9 +1,11 @@
 //! The bus: iceoryx2 publish-subscribe services under `foresight/<setup>/…`.
 //!
-//! Every run gets its own iceoryx2 world: a file prefix (`fs_<setup>_`) for
-//! its shared memory in `/dev/shm` and a root directory under
-//! `/tmp/foresight/<setup>/`. A crashed run therefore leaves resources that
-//! the next run can find and remove without touching anything else.
+//! Every setup gets its own iceoryx2 world, named by a short hash of the
+//! setup's name: a file prefix (`fs<id>_`) for its shared memory in
+//! `/dev/shm` and a root directory `/tmp/foresight/iox2/<id>/`. A crashed run
+//! therefore leaves resources that the next run can find and remove without
+//! touching anything else. (Short, because iceoryx2 puts Unix socket paths,
+//! at most 107 bytes, under that root.)
 //!
 //! Publishers stamp each message with a sequence number and the send time and
 //! then ring the run's *wake* event, so a reader can block until anything
@@ -48,17 +50,33 @@ pub fn service_name(setup: &str, topic: &str) -> String {
     format!("foresight/{setup}/{topic}")
 }
 
-/// Where a run keeps its lock files and iceoryx2's root directory.
+fn base_dir() -> PathBuf {
+    std::env::var_os("FORESIGHT_RUN_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/tmp/foresight"))
+}
+
+/// Where a run of `setup` keeps its lock files.
 pub fn run_dir(setup: &str) -> PathBuf {
-    std::env::var_os("FORESIGHT_RUN_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/tmp/foresight"))
-        .join(setup)
+    base_dir().join(setup)
+}
+
+/// Eight hex digits naming a setup's iceoryx2 world (FNV-1a of its name).
+pub fn world_id(setup: &str) -> String {
+    let mut h: u32 = 0x811c_9dc5;
+    for b in setup.bytes() {
+        h ^= b as u32;
+        h = h.wrapping_mul(0x0100_0193);
+    }
+    format!("{h:08x}")
+}
+
+/// Root directory of a setup's iceoryx2 world.
+pub fn iceoryx2_root(setup: &str) -> PathBuf {
+    base_dir().join("iox2").join(world_id(setup))
 }
 
 /// Prefix of every file this setup's iceoryx2 world creates in `/dev/shm`.
 pub fn shm_prefix(setup: &str) -> String {
-    format!("fs_{setup}_")
+    format!("fs{}_", world_id(setup))
 }
 
 /// Queue sizes of a service. Every process derives them from the message
@@ -132,8 +150,7 @@ fn service_error(what: &'static str, service: &str, detail: impl core::fmt::Debu
 /// iceoryx2 configuration of one setup's world.
 pub fn config(setup: &str) -> Result<Config, BusError> {
     let mut config = Config::default();
-    let root = run_dir(setup).join("iceoryx2");
-    let mut root = root.to_string_lossy().into_owned();
+    let mut root = iceoryx2_root(setup).to_string_lossy().into_owned();
     root.push('/');
     config.global.set_root_path(
         &Path::new(root.as_bytes()).map_err(|e| BusError::Other(format!("root path {root}: {e:?}")))?,
@@ -163,7 +180,7 @@ pub fn remove_stale(setup: &str) -> std::io::Result<Removed> {
             removed.shm_files += 1;
         }
     }
-    let root = run_dir(setup).join("iceoryx2");
+    let root = iceoryx2_root(setup);
     if root.exists() {
         std::fs::remove_dir_all(&root)?;
         removed.root_dir = true;

@@ -20,6 +20,10 @@ pub struct Setup {
     /// Control rate of arms and leaders, Hz.
     #[serde(default = "default_control_hz")]
     pub control_hz: f64,
+    /// After a node died and came back, the followers keep holding this long
+    /// before teleop resumes (a restarted leader must not yank its follower), s.
+    #[serde(default = "default_hold_after_restart")]
+    pub hold_after_restart_s: f64,
     /// Follower arms (one process each).
     #[serde(default)]
     pub arm: Vec<ArmSpec>,
@@ -42,6 +46,10 @@ pub struct Setup {
 
 fn default_control_hz() -> f64 {
     50.0
+}
+
+fn default_hold_after_restart() -> f64 {
+    1.0
 }
 
 /// What the launcher does when a node's process dies.
@@ -342,6 +350,13 @@ impl Setup {
                 path: self.path.clone(),
                 line: None,
                 message: format!("control_hz = {} must be in (0, 2000]", self.control_hz),
+            });
+        }
+        if !(0.0..=60.0).contains(&self.hold_after_restart_s) {
+            return Err(SetupError {
+                path: self.path.clone(),
+                line: None,
+                message: format!("hold_after_restart_s = {} must be in 0–60", self.hold_after_restart_s),
             });
         }
         for a in &self.arm {

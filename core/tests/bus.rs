@@ -14,7 +14,22 @@ fn service_names_live_under_the_setup() {
     assert_eq!(bus::service_name("rig", &topic::camera_frame("top")), "foresight/rig/camera/top/frame");
     assert_eq!(bus::service_name("rig", topic::POLICY_CHUNK), "foresight/rig/policy/chunk");
     assert_eq!(bus::service_name("rig", topic::CONTROL_MODE), "foresight/rig/control/mode");
-    assert_eq!(bus::shm_prefix("rig"), "fs_rig_");
+    assert_eq!(bus::world_id("rig").len(), 8);
+    assert_ne!(bus::world_id("rig"), bus::world_id("rig2"));
+    assert_eq!(bus::shm_prefix("rig"), format!("fs{}_", bus::world_id("rig")));
+}
+
+#[test]
+fn the_longest_setup_name_still_gets_a_working_bus() {
+    // iceoryx2 puts Unix socket paths under its root; they must stay short.
+    let name = format!("{:x<32}", setup_name("long"));
+    assert_eq!(name.len(), 32);
+    let bus = Bus::open(&name, "test").unwrap();
+    let _listener = bus.wake_listener().unwrap();
+    let mut p = bus.publisher::<ArmState>(&topic::arm_state("a-very-long-arm-name-of-32-chars")).unwrap();
+    p.publish(ArmState::new(&[0.0])).unwrap();
+    drop((p, _listener, bus));
+    bus::remove_stale(&name).unwrap();
 }
 
 #[test]

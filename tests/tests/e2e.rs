@@ -91,7 +91,8 @@ fn a_killed_node_is_restarted_while_the_followers_hold() {
     }
     let back = at("node back", "leader-left").expect("the node comes back");
     let teleop = events.iter().filter(|e| e["what"] == "mode teleop").map(|e| e["t_s"].as_f64().unwrap()).last().unwrap();
-    assert!(teleop >= back, "teleop resumes after the node is back");
+    // hold_after_restart_s = 1 by default: no yank from a fresh leader.
+    assert!(teleop >= back + 0.99, "teleop resumes {:.3} s after the node is back", teleop - back);
     assert!(r["teleop"]["leader-left->left"]["held_states"].as_u64().unwrap() > 0);
     assert_clean(&setup);
 }
