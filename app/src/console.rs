@@ -9,7 +9,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use foresight_core::bus::{topic, Bus, Publisher, SliceSubscriber, StreamStats, Subscriber, WakeListener};
+use foresight_core::bus::{
+    topic, Bus, Publisher, SliceSubscriber, StreamStats, Subscriber, WakeListener,
+};
 use foresight_core::clock::now_ns;
 use foresight_core::msg::{arm_flags, ArmCommand, ArmState, ControlMode, FrameHeader, Mode};
 use foresight_core::setup::Setup;
@@ -97,19 +99,21 @@ pub fn spawn(
     opts: ConsoleOptions,
 ) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<ConsoleSummary>>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
-    let handle = std::thread::Builder::new().name("console".into()).spawn(move || {
-        let mut console = match Console::new(setup, shared, opts) {
-            Ok(c) => {
-                let _ = ready_tx.send(Ok(()));
-                c
-            }
-            Err(e) => {
-                let _ = ready_tx.send(Err(format!("{e:#}")));
-                return Err(e);
-            }
-        };
-        console.run()
-    })?;
+    let handle = std::thread::Builder::new()
+        .name("console".into())
+        .spawn(move || {
+            let mut console = match Console::new(setup, shared, opts) {
+                Ok(c) => {
+                    let _ = ready_tx.send(Ok(()));
+                    c
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(format!("{e:#}")));
+                    return Err(e);
+                }
+            };
+            console.run()
+        })?;
     match ready_rx.recv() {
         Ok(Ok(())) => Ok(handle),
         Ok(Err(e)) => anyhow::bail!("{e}"),
@@ -124,7 +128,8 @@ impl Console {
         for a in &setup.arm {
             let name = a.name.get_ref().clone();
             followers.push(Follower {
-                limits: JointLimits::new(a.lower.clone(), a.upper.clone()).map_err(anyhow::Error::msg)?,
+                limits: JointLimits::new(a.lower.clone(), a.upper.clone())
+                    .map_err(anyhow::Error::msg)?,
                 states: bus.subscriber(&topic::arm_state(&name))?,
                 commands: bus.publisher(&topic::arm_command(&name))?,
                 latest: None,
@@ -135,19 +140,32 @@ impl Console {
         let mut leaders = Vec::new();
         for l in &setup.leader {
             let name = l.name.get_ref().clone();
-            leaders.push(Leader { states: bus.subscriber(&topic::arm_state(&name))?, latest: None, name });
+            leaders.push(Leader {
+                states: bus.subscriber(&topic::arm_state(&name))?,
+                latest: None,
+                name,
+            });
         }
         let mut cameras = Vec::new();
         for c in &setup.camera {
             let name = c.name.get_ref().clone();
-            cameras.push(Camera { frames: bus.slice_subscriber(&topic::camera_frame(&name))?, name });
+            cameras.push(Camera {
+                frames: bus.slice_subscriber(&topic::camera_frame(&name))?,
+                name,
+            });
         }
         let pairs = setup
             .teleop
             .iter()
             .map(|p| {
-                let leader = leaders.iter().position(|l| &l.name == p.leader.get_ref()).expect("checked by Setup");
-                let follower = followers.iter().position(|f| &f.name == p.follower.get_ref()).expect("checked by Setup");
+                let leader = leaders
+                    .iter()
+                    .position(|l| &l.name == p.leader.get_ref())
+                    .expect("checked by Setup");
+                let follower = followers
+                    .iter()
+                    .position(|f| &f.name == p.follower.get_ref())
+                    .expect("checked by Setup");
                 Pair {
                     leader,
                     follower,
@@ -161,7 +179,12 @@ impl Console {
             })
             .collect();
         let rrd = match &opts.rrd {
-            Some(path) => Some(RrdLog::create(path, setup.name(), opts.start_ns, setup.rrd.image_hz)?),
+            Some(path) => Some(RrdLog::create(
+                path,
+                setup.name(),
+                opts.start_ns,
+                setup.rrd.image_hz,
+            )?),
             None => None,
         };
         let mode_out = bus.publisher(topic::CONTROL_MODE)?;
@@ -188,7 +211,11 @@ impl Console {
             failures: Vec::new(),
             rrd,
         };
-        let first = if console.pairs.is_empty() { Mode::Hold } else { Mode::Teleop };
+        let first = if console.pairs.is_empty() {
+            Mode::Hold
+        } else {
+            Mode::Teleop
+        };
         console.set_mode(first, "run started")?;
         Ok(console)
     }
@@ -200,7 +227,12 @@ impl Console {
     }
 
     fn event(&mut self, t_ns: u64, what: &str, node: &str, detail: &str) {
-        let text = [what, node, detail].iter().filter(|s| !s.is_empty()).copied().collect::<Vec<_>>().join(": ");
+        let text = [what, node, detail]
+            .iter()
+            .filter(|s| !s.is_empty())
+            .copied()
+            .collect::<Vec<_>>()
+            .join(": ");
         tracing::info!("{text}");
         self.events.push(Event {
             t_s: self.t_s(t_ns),
@@ -250,7 +282,10 @@ impl Console {
         match ev {
             SupervisorEvent::Down { node, at_ns, exit } => {
                 self.event(at_ns, "node down", &node, &exit);
-                self.downtime.entry(node.clone()).or_default().push((at_ns, u64::MAX));
+                self.downtime
+                    .entry(node.clone())
+                    .or_default()
+                    .push((at_ns, u64::MAX));
                 self.down.insert(node.clone());
                 self.restarted.remove(&node);
                 self.resume_at_ns = None;
@@ -268,7 +303,9 @@ impl Console {
 
     /// A message from `node` arrived at `at_ns`: is it back after a restart?
     fn heard_from(&mut self, node: &str, at_ns: u64) -> anyhow::Result<()> {
-        let Some(&restart_ns) = self.restarted.get(node) else { return Ok(()) };
+        let Some(&restart_ns) = self.restarted.get(node) else {
+            return Ok(());
+        };
         if at_ns < restart_ns {
             return Ok(());
         }
@@ -305,9 +342,20 @@ impl Console {
             while let Some(frame) = self.cameras[i].frames.try_recv()? {
                 let h = *frame.header();
                 let now = now_ns();
-                let logged = self.setup.rrd.cameras.as_ref().is_none_or(|c| c.iter().any(|n| n.get_ref() == &self.cameras[i].name));
+                let logged = self
+                    .setup
+                    .rrd
+                    .cameras
+                    .as_ref()
+                    .is_none_or(|c| c.iter().any(|n| n.get_ref() == &self.cameras[i].name));
                 if let (Some(rrd), true) = (&mut self.rrd, logged) {
-                    rrd.image(&self.cameras[i].name, h.header.timestamp_ns, h.width, h.height, frame.bytes())?;
+                    rrd.image(
+                        &self.cameras[i].name,
+                        h.header.timestamp_ns,
+                        h.width,
+                        h.height,
+                        frame.bytes(),
+                    )?;
                 }
                 drop(frame);
                 let name = self.cameras[i].name.clone();
@@ -334,7 +382,11 @@ impl Console {
         for i in 0..self.followers.len() {
             while let Some(s) = self.followers[i].states.try_recv()? {
                 if let Some(rrd) = &self.rrd {
-                    rrd.joints(&self.followers[i].name, s.header.timestamp_ns, s.positions())?;
+                    rrd.joints(
+                        &self.followers[i].name,
+                        s.header.timestamp_ns,
+                        s.positions(),
+                    )?;
                 }
                 self.check_follower(i, &s);
                 self.followers[i].latest = Some(s);
@@ -347,7 +399,9 @@ impl Console {
 
     /// Leader state → follower command, for every pair this leader drives.
     fn send_teleop(&mut self, leader: usize) -> anyhow::Result<()> {
-        let Some(state) = self.leaders[leader].latest else { return Ok(()) };
+        let Some(state) = self.leaders[leader].latest else {
+            return Ok(());
+        };
         for p in self.pairs.iter().filter(|p| p.leader == leader) {
             let mut cmd = ArmCommand::position_target(state.positions());
             cmd.header.timestamp_ns = state.header.timestamp_ns;
@@ -380,7 +434,8 @@ impl Console {
         } else if !holding {
             f.hold_reported = false;
         }
-        let settled = now >= self.settle_until_ns && self.mode == Mode::Teleop && self.down.is_empty();
+        let settled =
+            now >= self.settle_until_ns && self.mode == Mode::Teleop && self.down.is_empty();
         for p in self.pairs.iter_mut().filter(|p| p.follower == i) {
             if holding && past_startup {
                 p.tracking.held_states += 1;
@@ -388,7 +443,9 @@ impl Console {
             if !settled || holding {
                 continue;
             }
-            let Some(leader) = self.leaders[p.leader].latest else { continue };
+            let Some(leader) = self.leaders[p.leader].latest else {
+                continue;
+            };
             let err = leader
                 .positions()
                 .iter()
@@ -412,9 +469,21 @@ impl Console {
         let checks = self.setup.checks.clone();
         let stall_ns = checks.stall_ms * 1_000_000;
         let mut all: Vec<(StreamStats, bool)> = Vec::new();
-        all.extend(self.cameras.iter().map(|c| (c.frames.stats().clone(), true)));
-        all.extend(self.leaders.iter().map(|l| (l.states.stats().clone(), false)));
-        all.extend(self.followers.iter().map(|f| (f.states.stats().clone(), false)));
+        all.extend(
+            self.cameras
+                .iter()
+                .map(|c| (c.frames.stats().clone(), true)),
+        );
+        all.extend(
+            self.leaders
+                .iter()
+                .map(|l| (l.states.stats().clone(), false)),
+        );
+        all.extend(
+            self.followers
+                .iter()
+                .map(|f| (f.states.stats().clone(), false)),
+        );
         let mut streams = BTreeMap::new();
         let mut failures = std::mem::take(&mut self.failures);
         for (st, is_camera) in all {
@@ -481,7 +550,12 @@ impl Console {
         if let Some(rrd) = self.rrd.take() {
             rrd.finish()?;
         }
-        Ok(ConsoleSummary { streams, teleop, events: std::mem::take(&mut self.events), failures })
+        Ok(ConsoleSummary {
+            streams,
+            teleop,
+            events: std::mem::take(&mut self.events),
+            failures,
+        })
     }
 }
 

@@ -15,7 +15,11 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "foresight", version, about = "A workstation for bimanual robot arms: teleop, recording, policies")]
+#[command(
+    name = "foresight",
+    version,
+    about = "A workstation for bimanual robot arms: teleop, recording, policies"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -50,6 +54,9 @@ enum BenchCommand {
         /// Seconds per transport and size.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// Receivers to measure with (default: both).
+        #[arg(long, value_enum)]
+        receiver: Vec<bench::bus::Receiver>,
     },
     /// The sending side of `bench bus` (started by it).
     #[command(hide = true)]
@@ -87,15 +94,43 @@ fn main() -> ExitCode {
     init_logging();
     let result = match cli.command {
         Command::Run(args) => launcher::run(&args),
-        Command::Node { kind, setup, name } => nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS),
+        Command::Node { kind, setup, name } => {
+            nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS)
+        }
         Command::Bench { which } => match which {
-            BenchCommand::Bus { json, seconds } => {
-                let opts = bench::bus::BusBenchOptions { json, seconds, ..Default::default() };
+            BenchCommand::Bus {
+                json,
+                seconds,
+                receiver,
+            } => {
+                let mut opts = bench::bus::BusBenchOptions {
+                    json,
+                    seconds,
+                    ..Default::default()
+                };
+                if !receiver.is_empty() {
+                    opts.receivers = receiver;
+                }
                 bench::bus::run(&opts).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::BusSender { transport, width, height, rate, seconds, setup_name, socket } => {
-                bench::bus::sender(&transport, width, height, rate, seconds, &setup_name, &socket).map(|()| ExitCode::SUCCESS)
-            }
+            BenchCommand::BusSender {
+                transport,
+                width,
+                height,
+                rate,
+                seconds,
+                setup_name,
+                socket,
+            } => bench::bus::sender(
+                &transport,
+                width,
+                height,
+                rate,
+                seconds,
+                &setup_name,
+                &socket,
+            )
+            .map(|()| ExitCode::SUCCESS),
         },
     };
     match result {

@@ -10,6 +10,8 @@ use serde::Serialize;
 pub struct Report {
     pub ok: bool,
     pub setup: String,
+    /// `CLOCK_MONOTONIC` at the start of the run, ns: events' `t_s` count from here.
+    pub start_monotonic_ns: u64,
     pub duration_s: f64,
     /// Why `ok` is false (empty when it is true).
     pub failures: Vec<String>,

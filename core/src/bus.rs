@@ -51,7 +51,9 @@ pub fn service_name(setup: &str, topic: &str) -> String {
 }
 
 fn base_dir() -> PathBuf {
-    std::env::var_os("FORESIGHT_RUN_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/tmp/foresight"))
+    std::env::var_os("FORESIGHT_RUN_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/tmp/foresight"))
 }
 
 /// Where a run of `setup` keeps its lock files.
@@ -92,9 +94,21 @@ pub struct Qos {
 
 impl Qos {
     /// Small, frequent messages: states, commands, chunks, mode changes.
-    pub const MESSAGES: Qos = Qos { buffer: 16, history: 1, max_publishers: 4, max_subscribers: 8, max_borrowed: 2 };
+    pub const MESSAGES: Qos = Qos {
+        buffer: 16,
+        history: 1,
+        max_publishers: 4,
+        max_subscribers: 8,
+        max_borrowed: 2,
+    };
     /// Camera-sized slices: a short queue; a slow reader loses old frames.
-    pub const FRAMES: Qos = Qos { buffer: 3, history: 1, max_publishers: 1, max_subscribers: 6, max_borrowed: 2 };
+    pub const FRAMES: Qos = Qos {
+        buffer: 3,
+        history: 1,
+        max_publishers: 1,
+        max_subscribers: 6,
+        max_borrowed: 2,
+    };
 
     /// Upper bound of the shared memory one publisher of `payload` bytes
     /// needs (every subscriber's queue and borrows, the history, its loans).
@@ -108,7 +122,12 @@ impl Qos {
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
     #[error("bus: {what} `{service}`: {detail}{hint}")]
-    Service { what: &'static str, service: String, detail: String, hint: String },
+    Service {
+        what: &'static str,
+        service: String,
+        detail: String,
+        hint: String,
+    },
     #[error("bus: {0}")]
     Other(String),
 }
@@ -140,11 +159,19 @@ pub fn check_shm_room(what: &str, bytes: u64) -> Result<(), BusError> {
 fn service_error(what: &'static str, service: &str, detail: impl core::fmt::Debug) -> BusError {
     let hint = match shm_free_bytes() {
         Some(free) if free < (64 << 20) => {
-            format!(" (/dev/shm has only {} MiB free: free space there or enlarge it)", free >> 20)
+            format!(
+                " (/dev/shm has only {} MiB free: free space there or enlarge it)",
+                free >> 20
+            )
         }
         _ => String::new(),
     };
-    BusError::Service { what, service: service.to_string(), detail: format!("{detail:?}"), hint }
+    BusError::Service {
+        what,
+        service: service.to_string(),
+        detail: format!("{detail:?}"),
+        hint,
+    }
 }
 
 /// iceoryx2 configuration of one setup's world.
@@ -153,7 +180,8 @@ pub fn config(setup: &str) -> Result<Config, BusError> {
     let mut root = iceoryx2_root(setup).to_string_lossy().into_owned();
     root.push('/');
     config.global.set_root_path(
-        &Path::new(root.as_bytes()).map_err(|e| BusError::Other(format!("root path {root}: {e:?}")))?,
+        &Path::new(root.as_bytes())
+            .map_err(|e| BusError::Other(format!("root path {root}: {e:?}")))?,
     );
     config.global.prefix = FileName::new(shm_prefix(setup).as_bytes())
         .map_err(|e| BusError::Other(format!("prefix for setup `{setup}`: {e:?}")))?;
@@ -213,14 +241,19 @@ impl Bus {
     /// iceoryx2 installs no handlers.
     pub fn open(setup: &str, node_name: &str) -> Result<Bus, BusError> {
         let config = config(setup)?;
-        let name = NodeName::new(node_name).map_err(|e| BusError::Other(format!("node name `{node_name}`: {e:?}")))?;
+        let name = NodeName::new(node_name)
+            .map_err(|e| BusError::Other(format!("node name `{node_name}`: {e:?}")))?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
             .map_err(|e| service_error("cannot create node", node_name, e))?;
-        Ok(Bus { node, setup: setup.to_string(), wake: RefCell::new(None) })
+        Ok(Bus {
+            node,
+            setup: setup.to_string(),
+            wake: RefCell::new(None),
+        })
     }
 
     pub fn setup(&self) -> &str {
@@ -229,7 +262,8 @@ impl Bus {
 
     fn name(&self, topic: &str) -> Result<(String, ServiceName), BusError> {
         let full = service_name(&self.setup, topic);
-        let sn = ServiceName::new(&full).map_err(|e| BusError::Other(format!("service name `{full}`: {e:?}")))?;
+        let sn = ServiceName::new(&full)
+            .map_err(|e| BusError::Other(format!("service name `{full}`: {e:?}")))?;
         Ok((full, sn))
     }
 
@@ -265,8 +299,16 @@ impl Bus {
             .max_nodes(32)
             .open_or_create()
             .map_err(|e| service_error("cannot open service", &full, e))?;
-        let port = service.publisher_builder().create().map_err(|e| service_error("cannot create publisher", &full, e))?;
-        Ok(Publisher { port, wake: self.wake_notifier()?, sequence: 0, service: full })
+        let port = service
+            .publisher_builder()
+            .create()
+            .map_err(|e| service_error("cannot create publisher", &full, e))?;
+        Ok(Publisher {
+            port,
+            wake: self.wake_notifier()?,
+            sequence: 0,
+            service: full,
+        })
     }
 
     /// A subscriber of fixed-size messages on `topic`; it gets the last
@@ -292,16 +334,25 @@ impl Bus {
             .history_request(q.history)
             .create()
             .map_err(|e| service_error("cannot create subscriber", &full, e))?;
-        Ok(Subscriber { port, stats: StreamStats::new(&full), tracker: SequenceTracker::default() })
+        Ok(Subscriber {
+            port,
+            stats: StreamStats::new(&full),
+            tracker: SequenceTracker::default(),
+        })
     }
 
     /// A publisher of `[u8]` slices (frames) with header `H`, for payloads up
     /// to `max_len` bytes. Checks `/dev/shm` has room first.
-    pub fn slice_publisher<H: Message + Default>(&self, topic: &str, max_len: usize) -> Result<SlicePublisher<H>, BusError> {
+    pub fn slice_publisher<H: Message + Default>(
+        &self,
+        topic: &str,
+        max_len: usize,
+    ) -> Result<SlicePublisher<H>, BusError> {
         let (full, sn) = self.name(topic)?;
         let q = Qos::FRAMES;
         check_shm_room(&full, q.publisher_bytes(max_len))?;
-        let service = slice_service::<H>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
+        let service = slice_service::<H>(&self.node, &sn)
+            .map_err(|e| service_error("cannot open service", &full, e))?;
         let port = service
             .publisher_builder()
             .initial_max_slice_len(max_len)
@@ -309,17 +360,30 @@ impl Bus {
             .max_loaned_samples(2)
             .create()
             .map_err(|e| service_error("cannot create publisher", &full, e))?;
-        Ok(SlicePublisher { port, wake: self.wake_notifier()?, sequence: 0, service: full })
+        Ok(SlicePublisher {
+            port,
+            wake: self.wake_notifier()?,
+            sequence: 0,
+            service: full,
+        })
     }
 
-    pub fn slice_subscriber<H: Message + Default>(&self, topic: &str) -> Result<SliceSubscriber<H>, BusError> {
+    pub fn slice_subscriber<H: Message + Default>(
+        &self,
+        topic: &str,
+    ) -> Result<SliceSubscriber<H>, BusError> {
         let (full, sn) = self.name(topic)?;
-        let service = slice_service::<H>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
+        let service = slice_service::<H>(&self.node, &sn)
+            .map_err(|e| service_error("cannot open service", &full, e))?;
         let port = service
             .subscriber_builder()
             .create()
             .map_err(|e| service_error("cannot create subscriber", &full, e))?;
-        Ok(SliceSubscriber { port, stats: StreamStats::new(&full), tracker: SequenceTracker::default() })
+        Ok(SliceSubscriber {
+            port,
+            stats: StreamStats::new(&full),
+            tracker: SequenceTracker::default(),
+        })
     }
 
     /// Blocks a reader until any publisher of the run sends.
@@ -337,16 +401,28 @@ impl Bus {
 fn wake_service(
     node: &Node<Ipc>,
     name: &ServiceName,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, iceoryx2::service::builder::event::EventOpenOrCreateError> {
-    node.service_builder(name).event().max_notifiers(64).max_listeners(16).max_nodes(64).open_or_create()
+) -> Result<
+    iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    iceoryx2::service::builder::event::EventOpenOrCreateError,
+> {
+    node.service_builder(name)
+        .event()
+        .max_notifiers(64)
+        .max_listeners(16)
+        .max_nodes(64)
+        .open_or_create()
 }
 
-type SliceFactory<H> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], H>;
+type SliceFactory<H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], H>;
 
 fn slice_service<H: Message + Default>(
     node: &Node<Ipc>,
     name: &ServiceName,
-) -> Result<SliceFactory<H>, iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError> {
+) -> Result<
+    SliceFactory<H>,
+    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+> {
     let q = Qos::FRAMES;
     node.service_builder(name)
         .publish_subscribe::<[u8]>()
@@ -382,7 +458,9 @@ impl<T: Message> Publisher<T> {
     /// timestamp, when the caller left it 0).
     pub fn publish(&mut self, mut msg: T) -> Result<(), BusError> {
         stamp(msg.header_mut(), &mut self.sequence);
-        self.port.send_copy(msg).map_err(|e| service_error("cannot send on", &self.service, e))?;
+        self.port
+            .send_copy(msg)
+            .map_err(|e| service_error("cannot send on", &self.service, e))?;
         // A missed wake-up only delays a reader until its timeout.
         let _ = self.wake.notify();
         Ok(())
@@ -397,7 +475,9 @@ impl<T: Message> Publisher<T> {
     /// topic is sent rarely, like the control mode.
     pub fn update_connections(&self) -> Result<(), BusError> {
         use iceoryx2::port::update_connections::UpdateConnections;
-        self.port.update_connections().map_err(|e| service_error("cannot connect on", &self.service, e))
+        self.port
+            .update_connections()
+            .map_err(|e| service_error("cannot connect on", &self.service, e))
     }
 }
 
@@ -412,21 +492,33 @@ pub struct SlicePublisher<H: Message + Default> {
 impl<H: Message + Default> SlicePublisher<H> {
     /// Loans `len` bytes of shared memory, lets `fill` write them in place
     /// and sends them with `header`.
-    pub fn publish_with(&mut self, mut header: H, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<(), BusError> {
-        let mut sample = self.port.loan_slice_uninit(len).map_err(|e| service_error("cannot loan on", &self.service, e))?;
+    pub fn publish_with(
+        &mut self,
+        mut header: H,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<(), BusError> {
+        let mut sample = self
+            .port
+            .loan_slice_uninit(len)
+            .map_err(|e| service_error("cannot loan on", &self.service, e))?;
         {
             let payload = sample.payload_mut();
             // SAFETY: the loaned bytes are mapped shared memory, which always
             // holds initialised bytes (zero pages or an earlier sample); `fill`
             // is expected to overwrite all of them.
-            let bytes = unsafe { core::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len()) };
+            let bytes = unsafe {
+                core::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len())
+            };
             fill(bytes);
         }
         stamp(header.header_mut(), &mut self.sequence);
         *sample.user_header_mut() = header;
         // SAFETY: see above; every byte is initialised.
         let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(|e| service_error("cannot send on", &self.service, e))?;
+        sample
+            .send()
+            .map_err(|e| service_error("cannot send on", &self.service, e))?;
         let _ = self.wake.notify();
         Ok(())
     }
@@ -482,10 +574,15 @@ impl StreamStats {
     fn record(&mut self, tracker: &mut SequenceTracker, publisher: u128, h: &Header) {
         let now = now_ns();
         tracker.observe(publisher, h.sequence);
-        self.sequence = SequenceTrackerSnapshot { drops: tracker.drops(), publishers: tracker.publishers() };
+        self.sequence = SequenceTrackerSnapshot {
+            drops: tracker.drops(),
+            publishers: tracker.publishers(),
+        };
         self.messages += 1;
-        self.latency.record_us(now.saturating_sub(h.publish_ns) as f64 / 1e3);
-        self.age.record_us(now.saturating_sub(h.timestamp_ns) as f64 / 1e3);
+        self.latency
+            .record_us(now.saturating_sub(h.publish_ns) as f64 / 1e3);
+        self.age
+            .record_us(now.saturating_sub(h.timestamp_ns) as f64 / 1e3);
         if self.first_ns == 0 {
             self.first_ns = now;
         } else {
@@ -523,7 +620,8 @@ impl<T: Message> Subscriber<T> {
         match self.port.receive() {
             Ok(Some(sample)) => {
                 let msg = *sample.payload();
-                self.stats.record(&mut self.tracker, sample.origin().value(), msg.header());
+                self.stats
+                    .record(&mut self.tracker, sample.origin().value(), msg.header());
                 Ok(Some(msg))
             }
             Ok(None) => Ok(None),
@@ -571,7 +669,8 @@ impl<H: Message + Default> SliceSubscriber<H> {
         match self.port.receive() {
             Ok(Some(sample)) => {
                 let h = *sample.user_header().header();
-                self.stats.record(&mut self.tracker, sample.origin().value(), &h);
+                self.stats
+                    .record(&mut self.tracker, sample.origin().value(), &h);
                 Ok(Some(SliceSample { sample }))
             }
             Ok(None) => Ok(None),
@@ -620,7 +719,11 @@ pub fn cleanup_dead_nodes(setup: &str) -> Result<usize, BusError> {
     let n = dead.len();
     for view in dead {
         view.blocking_remove_stale_resources(Duration::from_secs(1))
-            .map_err(|e| BusError::Other(format!("cannot clean up a dead node of setup `{setup}`: {e:?}")))?;
+            .map_err(|e| {
+                BusError::Other(format!(
+                    "cannot clean up a dead node of setup `{setup}`: {e:?}"
+                ))
+            })?;
     }
     Ok(n)
 }

@@ -2,10 +2,15 @@
 //! itself (iceoryx2 services under `foresight/<setup>/…`), the setup file and
 //! the clock all timestamps are taken from.
 
+// `!(x > 0.0)` is how validation rejects NaN as well as non-positive values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod bus;
 pub mod clock;
 pub mod msg;
 pub mod setup;
 pub mod stats;
 
-pub use msg::{ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat};
+pub use msg::{
+    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat,
+};

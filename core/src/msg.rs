@@ -174,7 +174,13 @@ pub struct FrameHeader {
 
 impl Default for FrameHeader {
     fn default() -> Self {
-        Self { header: Header::default(), width: 0, height: 0, format: PixelFormat::Rgb8, stride: 0 }
+        Self {
+            header: Header::default(),
+            width: 0,
+            height: 0,
+            format: PixelFormat::Rgb8,
+            stride: 0,
+        }
     }
 }
 
@@ -300,7 +306,12 @@ impl ControlMode {
             n -= 1;
         }
         bytes[..n].copy_from_slice(&reason.as_bytes()[..n]);
-        Self { header: Header::default(), mode, reason_len: n as u32, reason: bytes }
+        Self {
+            header: Header::default(),
+            mode,
+            reason_len: n as u32,
+            reason: bytes,
+        }
     }
 
     pub fn reason(&self) -> &str {
@@ -309,7 +320,14 @@ impl ControlMode {
     }
 }
 
-impl_message!(ArmState, ArmCommand, ActionChunk, ControlMode, FrameHeader, ImaginedHeader);
+impl_message!(
+    ArmState,
+    ArmCommand,
+    ActionChunk,
+    ControlMode,
+    FrameHeader,
+    ImaginedHeader
+);
 
 #[cfg(test)]
 mod tests {
@@ -325,7 +343,10 @@ mod tests {
         assert_eq!(size_of::<ArmCommand>(), size_of::<ArmState>());
         assert_eq!(offset_of!(ArmState, position), 32);
         assert_eq!(size_of::<FrameHeader>(), 24 + 16);
-        assert_eq!(size_of::<ActionChunk>(), 24 + 16 + 8 + 4 * MAX_ACTION_DIM * MAX_HORIZON);
+        assert_eq!(
+            size_of::<ActionChunk>(),
+            24 + 16 + 8 + 4 * MAX_ACTION_DIM * MAX_HORIZON
+        );
         assert_eq!(size_of::<ControlMode>(), 24 + 8 + 96);
         assert_eq!(align_of::<ActionChunk>(), 8);
     }
@@ -349,7 +370,13 @@ mod tests {
 
     #[test]
     fn frame_payload_length_follows_format() {
-        assert_eq!(FrameHeader::new(640, 480, PixelFormat::Rgb8).payload_len(), 640 * 480 * 3);
-        assert_eq!(FrameHeader::new(64, 48, PixelFormat::Gray8).payload_len(), 64 * 48);
+        assert_eq!(
+            FrameHeader::new(640, 480, PixelFormat::Rgb8).payload_len(),
+            640 * 480 * 3
+        );
+        assert_eq!(
+            FrameHeader::new(64, 48, PixelFormat::Gray8).payload_len(),
+            64 * 48
+        );
     }
 }

@@ -201,7 +201,12 @@ pub struct Checks {
 
 impl Default for Checks {
     fn default() -> Self {
-        Self { stall_ms: 500, max_camera_drops: 0, max_tracking_error: 0.2, settle_s: 2.0 }
+        Self {
+            stall_ms: 500,
+            max_camera_drops: 0,
+            max_tracking_error: 0.2,
+            settle_s: 2.0,
+        }
     }
 }
 
@@ -217,7 +222,10 @@ pub struct RrdOptions {
 
 impl Default for RrdOptions {
     fn default() -> Self {
-        Self { cameras: None, image_hz: 5.0 }
+        Self {
+            cameras: None,
+            image_hz: 5.0,
+        }
     }
 }
 
@@ -266,7 +274,9 @@ pub struct SetupError {
 impl fmt::Display for SetupError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self.line {
-            Some((line, col)) => write!(f, "{}:{line}:{col}: {}", self.path.display(), self.message),
+            Some((line, col)) => {
+                write!(f, "{}:{line}:{col}: {}", self.path.display(), self.message)
+            }
             None => write!(f, "{}: {}", self.path.display(), self.message),
         }
     }
@@ -322,7 +332,8 @@ impl Setup {
         let valid_name = |s: &str| {
             !s.is_empty()
                 && s.len() <= 32
-                && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+                && s.bytes()
+                    .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
         };
         let mut names: Vec<&Spanned<String>> = vec![&self.name];
         names.extend(self.arm.iter().map(|a| &a.name));
@@ -342,7 +353,11 @@ impl Setup {
         }
         for (i, a) in names.iter().enumerate().skip(1) {
             if names[1..i].iter().any(|b| b.get_ref() == a.get_ref()) {
-                return Err(self.error_at(text, a, format!("node name `{}` is used twice", a.get_ref())));
+                return Err(self.error_at(
+                    text,
+                    a,
+                    format!("node name `{}` is used twice", a.get_ref()),
+                ));
             }
         }
         if !(self.control_hz > 0.0 && self.control_hz <= 2000.0) {
@@ -356,7 +371,10 @@ impl Setup {
             return Err(SetupError {
                 path: self.path.clone(),
                 line: None,
-                message: format!("hold_after_restart_s = {} must be in 0–60", self.hold_after_restart_s),
+                message: format!(
+                    "hold_after_restart_s = {} must be in 0–60",
+                    self.hold_after_restart_s
+                ),
             });
         }
         for a in &self.arm {
@@ -366,7 +384,12 @@ impl Setup {
                     return Err(self.error_at(
                         text,
                         &a.name,
-                        format!("arm `{}`: `initial` has {} joints, `lower` has {}", a.name.get_ref(), init.len(), a.lower.len()),
+                        format!(
+                            "arm `{}`: `initial` has {} joints, `lower` has {}",
+                            a.name.get_ref(),
+                            init.len(),
+                            a.lower.len()
+                        ),
                     ));
                 }
             }
@@ -374,7 +397,10 @@ impl Setup {
                 return Err(self.error_at(
                     text,
                     &a.name,
-                    format!("arm `{}`: max_step, time_constant_s and watchdog_periods must be positive", a.name.get_ref()),
+                    format!(
+                        "arm `{}`: max_step, time_constant_s and watchdog_periods must be positive",
+                        a.name.get_ref()
+                    ),
                 ));
             }
         }
@@ -384,32 +410,55 @@ impl Setup {
                 return Err(self.error_at(
                     text,
                     &l.name,
-                    format!("leader `{}`: amplitude must be in 0–1 and period_s positive", l.name.get_ref()),
+                    format!(
+                        "leader `{}`: amplitude must be in 0–1 and period_s positive",
+                        l.name.get_ref()
+                    ),
                 ));
             }
         }
         for c in &self.camera {
-            if c.width == 0 || c.height == 0 || c.width > 8192 || c.height > 8192 || !(c.fps > 0.0) {
+            if c.width == 0 || c.height == 0 || c.width > 8192 || c.height > 8192 || !(c.fps > 0.0)
+            {
                 return Err(self.error_at(
                     text,
                     &c.name,
-                    format!("camera `{}`: width and height must be 1–8192 and fps positive", c.name.get_ref()),
+                    format!(
+                        "camera `{}`: width and height must be 1–8192 and fps positive",
+                        c.name.get_ref()
+                    ),
                 ));
             }
         }
         for p in &self.teleop {
-            let Some(leader) = self.leader.iter().find(|l| l.name.get_ref() == p.leader.get_ref()) else {
+            let Some(leader) = self
+                .leader
+                .iter()
+                .find(|l| l.name.get_ref() == p.leader.get_ref())
+            else {
                 return Err(self.error_at(
                     text,
                     &p.leader,
-                    format!("teleop.leader names `{}`, but no [[leader]] has that name ({})", p.leader.get_ref(), self.list(NodeKind::Leader)),
+                    format!(
+                        "teleop.leader names `{}`, but no [[leader]] has that name ({})",
+                        p.leader.get_ref(),
+                        self.list(NodeKind::Leader)
+                    ),
                 ));
             };
-            let Some(follower) = self.arm.iter().find(|a| a.name.get_ref() == p.follower.get_ref()) else {
+            let Some(follower) = self
+                .arm
+                .iter()
+                .find(|a| a.name.get_ref() == p.follower.get_ref())
+            else {
                 return Err(self.error_at(
                     text,
                     &p.follower,
-                    format!("teleop.follower names `{}`, but no [[arm]] has that name ({})", p.follower.get_ref(), self.list(NodeKind::Arm)),
+                    format!(
+                        "teleop.follower names `{}`, but no [[arm]] has that name ({})",
+                        p.follower.get_ref(),
+                        self.list(NodeKind::Arm)
+                    ),
                 ));
             };
             if leader.lower.len() != follower.lower.len() {
@@ -432,7 +481,11 @@ impl Setup {
                     return Err(self.error_at(
                         text,
                         c,
-                        format!("rrd.cameras names camera `{}`, which the setup does not define ({})", c.get_ref(), self.list(NodeKind::Camera)),
+                        format!(
+                            "rrd.cameras names camera `{}`, which the setup does not define ({})",
+                            c.get_ref(),
+                            self.list(NodeKind::Camera)
+                        ),
                     ));
                 }
             }
@@ -440,7 +493,13 @@ impl Setup {
         Ok(())
     }
 
-    fn check_limits(&self, text: &str, name: &Spanned<String>, lower: &[f32], upper: &[f32]) -> Result<(), SetupError> {
+    fn check_limits(
+        &self,
+        text: &str,
+        name: &Spanned<String>,
+        lower: &[f32],
+        upper: &[f32],
+    ) -> Result<(), SetupError> {
         let n = name.get_ref();
         if lower.is_empty() || lower.len() > MAX_JOINTS || lower.len() != upper.len() {
             return Err(self.error_at(
@@ -450,13 +509,25 @@ impl Setup {
             ));
         }
         if let Some(j) = (0..lower.len()).find(|&j| !(lower[j] < upper[j])) {
-            return Err(self.error_at(text, name, format!("`{n}`: joint {j} has lower {} ≥ upper {}", lower[j], upper[j])));
+            return Err(self.error_at(
+                text,
+                name,
+                format!(
+                    "`{n}`: joint {j} has lower {} ≥ upper {}",
+                    lower[j], upper[j]
+                ),
+            ));
         }
         Ok(())
     }
 
     fn list(&self, kind: NodeKind) -> String {
-        let names: Vec<String> = self.nodes().into_iter().filter(|n| n.kind == kind).map(|n| n.name).collect();
+        let names: Vec<String> = self
+            .nodes()
+            .into_iter()
+            .filter(|n| n.kind == kind)
+            .map(|n| n.name)
+            .collect();
         if names.is_empty() {
             "it defines none".into()
         } else {
@@ -469,13 +540,28 @@ impl Setup {
     pub fn nodes(&self) -> Vec<NodeSpec> {
         let mut v = Vec::new();
         for c in &self.camera {
-            v.push(NodeSpec { name: c.name.get_ref().clone(), kind: NodeKind::Camera, restart: c.restart, max_restarts: c.max_restarts });
+            v.push(NodeSpec {
+                name: c.name.get_ref().clone(),
+                kind: NodeKind::Camera,
+                restart: c.restart,
+                max_restarts: c.max_restarts,
+            });
         }
         for a in &self.arm {
-            v.push(NodeSpec { name: a.name.get_ref().clone(), kind: NodeKind::Arm, restart: a.restart, max_restarts: a.max_restarts });
+            v.push(NodeSpec {
+                name: a.name.get_ref().clone(),
+                kind: NodeKind::Arm,
+                restart: a.restart,
+                max_restarts: a.max_restarts,
+            });
         }
         for l in &self.leader {
-            v.push(NodeSpec { name: l.name.get_ref().clone(), kind: NodeKind::Leader, restart: l.restart, max_restarts: l.max_restarts });
+            v.push(NodeSpec {
+                name: l.name.get_ref().clone(),
+                kind: NodeKind::Leader,
+                restart: l.restart,
+                max_restarts: l.max_restarts,
+            });
         }
         v
     }

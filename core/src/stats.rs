@@ -49,14 +49,18 @@ const MAX_SAMPLES: usize = 1 << 20;
 
 impl Default for LatencySamples {
     fn default() -> Self {
-        Self { samples: Vec::new(), count: 0, keep_every: 1 }
+        Self {
+            samples: Vec::new(),
+            count: 0,
+            keep_every: 1,
+        }
     }
 }
 
 impl LatencySamples {
     pub fn record_us(&mut self, us: f64) {
         self.count += 1;
-        if self.count % self.keep_every != 0 {
+        if !self.count.is_multiple_of(self.keep_every) {
             return;
         }
         if self.samples.len() >= MAX_SAMPLES {

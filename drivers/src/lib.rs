@@ -2,6 +2,9 @@
 //! scripted operators that stand in for people, and the safety layer every
 //! follower goes through. Nothing here knows about the policy.
 
+// `!(a < b)` is how validation rejects NaN as well as wrong orders.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod arm;
 pub mod camera;
 pub mod safety;

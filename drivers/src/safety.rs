@@ -14,10 +14,17 @@ pub struct JointLimits {
 impl JointLimits {
     pub fn new(lower: Vec<f32>, upper: Vec<f32>) -> Result<Self, String> {
         if lower.len() != upper.len() || lower.is_empty() {
-            return Err(format!("limits need as many lower as upper entries (got {} and {})", lower.len(), upper.len()));
+            return Err(format!(
+                "limits need as many lower as upper entries (got {} and {})",
+                lower.len(),
+                upper.len()
+            ));
         }
         if let Some(j) = (0..lower.len()).find(|&j| !(lower[j] < upper[j])) {
-            return Err(format!("joint {j}: lower {} is not below upper {}", lower[j], upper[j]));
+            return Err(format!(
+                "joint {j}: lower {} is not below upper {}",
+                lower[j], upper[j]
+            ));
         }
         Ok(Self { lower, upper })
     }
@@ -31,14 +38,22 @@ impl JointLimits {
     }
 
     pub fn middle(&self) -> Vec<f32> {
-        self.lower.iter().zip(&self.upper).map(|(l, u)| 0.5 * (l + u)).collect()
+        self.lower
+            .iter()
+            .zip(&self.upper)
+            .map(|(l, u)| 0.5 * (l + u))
+            .collect()
     }
 
     /// Clamps `q` into the limits; true when anything changed.
     pub fn clamp(&self, q: &mut [f32]) -> bool {
         let mut changed = false;
         for (j, v) in q.iter_mut().enumerate().take(self.len()) {
-            let c = if v.is_nan() { 0.5 * (self.lower[j] + self.upper[j]) } else { v.clamp(self.lower[j], self.upper[j]) };
+            let c = if v.is_nan() {
+                0.5 * (self.lower[j] + self.upper[j])
+            } else {
+                v.clamp(self.lower[j], self.upper[j])
+            };
             changed |= c != *v;
             *v = c;
         }
@@ -47,7 +62,8 @@ impl JointLimits {
 
     /// The first joint outside the limits, by more than `tolerance`.
     pub fn violation(&self, q: &[f32], tolerance: f32) -> Option<usize> {
-        (0..self.len().min(q.len())).find(|&j| q[j] < self.lower[j] - tolerance || q[j] > self.upper[j] + tolerance)
+        (0..self.len().min(q.len()))
+            .find(|&j| q[j] < self.lower[j] - tolerance || q[j] > self.upper[j] + tolerance)
     }
 }
 
@@ -146,7 +162,9 @@ impl SafetyGate {
         } else {
             match self.last_command_ns {
                 None => Some(HoldReason::NoCommand),
-                Some(t) if now_ns.saturating_sub(t) > self.watchdog_ns => Some(HoldReason::Watchdog),
+                Some(t) if now_ns.saturating_sub(t) > self.watchdog_ns => {
+                    Some(HoldReason::Watchdog)
+                }
                 Some(_) if self.desired.is_none() => Some(HoldReason::Requested),
                 Some(_) => None,
             }
@@ -166,7 +184,11 @@ impl SafetyGate {
                 HoldReason::Watchdog => flags |= arm_flags::WATCHDOG,
                 _ => {}
             }
-            return GateOutput { target, flags, hold: Some(reason) };
+            return GateOutput {
+                target,
+                flags,
+                hold: Some(reason),
+            };
         }
         self.hold_at = None;
         let mut desired = self.desired.clone().expect("checked above");
@@ -183,7 +205,11 @@ impl SafetyGate {
             }
         }
         self.target = Some(desired.clone());
-        GateOutput { target: desired, flags, hold: None }
+        GateOutput {
+            target: desired,
+            flags,
+            hold: None,
+        }
     }
 }
 
@@ -194,7 +220,11 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn gate() -> SafetyGate {
-        SafetyGate::new(JointLimits::new(vec![-1.0, -1.0], vec![1.0, 1.0]).unwrap(), 0.1, 60 * MS)
+        SafetyGate::new(
+            JointLimits::new(vec![-1.0, -1.0], vec![1.0, 1.0]).unwrap(),
+            0.1,
+            60 * MS,
+        )
     }
 
     #[test]
@@ -211,7 +241,11 @@ mod tests {
         g.on_command(&ArmCommand::position_target(&[5.0, 0.05]), 0);
         let out = g.step(MS, &[0.0, 0.0]);
         assert_eq!(out.hold, None);
-        assert!((out.target[0] - 0.1).abs() < 1e-6, "step-limited: {:?}", out.target);
+        assert!(
+            (out.target[0] - 0.1).abs() < 1e-6,
+            "step-limited: {:?}",
+            out.target
+        );
         assert!((out.target[1] - 0.05).abs() < 1e-6);
         assert_ne!(out.flags & arm_flags::CLAMPED, 0);
         // Ten more periods walk it to the limit, never past.

@@ -8,7 +8,10 @@ use std::time::{Duration, Instant};
 
 /// The workspace root.
 pub fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// The `foresight` binary: `$FORESIGHT_BIN`, else next to this test binary.
@@ -18,7 +21,11 @@ pub fn bin() -> PathBuf {
     }
     // target/<profile>/deps/<test> → target/<profile>/foresight
     let exe = std::env::current_exe().unwrap();
-    let path = exe.parent().and_then(Path::parent).unwrap().join("foresight");
+    let path = exe
+        .parent()
+        .and_then(Path::parent)
+        .unwrap()
+        .join("foresight");
     assert!(
         path.exists(),
         "{} does not exist: build it first (`cargo build -p foresight`) or set FORESIGHT_BIN",
@@ -53,7 +60,11 @@ impl TestSetup {
         let text = std::fs::read_to_string(root().join("assets/setups").join(asset)).unwrap();
         let dir = scratch(test);
         let name = format!("t{}-{}", std::process::id() % 100_000, test);
-        let original = text.lines().find(|l| l.starts_with("name = ")).expect("setup has a name").to_string();
+        let original = text
+            .lines()
+            .find(|l| l.starts_with("name = "))
+            .expect("setup has a name")
+            .to_string();
         let text = edit(text.replacen(&original, &format!("name = \"{name}\""), 1));
         let path = dir.join("setup.toml");
         std::fs::write(&path, text).unwrap();
@@ -87,7 +98,10 @@ impl TestSetup {
     /// The pid of one node's process.
     pub fn node_pid(&self, name: &str) -> Option<i32> {
         let needle = format!("--name {name}");
-        self.processes().into_iter().find(|(_, c)| c.contains(" node ") && c.ends_with(&needle)).map(|(p, _)| p)
+        self.processes()
+            .into_iter()
+            .find(|(_, c)| c.contains(" node ") && c.ends_with(&needle))
+            .map(|(p, _)| p)
     }
 
     pub fn shm_files(&self) -> Vec<String> {
@@ -108,13 +122,22 @@ impl Drop for TestSetup {
 pub fn processes_matching(f: impl Fn(&str) -> bool) -> Vec<(i32, String)> {
     let mut out = Vec::new();
     for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(raw) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(raw) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
         // Zombies have an empty command line; they are not running.
         if raw.is_empty() {
             continue;
         }
-        let cmd = raw.split(|&b| b == 0).filter(|s| !s.is_empty()).map(|s| String::from_utf8_lossy(s).into_owned()).collect::<Vec<_>>().join(" ");
+        let cmd = raw
+            .split(|&b| b == 0)
+            .filter(|s| !s.is_empty())
+            .map(|s| String::from_utf8_lossy(s).into_owned())
+            .collect::<Vec<_>>()
+            .join(" ");
         if f(&cmd) {
             out.push((pid, cmd));
         }
@@ -135,7 +158,11 @@ pub fn wait_output(child: Child, timeout: Duration) -> Output {
         Err(_) => {
             // SAFETY: plain kill(2).
             unsafe { libc::kill(pid, libc::SIGKILL) };
-            panic!("foresight did not finish within {:?} (started {:?} ago)", timeout, start.elapsed());
+            panic!(
+                "foresight did not finish within {:?} (started {:?} ago)",
+                timeout,
+                start.elapsed()
+            );
         }
     }
 }

@@ -1,6 +1,7 @@
 //! Two lock files per setup keep runs apart:
 //! - `run.lock`: held exclusively by the one launcher of the setup;
 //! - `nodes.lock`: held shared by every node process for its whole life.
+//!
 //! A new launcher takes `nodes.lock` exclusively (waiting a little) before it
 //! removes stale shared memory, so it never deletes what a live node uses.
 //! The kernel drops a lock when its process dies, even by SIGKILL.
@@ -64,7 +65,8 @@ impl RunLock {
         }
         run.set_len(0)?;
         run.rewind()?;
-        write!(run, "{}", std::process::id()).with_context(|| format!("cannot write {}", path.display()))?;
+        write!(run, "{}", std::process::id())
+            .with_context(|| format!("cannot write {}", path.display()))?;
         let (nodes, nodes_path) = open(setup, "nodes.lock")?;
         if !flock_within(&nodes, libc::LOCK_EX, Duration::from_secs(5)) {
             bail!(
@@ -88,7 +90,10 @@ impl NodeLock {
     pub fn acquire(setup: &str) -> anyhow::Result<NodeLock> {
         let (nodes, path) = open(setup, "nodes.lock")?;
         if !flock_within(&nodes, libc::LOCK_SH, Duration::from_secs(5)) {
-            bail!("cannot share {}: a launcher is cleaning up setup `{setup}`", path.display());
+            bail!(
+                "cannot share {}: a launcher is cleaning up setup `{setup}`",
+                path.display()
+            );
         }
         Ok(NodeLock { _nodes: nodes })
     }

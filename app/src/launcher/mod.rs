@@ -46,8 +46,15 @@ pub struct RunArgs {
 /// What the supervisor tells the console.
 #[derive(Debug, Clone)]
 pub enum SupervisorEvent {
-    Down { node: String, at_ns: u64, exit: String },
-    Restarted { node: String, at_ns: u64 },
+    Down {
+        node: String,
+        at_ns: u64,
+        exit: String,
+    },
+    Restarted {
+        node: String,
+        at_ns: u64,
+    },
 }
 
 /// State shared by the supervisor (main thread) and the console thread.
@@ -75,10 +82,14 @@ impl Shared {
 fn preflight(setup: &Setup) -> anyhow::Result<()> {
     let mut total = 0u64;
     for c in &setup.camera {
-        let bytes = FrameHeader::new(c.width, c.height, foresight_core::PixelFormat::Rgb8).payload_len();
+        let bytes =
+            FrameHeader::new(c.width, c.height, foresight_core::PixelFormat::Rgb8).payload_len();
         total += Qos::FRAMES.publisher_bytes(bytes);
     }
-    bus::check_shm_room(&format!("setup `{}` ({} cameras)", setup.name(), setup.camera.len()), total)?;
+    bus::check_shm_room(
+        &format!("setup `{}` ({} cameras)", setup.name(), setup.camera.len()),
+        total,
+    )?;
     std::env::current_exe().context("cannot find the foresight executable to start nodes")?;
     Ok(())
 }
@@ -86,7 +97,8 @@ fn preflight(setup: &Setup) -> anyhow::Result<()> {
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let setup = Setup::load(&args.setup)?;
     if !args.headless {
-        let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+        let display =
+            std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
         if display {
             tracing::warn!("this build has no window yet; running headless");
         }
@@ -94,20 +106,33 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     preflight(&setup)?;
     for path in args.report.iter().chain(args.rrd.iter()) {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("cannot create {}", dir.display()))?;
         }
     }
     let _lock = lock::RunLock::acquire(setup.name())?;
-    let removed = bus::remove_stale(setup.name()).context("cannot remove an earlier run's shared memory")?;
+    let removed =
+        bus::remove_stale(setup.name()).context("cannot remove an earlier run's shared memory")?;
     if removed.shm_files > 0 || removed.root_dir {
-        tracing::info!("removed {} shared-memory files left by an earlier run of `{}`", removed.shm_files, setup.name());
+        tracing::info!(
+            "removed {} shared-memory files left by an earlier run of `{}`",
+            removed.shm_files,
+            setup.name()
+        );
     }
     signals::install();
 
     let start_ns = now_ns();
     let started = Instant::now();
     let shared = Arc::new(Shared::default());
-    let console = console::spawn(setup.clone(), shared.clone(), ConsoleOptions { start_ns, rrd: args.rrd.clone() })?;
+    let console = console::spawn(
+        setup.clone(),
+        shared.clone(),
+        ConsoleOptions {
+            start_ns,
+            rrd: args.rrd.clone(),
+        },
+    )?;
     let mut sup = Supervisor::new(&setup, shared.clone())?;
     let outcome = match sup.start_all() {
         Ok(()) => sup.watch(args.duration.map(Duration::from_secs_f64)),
@@ -118,9 +143,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     // Order matters: the console puts the followers on hold, then nodes stop,
     // then the console reports what it saw until the end.
     shared.stopping.store(true, Ordering::SeqCst);
-    let summary = console.join().map_err(|_| anyhow::anyhow!("the console thread panicked"))?;
+    let summary = console
+        .join()
+        .map_err(|_| anyhow::anyhow!("the console thread panicked"))?;
     sup.stop_all(Duration::from_secs(3));
-    let leftover = bus::remove_stale(setup.name()).context("cannot remove this run's shared memory")?;
+    let leftover =
+        bus::remove_stale(setup.name()).context("cannot remove this run's shared memory")?;
     tracing::debug!("removed {} shared-memory files at exit", leftover.shm_files);
 
     let summary = summary?;
@@ -138,6 +166,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let report = Report {
         ok: failures.is_empty(),
         setup: setup.name().to_string(),
+        start_monotonic_ns: start_ns,
         duration_s: started.elapsed().as_secs_f64(),
         failures,
         streams: summary.streams,
@@ -148,14 +177,24 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     };
     if let Some(path) = &args.report {
         let json = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, json + "\n").with_context(|| format!("cannot write the report {}", path.display()))?;
+        std::fs::write(path, json + "\n")
+            .with_context(|| format!("cannot write the report {}", path.display()))?;
     }
     print_summary(&report);
-    Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    Ok(if report.ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 fn print_summary(r: &Report) {
-    eprintln!("run `{}`: {} after {:.1} s", r.setup, if r.ok { "ok" } else { "FAILED" }, r.duration_s);
+    eprintln!(
+        "run `{}`: {} after {:.1} s",
+        r.setup,
+        if r.ok { "ok" } else { "FAILED" },
+        r.duration_s
+    );
     for (name, s) in &r.streams {
         eprintln!(
             "  {name:<44} {:>6} msgs {:>7.1} Hz  drops {:<3} latency p50 {:>6.0} µs  p99 {:>6.0} µs",

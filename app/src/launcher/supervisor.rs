@@ -108,7 +108,13 @@ impl Supervisor {
                 forwarders: Vec::new(),
             })
             .collect();
-        Ok(Self { exe, setup_path: setup.path.clone(), setup_name: setup.name().to_string(), shared, nodes })
+        Ok(Self {
+            exe,
+            setup_path: setup.path.clone(),
+            setup_name: setup.name().to_string(),
+            shared,
+            nodes,
+        })
     }
 
     pub fn start_all(&mut self) -> anyhow::Result<()> {
@@ -145,16 +151,22 @@ impl Supervisor {
                 Ok(())
             });
         }
-        let mut child = cmd
-            .spawn()
-            .with_context(|| format!("cannot start node `{}` ({})", node.spec.name, node.spec.kind.as_str()))?;
+        let mut child = cmd.spawn().with_context(|| {
+            format!(
+                "cannot start node `{}` ({})",
+                node.spec.name,
+                node.spec.kind.as_str()
+            )
+        })?;
         let prefix = format!("[{}]", node.spec.name);
         node.forwarders.clear();
         if let Some(out) = child.stdout.take() {
-            node.forwarders.push(forward(out, prefix.clone(), node.log_tail.clone()));
+            node.forwarders
+                .push(forward(out, prefix.clone(), node.log_tail.clone()));
         }
         if let Some(err) = child.stderr.take() {
-            node.forwarders.push(forward(err, prefix, node.log_tail.clone()));
+            node.forwarders
+                .push(forward(err, prefix, node.log_tail.clone()));
         }
         node.child = Some(child);
         node.started = Instant::now();
@@ -183,11 +195,18 @@ impl Supervisor {
     fn poll(&mut self) -> Option<Outcome> {
         for i in 0..self.nodes.len() {
             let node = &mut self.nodes[i];
-            let Some(child) = node.child.as_mut() else { continue };
+            let Some(child) = node.child.as_mut() else {
+                continue;
+            };
             let status = match child.try_wait() {
                 Ok(Some(status)) => status,
                 Ok(None) => continue,
-                Err(e) => return Some(Outcome::NodeLost(format!("cannot wait for node `{}`: {e}", node.spec.name))),
+                Err(e) => {
+                    return Some(Outcome::NodeLost(format!(
+                        "cannot wait for node `{}`: {e}",
+                        node.spec.name
+                    )))
+                }
             };
             let at_ns = now_ns();
             let uptime = node.started.elapsed();
@@ -196,27 +215,46 @@ impl Supervisor {
                 let _ = t.join();
             }
             let exit = describe_exit(status);
-            node.history.push(format!("{exit} after {:.1} s", uptime.as_secs_f64()));
+            node.history
+                .push(format!("{exit} after {:.1} s", uptime.as_secs_f64()));
             node.exit = exit.clone();
-            tracing::warn!("node `{}` ({}) {exit}", node.spec.name, node.spec.kind.as_str());
-            self.shared.push(SupervisorEvent::Down { node: node.spec.name.clone(), at_ns, exit: exit.clone() });
+            tracing::warn!(
+                "node `{}` ({}) {exit}",
+                node.spec.name,
+                node.spec.kind.as_str()
+            );
+            self.shared.push(SupervisorEvent::Down {
+                node: node.spec.name.clone(),
+                at_ns,
+                exit: exit.clone(),
+            });
 
             let name = node.spec.name.clone();
-            let last_line = node.log_tail.lock().expect("log tail").back().cloned().unwrap_or_default();
+            let last_line = node
+                .log_tail
+                .lock()
+                .expect("log tail")
+                .back()
+                .cloned()
+                .unwrap_or_default();
             if uptime < MIN_UPTIME && !status.success() {
                 return Some(Outcome::StartFailed(format!(
                     "node `{name}` ({}) {exit} during start-up: {last_line}",
                     node.spec.kind.as_str()
                 )));
             }
-            let may_restart = node.spec.restart == Restart::OnFailure && node.restarts < node.spec.max_restarts;
+            let may_restart =
+                node.spec.restart == Restart::OnFailure && node.restarts < node.spec.max_restarts;
             if !may_restart || status.success() {
                 let why = if status.success() {
                     "ended on its own".to_string()
                 } else if node.spec.restart == Restart::Never {
                     format!("{exit} (restart = \"never\")")
                 } else {
-                    format!("{exit} after {} restarts (max_restarts = {})", node.restarts, node.spec.max_restarts)
+                    format!(
+                        "{exit} after {} restarts (max_restarts = {})",
+                        node.restarts, node.spec.max_restarts
+                    )
                 };
                 return Some(Outcome::NodeLost(format!("node `{name}` {why}")));
             }
@@ -228,8 +266,15 @@ impl Supervisor {
             if let Err(e) = self.spawn(i) {
                 return Some(Outcome::NodeLost(format!("{e:#}")));
             }
-            tracing::info!("node `{name}` restarted ({} of {})", self.nodes[i].restarts, self.nodes[i].spec.max_restarts);
-            self.shared.push(SupervisorEvent::Restarted { node: name, at_ns: now_ns() });
+            tracing::info!(
+                "node `{name}` restarted ({} of {})",
+                self.nodes[i].restarts,
+                self.nodes[i].spec.max_restarts
+            );
+            self.shared.push(SupervisorEvent::Restarted {
+                node: name,
+                at_ns: now_ns(),
+            });
         }
         None
     }
@@ -264,7 +309,10 @@ impl Supervisor {
                     if let Some(mut child) = node.child.take() {
                         tracing::warn!("node `{}` ignored SIGTERM; killing it", node.spec.name);
                         let _ = child.kill();
-                        node.exit = child.wait().map(describe_exit).unwrap_or_else(|e| e.to_string());
+                        node.exit = child
+                            .wait()
+                            .map(describe_exit)
+                            .unwrap_or_else(|e| e.to_string());
                     }
                 }
                 break;

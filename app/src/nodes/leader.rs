@@ -12,7 +12,8 @@ use crate::signals;
 
 pub fn run(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
-    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits =
+        JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
     let operator = match spec.driver {
         LeaderDriver::Waves => Waves::new(limits, spec.period_s, spec.amplitude),
     };

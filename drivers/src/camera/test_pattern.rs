@@ -36,7 +36,12 @@ impl TestPattern {
         }
         // Digits ~1/12 of the frame height, at least 1 pixel per font pixel.
         let scale = (height / (12 * font::HEIGHT)).max(1);
-        Self { width, height, row, scale }
+        Self {
+            width,
+            height,
+            row,
+            scale,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -103,7 +108,8 @@ impl TestPattern {
                 frame[(y * self.width + x) * 3] > 127
             };
             let found = (0..10u8).find(|&d| {
-                (0..font::HEIGHT).all(|fy| (0..font::WIDTH).all(|fx| px(fx, fy) == font::lit(d, fx, fy)))
+                (0..font::HEIGHT)
+                    .all(|fy| (0..font::WIDTH).all(|fx| px(fx, fy) == font::lit(d, fx, fy)))
             });
             match found {
                 Some(d) => {
