@@ -301,7 +301,9 @@ impl Console {
         Ok(())
     }
 
-    /// A message from `node` arrived at `at_ns`: is it back after a restart?
+    /// `node` published a message at `at_ns`: is it back after a restart?
+    /// (Publish time, not receive time: a sample the dead process left in a
+    /// queue must not count as the new process being up.)
     fn heard_from(&mut self, node: &str, at_ns: u64) -> anyhow::Result<()> {
         let Some(&restart_ns) = self.restarted.get(node) else {
             return Ok(());
@@ -341,7 +343,6 @@ impl Console {
         for i in 0..self.cameras.len() {
             while let Some(frame) = self.cameras[i].frames.try_recv()? {
                 let h = *frame.header();
-                let now = now_ns();
                 let logged = self
                     .setup
                     .rrd
@@ -359,21 +360,21 @@ impl Console {
                 }
                 drop(frame);
                 let name = self.cameras[i].name.clone();
-                self.heard_from(&name, now)?;
+                self.heard_from(&name, h.header.publish_ns)?;
             }
         }
         for i in 0..self.leaders.len() {
-            let mut fresh = false;
+            let mut fresh = None;
             while let Some(s) = self.leaders[i].states.try_recv()? {
                 if let Some(rrd) = &self.rrd {
                     rrd.joints(&self.leaders[i].name, s.header.timestamp_ns, s.positions())?;
                 }
                 self.leaders[i].latest = Some(s);
-                fresh = true;
+                fresh = Some(s.header.publish_ns);
             }
-            if fresh {
+            if let Some(published) = fresh {
                 let name = self.leaders[i].name.clone();
-                self.heard_from(&name, now_ns())?;
+                self.heard_from(&name, published)?;
                 if self.mode == Mode::Teleop {
                     self.send_teleop(i)?;
                 }
@@ -391,7 +392,7 @@ impl Console {
                 self.check_follower(i, &s);
                 self.followers[i].latest = Some(s);
                 let name = self.followers[i].name.clone();
-                self.heard_from(&name, now_ns())?;
+                self.heard_from(&name, s.header.publish_ns)?;
             }
         }
         Ok(())

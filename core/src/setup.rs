@@ -229,6 +229,25 @@ impl Default for RrdOptions {
     }
 }
 
+/// The tasks of the ALOHA simulation benchmark.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AlohaTask {
+    /// The right arm picks up a cube and hands it to the left arm.
+    TransferCube,
+    /// Each arm picks up one part; the peg goes into the socket in mid-air.
+    Insertion,
+}
+
+impl AlohaTask {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlohaTask::TransferCube => "transfer-cube",
+            AlohaTask::Insertion => "insertion",
+        }
+    }
+}
+
 /// The kinds of node process the launcher starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum NodeKind {

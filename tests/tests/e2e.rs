@@ -267,3 +267,35 @@ fn a_stalled_stream_fails_the_run() {
     );
     assert_clean(&setup);
 }
+
+#[test]
+fn a_node_that_may_not_restart_fails_the_run() {
+    let _serial = serial();
+    // The right leader may not come back: its death ends the run, not ok.
+    let setup = TestSetup::from_asset("standin.toml", "never", |t| {
+        t.replace("period_s = 5.0\n", "period_s = 5.0\nrestart = \"never\"\n")
+    });
+    let report = setup.file("r.json");
+    let child = setup.spawn(&["--duration", "20", "--report", report.to_str().unwrap()]);
+    assert!(eventually(Duration::from_secs(10), || setup
+        .node_pid("leader-right")
+        .is_some()));
+    std::thread::sleep(Duration::from_secs(2));
+    // SAFETY: plain kill(2).
+    unsafe { libc::kill(setup.node_pid("leader-right").unwrap(), libc::SIGKILL) };
+    let out = wait_output(child, Duration::from_secs(30));
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    let r = read_json(&report);
+    assert_eq!(r["ok"], false);
+    assert!(
+        r["duration_s"].as_f64().unwrap() < 10.0,
+        "the run ends at once"
+    );
+    let failure = r["failures"][0].as_str().unwrap();
+    assert_eq!(
+        failure,
+        "node `leader-right` killed by SIGKILL (restart = \"never\")"
+    );
+    assert_eq!(r["nodes"]["leader-right"]["restarts"], 0);
+    assert_clean(&setup);
+}
