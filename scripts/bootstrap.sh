@@ -5,8 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Debian packages the build, the tests and the run need.
-packages=(pkg-config ca-certificates python3-venv)
+# Debian packages the build, the tests and the run need: EGL and Mesa for
+# MuJoCo's offscreen rendering (llvmpipe on machines without a GPU).
+packages=(pkg-config ca-certificates python3-venv libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -29,9 +30,9 @@ if [ ! -x .venv/bin/python ]; then
   echo "bootstrap: creating .venv"
   python3 -m venv .venv
 fi
-if [ requirements.txt -nt .venv/.installed ]; then
-  if grep -qv '^\s*\(#\|$\)' requirements.txt; then
-    .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
-  fi
+if [ requirements.txt -nt .venv/.installed ] || [ requirements-nodeps.txt -nt .venv/.installed ]; then
+  echo "bootstrap: installing Python packages into .venv"
+  .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -r requirements-nodeps.txt
   touch .venv/.installed
 fi

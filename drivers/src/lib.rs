@@ -9,6 +9,7 @@ pub mod arm;
 pub mod camera;
 pub mod safety;
 pub mod scripted;
+pub mod sim;
 
 pub use arm::{Arm, ArmReading, StandinArm};
 pub use safety::{JointLimits, SafetyGate};
