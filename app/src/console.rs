@@ -9,14 +9,13 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use foresight_core::bus::{
-    topic, Bus, Publisher, SliceSubscriber, StreamStats, Subscriber, WakeListener,
-};
+use foresight_core::bus::{topic, Bus, Publisher, SliceSubscriber, StreamStats, Subscriber, WakeListener};
 use foresight_core::clock::now_ns;
 use foresight_core::msg::{arm_flags, ArmCommand, ArmState, ControlMode, FrameHeader, Mode};
 use foresight_core::setup::Setup;
 use foresight_drivers::JointLimits;
 
+use crate::episodes::{Episodes, TaskReport};
 use crate::launcher::{Shared, SupervisorEvent};
 use crate::report::{Event, StreamReport, TrackingReport};
 use crate::rrd::RrdLog;
@@ -24,10 +23,13 @@ use crate::rrd::RrdLog;
 pub struct ConsoleOptions {
     pub start_ns: u64,
     pub rrd: Option<PathBuf>,
+    /// Simulated episodes to play (None: until the run ends).
+    pub episodes: Option<u32>,
 }
 
 /// What the console saw, for the report.
 pub struct ConsoleSummary {
+    pub task: Option<TaskReport>,
     pub streams: BTreeMap<String, StreamReport>,
     pub teleop: BTreeMap<String, TrackingReport>,
     pub events: Vec<Event>,
@@ -36,6 +38,8 @@ pub struct ConsoleSummary {
 
 struct Follower {
     name: String,
+    /// The node that publishes its state.
+    node: String,
     limits: JointLimits,
     states: Subscriber<ArmState>,
     commands: Publisher<ArmCommand>,
@@ -45,12 +49,14 @@ struct Follower {
 
 struct Leader {
     name: String,
+    node: String,
     states: Subscriber<ArmState>,
     latest: Option<ArmState>,
 }
 
 struct Camera {
     name: String,
+    node: String,
     frames: SliceSubscriber<FrameHeader>,
 }
 
@@ -87,6 +93,7 @@ struct Console {
     events: Vec<Event>,
     failures: Vec<String>,
     rrd: Option<RrdLog>,
+    episodes: Option<Episodes>,
     /// Declared last: dropped after every port made from it.
     _bus: Bus,
 }
@@ -99,21 +106,19 @@ pub fn spawn(
     opts: ConsoleOptions,
 ) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<ConsoleSummary>>> {
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
-    let handle = std::thread::Builder::new()
-        .name("console".into())
-        .spawn(move || {
-            let mut console = match Console::new(setup, shared, opts) {
-                Ok(c) => {
-                    let _ = ready_tx.send(Ok(()));
-                    c
-                }
-                Err(e) => {
-                    let _ = ready_tx.send(Err(format!("{e:#}")));
-                    return Err(e);
-                }
-            };
-            console.run()
-        })?;
+    let handle = std::thread::Builder::new().name("console".into()).spawn(move || {
+        let mut console = match Console::new(setup, shared, opts) {
+            Ok(c) => {
+                let _ = ready_tx.send(Ok(()));
+                c
+            }
+            Err(e) => {
+                let _ = ready_tx.send(Err(format!("{e:#}")));
+                return Err(e);
+            }
+        };
+        console.run()
+    })?;
     match ready_rx.recv() {
         Ok(Ok(())) => Ok(handle),
         Ok(Err(e)) => anyhow::bail!("{e}"),
@@ -125,47 +130,45 @@ impl Console {
     fn new(setup: Setup, shared: Arc<Shared>, opts: ConsoleOptions) -> anyhow::Result<Self> {
         let bus = Bus::open(setup.name(), "console")?;
         let mut followers = Vec::new();
-        for a in &setup.arm {
-            let name = a.name.get_ref().clone();
+        for f in setup.followers() {
             followers.push(Follower {
-                limits: JointLimits::new(a.lower.clone(), a.upper.clone())
-                    .map_err(anyhow::Error::msg)?,
-                states: bus.subscriber(&topic::arm_state(&name))?,
-                commands: bus.publisher(&topic::arm_command(&name))?,
+                limits: JointLimits::new(f.lower, f.upper).map_err(anyhow::Error::msg)?,
+                states: bus.subscriber(&topic::arm_state(&f.name))?,
+                commands: bus.publisher(&topic::arm_command(&f.name))?,
                 latest: None,
                 hold_reported: false,
-                name,
+                name: f.name,
+                node: f.node,
             });
         }
         let mut leaders = Vec::new();
-        for l in &setup.leader {
-            let name = l.name.get_ref().clone();
+        for l in setup.leader_arms() {
             leaders.push(Leader {
-                states: bus.subscriber(&topic::arm_state(&name))?,
+                states: bus.subscriber(&topic::arm_state(&l.name))?,
                 latest: None,
-                name,
+                name: l.name,
+                node: l.node,
             });
         }
         let mut cameras = Vec::new();
-        for c in &setup.camera {
-            let name = c.name.get_ref().clone();
+        for c in setup.cameras() {
             cameras.push(Camera {
-                frames: bus.slice_subscriber(&topic::camera_frame(&name))?,
-                name,
+                frames: bus.slice_subscriber(&topic::camera_frame(&c.name))?,
+                name: c.name,
+                node: c.node,
             });
         }
+        let episodes = match &setup.sim {
+            Some(sim) => Some(Episodes::new(&bus, sim, opts.episodes)?),
+            None => None,
+        };
         let pairs = setup
             .teleop
             .iter()
             .map(|p| {
-                let leader = leaders
-                    .iter()
-                    .position(|l| &l.name == p.leader.get_ref())
-                    .expect("checked by Setup");
-                let follower = followers
-                    .iter()
-                    .position(|f| &f.name == p.follower.get_ref())
-                    .expect("checked by Setup");
+                let leader = leaders.iter().position(|l| &l.name == p.leader.get_ref()).expect("checked by Setup");
+                let follower =
+                    followers.iter().position(|f| &f.name == p.follower.get_ref()).expect("checked by Setup");
                 Pair {
                     leader,
                     follower,
@@ -179,12 +182,7 @@ impl Console {
             })
             .collect();
         let rrd = match &opts.rrd {
-            Some(path) => Some(RrdLog::create(
-                path,
-                setup.name(),
-                opts.start_ns,
-                setup.rrd.image_hz,
-            )?),
+            Some(path) => Some(RrdLog::create(path, setup.name(), opts.start_ns, setup.rrd.image_hz)?),
             None => None,
         };
         let mode_out = bus.publisher(topic::CONTROL_MODE)?;
@@ -210,12 +208,9 @@ impl Console {
             events: Vec::new(),
             failures: Vec::new(),
             rrd,
+            episodes,
         };
-        let first = if console.pairs.is_empty() {
-            Mode::Hold
-        } else {
-            Mode::Teleop
-        };
+        let first = if console.pairs.is_empty() { Mode::Hold } else { Mode::Teleop };
         console.set_mode(first, "run started")?;
         Ok(console)
     }
@@ -227,12 +222,7 @@ impl Console {
     }
 
     fn event(&mut self, t_ns: u64, what: &str, node: &str, detail: &str) {
-        let text = [what, node, detail]
-            .iter()
-            .filter(|s| !s.is_empty())
-            .copied()
-            .collect::<Vec<_>>()
-            .join(": ");
+        let text = [what, node, detail].iter().filter(|s| !s.is_empty()).copied().collect::<Vec<_>>().join(": ");
         tracing::info!("{text}");
         self.events.push(Event {
             t_s: self.t_s(t_ns),
@@ -269,6 +259,7 @@ impl Console {
             }
             self.poll_streams()?;
             self.maybe_resume()?;
+            self.poll_episodes()?;
         }
         // Leave the followers holding before their nodes are stopped.
         if self.mode == Mode::Teleop {
@@ -282,10 +273,7 @@ impl Console {
         match ev {
             SupervisorEvent::Down { node, at_ns, exit } => {
                 self.event(at_ns, "node down", &node, &exit);
-                self.downtime
-                    .entry(node.clone())
-                    .or_default()
-                    .push((at_ns, u64::MAX));
+                self.downtime.entry(node.clone()).or_default().push((at_ns, u64::MAX));
                 self.down.insert(node.clone());
                 self.restarted.remove(&node);
                 self.resume_at_ns = None;
@@ -350,17 +338,11 @@ impl Console {
                     .as_ref()
                     .is_none_or(|c| c.iter().any(|n| n.get_ref() == &self.cameras[i].name));
                 if let (Some(rrd), true) = (&mut self.rrd, logged) {
-                    rrd.image(
-                        &self.cameras[i].name,
-                        h.header.timestamp_ns,
-                        h.width,
-                        h.height,
-                        frame.bytes(),
-                    )?;
+                    rrd.image(&self.cameras[i].name, h.header.timestamp_ns, h.width, h.height, frame.bytes())?;
                 }
                 drop(frame);
-                let name = self.cameras[i].name.clone();
-                self.heard_from(&name, h.header.publish_ns)?;
+                let node = self.cameras[i].node.clone();
+                self.heard_from(&node, h.header.publish_ns)?;
             }
         }
         for i in 0..self.leaders.len() {
@@ -373,8 +355,8 @@ impl Console {
                 fresh = Some(s.header.publish_ns);
             }
             if let Some(published) = fresh {
-                let name = self.leaders[i].name.clone();
-                self.heard_from(&name, published)?;
+                let node = self.leaders[i].node.clone();
+                self.heard_from(&node, published)?;
                 if self.mode == Mode::Teleop {
                     self.send_teleop(i)?;
                 }
@@ -383,17 +365,30 @@ impl Console {
         for i in 0..self.followers.len() {
             while let Some(s) = self.followers[i].states.try_recv()? {
                 if let Some(rrd) = &self.rrd {
-                    rrd.joints(
-                        &self.followers[i].name,
-                        s.header.timestamp_ns,
-                        s.positions(),
-                    )?;
+                    rrd.joints(&self.followers[i].name, s.header.timestamp_ns, s.positions())?;
                 }
                 self.check_follower(i, &s);
                 self.followers[i].latest = Some(s);
-                let name = self.followers[i].name.clone();
-                self.heard_from(&name, s.header.publish_ns)?;
+                let node = self.followers[i].node.clone();
+                self.heard_from(&node, s.header.publish_ns)?;
             }
+        }
+        Ok(())
+    }
+
+    fn poll_episodes(&mut self) -> anyhow::Result<()> {
+        let Some(eps) = self.episodes.as_mut() else { return Ok(()) };
+        let (finished, done) = eps.poll()?;
+        if let Some(r) = finished {
+            // The next episode starts with a reset: the followers jump back
+            // to the start pose, which is not a tracking error.
+            self.settle_until_ns = now_ns() + (self.setup.checks.settle_s * 1e9) as u64;
+            let what = if r.success { "episode succeeded" } else { "episode failed" };
+            let detail = format!("episode {} seed {} reward {} in {:.1} s", r.index, r.seed, r.max_reward, r.seconds);
+            self.event(now_ns(), what, "", &detail);
+        }
+        if done {
+            self.shared.finish();
         }
         Ok(())
     }
@@ -435,8 +430,7 @@ impl Console {
         } else if !holding {
             f.hold_reported = false;
         }
-        let settled =
-            now >= self.settle_until_ns && self.mode == Mode::Teleop && self.down.is_empty();
+        let settled = now >= self.settle_until_ns && self.mode == Mode::Teleop && self.down.is_empty();
         for p in self.pairs.iter_mut().filter(|p| p.follower == i) {
             if holding && past_startup {
                 p.tracking.held_states += 1;
@@ -447,48 +441,25 @@ impl Console {
             let Some(leader) = self.leaders[p.leader].latest else {
                 continue;
             };
-            let err = leader
-                .positions()
-                .iter()
-                .zip(s.positions())
-                .map(|(a, b)| (a - b).abs() as f64)
-                .fold(0.0, f64::max);
+            let err =
+                leader.positions().iter().zip(s.positions()).map(|(a, b)| (a - b).abs() as f64).fold(0.0, f64::max);
             p.tracking.samples += 1;
             p.error_sum += err;
             p.tracking.max_error_rad = p.tracking.max_error_rad.max(err);
         }
     }
 
-    fn publisher_of(&self, stats: &StreamStats) -> String {
-        // Service names end in `<kind>/<node>/<stream>`.
-        let parts: Vec<&str> = stats.service.rsplitn(3, '/').collect();
-        parts.get(1).map(|s| s.to_string()).unwrap_or_default()
-    }
-
     fn summary(&mut self) -> anyhow::Result<ConsoleSummary> {
         let now = now_ns();
         let checks = self.setup.checks.clone();
         let stall_ns = checks.stall_ms * 1_000_000;
-        let mut all: Vec<(StreamStats, bool)> = Vec::new();
-        all.extend(
-            self.cameras
-                .iter()
-                .map(|c| (c.frames.stats().clone(), true)),
-        );
-        all.extend(
-            self.leaders
-                .iter()
-                .map(|l| (l.states.stats().clone(), false)),
-        );
-        all.extend(
-            self.followers
-                .iter()
-                .map(|f| (f.states.stats().clone(), false)),
-        );
+        let mut all: Vec<(StreamStats, bool, String)> = Vec::new();
+        all.extend(self.cameras.iter().map(|c| (c.frames.stats().clone(), true, c.node.clone())));
+        all.extend(self.leaders.iter().map(|l| (l.states.stats().clone(), false, l.node.clone())));
+        all.extend(self.followers.iter().map(|f| (f.states.stats().clone(), false, f.node.clone())));
         let mut streams = BTreeMap::new();
         let mut failures = std::mem::take(&mut self.failures);
-        for (st, is_camera) in all {
-            let node = self.publisher_of(&st);
+        for (st, is_camera, node) in all {
             let down = self.downtime.get(&node).cloned().unwrap_or_default();
             let excused = |a: u64, b: u64| down.iter().any(|&(d, u)| d <= b && u >= a);
             if st.messages == 0 {
@@ -551,12 +522,8 @@ impl Console {
         if let Some(rrd) = self.rrd.take() {
             rrd.finish()?;
         }
-        Ok(ConsoleSummary {
-            streams,
-            teleop,
-            events: std::mem::take(&mut self.events),
-            failures,
-        })
+        let task = self.episodes.as_ref().map(|e| e.report());
+        Ok(ConsoleSummary { task, streams, teleop, events: std::mem::take(&mut self.events), failures })
     }
 }
 

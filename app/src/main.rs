@@ -3,6 +3,7 @@
 
 mod bench;
 mod console;
+mod episodes;
 mod launcher;
 mod nodes;
 mod report;
@@ -15,11 +16,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(
-    name = "foresight",
-    version,
-    about = "A workstation for bimanual robot arms: teleop, recording, policies"
-)]
+#[command(name = "foresight", version, about = "A workstation for bimanual robot arms: teleop, recording, policies")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -94,43 +91,19 @@ fn main() -> ExitCode {
     init_logging();
     let result = match cli.command {
         Command::Run(args) => launcher::run(&args),
-        Command::Node { kind, setup, name } => {
-            nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS)
-        }
+        Command::Node { kind, setup, name } => nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS),
         Command::Bench { which } => match which {
-            BenchCommand::Bus {
-                json,
-                seconds,
-                receiver,
-            } => {
-                let mut opts = bench::bus::BusBenchOptions {
-                    json,
-                    seconds,
-                    ..Default::default()
-                };
+            BenchCommand::Bus { json, seconds, receiver } => {
+                let mut opts = bench::bus::BusBenchOptions { json, seconds, ..Default::default() };
                 if !receiver.is_empty() {
                     opts.receivers = receiver;
                 }
                 bench::bus::run(&opts).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::BusSender {
-                transport,
-                width,
-                height,
-                rate,
-                seconds,
-                setup_name,
-                socket,
-            } => bench::bus::sender(
-                &transport,
-                width,
-                height,
-                rate,
-                seconds,
-                &setup_name,
-                &socket,
-            )
-            .map(|()| ExitCode::SUCCESS),
+            BenchCommand::BusSender { transport, width, height, rate, seconds, setup_name, socket } => {
+                bench::bus::sender(&transport, width, height, rate, seconds, &setup_name, &socket)
+                    .map(|()| ExitCode::SUCCESS)
+            }
         },
     };
     match result {

@@ -18,6 +18,9 @@ pub struct Report {
     pub streams: BTreeMap<String, StreamReport>,
     pub nodes: BTreeMap<String, NodeReport>,
     pub teleop: BTreeMap<String, TrackingReport>,
+    /// Simulated task episodes, when the setup has a [sim].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub task: Option<crate::episodes::TaskReport>,
     pub events: Vec<Event>,
     pub files: BTreeMap<String, String>,
 }

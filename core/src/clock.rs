@@ -4,10 +4,7 @@
 
 /// Nanoseconds on the system-wide monotonic clock.
 pub fn now_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: `ts` is a valid, writable timespec.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -32,10 +29,7 @@ pub struct Ticker {
 impl Ticker {
     pub fn new(rate_hz: f64) -> Self {
         let period_ns = (1e9 / rate_hz).round() as u64;
-        Self {
-            period_ns,
-            next_ns: now_ns(),
-        }
+        Self { period_ns, next_ns: now_ns() }
     }
 
     pub fn period_ns(&self) -> u64 {

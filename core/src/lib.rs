@@ -8,9 +8,8 @@
 pub mod bus;
 pub mod clock;
 pub mod msg;
+pub mod robots;
 pub mod setup;
 pub mod stats;
 
-pub use msg::{
-    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat,
-};
+pub use msg::{ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat};

@@ -174,25 +174,13 @@ pub struct FrameHeader {
 
 impl Default for FrameHeader {
     fn default() -> Self {
-        Self {
-            header: Header::default(),
-            width: 0,
-            height: 0,
-            format: PixelFormat::Rgb8,
-            stride: 0,
-        }
+        Self { header: Header::default(), width: 0, height: 0, format: PixelFormat::Rgb8, stride: 0 }
     }
 }
 
 impl FrameHeader {
     pub fn new(width: u32, height: u32, format: PixelFormat) -> Self {
-        Self {
-            header: Header::default(),
-            width,
-            height,
-            format,
-            stride: width * format.bytes_per_pixel() as u32,
-        }
+        Self { header: Header::default(), width, height, format, stride: width * format.bytes_per_pixel() as u32 }
     }
 
     pub fn payload_len(&self) -> usize {
@@ -306,12 +294,7 @@ impl ControlMode {
             n -= 1;
         }
         bytes[..n].copy_from_slice(&reason.as_bytes()[..n]);
-        Self {
-            header: Header::default(),
-            mode,
-            reason_len: n as u32,
-            reason: bytes,
-        }
+        Self { header: Header::default(), mode, reason_len: n as u32, reason: bytes }
     }
 
     pub fn reason(&self) -> &str {
@@ -320,14 +303,35 @@ impl ControlMode {
     }
 }
 
-impl_message!(
-    ArmState,
-    ArmCommand,
-    ActionChunk,
-    ControlMode,
-    FrameHeader,
-    ImaginedHeader
-);
+/// Tells the sim to start an episode (reset the scene to `seed`).
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::Episode")]
+pub struct Episode {
+    pub header: Header,
+    pub index: u32,
+    pub seed: u32,
+}
+
+/// The sim's state after each control step.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::SimStatus")]
+pub struct SimStatus {
+    pub header: Header,
+    /// The episode being played (`u32::MAX` before the first).
+    pub episode: u32,
+    pub seed: u32,
+    /// Commanded control steps taken in this episode.
+    pub step: u32,
+    /// Task reward now (0–4) and the highest so far this episode.
+    pub reward: u32,
+    pub max_reward: u32,
+    /// Simulated time / wall time since the episode started.
+    pub realtime_factor: f32,
+}
+
+impl_message!(ArmState, ArmCommand, ActionChunk, ControlMode, FrameHeader, ImaginedHeader, Episode, SimStatus);
 
 #[cfg(test)]
 mod tests {
@@ -343,10 +347,7 @@ mod tests {
         assert_eq!(size_of::<ArmCommand>(), size_of::<ArmState>());
         assert_eq!(offset_of!(ArmState, position), 32);
         assert_eq!(size_of::<FrameHeader>(), 24 + 16);
-        assert_eq!(
-            size_of::<ActionChunk>(),
-            24 + 16 + 8 + 4 * MAX_ACTION_DIM * MAX_HORIZON
-        );
+        assert_eq!(size_of::<ActionChunk>(), 24 + 16 + 8 + 4 * MAX_ACTION_DIM * MAX_HORIZON);
         assert_eq!(size_of::<ControlMode>(), 24 + 8 + 96);
         assert_eq!(align_of::<ActionChunk>(), 8);
     }
@@ -370,13 +371,7 @@ mod tests {
 
     #[test]
     fn frame_payload_length_follows_format() {
-        assert_eq!(
-            FrameHeader::new(640, 480, PixelFormat::Rgb8).payload_len(),
-            640 * 480 * 3
-        );
-        assert_eq!(
-            FrameHeader::new(64, 48, PixelFormat::Gray8).payload_len(),
-            64 * 48
-        );
+        assert_eq!(FrameHeader::new(640, 480, PixelFormat::Rgb8).payload_len(), 640 * 480 * 3);
+        assert_eq!(FrameHeader::new(64, 48, PixelFormat::Gray8).payload_len(), 64 * 48);
     }
 }

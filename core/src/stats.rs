@@ -49,11 +49,7 @@ const MAX_SAMPLES: usize = 1 << 20;
 
 impl Default for LatencySamples {
     fn default() -> Self {
-        Self {
-            samples: Vec::new(),
-            count: 0,
-            keep_every: 1,
-        }
+        Self { samples: Vec::new(), count: 0, keep_every: 1 }
     }
 }
 
@@ -85,11 +81,7 @@ impl LatencySamples {
     pub fn summary(&self) -> LatencySummary {
         let mut v = self.samples.clone();
         v.sort_by(|a, b| a.total_cmp(b));
-        LatencySummary {
-            p50: percentile(&v, 0.50),
-            p99: percentile(&v, 0.99),
-            max: v.last().copied().unwrap_or(0.0),
-        }
+        LatencySummary { p50: percentile(&v, 0.50), p99: percentile(&v, 0.99), max: v.last().copied().unwrap_or(0.0) }
     }
 }
 

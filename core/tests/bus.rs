@@ -10,28 +10,13 @@ fn setup_name(test: &str) -> String {
 
 #[test]
 fn service_names_live_under_the_setup() {
-    assert_eq!(
-        bus::service_name("rig", &topic::arm_state("left")),
-        "foresight/rig/arm/left/state"
-    );
-    assert_eq!(
-        bus::service_name("rig", &topic::camera_frame("top")),
-        "foresight/rig/camera/top/frame"
-    );
-    assert_eq!(
-        bus::service_name("rig", topic::POLICY_CHUNK),
-        "foresight/rig/policy/chunk"
-    );
-    assert_eq!(
-        bus::service_name("rig", topic::CONTROL_MODE),
-        "foresight/rig/control/mode"
-    );
+    assert_eq!(bus::service_name("rig", &topic::arm_state("left")), "foresight/rig/arm/left/state");
+    assert_eq!(bus::service_name("rig", &topic::camera_frame("top")), "foresight/rig/camera/top/frame");
+    assert_eq!(bus::service_name("rig", topic::POLICY_CHUNK), "foresight/rig/policy/chunk");
+    assert_eq!(bus::service_name("rig", topic::CONTROL_MODE), "foresight/rig/control/mode");
     assert_eq!(bus::world_id("rig").len(), 8);
     assert_ne!(bus::world_id("rig"), bus::world_id("rig2"));
-    assert_eq!(
-        bus::shm_prefix("rig"),
-        format!("fs{}_", bus::world_id("rig"))
-    );
+    assert_eq!(bus::shm_prefix("rig"), format!("fs{}_", bus::world_id("rig")));
 }
 
 #[test]
@@ -41,9 +26,7 @@ fn the_longest_setup_name_still_gets_a_working_bus() {
     assert_eq!(name.len(), 32);
     let bus = Bus::open(&name, "test").unwrap();
     let _listener = bus.wake_listener().unwrap();
-    let mut p = bus
-        .publisher::<ArmState>(&topic::arm_state("a-very-long-arm-name-of-32-chars"))
-        .unwrap();
+    let mut p = bus.publisher::<ArmState>(&topic::arm_state("a-very-long-arm-name-of-32-chars")).unwrap();
     p.publish(ArmState::new(&[0.0])).unwrap();
     drop((p, _listener, bus));
     bus::remove_stale(&name).unwrap();
@@ -53,12 +36,8 @@ fn the_longest_setup_name_still_gets_a_working_bus() {
 fn messages_arrive_stamped_and_in_order() {
     let name = setup_name("order");
     let bus = Bus::open(&name, "test").unwrap();
-    let mut sub = bus
-        .subscriber::<ArmState>(&topic::arm_state("left"))
-        .unwrap();
-    let mut publ = bus
-        .publisher::<ArmState>(&topic::arm_state("left"))
-        .unwrap();
+    let mut sub = bus.subscriber::<ArmState>(&topic::arm_state("left")).unwrap();
+    let mut publ = bus.publisher::<ArmState>(&topic::arm_state("left")).unwrap();
     for k in 0..5 {
         publ.publish(ArmState::new(&[k as f32, 0.5])).unwrap();
     }
@@ -79,12 +58,8 @@ fn messages_arrive_stamped_and_in_order() {
 fn a_slow_subscriber_counts_what_it_lost() {
     let name = setup_name("drops");
     let bus = Bus::open(&name, "test").unwrap();
-    let mut sub = bus
-        .subscriber::<ArmCommand>(&topic::arm_command("left"))
-        .unwrap();
-    let mut publ = bus
-        .publisher::<ArmCommand>(&topic::arm_command("left"))
-        .unwrap();
+    let mut sub = bus.subscriber::<ArmCommand>(&topic::arm_command("left")).unwrap();
+    let mut publ = bus.publisher::<ArmCommand>(&topic::arm_command("left")).unwrap();
     publ.publish(ArmCommand::hold()).unwrap();
     assert_eq!(sub.try_recv().unwrap().unwrap().header.sequence, 0);
     // The queue holds Qos::MESSAGES.buffer samples; older ones are overwritten.
@@ -104,12 +79,8 @@ fn a_slow_subscriber_counts_what_it_lost() {
 fn frames_are_written_and_read_in_place() {
     let name = setup_name("frames");
     let bus = Bus::open(&name, "test").unwrap();
-    let mut sub = bus
-        .slice_subscriber::<FrameHeader>(&topic::camera_frame("top"))
-        .unwrap();
-    let mut publ = bus
-        .slice_publisher::<FrameHeader>(&topic::camera_frame("top"), 64 * 48 * 3)
-        .unwrap();
+    let mut sub = bus.slice_subscriber::<FrameHeader>(&topic::camera_frame("top")).unwrap();
+    let mut publ = bus.slice_publisher::<FrameHeader>(&topic::camera_frame("top"), 64 * 48 * 3).unwrap();
     let header = FrameHeader::new(64, 48, PixelFormat::Rgb8);
     publ.publish_with(header, header.payload_len(), |buf| {
         for (i, b) in buf.iter_mut().enumerate() {
@@ -121,11 +92,7 @@ fn frames_are_written_and_read_in_place() {
     assert_eq!((frame.header().width, frame.header().height), (64, 48));
     assert_eq!(frame.header().format, PixelFormat::Rgb8);
     assert_eq!(frame.bytes().len(), 64 * 48 * 3);
-    assert!(frame
-        .bytes()
-        .iter()
-        .enumerate()
-        .all(|(i, &b)| b == (i % 251) as u8));
+    assert!(frame.bytes().iter().enumerate().all(|(i, &b)| b == (i % 251) as u8));
     drop(frame);
     drop((sub, publ, bus));
     bus::remove_stale(&name).unwrap();
@@ -139,26 +106,17 @@ fn a_late_subscriber_gets_the_current_mode_and_wakes_on_news() {
     publ.publish(ControlMode::new(Mode::Hold, "start")).unwrap();
     let mut sub = bus.subscriber::<ControlMode>(topic::CONTROL_MODE).unwrap();
     publ.update_connections().unwrap();
-    let m = sub
-        .try_recv()
-        .unwrap()
-        .expect("history delivers the last mode");
+    let m = sub.try_recv().unwrap().expect("history delivers the last mode");
     assert_eq!((m.mode, m.reason()), (Mode::Hold, "start"));
 
     let wake = bus.wake_listener().unwrap();
     let t0 = std::time::Instant::now();
     wake.wait(Duration::from_millis(50));
-    assert!(
-        t0.elapsed() >= Duration::from_millis(40),
-        "nothing sent: waits for the timeout"
-    );
+    assert!(t0.elapsed() >= Duration::from_millis(40), "nothing sent: waits for the timeout");
     publ.publish(ControlMode::new(Mode::EStop, "key")).unwrap();
     let t0 = std::time::Instant::now();
     wake.wait(Duration::from_secs(5));
-    assert!(
-        t0.elapsed() < Duration::from_secs(1),
-        "a send wakes the listener"
-    );
+    assert!(t0.elapsed() < Duration::from_secs(1), "a send wakes the listener");
     assert_eq!(sub.try_recv().unwrap().unwrap().mode, Mode::EStop);
     drop((sub, publ, wake, bus));
     bus::remove_stale(&name).unwrap();
@@ -192,12 +150,7 @@ fn stale_resources_are_removed() {
 
 #[test]
 fn too_little_shared_memory_is_a_clear_error() {
-    let e = bus::check_shm_room("camera `top`", u64::MAX / 2)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("shared memory too small: camera `top` needs about"),
-        "{e}"
-    );
+    let e = bus::check_shm_room("camera `top`", u64::MAX / 2).unwrap_err().to_string();
+    assert!(e.contains("shared memory too small: camera `top` needs about"), "{e}");
     assert!(e.contains("/dev/shm has") && e.contains("remount"), "{e}");
 }

@@ -45,14 +45,7 @@ fn a_good_setup_loads_with_defaults() {
     assert_eq!(s.name(), "bench");
     let nodes = s.nodes();
     let kinds: Vec<_> = nodes.iter().map(|n| (n.name.as_str(), n.kind)).collect();
-    assert_eq!(
-        kinds,
-        [
-            ("top", NodeKind::Camera),
-            ("left", NodeKind::Arm),
-            ("lead", NodeKind::Leader)
-        ]
-    );
+    assert_eq!(kinds, [("top", NodeKind::Camera), ("left", NodeKind::Arm), ("lead", NodeKind::Leader)]);
     assert_eq!(nodes[1].restart, Restart::Never);
     assert_eq!(nodes[0].restart, Restart::OnFailure);
     assert_eq!(nodes[0].max_restarts, 3);
@@ -102,10 +95,7 @@ fn an_unknown_node_kind_is_rejected_with_the_known_ones() {
 fn an_unknown_driver_lists_the_known_ones() {
     let bad = GOOD.replace("driver = \"test-pattern\"", "driver = \"usb\"");
     let e = parse(&bad).unwrap_err();
-    assert!(
-        e.contains("unknown variant `usb`") && e.contains("test-pattern"),
-        "{e}"
-    );
+    assert!(e.contains("unknown variant `usb`") && e.contains("test-pattern"), "{e}");
     assert!(e.starts_with("setups/x.toml:7:"), "{e}");
 }
 
@@ -113,10 +103,7 @@ fn an_unknown_driver_lists_the_known_ones() {
 fn a_missing_camera_is_named_with_its_line() {
     let bad = GOOD.replace("cameras = [\"top\"]", "cameras = [\"front\"]");
     let e = parse(&bad).unwrap_err();
-    assert!(
-        e.contains("camera `front`") && e.contains("defined: top"),
-        "{e}"
-    );
+    assert!(e.contains("camera `front`") && e.contains("defined: top"), "{e}");
     let line = GOOD.lines().position(|l| l.starts_with("cameras")).unwrap() + 1;
     assert!(e.starts_with(&format!("setups/x.toml:{line}:")), "{e}");
 }
@@ -124,10 +111,7 @@ fn a_missing_camera_is_named_with_its_line() {
 #[test]
 fn teleop_must_name_existing_arms_with_matching_joints() {
     let e = parse(&GOOD.replace("follower = \"left\"", "follower = \"lefty\"")).unwrap_err();
-    assert!(
-        e.contains("no [[arm]] has that name") && e.contains("defined: left"),
-        "{e}"
-    );
+    assert!(e.contains("no [[arm]] has that name") && e.contains("defined: left"), "{e}");
     let e = parse(&GOOD.replacen(
         "lower = [-1.0, -1.0]\nupper = [1.0, 1.0]\n\n[[teleop]]",
         "lower = [-1.0]\nupper = [1.0]\n\n[[teleop]]",
@@ -142,18 +126,13 @@ fn limits_and_names_are_checked() {
     let e = parse(&GOOD.replacen("upper = [1.0, 1.0]", "upper = [1.0, -2.0]", 1)).unwrap_err();
     assert!(e.contains("joint 1 has lower -1 ≥ upper -2"), "{e}");
     let e = parse(&GOOD.replace("name = \"bench\"", "name = \"Bench Rig\"")).unwrap_err();
-    assert!(
-        e.contains("name `Bench Rig`") && e.starts_with("setups/x.toml:2:"),
-        "{e}"
-    );
+    assert!(e.contains("name `Bench Rig`") && e.starts_with("setups/x.toml:2:"), "{e}");
     let e = parse(&GOOD.replace("name = \"lead\"", "name = \"left\"")).unwrap_err();
     assert!(e.contains("`left` is used twice"), "{e}");
 }
 
 #[test]
 fn a_missing_file_says_which() {
-    let e = Setup::load(Path::new("/nonexistent/setup.toml"))
-        .unwrap_err()
-        .to_string();
+    let e = Setup::load(Path::new("/nonexistent/setup.toml")).unwrap_err().to_string();
     assert!(e.starts_with("/nonexistent/setup.toml: cannot read"), "{e}");
 }

@@ -36,14 +36,7 @@ impl StandinArm {
     pub fn new(limits: JointLimits, initial: Vec<f32>, tau_s: f32) -> Self {
         let mut position = initial;
         limits.clamp(&mut position);
-        Self {
-            velocity: vec![0.0; position.len()],
-            target: position.clone(),
-            position,
-            limits,
-            tau_s,
-            last_ns: None,
-        }
+        Self { velocity: vec![0.0; position.len()], target: position.clone(), position, limits, tau_s, last_ns: None }
     }
 
     fn advance(&mut self, dt: f32) {
@@ -52,11 +45,7 @@ impl StandinArm {
         for j in 0..self.position.len() {
             let before = self.position[j];
             self.position[j] += alpha * (self.target[j] - before);
-            self.velocity[j] = if dt > 0.0 {
-                (self.position[j] - before) / dt
-            } else {
-                0.0
-            };
+            self.velocity[j] = if dt > 0.0 { (self.position[j] - before) / dt } else { 0.0 };
         }
         self.limits.clamp(&mut self.position);
     }
@@ -93,11 +82,7 @@ mod tests {
     use super::*;
 
     fn arm() -> StandinArm {
-        StandinArm::new(
-            JointLimits::new(vec![-1.0, -2.0], vec![1.0, 2.0]).unwrap(),
-            vec![0.0, 0.0],
-            0.05,
-        )
+        StandinArm::new(JointLimits::new(vec![-1.0, -2.0], vec![1.0, 2.0]).unwrap(), vec![0.0, 0.0], 0.05)
     }
 
     #[test]
@@ -107,11 +92,7 @@ mod tests {
         a.command(&[0.5, -1.0]);
         // After one time constant a first-order lag covers 1 − e⁻¹ ≈ 63 %.
         let r = a.read(50_000_000);
-        assert!(
-            (r.position[0] - 0.5 * 0.632).abs() < 1e-3,
-            "{:?}",
-            r.position
-        );
+        assert!((r.position[0] - 0.5 * 0.632).abs() < 1e-3, "{:?}", r.position);
         assert!((r.position[1] + 1.0 * 0.632).abs() < 1e-3);
         assert!(r.velocity[0] > 0.0 && r.velocity[1] < 0.0);
         for k in 3..50 {

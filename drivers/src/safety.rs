@@ -21,10 +21,7 @@ impl JointLimits {
             ));
         }
         if let Some(j) = (0..lower.len()).find(|&j| !(lower[j] < upper[j])) {
-            return Err(format!(
-                "joint {j}: lower {} is not below upper {}",
-                lower[j], upper[j]
-            ));
+            return Err(format!("joint {j}: lower {} is not below upper {}", lower[j], upper[j]));
         }
         Ok(Self { lower, upper })
     }
@@ -38,22 +35,15 @@ impl JointLimits {
     }
 
     pub fn middle(&self) -> Vec<f32> {
-        self.lower
-            .iter()
-            .zip(&self.upper)
-            .map(|(l, u)| 0.5 * (l + u))
-            .collect()
+        self.lower.iter().zip(&self.upper).map(|(l, u)| 0.5 * (l + u)).collect()
     }
 
     /// Clamps `q` into the limits; true when anything changed.
     pub fn clamp(&self, q: &mut [f32]) -> bool {
         let mut changed = false;
         for (j, v) in q.iter_mut().enumerate().take(self.len()) {
-            let c = if v.is_nan() {
-                0.5 * (self.lower[j] + self.upper[j])
-            } else {
-                v.clamp(self.lower[j], self.upper[j])
-            };
+            let c =
+                if v.is_nan() { 0.5 * (self.lower[j] + self.upper[j]) } else { v.clamp(self.lower[j], self.upper[j]) };
             changed |= c != *v;
             *v = c;
         }
@@ -62,8 +52,7 @@ impl JointLimits {
 
     /// The first joint outside the limits, by more than `tolerance`.
     pub fn violation(&self, q: &[f32], tolerance: f32) -> Option<usize> {
-        (0..self.len().min(q.len()))
-            .find(|&j| q[j] < self.lower[j] - tolerance || q[j] > self.upper[j] + tolerance)
+        (0..self.len().min(q.len())).find(|&j| q[j] < self.lower[j] - tolerance || q[j] > self.upper[j] + tolerance)
     }
 }
 
@@ -162,9 +151,7 @@ impl SafetyGate {
         } else {
             match self.last_command_ns {
                 None => Some(HoldReason::NoCommand),
-                Some(t) if now_ns.saturating_sub(t) > self.watchdog_ns => {
-                    Some(HoldReason::Watchdog)
-                }
+                Some(t) if now_ns.saturating_sub(t) > self.watchdog_ns => Some(HoldReason::Watchdog),
                 Some(_) if self.desired.is_none() => Some(HoldReason::Requested),
                 Some(_) => None,
             }
@@ -184,11 +171,7 @@ impl SafetyGate {
                 HoldReason::Watchdog => flags |= arm_flags::WATCHDOG,
                 _ => {}
             }
-            return GateOutput {
-                target,
-                flags,
-                hold: Some(reason),
-            };
+            return GateOutput { target, flags, hold: Some(reason) };
         }
         self.hold_at = None;
         let mut desired = self.desired.clone().expect("checked above");
@@ -205,11 +188,7 @@ impl SafetyGate {
             }
         }
         self.target = Some(desired.clone());
-        GateOutput {
-            target: desired,
-            flags,
-            hold: None,
-        }
+        GateOutput { target: desired, flags, hold: None }
     }
 }
 
@@ -220,11 +199,7 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn gate() -> SafetyGate {
-        SafetyGate::new(
-            JointLimits::new(vec![-1.0, -1.0], vec![1.0, 1.0]).unwrap(),
-            0.1,
-            60 * MS,
-        )
+        SafetyGate::new(JointLimits::new(vec![-1.0, -1.0], vec![1.0, 1.0]).unwrap(), 0.1, 60 * MS)
     }
 
     #[test]
@@ -241,11 +216,7 @@ mod tests {
         g.on_command(&ArmCommand::position_target(&[5.0, 0.05]), 0);
         let out = g.step(MS, &[0.0, 0.0]);
         assert_eq!(out.hold, None);
-        assert!(
-            (out.target[0] - 0.1).abs() < 1e-6,
-            "step-limited: {:?}",
-            out.target
-        );
+        assert!((out.target[0] - 0.1).abs() < 1e-6, "step-limited: {:?}", out.target);
         assert!((out.target[1] - 0.05).abs() < 1e-6);
         assert_ne!(out.flags & arm_flags::CLAMPED, 0);
         // Ten more periods walk it to the limit, never past.

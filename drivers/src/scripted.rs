@@ -13,11 +13,7 @@ pub struct Waves {
 
 impl Waves {
     pub fn new(limits: JointLimits, period_s: f32, amplitude: f32) -> Self {
-        Self {
-            limits,
-            period_s,
-            amplitude: amplitude.clamp(0.0, 1.0),
-        }
+        Self { limits, period_s, amplitude: amplitude.clamp(0.0, 1.0) }
     }
 
     /// Joint positions `t_s` seconds after the operator started.

@@ -3,9 +3,7 @@
 
 use std::sync::{Mutex, MutexGuard};
 
-use foresight_drivers::sim::{
-    demonstrate, AlohaTask, EndEffectorWorld, JointWorld, EPISODE_STEPS, MAX_REWARD,
-};
+use foresight_drivers::sim::{demonstrate, AlohaTask, EndEffectorWorld, JointWorld, EPISODE_STEPS, MAX_REWARD};
 
 /// One simulation at a time: a process drives MuJoCo (and its GL contexts)
 /// from one thread, as the nodes do.
@@ -21,10 +19,7 @@ fn replay(task: AlohaTask, seed: u32) -> (u8, Vec<[f32; 14]>) {
     assert_eq!(demo.joints.len(), EPISODE_STEPS + 1);
     let mut world = JointWorld::new(task).unwrap();
     let objects = world.reset(seed).unwrap();
-    assert_eq!(
-        objects, demo.objects,
-        "both worlds place the objects by the same seed"
-    );
+    assert_eq!(objects, demo.objects, "both worlds place the objects by the same seed");
     let mut best = 0;
     for q in &demo.joints {
         best = best.max(world.step(q).unwrap());
@@ -70,17 +65,10 @@ fn the_joint_world_follows_commands_and_renders() {
         world.step(&target).unwrap();
     }
     let q = world.qpos().unwrap();
-    assert!(
-        (q[0] - target[0]).abs() < 0.05,
-        "waist at {} for {}",
-        q[0],
-        target[0]
-    );
+    assert!((q[0] - target[0]).abs() < 0.05, "waist at {} for {}", q[0], target[0]);
     assert!((q[7] - start[7]).abs() < 0.01, "the right arm stays");
     let mut img = vec![0u8; 64 * 48 * 3];
     world.render_into("top", 64, 48, false, &mut img).unwrap();
     assert!(img.iter().any(|&b| b != img[0]), "a real picture");
-    assert!(world
-        .render_into("top", 64, 48, false, &mut vec![0u8; 10])
-        .is_err());
+    assert!(world.render_into("top", 64, 48, false, &mut vec![0u8; 10]).is_err());
 }

@@ -8,10 +8,7 @@ use std::time::{Duration, Instant};
 
 /// The workspace root.
 pub fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
 }
 
 /// The `foresight` binary: `$FORESIGHT_BIN`, else next to this test binary.
@@ -21,11 +18,7 @@ pub fn bin() -> PathBuf {
     }
     // target/<profile>/deps/<test> → target/<profile>/foresight
     let exe = std::env::current_exe().unwrap();
-    let path = exe
-        .parent()
-        .and_then(Path::parent)
-        .unwrap()
-        .join("foresight");
+    let path = exe.parent().and_then(Path::parent).unwrap().join("foresight");
     assert!(
         path.exists(),
         "{} does not exist: build it first (`cargo build -p foresight`) or set FORESIGHT_BIN",
@@ -60,11 +53,7 @@ impl TestSetup {
         let text = std::fs::read_to_string(root().join("assets/setups").join(asset)).unwrap();
         let dir = scratch(test);
         let name = format!("t{}-{}", std::process::id() % 100_000, test);
-        let original = text
-            .lines()
-            .find(|l| l.starts_with("name = "))
-            .expect("setup has a name")
-            .to_string();
+        let original = text.lines().find(|l| l.starts_with("name = ")).expect("setup has a name").to_string();
         let text = edit(text.replacen(&original, &format!("name = \"{name}\""), 1));
         let path = dir.join("setup.toml");
         std::fs::write(&path, text).unwrap();
@@ -98,10 +87,7 @@ impl TestSetup {
     /// The pid of one node's process.
     pub fn node_pid(&self, name: &str) -> Option<i32> {
         let needle = format!("--name {name}");
-        self.processes()
-            .into_iter()
-            .find(|(_, c)| c.contains(" node ") && c.ends_with(&needle))
-            .map(|(p, _)| p)
+        self.processes().into_iter().find(|(_, c)| c.contains(" node ") && c.ends_with(&needle)).map(|(p, _)| p)
     }
 
     pub fn shm_files(&self) -> Vec<String> {
@@ -158,11 +144,7 @@ pub fn wait_output(child: Child, timeout: Duration) -> Output {
         Err(_) => {
             // SAFETY: plain kill(2).
             unsafe { libc::kill(pid, libc::SIGKILL) };
-            panic!(
-                "foresight did not finish within {:?} (started {:?} ago)",
-                timeout,
-                start.elapsed()
-            );
+            panic!("foresight did not finish within {:?} (started {:?} ago)", timeout, start.elapsed());
         }
     }
 }

@@ -8,64 +8,43 @@ use foresight_e2e::*;
 
 fn run_setup(setup: &TestSetup) -> (Option<i32>, String) {
     let out = wait_output(setup.spawn(&["--duration", "2"]), Duration::from_secs(30));
-    (
-        out.status.code(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
 fn assert_one_line_error(code: Option<i32>, log: &str, needle: &str) {
     assert_eq!(code, Some(2), "{log}");
     let last = log.lines().last().unwrap_or("");
-    assert!(
-        last.starts_with("error: ") && last.contains(needle),
-        "{log}"
-    );
+    assert!(last.starts_with("error: ") && last.contains(needle), "{log}");
 }
 
 #[test]
 fn a_mistyped_field() {
     let _serial = serial();
-    let setup = TestSetup::from_asset("standin.toml", "typo", |t| {
-        t.replace("fps = 30", "fsp = 30")
-    });
+    let setup = TestSetup::from_asset("standin.toml", "typo", |t| t.replace("fps = 30", "fsp = 30"));
     let (code, log) = run_setup(&setup);
     assert_one_line_error(code, &log, "unknown field `fsp`");
-    assert!(
-        log.contains(&format!("{}:", setup.path.display())),
-        "names the file: {log}"
-    );
+    assert!(log.contains(&format!("{}:", setup.path.display())), "names the file: {log}");
     assert!(setup.processes().is_empty());
 }
 
 #[test]
 fn an_unknown_node_kind() {
     let _serial = serial();
-    let setup = TestSetup::from_asset("standin.toml", "kind", |t| {
-        t + "\n[[lidar]]\nname = \"l\"\n"
-    });
+    let setup = TestSetup::from_asset("standin.toml", "kind", |t| t + "\n[[lidar]]\nname = \"l\"\n");
     let (code, log) = run_setup(&setup);
     assert_one_line_error(code, &log, "unknown field `lidar`");
-    let out = Command::new(bin())
-        .args(["node", "lidar", "--setup"])
-        .arg(&setup.path)
-        .args(["--name", "x"])
-        .output()
-        .unwrap();
+    let out =
+        Command::new(bin()).args(["node", "lidar", "--setup"]).arg(&setup.path).args(["--name", "x"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("unknown node kind `lidar`; known kinds: arm, leader, camera"),
-        "{err}"
-    );
+    assert!(err.contains("unknown node kind `lidar`; known kinds: arm, leader, camera"), "{err}");
 }
 
 #[test]
 fn a_camera_that_does_not_exist() {
     let _serial = serial();
-    let setup = TestSetup::from_asset("standin.toml", "nocam", |t| {
-        t.replace("cameras = [\"top\"]", "cameras = [\"wrist\"]")
-    });
+    let setup =
+        TestSetup::from_asset("standin.toml", "nocam", |t| t.replace("cameras = [\"top\"]", "cameras = [\"wrist\"]"));
     let (code, log) = run_setup(&setup);
     assert_one_line_error(
         code,
@@ -77,16 +56,10 @@ fn a_camera_that_does_not_exist() {
 
 #[test]
 fn a_missing_setup_file() {
-    let out = Command::new(bin())
-        .args(["run", "--headless", "--setup", "/nonexistent/x.toml"])
-        .output()
-        .unwrap();
+    let out = Command::new(bin()).args(["run", "--headless", "--setup", "/nonexistent/x.toml"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("/nonexistent/x.toml: cannot read the setup file"),
-        "{err}"
-    );
+    assert!(err.contains("/nonexistent/x.toml: cannot read the setup file"), "{err}");
 }
 
 #[test]
@@ -110,10 +83,6 @@ fn shared_memory_too_small() {
     let (code, log) = run_setup(&setup);
     assert_one_line_error(code, &log, "shared memory too small");
     assert!(log.contains("/dev/shm"), "{log}");
-    assert!(
-        setup.processes().is_empty(),
-        "nothing half-started: {:?}",
-        setup.processes()
-    );
+    assert!(setup.processes().is_empty(), "nothing half-started: {:?}", setup.processes());
     assert!(setup.shm_files().is_empty());
 }

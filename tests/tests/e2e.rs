@@ -14,11 +14,7 @@ fn assert_clean(setup: &TestSetup) {
         "processes left behind: {:?}",
         setup.processes()
     );
-    assert_eq!(
-        setup.shm_files(),
-        Vec::<String>::new(),
-        "shared memory left behind"
-    );
+    assert_eq!(setup.shm_files(), Vec::<String>::new(), "shared memory left behind");
 }
 
 #[test]
@@ -26,14 +22,8 @@ fn headless_run_tracks_the_leader_and_records() {
     let _serial = serial();
     let setup = TestSetup::from_asset("standin.toml", "headless", |t| t);
     let (report, rrd) = (setup.file("r.json"), setup.file("r.rrd"));
-    let child = setup.spawn(&[
-        "--duration",
-        "10",
-        "--report",
-        report.to_str().unwrap(),
-        "--rrd",
-        rrd.to_str().unwrap(),
-    ]);
+    let child =
+        setup.spawn(&["--duration", "10", "--report", report.to_str().unwrap(), "--rrd", rrd.to_str().unwrap()]);
     let out = wait_output(child, Duration::from_secs(60));
     let log = stderr(&out);
     assert!(out.status.success(), "exit {:?}\n{log}", out.status);
@@ -43,10 +33,7 @@ fn headless_run_tracks_the_leader_and_records() {
     assert!(r["duration_s"].as_f64().unwrap() >= 10.0);
     let cam = &r["streams"][format!("foresight/{}/camera/top/frame", setup.name)];
     assert_eq!(cam["drops"], 0, "{cam:#}");
-    assert!(
-        cam["messages"].as_u64().unwrap() >= 250,
-        "30 fps for 10 s: {cam:#}"
-    );
+    assert!(cam["messages"].as_u64().unwrap() >= 250, "30 fps for 10 s: {cam:#}");
     assert!(cam["latency_us"]["p99"].as_f64().unwrap() > 0.0);
     for arm in ["left", "right"] {
         let s = &r["streams"][format!("foresight/{}/arm/{arm}/state", setup.name)];
@@ -67,22 +54,10 @@ fn headless_run_tracks_the_leader_and_records() {
     assert_eq!(r["files"]["rrd"], rrd.to_str().unwrap());
 
     let entities = rrd_entities(&rrd);
-    let rows = |suffix: &str| {
-        entities
-            .iter()
-            .filter(|(k, _)| k.ends_with(suffix))
-            .map(|(_, v)| *v)
-            .sum::<usize>()
-    };
+    let rows = |suffix: &str| entities.iter().filter(|(k, _)| k.ends_with(suffix)).map(|(_, v)| *v).sum::<usize>();
     assert!(rows("cameras/top") >= 40, "images at 5 Hz: {entities:?}");
-    assert!(
-        rows("arms/left/q0") >= 400,
-        "follower joints at 50 Hz: {entities:?}"
-    );
-    assert!(
-        rows("arms/leader-left/q0") >= 400,
-        "leader joints: {entities:?}"
-    );
+    assert!(rows("arms/left/q0") >= 400, "follower joints at 50 Hz: {entities:?}");
+    assert!(rows("arms/leader-left/q0") >= 400, "leader joints: {entities:?}");
     assert_clean(&setup);
 }
 
@@ -92,9 +67,7 @@ fn a_killed_node_is_restarted_while_the_followers_hold() {
     let setup = TestSetup::from_asset("standin.toml", "sigkill-node", |t| t);
     let report = setup.file("r.json");
     let child = setup.spawn(&["--duration", "9", "--report", report.to_str().unwrap()]);
-    assert!(eventually(Duration::from_secs(10), || setup
-        .node_pid("leader-left")
-        .is_some()));
+    assert!(eventually(Duration::from_secs(10), || setup.node_pid("leader-left").is_some()));
     std::thread::sleep(Duration::from_secs(4));
     let pid = setup.node_pid("leader-left").unwrap();
     let killed_ns = foresight_core::clock::now_ns();
@@ -108,13 +81,7 @@ fn a_killed_node_is_restarted_while_the_followers_hold() {
     assert_eq!(r["ok"], true, "{r:#}");
     let node = &r["nodes"]["leader-left"];
     assert_eq!(node["restarts"], 1, "{node:#}");
-    assert!(
-        node["history"][0]
-            .as_str()
-            .unwrap()
-            .starts_with("killed by SIGKILL"),
-        "{node:#}"
-    );
+    assert!(node["history"][0].as_str().unwrap().starts_with("killed by SIGKILL"), "{node:#}");
     let events = r["events"].as_array().unwrap();
     let at = |what: &str, node: &str| {
         events
@@ -124,39 +91,17 @@ fn a_killed_node_is_restarted_while_the_followers_hold() {
     };
     let down = at("node down", "leader-left").expect("the death is noticed");
     let killed = (killed_ns - r["start_monotonic_ns"].as_u64().unwrap()) as f64 / 1e9;
-    assert!(
-        down - killed < 0.1,
-        "noticed {:.3} s after the kill",
-        down - killed
-    );
+    assert!(down - killed < 0.1, "noticed {:.3} s after the kill", down - killed);
     for arm in ["left", "right"] {
-        let held =
-            at("follower holds", arm).unwrap_or_else(|| panic!("{arm} never held: {events:#?}"));
-        assert!(
-            held >= down && held - down < 0.5,
-            "{arm} held {:.3} s after the kill",
-            held - down
-        );
+        let held = at("follower holds", arm).unwrap_or_else(|| panic!("{arm} never held: {events:#?}"));
+        assert!(held >= down && held - down < 0.5, "{arm} held {:.3} s after the kill", held - down);
     }
     let back = at("node back", "leader-left").expect("the node comes back");
-    let teleop = events
-        .iter()
-        .filter(|e| e["what"] == "mode teleop")
-        .map(|e| e["t_s"].as_f64().unwrap())
-        .next_back()
-        .unwrap();
+    let teleop =
+        events.iter().filter(|e| e["what"] == "mode teleop").map(|e| e["t_s"].as_f64().unwrap()).next_back().unwrap();
     // hold_after_restart_s = 1 by default: no yank from a fresh leader.
-    assert!(
-        teleop >= back + 0.99,
-        "teleop resumes {:.3} s after the node is back",
-        teleop - back
-    );
-    assert!(
-        r["teleop"]["leader-left->left"]["held_states"]
-            .as_u64()
-            .unwrap()
-            > 0
-    );
+    assert!(teleop >= back + 0.99, "teleop resumes {:.3} s after the node is back", teleop - back);
+    assert!(r["teleop"]["leader-left->left"]["held_states"].as_u64().unwrap() > 0);
     assert_clean(&setup);
 }
 
@@ -166,11 +111,7 @@ fn sigterm_stops_every_node_and_leaves_nothing() {
     let setup = TestSetup::from_asset("standin.toml", "sigterm", |t| t);
     let report = setup.file("r.json");
     let child = setup.spawn(&["--report", report.to_str().unwrap()]);
-    assert!(
-        eventually(Duration::from_secs(10), || setup.processes().len() == 6),
-        "{:?}",
-        setup.processes()
-    );
+    assert!(eventually(Duration::from_secs(10), || setup.processes().len() == 6), "{:?}", setup.processes());
     std::thread::sleep(Duration::from_secs(3));
     // SAFETY: plain kill(2) of the launcher.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
@@ -189,30 +130,18 @@ fn after_the_launcher_is_killed_the_next_run_starts_cleanly() {
     let _serial = serial();
     let setup = TestSetup::from_asset("standin.toml", "sigkill-launcher", |t| t);
     let child = setup.spawn(&[]);
-    assert!(eventually(Duration::from_secs(10), || setup
-        .processes()
-        .len()
-        == 6));
+    assert!(eventually(Duration::from_secs(10), || setup.processes().len() == 6));
     std::thread::sleep(Duration::from_secs(2));
     // SAFETY: plain kill(2) of the launcher.
     unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
     let _ = wait_output(child, Duration::from_secs(10));
     // The nodes notice their parent died and stop on their own.
-    assert!(
-        eventually(Duration::from_secs(5), || setup.processes().is_empty()),
-        "orphans: {:?}",
-        setup.processes()
-    );
-    assert!(
-        !setup.shm_files().is_empty(),
-        "a SIGKILLed launcher leaves its own shared memory behind"
-    );
+    assert!(eventually(Duration::from_secs(5), || setup.processes().is_empty()), "orphans: {:?}", setup.processes());
+    assert!(!setup.shm_files().is_empty(), "a SIGKILLed launcher leaves its own shared memory behind");
 
     let report = setup.file("r.json");
-    let out = wait_output(
-        setup.spawn(&["--duration", "3", "--report", report.to_str().unwrap()]),
-        Duration::from_secs(40),
-    );
+    let out =
+        wait_output(setup.spawn(&["--duration", "3", "--report", report.to_str().unwrap()]), Duration::from_secs(40));
     let log = stderr(&out);
     assert!(out.status.success(), "{log}");
     assert!(log.contains("left by an earlier run"), "{log}");
@@ -225,17 +154,10 @@ fn a_second_run_of_the_same_setup_is_refused() {
     let _serial = serial();
     let setup = TestSetup::from_asset("standin.toml", "twice", |t| t);
     let first = setup.spawn(&["--duration", "4"]);
-    assert!(eventually(Duration::from_secs(10), || setup
-        .processes()
-        .len()
-        == 6));
+    assert!(eventually(Duration::from_secs(10), || setup.processes().len() == 6));
     let second = wait_output(setup.spawn(&["--duration", "1"]), Duration::from_secs(20));
     assert_eq!(second.status.code(), Some(2));
-    assert!(
-        stderr(&second).contains("another `foresight run` of setup"),
-        "{}",
-        stderr(&second)
-    );
+    assert!(stderr(&second).contains("another `foresight run` of setup"), "{}", stderr(&second));
     assert!(wait_output(first, Duration::from_secs(30)).status.success());
     assert_clean(&setup);
 }
@@ -247,9 +169,7 @@ fn a_stalled_stream_fails_the_run() {
     let setup = TestSetup::from_asset("standin.toml", "stall", |t| t);
     let report = setup.file("r.json");
     let child = setup.spawn(&["--duration", "5", "--report", report.to_str().unwrap()]);
-    assert!(eventually(Duration::from_secs(10), || setup
-        .node_pid("top")
-        .is_some()));
+    assert!(eventually(Duration::from_secs(10), || setup.node_pid("top").is_some()));
     std::thread::sleep(Duration::from_secs(2));
     let pid = setup.node_pid("top").unwrap();
     // SAFETY: plain kill(2).
@@ -261,10 +181,7 @@ fn a_stalled_stream_fails_the_run() {
     let r = read_json(&report);
     assert_eq!(r["ok"], false);
     let failures = r["failures"].to_string();
-    assert!(
-        failures.contains("camera/top/frame") && failures.contains("stalled"),
-        "{failures}"
-    );
+    assert!(failures.contains("camera/top/frame") && failures.contains("stalled"), "{failures}");
     assert_clean(&setup);
 }
 
@@ -277,9 +194,7 @@ fn a_node_that_may_not_restart_fails_the_run() {
     });
     let report = setup.file("r.json");
     let child = setup.spawn(&["--duration", "20", "--report", report.to_str().unwrap()]);
-    assert!(eventually(Duration::from_secs(10), || setup
-        .node_pid("leader-right")
-        .is_some()));
+    assert!(eventually(Duration::from_secs(10), || setup.node_pid("leader-right").is_some()));
     std::thread::sleep(Duration::from_secs(2));
     // SAFETY: plain kill(2).
     unsafe { libc::kill(setup.node_pid("leader-right").unwrap(), libc::SIGKILL) };
@@ -287,15 +202,9 @@ fn a_node_that_may_not_restart_fails_the_run() {
     assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
     let r = read_json(&report);
     assert_eq!(r["ok"], false);
-    assert!(
-        r["duration_s"].as_f64().unwrap() < 10.0,
-        "the run ends at once"
-    );
+    assert!(r["duration_s"].as_f64().unwrap() < 10.0, "the run ends at once");
     let failure = r["failures"][0].as_str().unwrap();
-    assert_eq!(
-        failure,
-        "node `leader-right` killed by SIGKILL (restart = \"never\")"
-    );
+    assert_eq!(failure, "node `leader-right` killed by SIGKILL (restart = \"never\")");
     assert_eq!(r["nodes"]["leader-right"]["restarts"], 0);
     assert_clean(&setup);
 }

@@ -61,13 +61,7 @@ pub struct BusBenchOptions {
 impl Default for BusBenchOptions {
     fn default() -> Self {
         let sizes = vec![(640, 480), (1280, 720), (1920, 1080)];
-        Self {
-            seconds: 10.0,
-            rate_hz: 50.0,
-            sizes,
-            receivers: vec![Receiver::Spin, Receiver::Wait],
-            json: false,
-        }
+        Self { seconds: 10.0, rate_hz: 50.0, sizes, receivers: vec![Receiver::Spin, Receiver::Wait], json: false }
     }
 }
 
@@ -114,16 +108,7 @@ impl Case<'_> {
         let (rate, seconds) = (self.opts.rate_hz.to_string(), self.opts.seconds.to_string());
         let child = Command::new(self.exe)
             .args(["bench", "bus-sender", "--transport", self.transport])
-            .args([
-                "--width",
-                &w,
-                "--height",
-                &h,
-                "--rate",
-                &rate,
-                "--seconds",
-                &seconds,
-            ])
+            .args(["--width", &w, "--height", &h, "--rate", &rate, "--seconds", &seconds])
             .args(["--setup-name", self.setup, "--socket"])
             .arg(&self.socket)
             .stdin(Stdio::null())
@@ -146,10 +131,7 @@ impl Sender {
 
     fn finish(mut self) -> Result<()> {
         let status = self.0.wait().context("cannot wait for the sender")?;
-        ensure!(
-            status.success(),
-            "the sender failed ({status}); see its error above"
-        );
+        ensure!(status.success(), "the sender failed ({status}); see its error above");
         Ok(())
     }
 }
@@ -173,10 +155,7 @@ struct Cleanup {
 impl Drop for Cleanup {
     fn drop(&mut self) {
         if let Err(e) = bus::remove_stale(&self.setup) {
-            eprintln!(
-                "bench bus: cannot remove shared memory of `{}`: {e}",
-                self.setup
-            );
+            eprintln!("bench bus: cannot remove shared memory of `{}`: {e}", self.setup);
         }
         // Removes the run directory only if nothing else is left in it.
         let _ = std::fs::remove_dir(bus::run_dir(&self.setup));
@@ -251,16 +230,10 @@ fn has_mark(frame: &[u8], len: usize, counter: u64) -> bool {
 /// Runs the benchmark in this process (the receiver) against a child process
 /// (the sender), prints a table or JSON to stdout.
 pub fn run(opts: &BusBenchOptions) -> Result<()> {
-    ensure!(
-        opts.seconds > 0.0 && opts.rate_hz > 0.0,
-        "bench bus: seconds and rate must be > 0"
-    );
+    ensure!(opts.seconds > 0.0 && opts.rate_hz > 0.0, "bench bus: seconds and rate must be > 0");
     let setup = format!("bench-{}", std::process::id());
     let socket_dir = std::env::temp_dir().join(format!("foresight-{setup}"));
-    let _cleanup = Cleanup {
-        setup: setup.clone(),
-        socket_dir: socket_dir.clone(),
-    };
+    let _cleanup = Cleanup { setup: setup.clone(), socket_dir: socket_dir.clone() };
     bus::remove_stale(&setup).with_context(|| format!("bench bus: cannot clear `{setup}`"))?;
     std::fs::create_dir_all(&socket_dir)
         .with_context(|| format!("bench bus: cannot create {}", socket_dir.display()))?;
@@ -270,29 +243,17 @@ pub fn run(opts: &BusBenchOptions) -> Result<()> {
     let mut results = Vec::new();
     for &receiver in &opts.receivers {
         for &(width, height) in &opts.sizes {
-            ensure!(
-                frame_bytes(width, height) >= 16,
-                "bench bus: {width}x{height} is too small"
-            );
+            ensure!(frame_bytes(width, height) >= 16, "bench bus: {width}x{height} is too small");
             for transport in ["iceoryx2", "uds"] {
                 let socket = socket_dir.join(format!("{width}x{height}.sock"));
-                let case = Case {
-                    transport,
-                    receiver,
-                    width,
-                    height,
-                    opts,
-                    exe: &exe,
-                    setup: &setup,
-                    socket,
-                };
+                let case = Case { transport, receiver, width, height, opts, exe: &exe, setup: &setup, socket };
                 eprintln!(
-                "bench bus: {transport} {width}x{height} ({} bytes) at {} Hz for {} s, {} receiver",
-                case.bytes(),
-                opts.rate_hz,
-                opts.seconds,
-                receiver.as_str()
-            );
+                    "bench bus: {transport} {width}x{height} ({} bytes) at {} Hz for {} s, {} receiver",
+                    case.bytes(),
+                    opts.rate_hz,
+                    opts.seconds,
+                    receiver.as_str()
+                );
                 let tally = match transport {
                     "iceoryx2" => receive_iceoryx2(&bus, &case),
                     _ => receive_uds(&case),
@@ -314,9 +275,7 @@ pub fn run(opts: &BusBenchOptions) -> Result<()> {
             results
                 .iter()
                 .find(|r| {
-                    r.transport == transport
-                        && r.receiver == receiver.as_str()
-                        && (r.width, r.height) == (1920, 1080)
+                    r.transport == transport && r.receiver == receiver.as_str() && (r.width, r.height) == (1920, 1080)
                 })
                 .map(|r| r.p99_us)
         };
@@ -349,14 +308,8 @@ pub fn run(opts: &BusBenchOptions) -> Result<()> {
     }
     for &receiver in &opts.receivers {
         match ratio(receiver) {
-            Some(x) => println!(
-                "1080p p99, {}ing receivers: uds / iceoryx2 = {x:.1}x",
-                receiver.as_str()
-            ),
-            None => println!(
-                "1080p p99, {}ing receivers: uds / iceoryx2 not measured",
-                receiver.as_str()
-            ),
+            Some(x) => println!("1080p p99, {}ing receivers: uds / iceoryx2 = {x:.1}x", receiver.as_str()),
+            None => println!("1080p p99, {}ing receivers: uds / iceoryx2 not measured", receiver.as_str()),
         }
     }
     Ok(())
@@ -366,12 +319,8 @@ fn receive_iceoryx2(bus: &Bus, case: &Case) -> Result<Tally> {
     // Subscriber and listener exist before the sender starts, so its first
     // message already has somewhere to go.
     let name = topic(case.width, case.height);
-    let mut subscriber = bus
-        .slice_subscriber::<FrameHeader>(&name)
-        .context("cannot create the subscriber")?;
-    let wake = bus
-        .wake_listener()
-        .context("cannot create the wake listener")?;
+    let mut subscriber = bus.slice_subscriber::<FrameHeader>(&name).context("cannot create the subscriber")?;
+    let wake = bus.wake_listener().context("cannot create the wake listener")?;
     let mut sender = case.spawn()?;
     let (total, len) = (case.total(), case.bytes());
     let deadline = now_ns() + ((total as f64 / case.opts.rate_hz + 10.0) * 1e9) as u64;
@@ -386,11 +335,7 @@ fn receive_iceoryx2(bus: &Bus, case: &Case) -> Result<Tally> {
         while let Some(sample) = subscriber.try_recv().context("cannot receive")? {
             let now = now_ns();
             let h = sample.header().header;
-            ensure!(
-                has_mark(sample.bytes(), len, h.sequence),
-                "frame {} is wrong",
-                h.sequence
-            );
+            ensure!(has_mark(sample.bytes(), len, h.sequence), "frame {} is wrong", h.sequence);
             tally.record(h.sequence, h.publish_ns, now);
             last = Some(h.sequence);
         }
@@ -410,35 +355,24 @@ fn receive_iceoryx2(bus: &Bus, case: &Case) -> Result<Tally> {
 
 fn receive_uds(case: &Case) -> Result<Tally> {
     let _ = std::fs::remove_file(&case.socket);
-    let listener = UnixListener::bind(&case.socket)
-        .with_context(|| format!("cannot listen on {}", case.socket.display()))?;
+    let listener =
+        UnixListener::bind(&case.socket).with_context(|| format!("cannot listen on {}", case.socket.display()))?;
     // Accepts without blocking, so a sender that dies before it connects is noticed.
-    listener
-        .set_nonblocking(true)
-        .context("cannot set up the socket")?;
+    listener.set_nonblocking(true).context("cannot set up the socket")?;
     let mut sender = case.spawn()?;
     let deadline = now_ns() + 10_000_000_000;
     let mut stream = loop {
         match listener.accept() {
             Ok((stream, _)) => break stream,
-            Err(e) if e.kind() != ErrorKind::WouldBlock => {
-                return Err(e).context("cannot accept the sender")
-            }
+            Err(e) if e.kind() != ErrorKind::WouldBlock => return Err(e).context("cannot accept the sender"),
             Err(_) => {}
         }
-        ensure!(
-            !sender.exited()? && now_ns() < deadline,
-            "the sender did not connect (exited or took over 10 s)"
-        );
+        ensure!(!sender.exited()? && now_ns() < deadline, "the sender did not connect (exited or took over 10 s)");
         std::thread::sleep(Duration::from_millis(1));
     };
     // On Linux the accepted socket blocks: it does not inherit O_NONBLOCK.
-    stream
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .context("cannot set up the connection")?;
-    stream
-        .set_nonblocking(case.receiver == Receiver::Spin)
-        .context("cannot set up the connection")?;
+    stream.set_read_timeout(Some(Duration::from_secs(5))).context("cannot set up the connection")?;
+    stream.set_nonblocking(case.receiver == Receiver::Spin).context("cannot set up the connection")?;
     let spin = case.receiver == Receiver::Spin;
 
     let mut header = [0u8; UDS_HEADER];
@@ -457,10 +391,7 @@ fn receive_uds(case: &Case) -> Result<Tally> {
         let what = || format!("cannot read frame {sequence}");
         read_exact(&mut stream, &mut payload, spin).with_context(what)?;
         let now = now_ns();
-        ensure!(
-            has_mark(&payload, len, sequence),
-            "frame {sequence} is wrong"
-        );
+        ensure!(has_mark(&payload, len, sequence), "frame {sequence} is wrong");
         tally.record(sequence, send_ns, now);
     }
     drop(stream);
@@ -510,9 +441,7 @@ pub fn sender(
     ensure!(valid, "{}: bad seconds, rate or size", context());
     let total = total_messages(seconds, rate_hz);
     match transport {
-        "iceoryx2" => {
-            send_iceoryx2(width, height, rate_hz, total, setup_name).with_context(context)
-        }
+        "iceoryx2" => send_iceoryx2(width, height, rate_hz, total, setup_name).with_context(context),
         "uds" => send_uds(frame_bytes(width, height), rate_hz, total, socket).with_context(context),
         other => bail!("bench bus-sender: unknown transport `{other}` (iceoryx2 or uds)"),
     }
@@ -522,9 +451,7 @@ fn send_iceoryx2(width: u32, height: u32, rate_hz: f64, total: u64, setup: &str)
     let bus = Bus::open(setup, "bench-sender").context("cannot join the bus")?;
     let bytes = frame_bytes(width, height);
     let name = topic(width, height);
-    let mut publisher = bus
-        .slice_publisher::<FrameHeader>(&name, bytes)
-        .context("cannot create the publisher")?;
+    let mut publisher = bus.slice_publisher::<FrameHeader>(&name, bytes).context("cannot create the publisher")?;
     let mut ticker = Ticker::new(rate_hz);
     for counter in 0..total {
         ticker.wait();
@@ -542,8 +469,7 @@ fn send_iceoryx2(width: u32, height: u32, rate_hz: f64, total: u64, setup: &str)
 }
 
 fn send_uds(bytes: usize, rate_hz: f64, total: u64, socket: &Path) -> Result<()> {
-    let mut stream = UnixStream::connect(socket)
-        .with_context(|| format!("cannot connect to {}", socket.display()))?;
+    let mut stream = UnixStream::connect(socket).with_context(|| format!("cannot connect to {}", socket.display()))?;
     // A pattern, not zeros: untouched zero pages all map one cached page and
     // would make the copies look cheaper than a real frame's.
     let mut message = vec![0xa5u8; UDS_HEADER + bytes];

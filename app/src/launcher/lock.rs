@@ -65,8 +65,7 @@ impl RunLock {
         }
         run.set_len(0)?;
         run.rewind()?;
-        write!(run, "{}", std::process::id())
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        write!(run, "{}", std::process::id()).with_context(|| format!("cannot write {}", path.display()))?;
         let (nodes, nodes_path) = open(setup, "nodes.lock")?;
         if !flock_within(&nodes, libc::LOCK_EX, Duration::from_secs(5)) {
             bail!(
@@ -90,10 +89,7 @@ impl NodeLock {
     pub fn acquire(setup: &str) -> anyhow::Result<NodeLock> {
         let (nodes, path) = open(setup, "nodes.lock")?;
         if !flock_within(&nodes, libc::LOCK_SH, Duration::from_secs(5)) {
-            bail!(
-                "cannot share {}: a launcher is cleaning up setup `{setup}`",
-                path.display()
-            );
+            bail!("cannot share {}: a launcher is cleaning up setup `{setup}`", path.display());
         }
         Ok(NodeLock { _nodes: nodes })
     }

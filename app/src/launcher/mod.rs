@@ -41,32 +41,38 @@ pub struct RunArgs {
     /// Write a rerun recording (.rrd) of the run here.
     #[arg(long)]
     pub rrd: Option<PathBuf>,
+    /// Simulated setups: play this many episodes (seeds `sim.seed`, +1, …), then stop.
+    #[arg(long)]
+    pub episodes: Option<u32>,
 }
 
 /// What the supervisor tells the console.
 #[derive(Debug, Clone)]
 pub enum SupervisorEvent {
-    Down {
-        node: String,
-        at_ns: u64,
-        exit: String,
-    },
-    Restarted {
-        node: String,
-        at_ns: u64,
-    },
+    Down { node: String, at_ns: u64, exit: String },
+    Restarted { node: String, at_ns: u64 },
 }
 
 /// State shared by the supervisor (main thread) and the console thread.
 #[derive(Default)]
 pub struct Shared {
     stopping: AtomicBool,
+    finished: AtomicBool,
     events: Mutex<VecDeque<SupervisorEvent>>,
 }
 
 impl Shared {
     pub fn stopping(&self) -> bool {
         self.stopping.load(Ordering::SeqCst)
+    }
+
+    /// The console has done what the run was for (all episodes played).
+    pub fn finish(&self) {
+        self.finished.store(true, Ordering::SeqCst);
+    }
+
+    pub fn finished(&self) -> bool {
+        self.finished.load(Ordering::SeqCst)
     }
 
     pub fn push(&self, ev: SupervisorEvent) {
@@ -82,23 +88,21 @@ impl Shared {
 fn preflight(setup: &Setup) -> anyhow::Result<()> {
     let mut total = 0u64;
     for c in &setup.camera {
-        let bytes =
-            FrameHeader::new(c.width, c.height, foresight_core::PixelFormat::Rgb8).payload_len();
+        let bytes = FrameHeader::new(c.width, c.height, foresight_core::PixelFormat::Rgb8).payload_len();
         total += Qos::FRAMES.publisher_bytes(bytes);
     }
-    bus::check_shm_room(
-        &format!("setup `{}` ({} cameras)", setup.name(), setup.camera.len()),
-        total,
-    )?;
+    bus::check_shm_room(&format!("setup `{}` ({} cameras)", setup.name(), setup.camera.len()), total)?;
     std::env::current_exe().context("cannot find the foresight executable to start nodes")?;
     Ok(())
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let setup = Setup::load(&args.setup)?;
+    if args.episodes.is_some() && setup.sim.is_none() {
+        anyhow::bail!("--episodes plays simulated episodes, but {} has no [sim]", args.setup.display());
+    }
     if !args.headless {
-        let display =
-            std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+        let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
         if display {
             tracing::warn!("this build has no window yet; running headless");
         }
@@ -106,13 +110,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     preflight(&setup)?;
     for path in args.report.iter().chain(args.rrd.iter()) {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .with_context(|| format!("cannot create {}", dir.display()))?;
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         }
     }
     let _lock = lock::RunLock::acquire(setup.name())?;
-    let removed =
-        bus::remove_stale(setup.name()).context("cannot remove an earlier run's shared memory")?;
+    let removed = bus::remove_stale(setup.name()).context("cannot remove an earlier run's shared memory")?;
     if removed.shm_files > 0 || removed.root_dir {
         tracing::info!(
             "removed {} shared-memory files left by an earlier run of `{}`",
@@ -128,10 +130,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let console = console::spawn(
         setup.clone(),
         shared.clone(),
-        ConsoleOptions {
-            start_ns,
-            rrd: args.rrd.clone(),
-        },
+        ConsoleOptions { start_ns, rrd: args.rrd.clone(), episodes: args.episodes },
     )?;
     let mut sup = Supervisor::new(&setup, shared.clone())?;
     let outcome = match sup.start_all() {
@@ -143,12 +142,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     // Order matters: the console puts the followers on hold, then nodes stop,
     // then the console reports what it saw until the end.
     shared.stopping.store(true, Ordering::SeqCst);
-    let summary = console
-        .join()
-        .map_err(|_| anyhow::anyhow!("the console thread panicked"))?;
+    let summary = console.join().map_err(|_| anyhow::anyhow!("the console thread panicked"))?;
     sup.stop_all(Duration::from_secs(3));
-    let leftover =
-        bus::remove_stale(setup.name()).context("cannot remove this run's shared memory")?;
+    let leftover = bus::remove_stale(setup.name()).context("cannot remove this run's shared memory")?;
     tracing::debug!("removed {} shared-memory files at exit", leftover.shm_files);
 
     let summary = summary?;
@@ -172,29 +168,29 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         streams: summary.streams,
         nodes: sup.reports(),
         teleop: summary.teleop,
+        task: summary.task,
         events: summary.events,
         files,
     };
     if let Some(path) = &args.report {
         let json = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, json + "\n")
-            .with_context(|| format!("cannot write the report {}", path.display()))?;
+        std::fs::write(path, json + "\n").with_context(|| format!("cannot write the report {}", path.display()))?;
     }
     print_summary(&report);
-    Ok(if report.ok {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::FAILURE
-    })
+    Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
 fn print_summary(r: &Report) {
-    eprintln!(
-        "run `{}`: {} after {:.1} s",
-        r.setup,
-        if r.ok { "ok" } else { "FAILED" },
-        r.duration_s
-    );
+    eprintln!("run `{}`: {} after {:.1} s", r.setup, if r.ok { "ok" } else { "FAILED" }, r.duration_s);
+    if let Some(t) = &r.task {
+        eprintln!(
+            "  task {}: {} of {} episodes succeeded ({:.0} %)",
+            t.name,
+            t.successes,
+            t.episodes,
+            100.0 * t.success_rate
+        );
+    }
     for (name, s) in &r.streams {
         eprintln!(
             "  {name:<44} {:>6} msgs {:>7.1} Hz  drops {:<3} latency p50 {:>6.0} µs  p99 {:>6.0} µs",

@@ -28,6 +28,8 @@ const LOG_TAIL: usize = 20;
 #[derive(Debug)]
 pub enum Outcome {
     Duration,
+    /// The console finished what the run was for (all episodes).
+    Finished,
     Signal(i32),
     NodeLost(String),
     StartFailed(String),
@@ -37,6 +39,7 @@ impl Outcome {
     pub fn describe(&self) -> String {
         match self {
             Outcome::Duration => "duration reached".into(),
+            Outcome::Finished => "all episodes played".into(),
             Outcome::Signal(s) => format!("signal {}", signal_name(*s)),
             Outcome::NodeLost(m) | Outcome::StartFailed(m) => m.clone(),
         }
@@ -45,7 +48,7 @@ impl Outcome {
     /// A failure the report must carry, if this outcome is one.
     pub fn failure(&self) -> Option<String> {
         match self {
-            Outcome::Duration | Outcome::Signal(_) => None,
+            Outcome::Duration | Outcome::Finished | Outcome::Signal(_) => None,
             Outcome::NodeLost(m) | Outcome::StartFailed(m) => Some(m.clone()),
         }
     }
@@ -108,13 +111,7 @@ impl Supervisor {
                 forwarders: Vec::new(),
             })
             .collect();
-        Ok(Self {
-            exe,
-            setup_path: setup.path.clone(),
-            setup_name: setup.name().to_string(),
-            shared,
-            nodes,
-        })
+        Ok(Self { exe, setup_path: setup.path.clone(), setup_name: setup.name().to_string(), shared, nodes })
     }
 
     pub fn start_all(&mut self) -> anyhow::Result<()> {
@@ -151,22 +148,16 @@ impl Supervisor {
                 Ok(())
             });
         }
-        let mut child = cmd.spawn().with_context(|| {
-            format!(
-                "cannot start node `{}` ({})",
-                node.spec.name,
-                node.spec.kind.as_str()
-            )
-        })?;
+        let mut child = cmd
+            .spawn()
+            .with_context(|| format!("cannot start node `{}` ({})", node.spec.name, node.spec.kind.as_str()))?;
         let prefix = format!("[{}]", node.spec.name);
         node.forwarders.clear();
         if let Some(out) = child.stdout.take() {
-            node.forwarders
-                .push(forward(out, prefix.clone(), node.log_tail.clone()));
+            node.forwarders.push(forward(out, prefix.clone(), node.log_tail.clone()));
         }
         if let Some(err) = child.stderr.take() {
-            node.forwarders
-                .push(forward(err, prefix, node.log_tail.clone()));
+            node.forwarders.push(forward(err, prefix, node.log_tail.clone()));
         }
         node.child = Some(child);
         node.started = Instant::now();
@@ -185,6 +176,9 @@ impl Supervisor {
             if duration.is_some_and(|d| start.elapsed() >= d) {
                 return Outcome::Duration;
             }
+            if self.shared.finished() {
+                return Outcome::Finished;
+            }
             if let Some(lost) = self.poll() {
                 return lost;
             }
@@ -201,12 +195,7 @@ impl Supervisor {
             let status = match child.try_wait() {
                 Ok(Some(status)) => status,
                 Ok(None) => continue,
-                Err(e) => {
-                    return Some(Outcome::NodeLost(format!(
-                        "cannot wait for node `{}`: {e}",
-                        node.spec.name
-                    )))
-                }
+                Err(e) => return Some(Outcome::NodeLost(format!("cannot wait for node `{}`: {e}", node.spec.name))),
             };
             let at_ns = now_ns();
             let uptime = node.started.elapsed();
@@ -215,46 +204,27 @@ impl Supervisor {
                 let _ = t.join();
             }
             let exit = describe_exit(status);
-            node.history
-                .push(format!("{exit} after {:.1} s", uptime.as_secs_f64()));
+            node.history.push(format!("{exit} after {:.1} s", uptime.as_secs_f64()));
             node.exit = exit.clone();
-            tracing::warn!(
-                "node `{}` ({}) {exit}",
-                node.spec.name,
-                node.spec.kind.as_str()
-            );
-            self.shared.push(SupervisorEvent::Down {
-                node: node.spec.name.clone(),
-                at_ns,
-                exit: exit.clone(),
-            });
+            tracing::warn!("node `{}` ({}) {exit}", node.spec.name, node.spec.kind.as_str());
+            self.shared.push(SupervisorEvent::Down { node: node.spec.name.clone(), at_ns, exit: exit.clone() });
 
             let name = node.spec.name.clone();
-            let last_line = node
-                .log_tail
-                .lock()
-                .expect("log tail")
-                .back()
-                .cloned()
-                .unwrap_or_default();
+            let last_line = node.log_tail.lock().expect("log tail").back().cloned().unwrap_or_default();
             if uptime < MIN_UPTIME && !status.success() {
                 return Some(Outcome::StartFailed(format!(
                     "node `{name}` ({}) {exit} during start-up: {last_line}",
                     node.spec.kind.as_str()
                 )));
             }
-            let may_restart =
-                node.spec.restart == Restart::OnFailure && node.restarts < node.spec.max_restarts;
+            let may_restart = node.spec.restart == Restart::OnFailure && node.restarts < node.spec.max_restarts;
             if !may_restart || status.success() {
                 let why = if status.success() {
                     "ended on its own".to_string()
                 } else if node.spec.restart == Restart::Never {
                     format!("{exit} (restart = \"never\")")
                 } else {
-                    format!(
-                        "{exit} after {} restarts (max_restarts = {})",
-                        node.restarts, node.spec.max_restarts
-                    )
+                    format!("{exit} after {} restarts (max_restarts = {})", node.restarts, node.spec.max_restarts)
                 };
                 return Some(Outcome::NodeLost(format!("node `{name}` {why}")));
             }
@@ -271,10 +241,7 @@ impl Supervisor {
                 self.nodes[i].restarts,
                 self.nodes[i].spec.max_restarts
             );
-            self.shared.push(SupervisorEvent::Restarted {
-                node: name,
-                at_ns: now_ns(),
-            });
+            self.shared.push(SupervisorEvent::Restarted { node: name, at_ns: now_ns() });
         }
         None
     }
@@ -309,10 +276,7 @@ impl Supervisor {
                     if let Some(mut child) = node.child.take() {
                         tracing::warn!("node `{}` ignored SIGTERM; killing it", node.spec.name);
                         let _ = child.kill();
-                        node.exit = child
-                            .wait()
-                            .map(describe_exit)
-                            .unwrap_or_else(|e| e.to_string());
+                        node.exit = child.wait().map(describe_exit).unwrap_or_else(|e| e.to_string());
                     }
                 }
                 break;

@@ -11,16 +11,11 @@ use crate::signals;
 
 pub fn run(bus: &Bus, setup: &Setup, spec: &ArmSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
-    let limits =
-        JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
     let mut arm: Box<dyn Arm> = match spec.driver {
         ArmDriver::Standin => {
             let initial = spec.initial.clone().unwrap_or_else(|| limits.middle());
-            Box::new(StandinArm::new(
-                limits.clone(),
-                initial,
-                spec.time_constant_s,
-            ))
+            Box::new(StandinArm::new(limits.clone(), initial, spec.time_constant_s))
         }
     };
     let mut ticker = Ticker::new(setup.control_hz);
@@ -30,11 +25,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &ArmSpec) -> anyhow::Result<()> {
     let mut state_out = bus.publisher::<ArmState>(&topic::arm_state(name))?;
     let mut commands = bus.subscriber::<ArmCommand>(&topic::arm_command(name))?;
     let mut modes = bus.subscriber::<ControlMode>(topic::CONTROL_MODE)?;
-    tracing::info!(
-        "arm `{name}` up at {} Hz ({} joints)",
-        setup.control_hz,
-        arm.limits().len()
-    );
+    tracing::info!("arm `{name}` up at {} Hz ({} joints)", setup.control_hz, arm.limits().len());
 
     let mut last_hold = None;
     while !signals::stop_requested() {

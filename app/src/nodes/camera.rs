@@ -16,12 +16,7 @@ pub fn run(bus: &Bus, spec: &CameraSpec) -> anyhow::Result<()> {
     };
     let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), pattern.len())?;
     let mut ticker = Ticker::new(spec.fps);
-    tracing::info!(
-        "camera `{name}` up: {}×{} at {} fps",
-        spec.width,
-        spec.height,
-        spec.fps
-    );
+    tracing::info!("camera `{name}` up: {}×{} at {} fps", spec.width, spec.height, spec.fps);
     let mut index = 0u64;
     while !signals::stop_requested() {
         ticker.wait();

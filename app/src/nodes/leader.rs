@@ -1,22 +1,31 @@
-//! The leader node: publishes the leader arm's joint state every control
-//! period. Today's driver is a scripted operator (`waves`).
+//! The leader node: publishes leader arm states. The drivers today are
+//! scripted operators: `waves` (stand-in setups) and `scripted` (the ALOHA
+//! sim's demonstrations).
 
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
 use foresight_core::bus::{topic, Bus};
 use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::ArmState;
+use foresight_core::msg::{ArmState, SimStatus};
 use foresight_core::setup::{LeaderDriver, LeaderSpec, Setup};
 use foresight_drivers::scripted::Waves;
+use foresight_drivers::sim::{demonstrate, Demonstration, EndEffectorWorld};
 use foresight_drivers::JointLimits;
 
 use crate::signals;
 
 pub fn run(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> {
+    match spec.driver {
+        LeaderDriver::Waves => run_waves(bus, setup, spec),
+        LeaderDriver::Scripted => run_scripted(bus, setup, spec),
+    }
+}
+
+fn run_waves(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
-    let limits =
-        JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
-    let operator = match spec.driver {
-        LeaderDriver::Waves => Waves::new(limits, spec.period_s, spec.amplitude),
-    };
+    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let operator = Waves::new(limits, spec.period_s, spec.amplitude);
     let mut out = bus.publisher::<ArmState>(&topic::arm_state(name))?;
     let mut ticker = Ticker::new(setup.control_hz);
     let start = now_ns();
@@ -27,6 +36,73 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> {
         let mut state = ArmState::new(&operator.position((now - start) as f64 / 1e9));
         state.header.timestamp_ns = now;
         out.publish(state)?;
+    }
+    Ok(())
+}
+
+/// The scripted ALOHA operator. For each episode the sim announces, it plans
+/// the task in the end-effector world (same seed, same objects) and then
+/// plays the joint trajectory, one entry per step the sim has taken, as the
+/// two leader arms' states: the followers get it through the normal teleop
+/// path and the safety gates.
+fn run_scripted(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> {
+    let sim = setup.sim.as_ref().context("a scripted operator needs a [sim]")?;
+    let mut world = EndEffectorWorld::new(sim.task)?;
+    let arms = [spec.arms[0].get_ref(), spec.arms[1].get_ref()];
+    let mut out = [
+        bus.publisher::<ArmState>(&topic::arm_state(arms[0]))?,
+        bus.publisher::<ArmState>(&topic::arm_state(arms[1]))?,
+    ];
+    let mut status = bus.subscriber::<SimStatus>(topic::SIM_STATUS)?;
+    let wake = bus.wake_listener()?;
+    let period_ns = (1e9 / setup.control_hz) as u64;
+    tracing::info!(
+        "scripted operator `{}` up: {} → {} and {}",
+        spec.name.get_ref(),
+        sim.task.as_str(),
+        arms[0],
+        arms[1]
+    );
+
+    let mut latest: Option<SimStatus> = None;
+    let mut demo: Option<Demonstration> = None;
+    let (mut episode, mut played, mut last_ns) = (u32::MAX, u32::MAX, 0u64);
+    while !signals::stop_requested() {
+        wake.wait(Duration::from_nanos(period_ns));
+        if let Some(s) = status.latest()? {
+            latest = Some(s);
+        }
+        let Some(st) = latest else { continue };
+        if st.episode == u32::MAX {
+            continue;
+        }
+        if st.episode != episode {
+            let t0 = Instant::now();
+            let d = demonstrate(&mut world, st.seed)?;
+            tracing::info!(
+                "episode {} (seed {}): planned {} steps in {:.2} s (planning reward {})",
+                st.episode,
+                st.seed,
+                d.joints.len(),
+                t0.elapsed().as_secs_f64(),
+                d.planning_reward
+            );
+            (demo, episode, played) = (Some(d), st.episode, u32::MAX);
+        }
+        let Some(d) = &demo else { continue };
+        let now = now_ns();
+        // One trajectory entry per sim step; repeated after a period of
+        // silence so the followers' watchdogs stay fed.
+        if st.step == played && now < last_ns + period_ns {
+            continue;
+        }
+        let q = d.joints[(st.step as usize).min(d.joints.len() - 1)];
+        for (i, publisher) in out.iter_mut().enumerate() {
+            let mut s = ArmState::new(&q[7 * i..7 * i + 7]);
+            s.header.timestamp_ns = now;
+            publisher.publish(s)?;
+        }
+        (played, last_ns) = (st.step, now);
     }
     Ok(())
 }

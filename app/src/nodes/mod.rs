@@ -4,6 +4,7 @@
 mod arm;
 mod camera;
 mod leader;
+mod sim;
 
 use std::path::Path;
 
@@ -16,10 +17,7 @@ use crate::{launcher, signals};
 pub fn run(kind: &str, setup_path: &Path, name: &str) -> anyhow::Result<()> {
     let Some(kind) = NodeKind::parse(kind) else {
         let kinds: Vec<&str> = NodeKind::ALL.iter().map(|k| k.as_str()).collect();
-        bail!(
-            "unknown node kind `{kind}`; known kinds: {}",
-            kinds.join(", ")
-        );
+        bail!("unknown node kind `{kind}`; known kinds: {}", kinds.join(", "));
     };
     let setup = Setup::load(setup_path)?;
     signals::install();
@@ -29,21 +27,25 @@ pub fn run(kind: &str, setup_path: &Path, name: &str) -> anyhow::Result<()> {
     let bus = Bus::open(setup.name(), name).with_context(|| format!("node `{name}`"))?;
     match kind {
         NodeKind::Arm => {
-            let spec = setup
-                .arm(name)
-                .with_context(|| format!("{}: no [[arm]] named `{name}`", setup.path.display()))?;
+            let spec =
+                setup.arm(name).with_context(|| format!("{}: no [[arm]] named `{name}`", setup.path.display()))?;
             arm::run(&bus, &setup, spec)
         }
         NodeKind::Leader => {
-            let spec = setup.leader(name).with_context(|| {
-                format!("{}: no [[leader]] named `{name}`", setup.path.display())
-            })?;
+            let spec = setup
+                .leader(name)
+                .with_context(|| format!("{}: no [[leader]] named `{name}`", setup.path.display()))?;
             leader::run(&bus, &setup, spec)
         }
+        NodeKind::Sim => {
+            let spec =
+                setup.sim.as_ref().with_context(|| format!("{}: the setup has no [sim]", setup.path.display()))?;
+            sim::run(&bus, &setup, spec)
+        }
         NodeKind::Camera => {
-            let spec = setup.camera(name).with_context(|| {
-                format!("{}: no [[camera]] named `{name}`", setup.path.display())
-            })?;
+            let spec = setup
+                .camera(name)
+                .with_context(|| format!("{}: no [[camera]] named `{name}`", setup.path.display()))?;
             camera::run(&bus, spec)
         }
     }

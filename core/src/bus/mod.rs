@@ -25,8 +25,8 @@ use crate::msg::Message;
 use crate::stats::SequenceTracker;
 
 pub use ports::{
-    Publisher, SequenceTrackerSnapshot, SlicePublisher, SliceSample, SliceSubscriber, StreamStats,
-    Subscriber, WakeListener,
+    Publisher, SequenceTrackerSnapshot, SlicePublisher, SliceSample, SliceSubscriber, StreamStats, Subscriber,
+    WakeListener,
 };
 
 type Ipc = ipc::Service;
@@ -46,6 +46,8 @@ pub mod topic {
     pub const POLICY_IMAGINATION: &str = "policy/imagination";
     pub const CONTROL_MODE: &str = "control/mode";
     pub const RECORDER_STATUS: &str = "recorder/status";
+    pub const SIM_EPISODE: &str = "sim/episode";
+    pub const SIM_STATUS: &str = "sim/status";
     pub(crate) const WAKE: &str = "wake";
 }
 
@@ -55,9 +57,7 @@ pub fn service_name(setup: &str, topic: &str) -> String {
 }
 
 fn base_dir() -> PathBuf {
-    std::env::var_os("FORESIGHT_RUN_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/tmp/foresight"))
+    std::env::var_os("FORESIGHT_RUN_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/tmp/foresight"))
 }
 
 /// Where a run of `setup` keeps its lock files.
@@ -98,21 +98,9 @@ pub struct Qos {
 
 impl Qos {
     /// Small, frequent messages: states, commands, chunks, mode changes.
-    pub const MESSAGES: Qos = Qos {
-        buffer: 16,
-        history: 1,
-        max_publishers: 4,
-        max_subscribers: 8,
-        max_borrowed: 2,
-    };
+    pub const MESSAGES: Qos = Qos { buffer: 16, history: 1, max_publishers: 4, max_subscribers: 8, max_borrowed: 2 };
     /// Camera-sized slices: a short queue; a slow reader loses old frames.
-    pub const FRAMES: Qos = Qos {
-        buffer: 3,
-        history: 1,
-        max_publishers: 1,
-        max_subscribers: 6,
-        max_borrowed: 2,
-    };
+    pub const FRAMES: Qos = Qos { buffer: 3, history: 1, max_publishers: 1, max_subscribers: 6, max_borrowed: 2 };
 
     /// Upper bound of the shared memory one publisher of `payload` bytes
     /// needs (every subscriber's queue and borrows, the history, its loans).
@@ -126,12 +114,7 @@ impl Qos {
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
     #[error("bus: {what} `{service}`: {detail}{hint}")]
-    Service {
-        what: &'static str,
-        service: String,
-        detail: String,
-        hint: String,
-    },
+    Service { what: &'static str, service: String, detail: String, hint: String },
     #[error("bus: {0}")]
     Other(String),
 }
@@ -163,19 +146,11 @@ pub fn check_shm_room(what: &str, bytes: u64) -> Result<(), BusError> {
 fn service_error(what: &'static str, service: &str, detail: impl core::fmt::Debug) -> BusError {
     let hint = match shm_free_bytes() {
         Some(free) if free < (64 << 20) => {
-            format!(
-                " (/dev/shm has only {} MiB free: free space there or enlarge it)",
-                free >> 20
-            )
+            format!(" (/dev/shm has only {} MiB free: free space there or enlarge it)", free >> 20)
         }
         _ => String::new(),
     };
-    BusError::Service {
-        what,
-        service: service.to_string(),
-        detail: format!("{detail:?}"),
-        hint,
-    }
+    BusError::Service { what, service: service.to_string(), detail: format!("{detail:?}"), hint }
 }
 
 /// iceoryx2 configuration of one setup's world.
@@ -183,10 +158,9 @@ pub fn config(setup: &str) -> Result<Config, BusError> {
     let mut config = Config::default();
     let mut root = iceoryx2_root(setup).to_string_lossy().into_owned();
     root.push('/');
-    config.global.set_root_path(
-        &Path::new(root.as_bytes())
-            .map_err(|e| BusError::Other(format!("root path {root}: {e:?}")))?,
-    );
+    config
+        .global
+        .set_root_path(&Path::new(root.as_bytes()).map_err(|e| BusError::Other(format!("root path {root}: {e:?}")))?);
     config.global.prefix = FileName::new(shm_prefix(setup).as_bytes())
         .map_err(|e| BusError::Other(format!("prefix for setup `{setup}`: {e:?}")))?;
     Ok(config)
@@ -245,19 +219,14 @@ impl Bus {
     /// iceoryx2 installs no handlers.
     pub fn open(setup: &str, node_name: &str) -> Result<Bus, BusError> {
         let config = config(setup)?;
-        let name = NodeName::new(node_name)
-            .map_err(|e| BusError::Other(format!("node name `{node_name}`: {e:?}")))?;
+        let name = NodeName::new(node_name).map_err(|e| BusError::Other(format!("node name `{node_name}`: {e:?}")))?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
             .map_err(|e| service_error("cannot create node", node_name, e))?;
-        Ok(Bus {
-            node,
-            setup: setup.to_string(),
-            wake: RefCell::new(None),
-        })
+        Ok(Bus { node, setup: setup.to_string(), wake: RefCell::new(None) })
     }
 
     pub fn setup(&self) -> &str {
@@ -266,8 +235,7 @@ impl Bus {
 
     fn name(&self, topic: &str) -> Result<(String, ServiceName), BusError> {
         let full = service_name(&self.setup, topic);
-        let sn = ServiceName::new(&full)
-            .map_err(|e| BusError::Other(format!("service name `{full}`: {e:?}")))?;
+        let sn = ServiceName::new(&full).map_err(|e| BusError::Other(format!("service name `{full}`: {e:?}")))?;
         Ok((full, sn))
     }
 
@@ -303,16 +271,9 @@ impl Bus {
             .max_nodes(32)
             .open_or_create()
             .map_err(|e| service_error("cannot open service", &full, e))?;
-        let port = service
-            .publisher_builder()
-            .create()
-            .map_err(|e| service_error("cannot create publisher", &full, e))?;
-        Ok(Publisher {
-            port,
-            wake: self.wake_notifier()?,
-            sequence: 0,
-            service: full,
-        })
+        let port =
+            service.publisher_builder().create().map_err(|e| service_error("cannot create publisher", &full, e))?;
+        Ok(Publisher { port, wake: self.wake_notifier()?, sequence: 0, service: full })
     }
 
     /// A subscriber of fixed-size messages on `topic`; it gets the last
@@ -338,11 +299,7 @@ impl Bus {
             .history_request(q.history)
             .create()
             .map_err(|e| service_error("cannot create subscriber", &full, e))?;
-        Ok(Subscriber {
-            port,
-            stats: StreamStats::new(&full),
-            tracker: SequenceTracker::default(),
-        })
+        Ok(Subscriber { port, stats: StreamStats::new(&full), tracker: SequenceTracker::default() })
     }
 
     /// A publisher of `[u8]` slices (frames) with header `H`, for payloads up
@@ -355,8 +312,8 @@ impl Bus {
         let (full, sn) = self.name(topic)?;
         let q = Qos::FRAMES;
         check_shm_room(&full, q.publisher_bytes(max_len))?;
-        let service = slice_service::<H>(&self.node, &sn)
-            .map_err(|e| service_error("cannot open service", &full, e))?;
+        let service =
+            slice_service::<H>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
         let port = service
             .publisher_builder()
             .initial_max_slice_len(max_len)
@@ -364,30 +321,16 @@ impl Bus {
             .max_loaned_samples(2)
             .create()
             .map_err(|e| service_error("cannot create publisher", &full, e))?;
-        Ok(SlicePublisher {
-            port,
-            wake: self.wake_notifier()?,
-            sequence: 0,
-            service: full,
-        })
+        Ok(SlicePublisher { port, wake: self.wake_notifier()?, sequence: 0, service: full })
     }
 
-    pub fn slice_subscriber<H: Message + Default>(
-        &self,
-        topic: &str,
-    ) -> Result<SliceSubscriber<H>, BusError> {
+    pub fn slice_subscriber<H: Message + Default>(&self, topic: &str) -> Result<SliceSubscriber<H>, BusError> {
         let (full, sn) = self.name(topic)?;
-        let service = slice_service::<H>(&self.node, &sn)
-            .map_err(|e| service_error("cannot open service", &full, e))?;
-        let port = service
-            .subscriber_builder()
-            .create()
-            .map_err(|e| service_error("cannot create subscriber", &full, e))?;
-        Ok(SliceSubscriber {
-            port,
-            stats: StreamStats::new(&full),
-            tracker: SequenceTracker::default(),
-        })
+        let service =
+            slice_service::<H>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
+        let port =
+            service.subscriber_builder().create().map_err(|e| service_error("cannot create subscriber", &full, e))?;
+        Ok(SliceSubscriber { port, stats: StreamStats::new(&full), tracker: SequenceTracker::default() })
     }
 
     /// Blocks a reader until any publisher of the run sends.
@@ -409,24 +352,15 @@ fn wake_service(
     iceoryx2::service::port_factory::event::PortFactory<Ipc>,
     iceoryx2::service::builder::event::EventOpenOrCreateError,
 > {
-    node.service_builder(name)
-        .event()
-        .max_notifiers(64)
-        .max_listeners(16)
-        .max_nodes(64)
-        .open_or_create()
+    node.service_builder(name).event().max_notifiers(64).max_listeners(16).max_nodes(64).open_or_create()
 }
 
-type SliceFactory<H> =
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], H>;
+type SliceFactory<H> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], H>;
 
 fn slice_service<H: Message + Default>(
     node: &Node<Ipc>,
     name: &ServiceName,
-) -> Result<
-    SliceFactory<H>,
-    iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
-> {
+) -> Result<SliceFactory<H>, iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError> {
     let q = Qos::FRAMES;
     node.service_builder(name)
         .publish_subscribe::<[u8]>()
@@ -457,11 +391,7 @@ pub fn cleanup_dead_nodes(setup: &str) -> Result<usize, BusError> {
     let n = dead.len();
     for view in dead {
         view.blocking_remove_stale_resources(Duration::from_secs(1))
-            .map_err(|e| {
-                BusError::Other(format!(
-                    "cannot clean up a dead node of setup `{setup}`: {e:?}"
-                ))
-            })?;
+            .map_err(|e| BusError::Other(format!("cannot clean up a dead node of setup `{setup}`: {e:?}")))?;
     }
     Ok(n)
 }

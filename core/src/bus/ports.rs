@@ -34,9 +34,7 @@ impl<T: Message> Publisher<T> {
     /// timestamp, when the caller left it 0).
     pub fn publish(&mut self, mut msg: T) -> Result<(), BusError> {
         stamp(msg.header_mut(), &mut self.sequence);
-        self.port
-            .send_copy(msg)
-            .map_err(|e| service_error("cannot send on", &self.service, e))?;
+        self.port.send_copy(msg).map_err(|e| service_error("cannot send on", &self.service, e))?;
         // A missed wake-up only delays a reader until its timeout.
         let _ = self.wake.notify();
         Ok(())
@@ -51,9 +49,7 @@ impl<T: Message> Publisher<T> {
     /// topic is sent rarely, like the control mode.
     pub fn update_connections(&self) -> Result<(), BusError> {
         use iceoryx2::port::update_connections::UpdateConnections;
-        self.port
-            .update_connections()
-            .map_err(|e| service_error("cannot connect on", &self.service, e))
+        self.port.update_connections().map_err(|e| service_error("cannot connect on", &self.service, e))
     }
 }
 
@@ -68,33 +64,22 @@ pub struct SlicePublisher<H: Message + Default> {
 impl<H: Message + Default> SlicePublisher<H> {
     /// Loans `len` bytes of shared memory, lets `fill` write them in place
     /// and sends them with `header`.
-    pub fn publish_with(
-        &mut self,
-        mut header: H,
-        len: usize,
-        fill: impl FnOnce(&mut [u8]),
-    ) -> Result<(), BusError> {
-        let mut sample = self
-            .port
-            .loan_slice_uninit(len)
-            .map_err(|e| service_error("cannot loan on", &self.service, e))?;
+    pub fn publish_with(&mut self, mut header: H, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<(), BusError> {
+        let mut sample =
+            self.port.loan_slice_uninit(len).map_err(|e| service_error("cannot loan on", &self.service, e))?;
         {
             let payload = sample.payload_mut();
             // SAFETY: the loaned bytes are mapped shared memory, which always
             // holds initialised bytes (zero pages or an earlier sample); `fill`
             // is expected to overwrite all of them.
-            let bytes = unsafe {
-                core::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len())
-            };
+            let bytes = unsafe { core::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len()) };
             fill(bytes);
         }
         stamp(header.header_mut(), &mut self.sequence);
         *sample.user_header_mut() = header;
         // SAFETY: see above; every byte is initialised.
         let sample = unsafe { sample.assume_init() };
-        sample
-            .send()
-            .map_err(|e| service_error("cannot send on", &self.service, e))?;
+        sample.send().map_err(|e| service_error("cannot send on", &self.service, e))?;
         let _ = self.wake.notify();
         Ok(())
     }
@@ -150,15 +135,10 @@ impl StreamStats {
     fn record(&mut self, tracker: &mut SequenceTracker, publisher: u128, h: &Header) {
         let now = now_ns();
         tracker.observe(publisher, h.sequence);
-        self.sequence = SequenceTrackerSnapshot {
-            drops: tracker.drops(),
-            publishers: tracker.publishers(),
-        };
+        self.sequence = SequenceTrackerSnapshot { drops: tracker.drops(), publishers: tracker.publishers() };
         self.messages += 1;
-        self.latency
-            .record_us(now.saturating_sub(h.publish_ns) as f64 / 1e3);
-        self.age
-            .record_us(now.saturating_sub(h.timestamp_ns) as f64 / 1e3);
+        self.latency.record_us(now.saturating_sub(h.publish_ns) as f64 / 1e3);
+        self.age.record_us(now.saturating_sub(h.timestamp_ns) as f64 / 1e3);
         if self.first_ns == 0 {
             self.first_ns = now;
         } else {
@@ -196,8 +176,7 @@ impl<T: Message> Subscriber<T> {
         match self.port.receive() {
             Ok(Some(sample)) => {
                 let msg = *sample.payload();
-                self.stats
-                    .record(&mut self.tracker, sample.origin().value(), msg.header());
+                self.stats.record(&mut self.tracker, sample.origin().value(), msg.header());
                 Ok(Some(msg))
             }
             Ok(None) => Ok(None),
@@ -245,8 +224,7 @@ impl<H: Message + Default> SliceSubscriber<H> {
         match self.port.receive() {
             Ok(Some(sample)) => {
                 let h = *sample.user_header().header();
-                self.stats
-                    .record(&mut self.tracker, sample.origin().value(), &h);
+                self.stats.record(&mut self.tracker, sample.origin().value(), &h);
                 Ok(Some(SliceSample { sample }))
             }
             Ok(None) => Ok(None),

@@ -36,12 +36,7 @@ impl TestPattern {
         }
         // Digits ~1/12 of the frame height, at least 1 pixel per font pixel.
         let scale = (height / (12 * font::HEIGHT)).max(1);
-        Self {
-            width,
-            height,
-            row,
-            scale,
-        }
+        Self { width, height, row, scale }
     }
 
     pub fn len(&self) -> usize {
@@ -107,10 +102,8 @@ impl TestPattern {
                 let (x, y) = (x_cell + fx * s + s / 2, (fy + 1) * s + s / 2);
                 frame[(y * self.width + x) * 3] > 127
             };
-            let found = (0..10u8).find(|&d| {
-                (0..font::HEIGHT)
-                    .all(|fy| (0..font::WIDTH).all(|fx| px(fx, fy) == font::lit(d, fx, fy)))
-            });
+            let found = (0..10u8)
+                .find(|&d| (0..font::HEIGHT).all(|fy| (0..font::WIDTH).all(|fx| px(fx, fy) == font::lit(d, fx, fy))));
             match found {
                 Some(d) => {
                     value = value * 10 + d as u64;

@@ -27,11 +27,7 @@ fn site_packages() -> Vec<PathBuf> {
     let Ok(entries) = std::fs::read_dir(&lib) else {
         return Vec::new();
     };
-    entries
-        .filter_map(|e| e.ok())
-        .map(|e| e.path().join("site-packages"))
-        .filter(|p| p.is_dir())
-        .collect()
+    entries.filter_map(|e| e.ok()).map(|e| e.path().join("site-packages")).filter(|p| p.is_dir()).collect()
 }
 
 fn hint(err: &str) -> &'static str {
@@ -49,11 +45,7 @@ fn hint(err: &str) -> &'static str {
 /// Turns a Python exception into a one-line error with the fix, if known.
 pub(crate) fn error(py: Python<'_>, what: &str, e: PyErr) -> SimError {
     let text = e.value(py).to_string();
-    let kind = e
-        .get_type(py)
-        .name()
-        .map(|n| n.to_string())
-        .unwrap_or_default();
+    let kind = e.get_type(py).name().map(|n| n.to_string()).unwrap_or_default();
     let h = hint(&text);
     if h.is_empty() {
         SimError(format!("{what}: {kind}: {text}"))

@@ -26,12 +26,7 @@ pub fn quat_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
 /// Rotation by `degrees` about a unit `axis`.
 pub fn quat_axis_angle(axis: [f64; 3], degrees: f64) -> [f64; 4] {
     let h = degrees.to_radians() / 2.0;
-    [
-        h.cos(),
-        axis[0] * h.sin(),
-        axis[1] * h.sin(),
-        axis[2] * h.sin(),
-    ]
+    [h.cos(), axis[0] * h.sin(), axis[1] * h.sin(), axis[2] * h.sin()]
 }
 
 fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -39,19 +34,12 @@ fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 }
 
 fn wp(t: usize, xyz: [f64; 3], quat: [f64; 4], open: f64) -> Waypoint {
-    Waypoint {
-        t,
-        pose: GripperPose { xyz, quat, open },
-    }
+    Waypoint { t, pose: GripperPose { xyz, quat, open } }
 }
 
 /// Waypoints for both grippers (left, right), from the start mocap poses
 /// and the objects' poses (7 values each: xyz, quat).
-pub fn plan(
-    task: AlohaTask,
-    start: [GripperPose; 2],
-    objects: &[f64],
-) -> (Vec<Waypoint>, Vec<Waypoint>) {
+pub fn plan(task: AlohaTask, start: [GripperPose; 2], objects: &[f64]) -> (Vec<Waypoint>, Vec<Waypoint>) {
     let [l0, r0] = start;
     let obj = |i: usize| [objects[7 * i], objects[7 * i + 1], objects[7 * i + 2]];
     let y = [0.0, 1.0, 0.0];
@@ -66,18 +54,8 @@ pub fn plan(
                 wp(100, add(meet, [-0.1, 0.0, -0.02]), meet_left, 1.0), // approach the meeting point
                 wp(260, add(meet, [0.02, 0.0, -0.02]), meet_left, 1.0), // reach it
                 wp(310, add(meet, [0.02, 0.0, -0.02]), meet_left, 0.0), // close on the cube
-                wp(
-                    360,
-                    add(meet, [-0.1, 0.0, -0.02]),
-                    [1.0, 0.0, 0.0, 0.0],
-                    0.0,
-                ), // pull it away
-                wp(
-                    400,
-                    add(meet, [-0.1, 0.0, -0.02]),
-                    [1.0, 0.0, 0.0, 0.0],
-                    0.0,
-                ),
+                wp(360, add(meet, [-0.1, 0.0, -0.02]), [1.0, 0.0, 0.0, 0.0], 0.0), // pull it away
+                wp(400, add(meet, [-0.1, 0.0, -0.02]), [1.0, 0.0, 0.0, 0.0], 0.0),
             ];
             let right = vec![
                 wp(0, r0.xyz, r0.quat, 0.0),
@@ -86,7 +64,7 @@ pub fn plan(
                 wp(170, add(cube, [0.0, 0.0, -0.015]), pick, 0.0), // grasp
                 wp(200, add(meet, [0.05, 0.0, 0.0]), pick, 0.0), // towards the meeting point
                 wp(220, meet, pick, 0.0),
-                wp(310, meet, pick, 1.0), // let go once the left has it
+                wp(310, meet, pick, 1.0),                       // let go once the left has it
                 wp(360, add(meet, [0.1, 0.0, 0.0]), pick, 1.0), // back off
                 wp(400, add(meet, [0.1, 0.0, 0.0]), pick, 1.0),
             ];
@@ -170,13 +148,7 @@ pub fn demonstrate(world: &mut EndEffectorWorld, seed: u32) -> Result<Demonstrat
         best = best.max(world.step(&interpolate(&left, t), &interpolate(&right, t))?);
         joints.push(world.joints()?);
     }
-    Ok(Demonstration {
-        task: world.task,
-        seed,
-        objects,
-        joints,
-        planning_reward: best,
-    })
+    Ok(Demonstration { task: world.task, seed, objects, joints, planning_reward: best })
 }
 
 #[cfg(test)]
@@ -187,31 +159,15 @@ mod tests {
     fn quaternions_compose_like_rotations() {
         let z90 = quat_axis_angle([0.0, 0.0, 1.0], 90.0);
         let z180 = quat_mul(z90, z90);
-        assert!(
-            (z180[0]).abs() < 1e-12 && (z180[3] - 1.0).abs() < 1e-12,
-            "{z180:?}"
-        );
+        assert!((z180[0]).abs() < 1e-12 && (z180[3] - 1.0).abs() < 1e-12, "{z180:?}");
         let id = quat_mul([1.0, 0.0, 0.0, 0.0], z90);
         assert_eq!(id, z90);
     }
 
     #[test]
     fn interpolation_is_linear_between_waypoints_and_holds_after() {
-        let p = |x: f64, open: f64| GripperPose {
-            xyz: [x, 0.0, 0.0],
-            quat: [1.0, 0.0, 0.0, 0.0],
-            open,
-        };
-        let path = [
-            Waypoint {
-                t: 0,
-                pose: p(0.0, 0.0),
-            },
-            Waypoint {
-                t: 10,
-                pose: p(1.0, 1.0),
-            },
-        ];
+        let p = |x: f64, open: f64| GripperPose { xyz: [x, 0.0, 0.0], quat: [1.0, 0.0, 0.0, 0.0], open };
+        let path = [Waypoint { t: 0, pose: p(0.0, 0.0) }, Waypoint { t: 10, pose: p(1.0, 1.0) }];
         assert_eq!(interpolate(&path, 0), p(0.0, 0.0));
         let mid = interpolate(&path, 5);
         assert!((mid.xyz[0] - 0.5).abs() < 1e-12 && (mid.open - 0.5).abs() < 1e-12);
@@ -222,21 +178,10 @@ mod tests {
     #[test]
     fn plans_start_where_the_grippers_are_and_end_at_the_episode_end() {
         let start = [
-            GripperPose {
-                xyz: [-0.3, 0.5, 0.3],
-                quat: [1.0, 0.0, 0.0, 0.0],
-                open: 0.0,
-            },
-            GripperPose {
-                xyz: [0.3, 0.5, 0.3],
-                quat: [1.0, 0.0, 0.0, 0.0],
-                open: 0.0,
-            },
+            GripperPose { xyz: [-0.3, 0.5, 0.3], quat: [1.0, 0.0, 0.0, 0.0], open: 0.0 },
+            GripperPose { xyz: [0.3, 0.5, 0.3], quat: [1.0, 0.0, 0.0, 0.0], open: 0.0 },
         ];
-        for (task, objects) in [
-            (AlohaTask::TransferCube, vec![0.1; 7]),
-            (AlohaTask::Insertion, vec![0.1; 14]),
-        ] {
+        for (task, objects) in [(AlohaTask::TransferCube, vec![0.1; 7]), (AlohaTask::Insertion, vec![0.1; 14])] {
             let (l, r) = plan(task, start, &objects);
             for (path, s) in [(&l, start[0]), (&r, start[1])] {
                 assert_eq!(path[0].pose, s);

@@ -11,20 +11,14 @@ use super::{AlohaTask, SimError};
 pub const JOINTS: usize = 14;
 
 fn vec_f64(py: Python<'_>, obj: &Py<PyAny>, method: &str) -> Result<Vec<f64>, SimError> {
-    obj.bind(py)
-        .call_method0(method)
-        .and_then(|v| v.extract())
-        .map_err(|e| error(py, method, e))
+    obj.bind(py).call_method0(method).and_then(|v| v.extract()).map_err(|e| error(py, method, e))
 }
 
 fn joints(py: Python<'_>, obj: &Py<PyAny>, method: &str) -> Result<[f32; JOINTS], SimError> {
     let v = vec_f64(py, obj, method)?;
     let mut q = [0.0f32; JOINTS];
     if v.len() != JOINTS {
-        return Err(SimError(format!(
-            "{method}: expected {JOINTS} joints, got {}",
-            v.len()
-        )));
+        return Err(SimError(format!("{method}: expected {JOINTS} joints, got {}", v.len())));
     }
     for (d, s) in q.iter_mut().zip(v) {
         *d = s as f32;
@@ -45,9 +39,7 @@ fn render_into(
         .bind(py)
         .call_method1("render", (camera, width, height, shadows))
         .map_err(|e| error(py, &format!("rendering camera `{camera}`"), e))?;
-    let bytes = bytes
-        .cast::<PyBytes>()
-        .map_err(|_| SimError("render did not return bytes".into()))?;
+    let bytes = bytes.cast::<PyBytes>().map_err(|_| SimError("render did not return bytes".into()))?;
     let src = bytes.as_bytes();
     if src.len() != out.len() {
         return Err(SimError(format!(
@@ -78,10 +70,7 @@ pub struct JointWorld {
 
 impl JointWorld {
     pub fn new(task: AlohaTask) -> Result<Self, SimError> {
-        Ok(Self {
-            obj: make(task, "JointWorld")?,
-            task,
-        })
+        Ok(Self { obj: make(task, "JointWorld")?, task })
     }
 
     /// Puts arms at the start pose and the objects where `seed` says;
@@ -150,10 +139,7 @@ pub struct EndEffectorWorld {
 
 impl EndEffectorWorld {
     pub fn new(task: AlohaTask) -> Result<Self, SimError> {
-        Ok(Self {
-            obj: make(task, "EndEffectorWorld")?,
-            task,
-        })
+        Ok(Self { obj: make(task, "EndEffectorWorld")?, task })
     }
 
     pub fn reset(&mut self, seed: u32) -> Result<Vec<f64>, SimError> {
@@ -170,10 +156,7 @@ impl EndEffectorWorld {
     pub fn mocap(&self) -> Result<[GripperPose; 2], SimError> {
         let v = Python::attach(|py| vec_f64(py, &self.obj, "mocap"))?;
         if v.len() != 14 {
-            return Err(SimError(format!(
-                "mocap: expected 14 values, got {}",
-                v.len()
-            )));
+            return Err(SimError(format!("mocap: expected 14 values, got {}", v.len())));
         }
         let pose = |o: usize| GripperPose {
             xyz: [v[o], v[o + 1], v[o + 2]],
@@ -191,11 +174,7 @@ impl EndEffectorWorld {
             a.push(p.open);
         }
         Python::attach(|py| {
-            self.obj
-                .bind(py)
-                .call_method1("step", (a,))
-                .and_then(|v| v.extract())
-                .map_err(|e| error(py, "step", e))
+            self.obj.bind(py).call_method1("step", (a,)).and_then(|v| v.extract()).map_err(|e| error(py, "step", e))
         })
     }
 

@@ -1,0 +1,148 @@
+//! The sim node: the simulated ALOHA world. Both follower arms go through
+//! their safety gates into the physics; their states, the camera and the
+//! task's reward come out after every 20 ms control step.
+//!
+//! `realtime = true` steps on the wall clock. Otherwise a step is taken as
+//! soon as fresh commands arrive (so a scripted leader and the sim run in
+//! lockstep, as fast as the CPU allows), or after one control period without
+//! any (the arms hold).
+
+use foresight_core::bus::{topic, Bus};
+use foresight_core::clock::{now_ns, Ticker};
+use foresight_core::msg::{arm_flags, ArmCommand, ArmState, ControlMode, Episode, FrameHeader, PixelFormat, SimStatus};
+use foresight_core::robots::vx300s;
+use foresight_core::setup::{Setup, SimSpec};
+use foresight_drivers::sim::{JointWorld, JOINTS};
+use foresight_drivers::{JointLimits, SafetyGate};
+use std::time::Duration;
+
+use crate::signals;
+
+pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
+    let mut world = JointWorld::new(spec.task)?;
+    world.reset(spec.seed)?;
+    let limits = JointLimits::new(vx300s::LOWER.to_vec(), vx300s::UPPER.to_vec()).map_err(anyhow::Error::msg)?;
+    let mut ticker = Ticker::new(setup.control_hz);
+    let period_ns = ticker.period_ns();
+    let watchdog_ns = spec.watchdog_periods as u64 * period_ns;
+    let mut gates = [
+        SafetyGate::new(limits.clone(), spec.max_step, watchdog_ns),
+        SafetyGate::new(limits, spec.max_step, watchdog_ns),
+    ];
+
+    let arms = [spec.arms[0].get_ref().as_str(), spec.arms[1].get_ref().as_str()];
+    let mut states = [
+        bus.publisher::<ArmState>(&topic::arm_state(arms[0]))?,
+        bus.publisher::<ArmState>(&topic::arm_state(arms[1]))?,
+    ];
+    let mut commands = [
+        bus.subscriber::<ArmCommand>(&topic::arm_command(arms[0]))?,
+        bus.subscriber::<ArmCommand>(&topic::arm_command(arms[1]))?,
+    ];
+    let mut modes = bus.subscriber::<ControlMode>(topic::CONTROL_MODE)?;
+    let mut episodes = bus.subscriber::<Episode>(topic::SIM_EPISODE)?;
+    let mut status_out = bus.publisher::<SimStatus>(topic::SIM_STATUS)?;
+    let mut frames = match &spec.camera {
+        Some(c) => Some((
+            c,
+            bus.slice_publisher::<FrameHeader>(
+                &topic::camera_frame(c.name.get_ref()),
+                (c.width * c.height * 3) as usize,
+            )?,
+        )),
+        None => None,
+    };
+    let wake = bus.wake_listener()?;
+    tracing::info!(
+        "sim `{}` up: {} ({}), arms {} and {}",
+        spec.name.get_ref(),
+        spec.task.as_str(),
+        if spec.realtime { "real time" } else { "as fast as commands arrive" },
+        arms[0],
+        arms[1]
+    );
+
+    let mut status = SimStatus {
+        header: Default::default(),
+        episode: u32::MAX,
+        seed: spec.seed,
+        step: 0,
+        reward: 0,
+        max_reward: 0,
+        realtime_factor: 0.0,
+    };
+    let (mut started, mut episode_start_ns, mut physics_steps, mut last_step_ns) = (false, now_ns(), 0u64, 0u64);
+    while !signals::stop_requested() {
+        if spec.realtime {
+            ticker.wait();
+        } else {
+            wake.wait(Duration::from_nanos(period_ns));
+        }
+        let now = now_ns();
+        if let Some(e) = episodes.latest()? {
+            if e.index != status.episode {
+                world.reset(e.seed)?;
+                tracing::info!("episode {} (seed {})", e.index, e.seed);
+                status = SimStatus { episode: e.index, seed: e.seed, step: 0, reward: 0, max_reward: 0, ..status };
+                (started, episode_start_ns, physics_steps) = (false, now, 0);
+            }
+        }
+        while let Some(m) = modes.try_recv()? {
+            gates.iter_mut().for_each(|g| g.on_mode(m.mode));
+        }
+        let mut fresh = false;
+        for (gate, sub) in gates.iter_mut().zip(commands.iter_mut()) {
+            while let Some(c) = sub.try_recv()? {
+                gate.on_command(&c, now);
+                fresh = true;
+            }
+        }
+        if !spec.realtime && !fresh && now < last_step_ns + period_ns {
+            continue;
+        }
+        last_step_ns = now;
+
+        let measured = world.qpos()?;
+        let mut target = [0.0f32; JOINTS];
+        let mut flags = [0u32; 2];
+        for (i, gate) in gates.iter_mut().enumerate() {
+            let out = gate.step(now, &measured[7 * i..7 * i + 7]);
+            target[7 * i..7 * i + 7].copy_from_slice(&out.target);
+            flags[i] = out.flags | arm_flags::ENABLED;
+        }
+        let reward = world.step(&target)? as u32;
+        physics_steps += 1;
+        started |= fresh;
+        if started {
+            status.step += 1;
+        }
+        status.reward = reward;
+        status.max_reward = status.max_reward.max(reward);
+        let wall = (now_ns() - episode_start_ns) as f64;
+        status.realtime_factor = (physics_steps as f64 * period_ns as f64 / wall.max(1.0)) as f32;
+
+        let (q, dq) = (world.qpos()?, world.qvel()?);
+        let stamp = now_ns();
+        for i in 0..2 {
+            let mut s = ArmState::new(&q[7 * i..7 * i + 7]);
+            s.velocity[..7].copy_from_slice(&dq[7 * i..7 * i + 7]);
+            s.flags = flags[i];
+            s.header.timestamp_ns = stamp;
+            states[i].publish(s)?;
+        }
+        if let Some((cam, out)) = frames.as_mut() {
+            if physics_steps % cam.every as u64 == 0 {
+                let mut header = FrameHeader::new(cam.width, cam.height, PixelFormat::Rgb8);
+                header.header.timestamp_ns = stamp;
+                let mut result = Ok(());
+                out.publish_with(header, header.payload_len(), |buf| {
+                    result = world.render_into(cam.name.get_ref(), cam.width, cam.height, cam.shadows, buf);
+                })?;
+                result?;
+            }
+        }
+        status_out.publish(status)?;
+    }
+    tracing::info!("sim `{}` stopped", spec.name.get_ref());
+    Ok(())
+}

@@ -1,0 +1,206 @@
+//! The checks serde cannot do: names, references, limits.
+
+use toml::Spanned;
+
+use super::{line_col, LeaderDriver, Setup, SetupError};
+use crate::msg::MAX_JOINTS;
+
+fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.len() <= 32
+        && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+}
+
+fn defined(names: Vec<String>) -> String {
+    if names.is_empty() {
+        "it defines none".into()
+    } else {
+        format!("defined: {}", names.join(", "))
+    }
+}
+
+impl Setup {
+    fn error_at<T>(&self, text: &str, at: &Spanned<T>, message: String) -> SetupError {
+        SetupError { path: self.path.clone(), line: Some(line_col(text, at.span().start)), message }
+    }
+
+    fn error(&self, message: String) -> SetupError {
+        SetupError { path: self.path.clone(), line: None, message }
+    }
+
+    pub(super) fn check(&self, text: &str) -> Result<(), SetupError> {
+        self.check_names(text)?;
+        if !(self.control_hz > 0.0 && self.control_hz <= 2000.0) {
+            return Err(self.error(format!("control_hz = {} must be in (0, 2000]", self.control_hz)));
+        }
+        if !(0.0..=60.0).contains(&self.hold_after_restart_s) {
+            return Err(self.error(format!("hold_after_restart_s = {} must be in 0–60", self.hold_after_restart_s)));
+        }
+        for a in &self.arm {
+            let n = a.name.get_ref();
+            self.check_limits(text, &a.name, &a.lower, &a.upper)?;
+            if let Some(init) = &a.initial {
+                if init.len() != a.lower.len() {
+                    let msg = format!("arm `{n}`: `initial` has {} joints, `lower` has {}", init.len(), a.lower.len());
+                    return Err(self.error_at(text, &a.name, msg));
+                }
+            }
+            if !(a.max_step > 0.0) || !(a.time_constant_s > 0.0) || a.watchdog_periods == 0 {
+                let msg = format!("arm `{n}`: max_step, time_constant_s and watchdog_periods must be positive");
+                return Err(self.error_at(text, &a.name, msg));
+            }
+        }
+        for l in &self.leader {
+            let n = l.name.get_ref();
+            match l.driver {
+                LeaderDriver::Waves => {
+                    self.check_limits(text, &l.name, &l.lower, &l.upper)?;
+                    if !(0.0..=1.0).contains(&l.amplitude) || !(l.period_s > 0.0) {
+                        let msg = format!("leader `{n}`: amplitude must be in 0–1 and period_s positive");
+                        return Err(self.error_at(text, &l.name, msg));
+                    }
+                }
+                LeaderDriver::Scripted => {
+                    if l.arms.len() != 2 {
+                        let msg = format!(
+                            "leader `{n}`: a scripted operator needs `arms = [LEFT, RIGHT]` (two leader arm names)"
+                        );
+                        return Err(self.error_at(text, &l.name, msg));
+                    }
+                    if self.sim.is_none() {
+                        let msg = format!(
+                            "leader `{n}`: a scripted operator plays the sim's task, but the setup has no [sim]"
+                        );
+                        return Err(self.error_at(text, &l.name, msg));
+                    }
+                }
+            }
+        }
+        for c in &self.camera {
+            if c.width == 0 || c.height == 0 || c.width > 8192 || c.height > 8192 || !(c.fps > 0.0) {
+                let msg = format!("camera `{}`: width and height must be 1–8192 and fps positive", c.name.get_ref());
+                return Err(self.error_at(text, &c.name, msg));
+            }
+        }
+        if let Some(sim) = &self.sim {
+            if sim.arms.len() != 2 {
+                return Err(self.error_at(
+                    text,
+                    &sim.name,
+                    "sim: `arms` names the two follower arms, left then right".into(),
+                ));
+            }
+            if let Some(c) = &sim.camera {
+                if c.width == 0 || c.height == 0 || c.width > 2048 || c.height > 2048 || c.every == 0 {
+                    let msg = "sim.camera: width and height must be 1–2048 and `every` positive".to_string();
+                    return Err(self.error_at(text, &c.name, msg));
+                }
+            }
+            if !(sim.max_step > 0.0) || sim.watchdog_periods == 0 {
+                return Err(self.error_at(
+                    text,
+                    &sim.name,
+                    "sim: max_step and watchdog_periods must be positive".into(),
+                ));
+            }
+        }
+        self.check_teleop(text)?;
+        if let Some(cams) = &self.rrd.cameras {
+            let known: Vec<String> = self.cameras().into_iter().map(|c| c.name).collect();
+            for c in cams {
+                if !known.contains(c.get_ref()) {
+                    let msg = format!(
+                        "rrd.cameras names camera `{}`, which the setup does not define ({})",
+                        c.get_ref(),
+                        defined(known)
+                    );
+                    return Err(self.error_at(text, c, msg));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Names become parts of shared-memory names: short, plain and unique.
+    fn check_names(&self, text: &str) -> Result<(), SetupError> {
+        let mut names: Vec<&Spanned<String>> = vec![&self.name];
+        names.extend(self.arm.iter().map(|a| &a.name));
+        names.extend(self.leader.iter().map(|a| &a.name));
+        names.extend(self.leader.iter().flat_map(|a| a.arms.iter()));
+        names.extend(self.camera.iter().map(|c| &c.name));
+        if let Some(sim) = &self.sim {
+            names.push(&sim.name);
+            names.extend(sim.arms.iter());
+            names.extend(sim.camera.iter().map(|c| &c.name));
+        }
+        for n in &names {
+            if !valid_name(n.get_ref()) {
+                let msg = format!(
+                    "name `{}` must be 1–32 characters of a-z, 0-9, `_` or `-` (it becomes part of shared-memory names)",
+                    n.get_ref()
+                );
+                return Err(self.error_at(text, n, msg));
+            }
+        }
+        for (i, a) in names.iter().enumerate().skip(1) {
+            if names[1..i].iter().any(|b| b.get_ref() == a.get_ref()) {
+                return Err(self.error_at(text, a, format!("node name `{}` is used twice", a.get_ref())));
+            }
+        }
+        Ok(())
+    }
+
+    fn check_teleop(&self, text: &str) -> Result<(), SetupError> {
+        let leaders = self.leader_arms();
+        let followers = self.followers();
+        for p in &self.teleop {
+            let Some(leader) = leaders.iter().find(|l| &l.name == p.leader.get_ref()) else {
+                let msg = format!(
+                    "teleop.leader names `{}`, but no [[leader]] has that name ({})",
+                    p.leader.get_ref(),
+                    defined(leaders.iter().map(|l| l.name.clone()).collect())
+                );
+                return Err(self.error_at(text, &p.leader, msg));
+            };
+            let Some(follower) = followers.iter().find(|f| &f.name == p.follower.get_ref()) else {
+                let msg = format!(
+                    "teleop.follower names `{}`, but no [[arm]] has that name ({})",
+                    p.follower.get_ref(),
+                    defined(followers.iter().map(|f| f.name.clone()).collect())
+                );
+                return Err(self.error_at(text, &p.follower, msg));
+            };
+            if leader.joints != follower.lower.len() {
+                let msg = format!(
+                    "teleop pair `{}` → `{}`: the leader has {} joints, the follower {}",
+                    p.leader.get_ref(),
+                    p.follower.get_ref(),
+                    leader.joints,
+                    follower.lower.len()
+                );
+                return Err(self.error_at(text, &p.leader, msg));
+            }
+        }
+        Ok(())
+    }
+
+    fn check_limits(&self, text: &str, name: &Spanned<String>, lower: &[f32], upper: &[f32]) -> Result<(), SetupError> {
+        let n = name.get_ref();
+        if lower.is_empty() || lower.len() > MAX_JOINTS || lower.len() != upper.len() {
+            let msg = format!(
+                "`{n}`: `lower` and `upper` need the same number of joints, 1–{MAX_JOINTS} (got {} and {})",
+                lower.len(),
+                upper.len()
+            );
+            return Err(self.error_at(text, name, msg));
+        }
+        if let Some(j) = (0..lower.len()).find(|&j| !(lower[j] < upper[j])) {
+            return Err(self.error_at(
+                text,
+                name,
+                format!("`{n}`: joint {j} has lower {} ≥ upper {}", lower[j], upper[j]),
+            ));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,299 @@
+//! The setup file: which arms, leaders and cameras a run has, how they are
+//! paired, and what the run must achieve. One TOML file under
+//! `assets/setups/`; every node process reads the same file.
+//!
+//! Errors name the file, the line and the field, so a typo is a one-line fix.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use toml::Spanned;
+
+mod check;
+mod spec;
+
+pub use spec::*;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Setup {
+    /// Names the run's bus (`foresight/<name>/…`); `[a-z0-9_-]`.
+    pub name: Spanned<String>,
+    /// Control rate of arms and leaders, Hz.
+    #[serde(default = "default_control_hz")]
+    pub control_hz: f64,
+    /// After a node died and came back, the followers keep holding this long
+    /// before teleop resumes (a restarted leader must not yank its follower), s.
+    #[serde(default = "default_hold_after_restart")]
+    pub hold_after_restart_s: f64,
+    /// Follower arms (one process each).
+    #[serde(default)]
+    pub arm: Vec<ArmSpec>,
+    /// Leader arms, or scripted operators standing in for them.
+    #[serde(default)]
+    pub leader: Vec<LeaderSpec>,
+    #[serde(default)]
+    pub camera: Vec<CameraSpec>,
+    /// The simulated world (followers and cameras in one process), if any.
+    #[serde(default)]
+    pub sim: Option<SimSpec>,
+    /// Which leader drives which follower in teleop.
+    #[serde(default)]
+    pub teleop: Vec<TeleopPair>,
+    #[serde(default)]
+    pub checks: Checks,
+    #[serde(default)]
+    pub rrd: RrdOptions,
+    /// The file this setup was read from.
+    #[serde(skip)]
+    pub path: PathBuf,
+}
+
+fn default_control_hz() -> f64 {
+    50.0
+}
+
+fn default_hold_after_restart() -> f64 {
+    1.0
+}
+
+/// The kinds of node process the launcher starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NodeKind {
+    Arm,
+    Leader,
+    Camera,
+    Sim,
+}
+
+impl NodeKind {
+    pub const ALL: [NodeKind; 4] = [NodeKind::Arm, NodeKind::Leader, NodeKind::Camera, NodeKind::Sim];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            NodeKind::Arm => "arm",
+            NodeKind::Leader => "leader",
+            NodeKind::Camera => "camera",
+            NodeKind::Sim => "sim",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+}
+
+/// One process of a run, as the launcher sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NodeSpec {
+    pub name: String,
+    pub kind: NodeKind,
+    pub restart: Restart,
+    pub max_restarts: u32,
+}
+
+/// A setup file that could not be used.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SetupError {
+    pub path: PathBuf,
+    /// 1-based line and column, where known.
+    pub line: Option<(usize, usize)>,
+    pub message: String,
+}
+
+impl fmt::Display for SetupError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.line {
+            Some((line, col)) => {
+                write!(f, "{}:{line}:{col}: {}", self.path.display(), self.message)
+            }
+            None => write!(f, "{}: {}", self.path.display(), self.message),
+        }
+    }
+}
+
+impl std::error::Error for SetupError {}
+
+/// 1-based (line, column) of a byte offset.
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let col = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+    (line, col)
+}
+
+impl Setup {
+    /// Reads and checks a setup file.
+    pub fn load(path: &Path) -> Result<Setup, SetupError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SetupError {
+            path: path.to_owned(),
+            line: None,
+            message: format!("cannot read the setup file: {e}"),
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks setup text; `path` is only used in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Setup, SetupError> {
+        let mut setup: Setup = toml::from_str(text).map_err(|e| SetupError {
+            path: path.to_owned(),
+            line: e.span().map(|s| line_col(text, s.start)),
+            message: e.message().trim().to_string(),
+        })?;
+        setup.path = path.to_owned();
+        setup.check(text)?;
+        Ok(setup)
+    }
+
+    pub fn name(&self) -> &str {
+        self.name.get_ref()
+    }
+
+    /// Every process the launcher starts, in start order (cameras and arms
+    /// before the leaders that drive them).
+    pub fn nodes(&self) -> Vec<NodeSpec> {
+        let mut v = Vec::new();
+        for c in &self.camera {
+            v.push(NodeSpec {
+                name: c.name.get_ref().clone(),
+                kind: NodeKind::Camera,
+                restart: c.restart,
+                max_restarts: c.max_restarts,
+            });
+        }
+        for a in &self.arm {
+            v.push(NodeSpec {
+                name: a.name.get_ref().clone(),
+                kind: NodeKind::Arm,
+                restart: a.restart,
+                max_restarts: a.max_restarts,
+            });
+        }
+        if let Some(sim) = &self.sim {
+            v.push(NodeSpec {
+                name: sim.name.get_ref().clone(),
+                kind: NodeKind::Sim,
+                restart: sim.restart,
+                max_restarts: sim.max_restarts,
+            });
+        }
+        for l in &self.leader {
+            v.push(NodeSpec {
+                name: l.name.get_ref().clone(),
+                kind: NodeKind::Leader,
+                restart: l.restart,
+                max_restarts: l.max_restarts,
+            });
+        }
+        v
+    }
+
+    pub fn arm(&self, name: &str) -> Option<&ArmSpec> {
+        self.arm.iter().find(|a| a.name.get_ref() == name)
+    }
+
+    pub fn leader(&self, name: &str) -> Option<&LeaderSpec> {
+        self.leader.iter().find(|a| a.name.get_ref() == name)
+    }
+
+    pub fn camera(&self, name: &str) -> Option<&CameraSpec> {
+        self.camera.iter().find(|a| a.name.get_ref() == name)
+    }
+
+    /// Every follower arm, real, stand-in or simulated, with the node that
+    /// publishes its state.
+    pub fn followers(&self) -> Vec<Follower> {
+        let mut v: Vec<Follower> = self
+            .arm
+            .iter()
+            .map(|a| Follower {
+                name: a.name.get_ref().clone(),
+                node: a.name.get_ref().clone(),
+                lower: a.lower.clone(),
+                upper: a.upper.clone(),
+            })
+            .collect();
+        if let Some(sim) = &self.sim {
+            for arm in &sim.arms {
+                v.push(Follower {
+                    name: arm.get_ref().clone(),
+                    node: sim.name.get_ref().clone(),
+                    lower: crate::robots::vx300s::LOWER.to_vec(),
+                    upper: crate::robots::vx300s::UPPER.to_vec(),
+                });
+            }
+        }
+        v
+    }
+
+    /// Every leader arm with the node that publishes it and its joint count.
+    pub fn leader_arms(&self) -> Vec<LeaderArm> {
+        let mut v = Vec::new();
+        for l in &self.leader {
+            match l.driver {
+                LeaderDriver::Waves => v.push(LeaderArm {
+                    name: l.name.get_ref().clone(),
+                    node: l.name.get_ref().clone(),
+                    joints: l.lower.len(),
+                }),
+                LeaderDriver::Scripted => v.extend(l.arms.iter().map(|a| LeaderArm {
+                    name: a.get_ref().clone(),
+                    node: l.name.get_ref().clone(),
+                    joints: crate::robots::vx300s::LOWER.len(),
+                })),
+            }
+        }
+        v
+    }
+
+    /// Every camera stream with the node that publishes it.
+    pub fn cameras(&self) -> Vec<CameraStream> {
+        let mut v: Vec<CameraStream> = self
+            .camera
+            .iter()
+            .map(|c| CameraStream {
+                name: c.name.get_ref().clone(),
+                node: c.name.get_ref().clone(),
+                width: c.width,
+                height: c.height,
+            })
+            .collect();
+        if let Some(cam) = self.sim.as_ref().and_then(|s| s.camera.as_ref().map(|c| (s, c))) {
+            v.push(CameraStream {
+                name: cam.1.name.get_ref().clone(),
+                node: cam.0.name.get_ref().clone(),
+                width: cam.1.width,
+                height: cam.1.height,
+            });
+        }
+        v
+    }
+}
+
+/// A follower arm as the console sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Follower {
+    pub name: String,
+    /// The node that publishes its state.
+    pub node: String,
+    pub lower: Vec<f32>,
+    pub upper: Vec<f32>,
+}
+
+/// A leader arm as the console sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LeaderArm {
+    pub name: String,
+    pub node: String,
+    pub joints: usize,
+}
+
+/// A camera stream as the console sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraStream {
+    pub name: String,
+    pub node: String,
+    pub width: u32,
+    pub height: u32,
+}

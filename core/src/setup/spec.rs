@@ -1,0 +1,251 @@
+//! The tables of a setup file, one struct per kind of node.
+
+use serde::Deserialize;
+use toml::Spanned;
+
+/// What the launcher does when a node's process dies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    /// Start it again, up to `max_restarts` times.
+    #[default]
+    OnFailure,
+    /// Stop the whole run.
+    Never,
+}
+
+fn default_max_restarts() -> u32 {
+    3
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ArmDriver {
+    /// Joint-space stand-in: first-order tracking of commands within limits.
+    Standin,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmSpec {
+    pub name: Spanned<String>,
+    pub driver: ArmDriver,
+    /// Lower joint limits, rad; one entry per joint.
+    pub lower: Vec<f32>,
+    /// Upper joint limits, rad.
+    pub upper: Vec<f32>,
+    /// Start position; the middle of the limits when absent.
+    #[serde(default)]
+    pub initial: Option<Vec<f32>>,
+    /// Largest change of a joint target per command, rad.
+    #[serde(default = "default_max_step")]
+    pub max_step: f32,
+    /// Time constant of the stand-in's first-order tracking, s.
+    #[serde(default = "default_time_constant")]
+    pub time_constant_s: f32,
+    /// Control periods without a fresh command before the arm holds.
+    #[serde(default = "default_watchdog_periods")]
+    pub watchdog_periods: u32,
+    #[serde(default)]
+    pub restart: Restart,
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+}
+
+fn default_max_step() -> f32 {
+    0.1
+}
+fn default_time_constant() -> f32 {
+    0.05
+}
+fn default_watchdog_periods() -> u32 {
+    3
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LeaderDriver {
+    /// A scripted operator moving every joint in smooth, phase-shifted waves.
+    Waves,
+    /// The scripted ALOHA operator: plans each episode of the sim's task in
+    /// end-effector space and plays the resulting joints (two leader arms).
+    Scripted,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LeaderSpec {
+    pub name: Spanned<String>,
+    pub driver: LeaderDriver,
+    /// `waves`: joint limits, rad.
+    #[serde(default)]
+    pub lower: Vec<f32>,
+    #[serde(default)]
+    pub upper: Vec<f32>,
+    /// `scripted`: the leader arms it publishes, left then right.
+    #[serde(default)]
+    pub arms: Vec<Spanned<String>>,
+    /// Period of the waves, s.
+    #[serde(default = "default_wave_period")]
+    pub period_s: f32,
+    /// Fraction of each joint's half-range the waves cover (0–1).
+    #[serde(default = "default_amplitude")]
+    pub amplitude: f32,
+    #[serde(default)]
+    pub restart: Restart,
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+}
+
+fn default_wave_period() -> f32 {
+    4.0
+}
+fn default_amplitude() -> f32 {
+    0.5
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraDriver {
+    /// Moving colour bars with the frame number drawn in.
+    TestPattern,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    pub name: Spanned<String>,
+    pub driver: CameraDriver,
+    #[serde(default = "default_width")]
+    pub width: u32,
+    #[serde(default = "default_height")]
+    pub height: u32,
+    #[serde(default = "default_fps")]
+    pub fps: f64,
+    #[serde(default)]
+    pub restart: Restart,
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+}
+
+fn default_width() -> u32 {
+    640
+}
+fn default_height() -> u32 {
+    480
+}
+fn default_fps() -> f64 {
+    30.0
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TeleopPair {
+    pub leader: Spanned<String>,
+    pub follower: Spanned<String>,
+}
+
+/// What a headless run must achieve to exit 0.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Checks {
+    /// A stream silent for longer than this has stalled, ms.
+    pub stall_ms: u64,
+    /// Camera frames that may be lost in a run.
+    pub max_camera_drops: u64,
+    /// Largest |leader − follower| per joint after settling, rad.
+    pub max_tracking_error: f32,
+    /// Time after start (and after each hold) before tracking is checked, s.
+    pub settle_s: f64,
+}
+
+impl Default for Checks {
+    fn default() -> Self {
+        Self { stall_ms: 500, max_camera_drops: 0, max_tracking_error: 0.2, settle_s: 2.0 }
+    }
+}
+
+/// What goes into a run's `.rrd` recording.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RrdOptions {
+    /// Cameras whose frames are logged; all when absent.
+    pub cameras: Option<Vec<Spanned<String>>>,
+    /// Frames per second logged per camera (raw RGB is large).
+    pub image_hz: f64,
+}
+
+impl Default for RrdOptions {
+    fn default() -> Self {
+        Self { cameras: None, image_hz: 5.0 }
+    }
+}
+
+/// The tasks of the ALOHA simulation benchmark.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AlohaTask {
+    /// The right arm picks up a cube and hands it to the left arm.
+    TransferCube,
+    /// Each arm picks up one part; the peg goes into the socket in mid-air.
+    Insertion,
+}
+
+impl AlohaTask {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlohaTask::TransferCube => "transfer-cube",
+            AlohaTask::Insertion => "insertion",
+        }
+    }
+}
+
+/// The simulated ALOHA world: one process holding both follower arms and
+/// the cameras of the scene.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimSpec {
+    pub name: Spanned<String>,
+    pub task: AlohaTask,
+    /// Names of the two follower arms, left then right.
+    pub arms: Vec<Spanned<String>>,
+    #[serde(default)]
+    pub camera: Option<SimCameraSpec>,
+    /// Pace the physics to the wall clock; otherwise step as fast as
+    /// commands (and rendering) allow.
+    #[serde(default)]
+    pub realtime: bool,
+    /// Seed of the first episode; episode `i` uses `seed + i`.
+    #[serde(default)]
+    pub seed: u32,
+    #[serde(default = "default_max_step")]
+    pub max_step: f32,
+    #[serde(default = "default_watchdog_periods")]
+    pub watchdog_periods: u32,
+    #[serde(default)]
+    pub restart: Restart,
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+}
+
+/// The sim's rendered camera.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimCameraSpec {
+    /// Published as `camera/<name>/frame`; also the MuJoCo camera (`top`).
+    pub name: Spanned<String>,
+    #[serde(default = "default_width")]
+    pub width: u32,
+    #[serde(default = "default_height")]
+    pub height: u32,
+    /// Shadows look better and cost about 3× on a CPU renderer.
+    #[serde(default)]
+    pub shadows: bool,
+    /// Render every this many control steps.
+    #[serde(default = "default_every")]
+    pub every: u32,
+}
+
+fn default_every() -> u32 {
+    1
+}
