@@ -77,7 +77,8 @@ impl Episodes {
         while let Some(s) = self.status.try_recv()? {
             self.last_status = Some(s);
             let (e, started) = self.current.expect("announced above");
-            if s.episode != e.index || (s.step as usize) < EPISODE_STEPS + 1 || finished.is_some() {
+            let recorded = self.results.last().is_some_and(|r| r.index == e.index);
+            if s.episode != e.index || (s.step as usize) < EPISODE_STEPS + 1 || recorded {
                 continue;
             }
             let r = EpisodeResult {

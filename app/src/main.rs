@@ -55,6 +55,15 @@ enum BenchCommand {
         #[arg(long, value_enum)]
         receiver: Vec<bench::bus::Receiver>,
     },
+    /// Steps per second of the ALOHA sim (with and without rendering) and the
+    /// time to make one scripted demonstration.
+    Sim {
+        #[arg(long)]
+        json: bool,
+        /// Physics-only steps per measurement (rendered ones: a tenth).
+        #[arg(long, default_value_t = 2000)]
+        steps: u32,
+    },
     /// The sending side of `bench bus` (started by it).
     #[command(hide = true)]
     BusSender {
@@ -100,6 +109,7 @@ fn main() -> ExitCode {
                 }
                 bench::bus::run(&opts).map(|()| ExitCode::SUCCESS)
             }
+            BenchCommand::Sim { json, steps } => bench::sim::run(json, steps).map(|()| ExitCode::SUCCESS),
             BenchCommand::BusSender { transport, width, height, rate, seconds, setup_name, socket } => {
                 bench::bus::sender(&transport, width, height, rate, seconds, &setup_name, &socket)
                     .map(|()| ExitCode::SUCCESS)

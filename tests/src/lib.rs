@@ -66,7 +66,13 @@ impl TestSetup {
 
     /// `foresight run --setup <this> --headless <args…>`, not waited for.
     pub fn spawn(&self, args: &[&str]) -> Child {
+        self.spawn_env(args, &[])
+    }
+
+    /// Like [`TestSetup::spawn`], with extra environment variables.
+    pub fn spawn_env(&self, args: &[&str], env: &[(&str, &str)]) -> Child {
         Command::new(bin())
+            .envs(env.iter().copied())
             .args(["run", "--setup"])
             .arg(&self.path)
             .arg("--headless")

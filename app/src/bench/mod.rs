@@ -2,3 +2,4 @@
 //! targets are stated against.
 
 pub mod bus;
+pub mod sim;

@@ -1,0 +1,68 @@
+//! End-to-end: the simulated ALOHA world with its scripted operator, through
+//! the real processes and the normal teleop path.
+
+use std::time::Duration;
+
+use foresight_e2e::*;
+
+fn small_camera(t: String) -> String {
+    t.replace("width = 640, height = 480", "width = 128, height = 96")
+}
+
+#[test]
+fn a_scripted_transfer_succeeds_through_teleop() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-cube", small_camera);
+    let (report, rrd) = (setup.file("r.json"), setup.file("r.rrd"));
+    let child = setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap(), "--rrd", rrd.to_str().unwrap()]);
+    let out = wait_output(child, Duration::from_secs(240));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    let r = read_json(&report);
+    assert_eq!(r["ok"], true, "{r:#}");
+    assert_eq!(r["task"]["name"], "transfer-cube");
+    assert_eq!(r["task"]["episodes"], 1);
+    assert_eq!(r["task"]["successes"], 1, "{:#}", r["task"]);
+    assert_eq!(r["task"]["results"][0]["seed"], 0);
+    assert_eq!(r["task"]["results"][0]["max_reward"], 4);
+    let frames = &r["streams"][format!("foresight/{}/camera/top/frame", setup.name)];
+    assert!(frames["messages"].as_u64().unwrap() > 400, "one frame per step: {frames:#}");
+    assert_eq!(frames["publisher"], "sim");
+    // Each follower carries 7 joints (6 + gripper): 14-D in all.
+    let entities = rrd_entities(&rrd);
+    for arm in ["left", "right", "leader-left", "leader-right"] {
+        assert!(entities.keys().any(|k| k.ends_with(&format!("arms/{arm}/q6"))), "{arm}: {entities:?}");
+        assert!(!entities.keys().any(|k| k.ends_with(&format!("arms/{arm}/q7"))), "{arm}: {entities:?}");
+    }
+    assert!(entities.keys().any(|k| k.ends_with("cameras/top")));
+}
+
+#[test]
+fn a_scripted_insertion_succeeds_through_teleop() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("sim-insertion.toml", "sim-insertion", |t| {
+        // No pictures needed here: rendering is the sim's main cost.
+        t.replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
+    });
+    let report = setup.file("r.json");
+    let out = wait_output(setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap()]), Duration::from_secs(240));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = read_json(&report);
+    assert_eq!(r["task"]["successes"], 1, "{:#}", r["task"]);
+    assert!(r["task"]["results"][0]["realtime_factor"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn a_missing_python_package_says_how_to_install_it() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-nopy", small_camera);
+    let report = setup.file("r.json");
+    let child = setup.spawn_env(&["--episodes", "1", "--report", report.to_str().unwrap()], &[("FORESIGHT_VENV", "/nonexistent")]);
+    let out = wait_output(child, Duration::from_secs(60));
+    assert_eq!(out.status.code(), Some(1));
+    let r = read_json(&report);
+    let failure = r["failures"][0].as_str().unwrap();
+    assert!(failure.contains("during start-up") && failure.contains("No module named"), "{failure}");
+    assert!(failure.contains("scripts/bootstrap.sh"), "{failure}");
+    assert!(eventually(Duration::from_secs(3), || setup.processes().is_empty()));
+}
