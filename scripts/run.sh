@@ -5,10 +5,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/bootstrap.sh
 cargo build -p foresight
-setup=assets/setups/standin.toml
+setup=assets/setups/sim-transfer-cube.toml
 args=(run --setup "$setup")
 if [ -z "${DISPLAY:-}${WAYLAND_DISPLAY:-}" ]; then
-  args+=(--headless --duration 10 --report target/run/report.json --rrd target/run/run.rrd)
+  # Three scripted demonstrations, then a report and a rerun recording.
+  args+=(--headless --episodes 3 --report target/run/report.json --rrd target/run/run.rrd)
 fi
 target_dir=$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')
 exec "$target_dir/debug/foresight" "${args[@]}" "$@"

@@ -70,5 +70,5 @@ fn the_joint_world_follows_commands_and_renders() {
     let mut img = vec![0u8; 64 * 48 * 3];
     world.render_into("top", 64, 48, false, &mut img).unwrap();
     assert!(img.iter().any(|&b| b != img[0]), "a real picture");
-    assert!(world.render_into("top", 64, 48, false, &mut vec![0u8; 10]).is_err());
+    assert!(world.render_into("top", 64, 48, false, &mut [0u8; 10]).is_err());
 }
