@@ -136,3 +136,46 @@ fn a_missing_file_says_which() {
     let e = Setup::load(Path::new("/nonexistent/setup.toml")).unwrap_err().to_string();
     assert!(e.starts_with("/nonexistent/setup.toml: cannot read"), "{e}");
 }
+
+const SIM: &str = r#"
+name = "simrig"
+
+[sim]
+name = "sim"
+task = "insertion"
+arms = ["left", "right"]
+camera = { name = "top", width = 320, height = 240 }
+
+[[leader]]
+name = "operator"
+driver = "scripted"
+arms = ["leader-left", "leader-right"]
+
+[[teleop]]
+leader = "leader-left"
+follower = "left"
+"#;
+
+#[test]
+fn a_sim_setup_lists_its_followers_leaders_and_camera() {
+    let s = parse(SIM).unwrap();
+    let followers: Vec<_> = s.followers().into_iter().map(|f| (f.name, f.node, f.lower.len())).collect();
+    assert_eq!(followers, [("left".into(), "sim".into(), 7), ("right".into(), "sim".into(), 7)]);
+    let leaders: Vec<_> = s.leader_arms().into_iter().map(|l| (l.name, l.node)).collect();
+    assert_eq!(leaders, [("leader-left".into(), "operator".into()), ("leader-right".into(), "operator".into())]);
+    let cams = s.cameras();
+    assert_eq!((cams[0].name.as_str(), cams[0].node.as_str(), cams[0].width), ("top", "sim", 320));
+    let kinds: Vec<_> = s.nodes().into_iter().map(|n| n.kind).collect();
+    assert_eq!(kinds, [NodeKind::Sim, NodeKind::Leader]);
+}
+
+#[test]
+fn a_scripted_operator_needs_a_sim_and_two_arms() {
+    let no_sim = SIM.replace("[sim]\nname = \"sim\"\ntask = \"insertion\"\narms = [\"left\", \"right\"]\ncamera = { name = \"top\", width = 320, height = 240 }\n", "");
+    let e = parse(&no_sim).unwrap_err();
+    assert!(e.contains("has no [sim]"), "{e}");
+    let e = parse(&SIM.replace("arms = [\"leader-left\", \"leader-right\"]", "arms = [\"leader-left\"]")).unwrap_err();
+    assert!(e.contains("needs `arms = [LEFT, RIGHT]`"), "{e}");
+    let e = parse(&SIM.replace("task = \"insertion\"", "task = \"stacking\"")).unwrap_err();
+    assert!(e.contains("unknown variant `stacking`") && e.contains("transfer-cube"), "{e}");
+}

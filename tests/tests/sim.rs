@@ -45,7 +45,8 @@ fn a_scripted_insertion_succeeds_through_teleop() {
         t.replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
     });
     let report = setup.file("r.json");
-    let out = wait_output(setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap()]), Duration::from_secs(240));
+    let out =
+        wait_output(setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap()]), Duration::from_secs(240));
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let r = read_json(&report);
     assert_eq!(r["task"]["successes"], 1, "{:#}", r["task"]);
@@ -57,7 +58,8 @@ fn a_missing_python_package_says_how_to_install_it() {
     let _serial = serial();
     let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-nopy", small_camera);
     let report = setup.file("r.json");
-    let child = setup.spawn_env(&["--episodes", "1", "--report", report.to_str().unwrap()], &[("FORESIGHT_VENV", "/nonexistent")]);
+    let child = setup
+        .spawn_env(&["--episodes", "1", "--report", report.to_str().unwrap()], &[("FORESIGHT_VENV", "/nonexistent")]);
     let out = wait_output(child, Duration::from_secs(60));
     assert_eq!(out.status.code(), Some(1));
     let r = read_json(&report);
