@@ -384,7 +384,10 @@ impl Console {
             // to the start pose, which is not a tracking error.
             self.settle_until_ns = now_ns() + (self.setup.checks.settle_s * 1e9) as u64;
             let what = if r.success { "episode succeeded" } else { "episode failed" };
-            let detail = format!("episode {} seed {} reward {} in {:.1} s", r.index, r.seed, r.max_reward, r.seconds);
+            let detail = format!(
+                "episode {} seed {} reward {} in {:.1} s (real-time factor {:.2})",
+                r.index, r.seed, r.max_reward, r.seconds, r.realtime_factor
+            );
             self.event(now_ns(), what, "", &detail);
         }
         if done {

@@ -68,3 +68,23 @@ fn a_missing_python_package_says_how_to_install_it() {
     assert!(failure.contains("scripts/bootstrap.sh"), "{failure}");
     assert!(eventually(Duration::from_secs(3), || setup.processes().is_empty()));
 }
+
+#[test]
+fn realtime_paces_the_sim_to_the_wall_clock() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-realtime", |t| {
+        t.replace("realtime = false", "realtime = true")
+            .replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
+    });
+    let report = setup.file("r.json");
+    let out =
+        wait_output(setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap()]), Duration::from_secs(120));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r = read_json(&report);
+    let episode = &r["task"]["results"][0];
+    assert_eq!(episode["success"], true, "{episode:#}");
+    // 401 steps of 20 ms: about 8 s, whatever the CPU could do.
+    let rtf = episode["realtime_factor"].as_f64().unwrap();
+    assert!((0.85..=1.02).contains(&rtf), "real-time factor {rtf}");
+    assert!(episode["seconds"].as_f64().unwrap() >= 8.0, "{episode:#}");
+}

@@ -257,20 +257,8 @@ impl Bus {
     /// A publisher of fixed-size messages on `topic`.
     pub fn publisher<T: Message>(&self, topic: &str) -> Result<Publisher<T>, BusError> {
         let (full, sn) = self.name(topic)?;
-        let q = Qos::MESSAGES;
-        let service = self
-            .node
-            .service_builder(&sn)
-            .publish_subscribe::<T>()
-            .enable_safe_overflow(true)
-            .history_size(q.history)
-            .subscriber_max_buffer_size(q.buffer)
-            .subscriber_max_borrowed_samples(q.max_borrowed)
-            .max_publishers(q.max_publishers)
-            .max_subscribers(q.max_subscribers)
-            .max_nodes(32)
-            .open_or_create()
-            .map_err(|e| service_error("cannot open service", &full, e))?;
+        let service =
+            message_service::<T>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
         let port =
             service.publisher_builder().create().map_err(|e| service_error("cannot create publisher", &full, e))?;
         Ok(Publisher { port, wake: self.wake_notifier()?, sequence: 0, service: full })
@@ -280,23 +268,11 @@ impl Bus {
     /// message sent before it joined, if any.
     pub fn subscriber<T: Message>(&self, topic: &str) -> Result<Subscriber<T>, BusError> {
         let (full, sn) = self.name(topic)?;
-        let q = Qos::MESSAGES;
-        let service = self
-            .node
-            .service_builder(&sn)
-            .publish_subscribe::<T>()
-            .enable_safe_overflow(true)
-            .history_size(q.history)
-            .subscriber_max_buffer_size(q.buffer)
-            .subscriber_max_borrowed_samples(q.max_borrowed)
-            .max_publishers(q.max_publishers)
-            .max_subscribers(q.max_subscribers)
-            .max_nodes(32)
-            .open_or_create()
-            .map_err(|e| service_error("cannot open service", &full, e))?;
+        let service =
+            message_service::<T>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
         let port = service
             .subscriber_builder()
-            .history_request(q.history)
+            .history_request(Qos::MESSAGES.history)
             .create()
             .map_err(|e| service_error("cannot create subscriber", &full, e))?;
         Ok(Subscriber { port, stats: StreamStats::new(&full), tracker: SequenceTracker::default() })
@@ -353,6 +329,26 @@ fn wake_service(
     iceoryx2::service::builder::event::EventOpenOrCreateError,
 > {
     node.service_builder(name).event().max_notifiers(64).max_listeners(16).max_nodes(64).open_or_create()
+}
+
+type MessageFactory<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>;
+
+/// Every process opens a message service with the same settings.
+fn message_service<T: Message>(
+    node: &Node<Ipc>,
+    name: &ServiceName,
+) -> Result<MessageFactory<T>, iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError> {
+    let q = Qos::MESSAGES;
+    node.service_builder(name)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .history_size(q.history)
+        .subscriber_max_buffer_size(q.buffer)
+        .subscriber_max_borrowed_samples(q.max_borrowed)
+        .max_publishers(q.max_publishers)
+        .max_subscribers(q.max_subscribers)
+        .max_nodes(32)
+        .open_or_create()
 }
 
 type SliceFactory<H> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], H>;

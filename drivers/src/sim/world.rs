@@ -52,6 +52,18 @@ fn render_into(
     Ok(())
 }
 
+fn reset(obj: &Py<PyAny>, seed: u32) -> Result<Vec<f64>, SimError> {
+    Python::attach(|py| {
+        obj.bind(py).call_method1("reset", (seed,)).and_then(|v| v.extract()).map_err(|e| error(py, "reset", e))
+    })
+}
+
+fn step(obj: &Py<PyAny>, action: Vec<f64>) -> Result<u8, SimError> {
+    Python::attach(|py| {
+        obj.bind(py).call_method1("step", (action,)).and_then(|v| v.extract()).map_err(|e| error(py, "step", e))
+    })
+}
+
 fn make(task: AlohaTask, class: &str) -> Result<Py<PyAny>, SimError> {
     Python::attach(|py| {
         let m = bridge(py)?;
@@ -76,25 +88,12 @@ impl JointWorld {
     /// Puts arms at the start pose and the objects where `seed` says;
     /// returns the object poses (7 per object).
     pub fn reset(&mut self, seed: u32) -> Result<Vec<f64>, SimError> {
-        Python::attach(|py| {
-            self.obj
-                .bind(py)
-                .call_method1("reset", (seed,))
-                .and_then(|v| v.extract())
-                .map_err(|e| error(py, "reset", e))
-        })
+        reset(&self.obj, seed)
     }
 
     /// One 20 ms control step towards `target`; returns the reward (0–4).
     pub fn step(&mut self, target: &[f32; JOINTS]) -> Result<u8, SimError> {
-        let action: Vec<f64> = target.iter().map(|&v| v as f64).collect();
-        Python::attach(|py| {
-            self.obj
-                .bind(py)
-                .call_method1("step", (action,))
-                .and_then(|v| v.extract())
-                .map_err(|e| error(py, "step", e))
-        })
+        step(&self.obj, target.iter().map(|&v| v as f64).collect())
     }
 
     pub fn qpos(&self) -> Result<[f32; JOINTS], SimError> {
@@ -143,13 +142,7 @@ impl EndEffectorWorld {
     }
 
     pub fn reset(&mut self, seed: u32) -> Result<Vec<f64>, SimError> {
-        Python::attach(|py| {
-            self.obj
-                .bind(py)
-                .call_method1("reset", (seed,))
-                .and_then(|v| v.extract())
-                .map_err(|e| error(py, "reset", e))
-        })
+        reset(&self.obj, seed)
     }
 
     /// Current mocap poses, left then right (grippers closed at start).
@@ -173,9 +166,7 @@ impl EndEffectorWorld {
             a.extend_from_slice(&p.quat);
             a.push(p.open);
         }
-        Python::attach(|py| {
-            self.obj.bind(py).call_method1("step", (a,)).and_then(|v| v.extract()).map_err(|e| error(py, "step", e))
-        })
+        step(&self.obj, a)
     }
 
     /// Joints to command a follower with: arms as measured, grippers as commanded.
