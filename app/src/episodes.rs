@@ -5,7 +5,7 @@ use foresight_core::bus::{topic, Bus, Publisher, Subscriber};
 use foresight_core::clock::now_ns;
 use foresight_core::msg::{Episode, SimStatus};
 use foresight_core::setup::SimSpec;
-use foresight_drivers::sim::{EPISODE_STEPS, MAX_REWARD};
+use foresight_drivers::sim::EPISODE_STEPS;
 use serde::Serialize;
 
 /// One played episode.
@@ -85,7 +85,7 @@ impl Episodes {
                 index: e.index,
                 seed: e.seed,
                 max_reward: s.max_reward,
-                success: s.max_reward >= MAX_REWARD as u32,
+                success: s.success != 0,
                 seconds: (now_ns() - started) as f64 / 1e9,
                 realtime_factor: s.realtime_factor,
             };

@@ -327,6 +327,8 @@ pub struct SimStatus {
     /// Task reward now (0–4) and the highest so far this episode.
     pub reward: u32,
     pub max_reward: u32,
+    /// 1 once the reward has reached 4 this episode.
+    pub success: u32,
     /// Simulated time / wall time since the episode started.
     pub realtime_factor: f32,
 }

@@ -12,7 +12,7 @@ use foresight_core::clock::{now_ns, Ticker};
 use foresight_core::msg::{arm_flags, ArmCommand, ArmState, ControlMode, Episode, FrameHeader, PixelFormat, SimStatus};
 use foresight_core::robots::vx300s;
 use foresight_core::setup::{Setup, SimSpec};
-use foresight_drivers::sim::{JointWorld, JOINTS};
+use foresight_drivers::sim::{JointWorld, JOINTS, MAX_REWARD};
 use foresight_drivers::{JointLimits, SafetyGate};
 use std::time::Duration;
 
@@ -69,6 +69,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         step: 0,
         reward: 0,
         max_reward: 0,
+        success: 0,
         realtime_factor: 0.0,
     };
     let (mut started, mut episode_start_ns, mut physics_steps, mut last_step_ns) = (false, now_ns(), 0u64, 0u64);
@@ -83,7 +84,15 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
             if e.index != status.episode {
                 world.reset(e.seed)?;
                 tracing::info!("episode {} (seed {})", e.index, e.seed);
-                status = SimStatus { episode: e.index, seed: e.seed, step: 0, reward: 0, max_reward: 0, ..status };
+                status = SimStatus {
+                    episode: e.index,
+                    seed: e.seed,
+                    step: 0,
+                    reward: 0,
+                    max_reward: 0,
+                    success: 0,
+                    ..status
+                };
                 (started, episode_start_ns, physics_steps) = (false, now, 0);
             }
         }
@@ -118,6 +127,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         }
         status.reward = reward;
         status.max_reward = status.max_reward.max(reward);
+        status.success = (status.max_reward >= MAX_REWARD as u32) as u32;
         let wall = (now_ns() - episode_start_ns) as f64;
         status.realtime_factor = (physics_steps as f64 * period_ns as f64 / wall.max(1.0)) as f32;
 
