@@ -412,7 +412,9 @@ impl Console {
     fn check_follower(&mut self, i: usize, s: &ArmState) {
         let now = now_ns();
         let f = &mut self.followers[i];
-        if let Some(j) = f.limits.violation(s.positions(), 1e-4) {
+        // A measured joint may sit a hair past its limit (a gripper squeezing
+        // an object, sensor noise); 0.01 rad (0.6°) is a violation.
+        if let Some(j) = f.limits.violation(s.positions(), 0.01) {
             let msg = format!(
                 "arm `{}` joint {j} at {:.4} rad is outside its limits [{}, {}]",
                 f.name,

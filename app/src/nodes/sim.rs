@@ -4,8 +4,10 @@
 //!
 //! `realtime = true` steps on the wall clock. Otherwise a step is taken as
 //! soon as fresh commands arrive (so a scripted leader and the sim run in
-//! lockstep, as fast as the CPU allows), or after one control period without
-//! any (the arms hold).
+//! lockstep, as fast as the CPU allows), or, without any, an idle step every
+//! `watchdog_periods` control periods. In lockstep the safety gates run on
+//! the simulation's clock, so a slow render never looks like a silent leader
+//! while a leader that really stops still trips the watchdog.
 
 use foresight_core::bus::{topic, Bus};
 use foresight_core::clock::{now_ns, Ticker};
@@ -73,6 +75,8 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         realtime_factor: 0.0,
     };
     let (mut started, mut episode_start_ns, mut physics_steps, mut last_step_ns) = (false, now_ns(), 0u64, 0u64);
+    // The simulation's own clock: one control period per step.
+    let mut sim_ns = 0u64;
     while !signals::stop_requested() {
         if spec.realtime {
             ticker.wait();
@@ -80,6 +84,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
             wake.wait(Duration::from_nanos(period_ns));
         }
         let now = now_ns();
+        let clock = if spec.realtime { now } else { sim_ns };
         if let Some(e) = episodes.latest()? {
             if e.index != status.episode {
                 world.reset(e.seed)?;
@@ -102,11 +107,11 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         let mut fresh = false;
         for (gate, sub) in gates.iter_mut().zip(commands.iter_mut()) {
             while let Some(c) = sub.try_recv()? {
-                gate.on_command(&c, now);
+                gate.on_command(&c, clock);
                 fresh = true;
             }
         }
-        if !spec.realtime && !fresh && now < last_step_ns + period_ns {
+        if !spec.realtime && !fresh && now < last_step_ns + watchdog_ns {
             continue;
         }
         last_step_ns = now;
@@ -115,14 +120,17 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         let mut target = [0.0f32; JOINTS];
         let mut flags = [0u32; 2];
         for (i, gate) in gates.iter_mut().enumerate() {
-            let out = gate.step(now, &measured[7 * i..7 * i + 7]);
+            let out = gate.step(clock, &measured[7 * i..7 * i + 7]);
             target[7 * i..7 * i + 7].copy_from_slice(&out.target);
             flags[i] = out.flags | arm_flags::ENABLED;
         }
         let reward = world.step(&target)? as u32;
         physics_steps += 1;
+        sim_ns += period_ns;
+        // Lockstep counts commanded steps only; real time counts them all
+        // once the leader has started.
         started |= fresh;
-        if started {
+        if (spec.realtime && started) || fresh {
             status.step += 1;
         }
         status.reward = reward;
