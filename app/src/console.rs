@@ -38,6 +38,8 @@ pub struct ConsoleSummary {
 
 struct Follower {
     name: String,
+    /// Not checked against its limits when measured (see `setup::Follower`).
+    gripper: Option<usize>,
     /// The node that publishes its state.
     node: String,
     limits: JointLimits,
@@ -133,6 +135,7 @@ impl Console {
         for f in setup.followers() {
             followers.push(Follower {
                 limits: JointLimits::new(f.lower, f.upper).map_err(anyhow::Error::msg)?,
+                gripper: f.gripper,
                 states: bus.subscriber(&topic::arm_state(&f.name))?,
                 commands: bus.publisher(&topic::arm_command(&f.name))?,
                 latest: None,
@@ -414,7 +417,11 @@ impl Console {
         let f = &mut self.followers[i];
         // A measured joint may sit a hair past its limit (a gripper squeezing
         // an object, sensor noise); 0.01 rad (0.6°) is a violation.
-        if let Some(j) = f.limits.violation(s.positions(), 0.01) {
+        let mut q = s.positions().to_vec();
+        if let Some(g) = f.gripper.filter(|&g| g < q.len()) {
+            q[g] = f.limits.lower[g];
+        }
+        if let Some(j) = f.limits.violation(&q, 0.01) {
             let msg = format!(
                 "arm `{}` joint {j} at {:.4} rad is outside its limits [{}, {}]",
                 f.name,

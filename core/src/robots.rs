@@ -6,4 +6,6 @@
 pub mod vx300s {
     pub const LOWER: [f32; 7] = [-3.14158, -1.85005, -1.76278, -3.14158, -1.8675, -3.14158, 0.0];
     pub const UPPER: [f32; 7] = [3.14158, 1.25664, 1.6057, 3.14158, 2.23402, 3.14158, 1.0];
+    /// Index of the gripper joint.
+    pub const GRIPPER: usize = 6;
 }

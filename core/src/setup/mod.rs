@@ -212,6 +212,7 @@ impl Setup {
                 node: a.name.get_ref().clone(),
                 lower: a.lower.clone(),
                 upper: a.upper.clone(),
+                gripper: None,
             })
             .collect();
         if let Some(sim) = &self.sim {
@@ -221,6 +222,7 @@ impl Setup {
                     node: sim.name.get_ref().clone(),
                     lower: crate::robots::vx300s::LOWER.to_vec(),
                     upper: crate::robots::vx300s::UPPER.to_vec(),
+                    gripper: Some(crate::robots::vx300s::GRIPPER),
                 });
             }
         }
@@ -279,6 +281,9 @@ pub struct Follower {
     pub node: String,
     pub lower: Vec<f32>,
     pub upper: Vec<f32>,
+    /// The gripper joint, if any: commands to it are clamped like any joint,
+    /// but a finger pushed by an object may measure past its range.
+    pub gripper: Option<usize>,
 }
 
 /// A leader arm as the console sees it.
