@@ -116,6 +116,16 @@ impl SafetyGate {
         self.estop
     }
 
+    /// The arm was moved by something other than this gate (a simulator
+    /// reset): forget the last target and command, hold where the arm is now
+    /// until a fresh command comes. E-stop and requested holds stay.
+    pub fn rebase(&mut self) {
+        self.last_command_ns = None;
+        self.desired = None;
+        self.target = None;
+        self.hold_at = None;
+    }
+
     /// A command from teleop or the policy, received at `now_ns`.
     pub fn on_command(&mut self, cmd: &ArmCommand, now_ns: u64) {
         if cmd.has(arm_flags::ESTOP) {
@@ -258,6 +268,25 @@ mod tests {
         g.on_mode(Mode::Teleop);
         g.on_command(&ArmCommand::position_target(&[0.5, 0.0]), 4 * MS);
         assert_eq!(g.step(5 * MS, &[0.2, 0.0]).hold, None);
+    }
+
+    #[test]
+    fn rebase_starts_from_where_the_arm_is_and_keeps_the_estop() {
+        let mut g = gate();
+        g.on_command(&ArmCommand::position_target(&[0.9, 0.0]), 0);
+        for k in 1..20 {
+            g.on_command(&ArmCommand::position_target(&[0.9, 0.0]), k * MS);
+            g.step(k * MS, &[0.9, 0.0]);
+        }
+        // Teleported back to 0: the old target must not pull the arm.
+        g.rebase();
+        let out = g.step(21 * MS, &[0.0, 0.0]);
+        assert_eq!((out.hold, out.target.clone()), (Some(HoldReason::NoCommand), vec![0.0, 0.0]));
+        g.on_command(&ArmCommand::position_target(&[0.05, 0.0]), 22 * MS);
+        assert_eq!(g.step(22 * MS, &[0.0, 0.0]).target, vec![0.05, 0.0]);
+        g.on_mode(Mode::EStop);
+        g.rebase();
+        assert_eq!(g.step(23 * MS, &[0.0, 0.0]).hold, Some(HoldReason::EStop));
     }
 
     #[test]

@@ -88,6 +88,8 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         if let Some(e) = episodes.latest()? {
             if e.index != status.episode {
                 world.reset(e.seed)?;
+                // The reset moved the arms: targets from the last episode must not pull them back.
+                gates.iter_mut().for_each(SafetyGate::rebase);
                 tracing::info!("episode {} (seed {})", e.index, e.seed);
                 status = SimStatus {
                     episode: e.index,
