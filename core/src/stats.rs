@@ -7,7 +7,7 @@ use std::collections::HashMap;
 ///
 /// Keyed by publisher id: a restarted node is a new publisher whose sequence
 /// starts at 0 again, which is not a drop.
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 pub struct SequenceTracker {
     last: HashMap<u128, u64>,
     drops: u64,

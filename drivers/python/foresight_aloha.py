@@ -96,9 +96,6 @@ class JointWorld(_World):
     def qvel(self):
         return self.task.get_qvel(self.physics).tolist()
 
-    def object_state(self):
-        return self.physics.data.qpos[16:].tolist()
-
 
 class EndEffectorWorld(_World):
     """The mocap end-effector task, used to turn waypoints into joints."""

@@ -22,12 +22,8 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 
 use crate::msg::Message;
-use crate::stats::SequenceTracker;
 
-pub use ports::{
-    Publisher, SequenceTrackerSnapshot, SlicePublisher, SliceSample, SliceSubscriber, StreamStats, Subscriber,
-    WakeListener,
-};
+pub use ports::{Publisher, SlicePublisher, SliceSample, SliceSubscriber, StreamStats, Subscriber, WakeListener};
 
 type Ipc = ipc::Service;
 
@@ -275,7 +271,7 @@ impl Bus {
             .history_request(Qos::MESSAGES.history)
             .create()
             .map_err(|e| service_error("cannot create subscriber", &full, e))?;
-        Ok(Subscriber { port, stats: StreamStats::new(&full), tracker: SequenceTracker::default() })
+        Ok(Subscriber { port, stats: StreamStats::new(&full) })
     }
 
     /// A publisher of `[u8]` slices (frames) with header `H`, for payloads up
@@ -306,7 +302,7 @@ impl Bus {
             slice_service::<H>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
         let port =
             service.subscriber_builder().create().map_err(|e| service_error("cannot create subscriber", &full, e))?;
-        Ok(SliceSubscriber { port, stats: StreamStats::new(&full), tracker: SequenceTracker::default() })
+        Ok(SliceSubscriber { port, stats: StreamStats::new(&full) })
     }
 
     /// Blocks a reader until any publisher of the run sends.

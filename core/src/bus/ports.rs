@@ -94,7 +94,8 @@ impl<H: Message + Default> SlicePublisher<H> {
 pub struct StreamStats {
     pub service: String,
     pub messages: u64,
-    pub sequence: SequenceTrackerSnapshot,
+    /// Per-publisher sequence numbers; gaps are drops.
+    pub sequence: SequenceTracker,
     /// Publish → receive, µs.
     pub latency: LatencySamples,
     /// Measurement (capture) → receive, µs.
@@ -107,13 +108,6 @@ pub struct StreamStats {
     pub long_gaps: Vec<(u64, u64)>,
 }
 
-/// Drop counting state kept in [`StreamStats`].
-#[derive(Debug, Clone, Default)]
-pub struct SequenceTrackerSnapshot {
-    pub drops: u64,
-    pub publishers: usize,
-}
-
 impl StreamStats {
     /// Silences longer than this are kept for the report's stall check.
     pub const GAP_NOTE_NS: u64 = 100_000_000;
@@ -122,7 +116,7 @@ impl StreamStats {
         Self {
             service: service.to_string(),
             messages: 0,
-            sequence: SequenceTrackerSnapshot::default(),
+            sequence: SequenceTracker::default(),
             latency: LatencySamples::default(),
             age: LatencySamples::default(),
             first_ns: 0,
@@ -132,10 +126,9 @@ impl StreamStats {
         }
     }
 
-    fn record(&mut self, tracker: &mut SequenceTracker, publisher: u128, h: &Header) {
+    fn record(&mut self, publisher: u128, h: &Header) {
         let now = now_ns();
-        tracker.observe(publisher, h.sequence);
-        self.sequence = SequenceTrackerSnapshot { drops: tracker.drops(), publishers: tracker.publishers() };
+        self.sequence.observe(publisher, h.sequence);
         self.messages += 1;
         self.latency.record_us(now.saturating_sub(h.publish_ns) as f64 / 1e3);
         self.age.record_us(now.saturating_sub(h.timestamp_ns) as f64 / 1e3);
@@ -152,7 +145,7 @@ impl StreamStats {
     }
 
     pub fn drops(&self) -> u64 {
-        self.sequence.drops
+        self.sequence.drops()
     }
 
     /// Messages per second between the first and the last one.
@@ -167,7 +160,6 @@ impl StreamStats {
 pub struct Subscriber<T: Message> {
     pub(super) port: iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>,
     pub(super) stats: StreamStats,
-    pub(super) tracker: SequenceTracker,
 }
 
 impl<T: Message> Subscriber<T> {
@@ -176,7 +168,7 @@ impl<T: Message> Subscriber<T> {
         match self.port.receive() {
             Ok(Some(sample)) => {
                 let msg = *sample.payload();
-                self.stats.record(&mut self.tracker, sample.origin().value(), msg.header());
+                self.stats.record(sample.origin().value(), msg.header());
                 Ok(Some(msg))
             }
             Ok(None) => Ok(None),
@@ -216,7 +208,6 @@ impl<H: Message + Default> SliceSample<H> {
 pub struct SliceSubscriber<H: Message + Default> {
     pub(super) port: iceoryx2::port::subscriber::Subscriber<Ipc, [u8], H>,
     pub(super) stats: StreamStats,
-    pub(super) tracker: SequenceTracker,
 }
 
 impl<H: Message + Default> SliceSubscriber<H> {
@@ -224,7 +215,7 @@ impl<H: Message + Default> SliceSubscriber<H> {
         match self.port.receive() {
             Ok(Some(sample)) => {
                 let h = *sample.user_header().header();
-                self.stats.record(&mut self.tracker, sample.origin().value(), &h);
+                self.stats.record(sample.origin().value(), &h);
                 Ok(Some(SliceSample { sample }))
             }
             Ok(None) => Ok(None),

@@ -104,10 +104,6 @@ impl JointWorld {
         Python::attach(|py| joints(py, &self.obj, "qvel"))
     }
 
-    pub fn object_state(&self) -> Result<Vec<f64>, SimError> {
-        Python::attach(|py| vec_f64(py, &self.obj, "object_state"))
-    }
-
     /// Renders `camera` as RGB8 rows into `out` (`width·height·3` bytes).
     pub fn render_into(
         &mut self,
