@@ -10,6 +10,7 @@ mod episodes;
 mod launcher;
 mod nodes;
 mod operator;
+mod policy_tools;
 mod report;
 mod rrd;
 mod signals;
@@ -62,6 +63,13 @@ enum Command {
         #[command(subcommand)]
         which: BenchCommand,
     },
+    /// Train the policy on a dataset.
+    Train(policy_tools::TrainArgs),
+    /// Run a policy checkpoint outside a setup.
+    Policy {
+        #[command(subcommand)]
+        which: policy_tools::PolicyCommand,
+    },
 }
 
 #[derive(Subcommand)]
@@ -96,6 +104,20 @@ enum BenchCommand {
     },
     /// Recording test-pattern cameras into a LeRobotDataset: dropped frames,
     /// encoder speed, stop→saved time, disk use.
+    /// Policy latency (predict, imagine, the encoder re-run per step) and training rate.
+    Policy {
+        #[arg(long, default_value = "aloha")]
+        preset: String,
+        #[arg(long)]
+        json: bool,
+        /// Timed runs of predict (imagine: half, re-run encoder: a third).
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        #[arg(long, default_value_t = 30)]
+        train_steps: usize,
+        #[arg(long, default_value_t = 2)]
+        train_batch: usize,
+    },
     Record {
         #[arg(long)]
         json: bool,
@@ -148,6 +170,10 @@ fn main() -> ExitCode {
         Command::Dataset { which } => {
             dataset_tools::run(&which).map(|ok| if ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
+        Command::Train(args) => policy_tools::train(&args).map(|()| ExitCode::SUCCESS),
+        Command::Policy { which: policy_tools::PolicyCommand::Predict { checkpoint, input, output, imagine } } => {
+            policy_tools::predict(&checkpoint, &input, &output, imagine).map(|()| ExitCode::SUCCESS)
+        }
         Command::Can { which } => can_tools::run(&which).map(|()| ExitCode::SUCCESS),
         Command::Bench { which } => match which {
             BenchCommand::Bus { json, seconds, receiver } => {
@@ -160,6 +186,10 @@ fn main() -> ExitCode {
             BenchCommand::Sim { json, steps } => bench::sim::run(json, steps).map(|()| ExitCode::SUCCESS),
             BenchCommand::Record { json, seconds, cameras, preset } => {
                 bench::record::run(json, seconds, cameras, &preset).map(|()| ExitCode::SUCCESS)
+            }
+            BenchCommand::Policy { preset, json, runs, train_steps, train_batch } => {
+                let o = bench::policy::PolicyBenchOptions { preset, json, runs, train_steps, train_batch };
+                bench::policy::run(&o).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Control { json, seconds } => bench::control::run(json, seconds).map(|()| ExitCode::SUCCESS),
             BenchCommand::BusSender { transport, width, height, rate, seconds, setup_name, socket } => {

@@ -23,6 +23,8 @@ pub enum Command {
     EStop,
     Hold,
     Teleop,
+    /// Followers execute the policy's action chunks.
+    Policy,
     /// Recording: save this episode, go on to the next.
     Next,
     /// Recording: throw this episode away and record it again.
@@ -41,6 +43,7 @@ impl Command {
             "estop" | "e-stop" | "e" => Some(Command::EStop),
             "hold" | "h" => Some(Command::Hold),
             "teleop" | "resume" | "t" => Some(Command::Teleop),
+            "policy" | "p" => Some(Command::Policy),
             "next" | "n" => Some(Command::Next),
             "rerecord" | "r" => Some(Command::Rerecord),
             "discard" => Some(Command::Discard),
@@ -89,7 +92,7 @@ pub fn parse_line(line: &str) -> Result<Option<(Option<f64>, Command)>, String> 
         _ => return Err(format!("`{line}`: expected `[SECONDS] COMMAND`")),
     };
     let command = Command::parse(word).ok_or_else(|| {
-        format!("unknown command `{word}` (known: estop, hold, teleop, next, rerecord, discard, stop-recording, task)")
+        format!("unknown command `{word}` (known: estop, hold, teleop, policy, next, rerecord, discard, stop-recording, task)")
     })?;
     Ok(Some((at, command)))
 }
@@ -225,7 +228,7 @@ mod tests {
         let err = format!("{:#}", read_script(&path).unwrap_err());
         assert!(
             err.ends_with(
-                ":3: unknown command `explode` (known: estop, hold, teleop, next, rerecord, discard, stop-recording, task)"
+                ":3: unknown command `explode` (known: estop, hold, teleop, policy, next, rerecord, discard, stop-recording, task)"
             ),
             "{err}"
         );

@@ -21,6 +21,9 @@ pub struct Report {
     /// Simulated task episodes, when the setup has a [sim].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub task: Option<crate::episodes::TaskReport>,
+    /// The policy's action chunks and their inference latency.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy: Option<crate::console::PolicyReport>,
     /// `--record`: where, how many episodes, how the recorder ended.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub recording: Option<crate::console::recording::RecordingReport>,

@@ -8,6 +8,7 @@
 pub mod bus;
 pub mod clock;
 pub mod msg;
+pub mod policy;
 #[cfg(feature = "python")]
 pub mod python;
 pub mod robots;

@@ -3,5 +3,6 @@
 
 pub mod bus;
 pub mod control;
+pub mod policy;
 pub mod record;
 pub mod sim;

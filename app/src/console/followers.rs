@@ -47,6 +47,21 @@ impl Console {
                     None => self.event(now, "ignored", "", &format!("{:?}: this run does not record", request.command)),
                 }
             }
+            Command::Policy => {
+                if self.policy.is_none() {
+                    self.event(now, "ignored", "", "policy: this run has no [policy] (or --policy DIR)");
+                } else if self.operator.estop_file_present() {
+                    let file = self.operator.estop_file().display().to_string();
+                    self.event(now, "policy refused", "", &format!("remove {file} first"));
+                } else if !self.down.is_empty() {
+                    let down: Vec<&str> = self.down.iter().map(|s| s.as_str()).collect();
+                    self.event(now, "policy refused", "", &format!("nodes down: {}", down.join(", ")));
+                } else if self.mode != Mode::Policy {
+                    self.operator_hold = false;
+                    self.estop_at_ns = None;
+                    self.set_mode(Mode::Policy, &request.source)?;
+                }
+            }
             Command::Teleop => {
                 if self.operator.estop_file_present() {
                     let file = self.operator.estop_file().display().to_string();

@@ -36,11 +36,30 @@ pub struct ConsoleOptions {
 /// What the console saw, for the report.
 pub struct ConsoleSummary {
     pub task: Option<TaskReport>,
+    pub policy: Option<PolicyReport>,
     pub streams: BTreeMap<String, StreamReport>,
     pub teleop: BTreeMap<String, TrackingReport>,
     pub recording: Option<recording::RecordingReport>,
     pub events: Vec<Event>,
     pub failures: Vec<String>,
+}
+
+/// The policy's chunks as the console hears them.
+struct PolicyWatch {
+    chunks: Subscriber<foresight_core::msg::ActionChunk>,
+    /// Observation → chunk published, per chunk.
+    latency_ms: Vec<f64>,
+    /// The run was in policy mode at some point.
+    entered: bool,
+}
+
+/// The run report's `policy` section.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PolicyReport {
+    pub chunks: usize,
+    /// Observation taken → action chunk published (inference and queueing), ms.
+    pub inference_ms: foresight_core::stats::LatencySummary,
+    pub inference_p90_ms: f64,
 }
 
 struct Follower {
@@ -112,6 +131,8 @@ struct Console {
     operator_hold: bool,
     /// When the e-stop was asked, until every follower acknowledged it.
     estop_at_ns: Option<u64>,
+    /// The policy's chunks, when the run has one.
+    policy: Option<PolicyWatch>,
     /// Declared last: dropped after every port made from it.
     _bus: Bus,
 }
@@ -221,6 +242,14 @@ impl Console {
             None => None,
         };
         let mode_out = bus.publisher(topic::CONTROL_MODE)?;
+        let policy = match &setup.policy {
+            Some(_) => Some(PolicyWatch {
+                chunks: bus.subscriber(topic::POLICY_CHUNK)?,
+                latency_ms: Vec::new(),
+                entered: false,
+            }),
+            None => None,
+        };
         let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
         let wake = bus.wake_listener()?;
         let control = std::mem::replace(&mut opts.control, Control::None);
@@ -251,8 +280,13 @@ impl Console {
             operator,
             operator_hold: false,
             estop_at_ns: None,
+            policy,
         };
-        let first = if console.pairs.is_empty() { Mode::Hold } else { Mode::Teleop };
+        let first = match &console.setup.policy {
+            Some(p) if p.start => Mode::Policy,
+            _ if console.pairs.is_empty() => Mode::Hold,
+            _ => Mode::Teleop,
+        };
         console.set_mode(first, "run started")?;
         Ok(console)
     }
@@ -282,6 +316,9 @@ impl Console {
     fn set_mode(&mut self, mode: Mode, reason: &str) -> anyhow::Result<()> {
         self.mode = mode;
         self.mode_out.publish(ControlMode::new(mode, reason))?;
+        if let (Mode::Policy, Some(p)) = (mode, self.policy.as_mut()) {
+            p.entered = true;
+        }
         if mode == Mode::Hold {
             for f in &mut self.followers {
                 f.commands.publish(ArmCommand::hold())?;
@@ -308,7 +345,7 @@ impl Console {
             self.poll_recording()?;
         }
         // Leave the followers holding (or e-stopped) before their nodes stop.
-        if self.mode == Mode::Teleop {
+        if matches!(self.mode, Mode::Teleop | Mode::Policy) {
             self.set_mode(Mode::Hold, "run stopping")?;
         }
         self.poll_streams()?;
@@ -323,7 +360,8 @@ impl Console {
                 self.down.insert(node.clone());
                 self.restarted.remove(&node);
                 self.resume_at_ns = None;
-                if self.mode == Mode::Teleop {
+                // A policy does not resume by itself after a crash: an operator says so.
+                if matches!(self.mode, Mode::Teleop | Mode::Policy) {
                     self.set_mode(Mode::Hold, &format!("node `{node}` died"))?;
                 }
             }
@@ -406,6 +444,11 @@ impl Console {
                 if self.mode == Mode::Teleop {
                     self.send_teleop(i)?;
                 }
+            }
+        }
+        if let Some(p) = &mut self.policy {
+            while let Some(c) = p.chunks.try_recv()? {
+                p.latency_ms.push(c.header.publish_ns.saturating_sub(c.observation_ns) as f64 / 1e6);
             }
         }
         for i in 0..self.followers.len() {

@@ -48,7 +48,11 @@ pub struct RunArgs {
     /// (created, or appended to); with `--episodes N`, stop after N.
     #[arg(long)]
     pub record: Option<PathBuf>,
-    /// Operator commands (`[SECONDS] estop|hold|teleop` per line) from this
+    /// Drive the followers with this policy checkpoint (starts in policy
+    /// mode; `teleop`/`policy` commands switch).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Operator commands (`[SECONDS] estop|hold|teleop|policy` per line) from this
     /// file, or from stdin with `-`.
     #[arg(long)]
     pub control: Option<PathBuf>,
@@ -117,6 +121,21 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         let dir = std::path::absolute(dir).with_context(|| format!("--record {}", dir.display()))?;
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         setup.record = Some(foresight_core::setup::RecordOptions { dir, episodes: args.episodes });
+    }
+    if let Some(dir) = &args.policy {
+        let dir = std::path::absolute(dir).with_context(|| format!("--policy {}", dir.display()))?;
+        // Checked here so a bad checkpoint fails the run at once, not in a restarting node.
+        foresight_core::policy::checkpoint::read_config(&dir)?;
+        let spec = setup.policy.get_or_insert(foresight_core::setup::PolicySpec {
+            checkpoint: dir.clone(),
+            start: true,
+            imagine_hz: 0.5,
+            prefetch_actions: None,
+            restart: Default::default(),
+            max_restarts: 0,
+        });
+        spec.checkpoint = dir;
+        spec.start = true;
     }
     if !args.headless {
         let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
@@ -187,6 +206,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         nodes: sup.reports(),
         teleop: summary.teleop,
         task: summary.task,
+        policy: summary.policy,
         recording: summary.recording,
         events: summary.events,
         files,

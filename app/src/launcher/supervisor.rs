@@ -93,6 +93,7 @@ pub struct Supervisor {
     shared: Arc<Shared>,
     nodes: Vec<Node>,
     record: Option<foresight_core::setup::RecordOptions>,
+    policy_checkpoint: Option<PathBuf>,
 }
 
 impl Supervisor {
@@ -119,6 +120,7 @@ impl Supervisor {
             shared,
             nodes,
             record: setup.record.clone(),
+            policy_checkpoint: setup.policy_checkpoint(),
         })
     }
 
@@ -148,6 +150,9 @@ impl Supervisor {
                 Some(n) => cmd.env(crate::nodes::recorder::ENV_EPISODES, n.to_string()),
                 None => cmd.env_remove(crate::nodes::recorder::ENV_EPISODES),
             };
+        }
+        if let (NodeKind::Policy, Some(dir)) = (node.spec.kind, &self.policy_checkpoint) {
+            cmd.env(crate::nodes::policy::ENV_CHECKPOINT, dir);
         }
         // SAFETY: only async-signal-safe calls between fork and exec.
         unsafe {

@@ -5,6 +5,7 @@ mod arm;
 mod camera;
 pub mod can;
 mod leader;
+pub mod policy;
 pub mod recorder;
 mod sim;
 
@@ -46,6 +47,7 @@ pub fn run(kind: &str, setup_path: &Path, name: &str) -> anyhow::Result<()> {
             sim::run(&bus, &setup, spec)
         }
         NodeKind::Recorder => recorder::run(&bus, &setup),
+        NodeKind::Policy => policy::run(&bus, &setup),
         NodeKind::Camera => {
             let spec = setup
                 .camera(name)

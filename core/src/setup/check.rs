@@ -111,6 +111,7 @@ impl Setup {
         }
         self.check_teleop(text)?;
         self.check_recorder(text)?;
+        self.check_policy()?;
         if let Some(cams) = &self.rrd.cameras {
             let known: Vec<String> = self.cameras().into_iter().map(|c| c.name).collect();
             for c in cams {
@@ -123,6 +124,22 @@ impl Setup {
                     return Err(self.error_at(text, c, msg));
                 }
             }
+        }
+        Ok(())
+    }
+
+    fn check_policy(&self) -> Result<(), SetupError> {
+        let Some(p) = &self.policy else { return Ok(()) };
+        if !(p.imagine_hz >= 0.0) || !p.imagine_hz.is_finite() {
+            return Err(
+                self.error(format!("policy.imagine_hz: {} is not a rate (0 turns imagination off)", p.imagine_hz))
+            );
+        }
+        if self.followers().is_empty() {
+            return Err(self.error("[policy] needs follower arms to drive ([[arm]] or [sim])".into()));
+        }
+        if let Some(n) = self.nodes().iter().find(|n| n.name == "policy" && n.kind != super::NodeKind::Policy) {
+            return Err(self.error(format!("`{}`: the name `policy` is the policy node's", n.name)));
         }
         Ok(())
     }

@@ -47,6 +47,9 @@ pub struct Setup {
     pub rrd: RrdOptions,
     #[serde(default)]
     pub recorder: RecorderSpec,
+    /// The policy that drives the followers in policy mode, if any.
+    #[serde(default)]
+    pub policy: Option<PolicySpec>,
     /// Set by `foresight run --record`; the recorder node only runs then.
     #[serde(skip)]
     pub record: Option<RecordOptions>,
@@ -75,11 +78,12 @@ pub enum NodeKind {
     Camera,
     Sim,
     Recorder,
+    Policy,
 }
 
 impl NodeKind {
-    pub const ALL: [NodeKind; 5] =
-        [NodeKind::Arm, NodeKind::Leader, NodeKind::Camera, NodeKind::Sim, NodeKind::Recorder];
+    pub const ALL: [NodeKind; 6] =
+        [NodeKind::Arm, NodeKind::Leader, NodeKind::Camera, NodeKind::Sim, NodeKind::Recorder, NodeKind::Policy];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -88,6 +92,7 @@ impl NodeKind {
             NodeKind::Camera => "camera",
             NodeKind::Sim => "sim",
             NodeKind::Recorder => "recorder",
+            NodeKind::Policy => "policy",
         }
     }
 
@@ -178,6 +183,12 @@ impl Setup {
     /// Where calibration files are read and written:
     /// `$FORESIGHT_CALIBRATION_DIR`, else the setup's `calibration_dir`
     /// (relative to the setup file), else `~/.config/foresight/calibration`.
+    /// The policy checkpoint directory, resolved against this file.
+    pub fn policy_checkpoint(&self) -> Option<PathBuf> {
+        let p = self.policy.as_ref()?;
+        Some(self.path.parent().unwrap_or(Path::new(".")).join(&p.checkpoint))
+    }
+
     pub fn calibration_dir(&self) -> PathBuf {
         if let Some(dir) = std::env::var_os("FORESIGHT_CALIBRATION_DIR") {
             return PathBuf::from(dir);
@@ -230,6 +241,14 @@ impl Setup {
                 kind: NodeKind::Leader,
                 restart: l.restart,
                 max_restarts: l.max_restarts,
+            });
+        }
+        if let Some(p) = &self.policy {
+            v.push(NodeSpec {
+                name: "policy".into(),
+                kind: NodeKind::Policy,
+                restart: p.restart,
+                max_restarts: p.max_restarts,
             });
         }
         if self.record.is_some() {

@@ -1,5 +1,7 @@
 //! The tables of a setup file, one struct per kind of node.
 
+use std::path::PathBuf;
+
 use serde::Deserialize;
 use toml::Spanned;
 
@@ -397,4 +399,30 @@ pub struct RecordOptions {
     pub dir: std::path::PathBuf,
     /// Stop after this many saved episodes (None: until the run ends).
     pub episodes: Option<u32>,
+}
+
+/// The policy node: `[policy]` in a setup, or `foresight run --policy DIR`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySpec {
+    /// Checkpoint directory (relative to the setup file); see [`crate::policy::checkpoint`].
+    pub checkpoint: PathBuf,
+    /// Start the run in policy mode instead of teleop.
+    #[serde(default)]
+    pub start: bool,
+    /// Rate of `imagine` (actions and future video codes), Hz; 0 turns it off.
+    #[serde(default = "default_imagine_hz")]
+    pub imagine_hz: f64,
+    /// Start the next chunk's inference when this many actions of the
+    /// current one remain; absent: measured from the inference latency.
+    #[serde(default)]
+    pub prefetch_actions: Option<usize>,
+    #[serde(default)]
+    pub restart: Restart,
+    #[serde(default)]
+    pub max_restarts: u32,
+}
+
+fn default_imagine_hz() -> f64 {
+    0.5
 }

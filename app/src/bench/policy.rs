@@ -1,0 +1,141 @@
+//! `foresight bench policy`: latency of `predict` (observation encoded once),
+//! `imagine`, predict with the encoder re-run at every denoising step (the
+//! public implementation's way), an imported checkpoint's predict
+//! (`decoder_output_layer = 0`), and training steps per second.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use foresight_core::policy::model::ImaginationModel;
+use foresight_core::policy::train::{Trainer, TrainingEpisode};
+use foresight_core::policy::{Noise, NormStats, Observation, Policy, PolicyConfig};
+use serde_json::json;
+
+fn stats(c: &PolicyConfig) -> NormStats {
+    NormStats {
+        qpos_mean: vec![0.0; c.state_dim],
+        qpos_std: vec![1.0; c.state_dim],
+        action_min: vec![-1.0; c.action_dim],
+        action_max: vec![1.0; c.action_dim],
+        token_min: None,
+        token_max: None,
+    }
+}
+
+fn policy(c: &PolicyConfig, dev: &Device) -> anyhow::Result<Policy> {
+    // Random weights (initialised through a VarMap), then plain tensors:
+    let varmap = VarMap::new();
+    ImaginationModel::new(c, VarBuilder::from_varmap(&varmap, DType::F32, dev))?;
+    // Plain tensors: inference must not build a gradient graph.
+    let tensors = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+    let model = ImaginationModel::new(c, VarBuilder::from_tensors(tensors, DType::F32, dev))?;
+    Ok(Policy::new(model, stats(c)))
+}
+
+fn observation(c: &PolicyConfig, dev: &Device) -> anyhow::Result<Observation> {
+    Ok(Observation {
+        images: Tensor::rand(0f32, 1f32, (1, c.cameras.len(), 3, c.image_height, c.image_width), dev)?,
+        qpos: Tensor::randn(0f32, 1f32, (1, c.state_dim), dev)?,
+    })
+}
+
+fn time_ms(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<serde_json::Value> {
+    f()?; // warm-up: allocations, thread pools
+    let mut ms = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let t = Instant::now();
+        f()?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    let pick = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+    Ok(json!({ "p50": pick(0.5), "p90": pick(0.9), "runs": runs }))
+}
+
+fn train_rate(c: &PolicyConfig, steps: usize, dev: &Device) -> anyhow::Result<f64> {
+    let frames = 40;
+    let image = vec![128u8; c.image_height * c.image_width * 3];
+    let episode = TrainingEpisode {
+        states: (0..frames).map(|t| vec![t as f32 * 0.01; c.state_dim]).collect(),
+        actions: (0..frames).map(|t| vec![t as f32 * 0.01; c.action_dim]).collect(),
+        images: c.cameras.iter().map(|_| vec![image.clone(); frames]).collect(),
+        tokens: None,
+    };
+    let mut cfg = c.clone();
+    cfg.train.token_loss_weight = 0.0;
+    let mut trainer = Trainer::new(cfg, stats(c), dev, 0)?;
+    let episodes = [episode];
+    let b = trainer.sample_batch(&episodes)?;
+    trainer.train_step(&b)?;
+    let t = Instant::now();
+    for _ in 0..steps {
+        let b = trainer.sample_batch(&episodes)?;
+        trainer.train_step(&b)?;
+    }
+    Ok(steps as f64 / t.elapsed().as_secs_f64())
+}
+
+pub struct PolicyBenchOptions {
+    pub preset: String,
+    pub json: bool,
+    pub runs: usize,
+    pub train_steps: usize,
+    /// Batch of the full-size training measurement (the preset's 32 takes minutes per step on a CPU).
+    pub train_batch: usize,
+}
+
+pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
+    let dev = crate::nodes::policy::device();
+    let c = PolicyConfig::preset(&o.preset).ok_or_else(|| {
+        anyhow::anyhow!("unknown preset `{}` (known: {})", o.preset, PolicyConfig::PRESETS.join(", "))
+    })?;
+    let p = policy(&c, &dev)?;
+    let obs = observation(&c, &dev)?;
+    let noise = Noise::default();
+    let say = |what: &str| {
+        if !o.json {
+            eprintln!("{what} …")
+        }
+    };
+    say("predict");
+    let predict = time_ms(o.runs, || p.predict(&obs, &noise).map(drop).map_err(Into::into))?;
+    say("imagine");
+    let imagine = time_ms(o.runs.div_ceil(2), || p.imagine(&obs, &noise).map(drop).map_err(Into::into))?;
+    say("predict, encoder re-run every step");
+    let recompute =
+        time_ms(o.runs.div_ceil(3), || p.predict_recomputing_encoder(&obs, &noise).map(drop).map_err(Into::into))?;
+    drop(p);
+    let mut imported = c.clone();
+    imported.decoder_output_layer = Some(0);
+    say("predict, imported checkpoint (decoder_output_layer = 0)");
+    let pi = policy(&imported, &dev)?;
+    let predict_imported = time_ms(o.runs, || pi.predict(&obs, &noise).map(drop).map_err(Into::into))?;
+    drop(pi);
+    say("training");
+    let tiny = PolicyConfig::preset("tiny").expect("preset");
+    let tiny_rate = train_rate(&tiny, o.train_steps.max(10), &dev)?;
+    let mut full = c.clone();
+    full.train.batch_size = o.train_batch;
+    let full_rate = train_rate(&full, o.train_steps.min(3).max(1), &dev)?;
+    let p50 = |v: &serde_json::Value| v["p50"].as_f64().unwrap_or(f64::NAN);
+    let out = json!({
+        "preset": c.preset,
+        "device": format!("{dev:?}"),
+        "threads": candle_core::utils::get_num_threads(),
+        "predict_ms": predict,
+        "imagine_ms": imagine,
+        "predict_recompute_encoder_ms": recompute,
+        "predict_imported_ms": predict_imported,
+        "speedup_vs_recompute": p50(&recompute) / p50(&predict),
+        "speedup_vs_imagine": p50(&imagine) / p50(&predict),
+        "train_steps_per_s": { "tiny": tiny_rate, c.preset.clone(): full_rate },
+        "train_batch": { "tiny": tiny.train.batch_size, c.preset.clone(): o.train_batch },
+    });
+    if o.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(())
+}

@@ -1,0 +1,216 @@
+//! ResNet-18 with frozen BatchNorm (DETR's `FrozenBatchNorm2d`: statistics and
+//! affine are buffers, eps 1e-5), up to layer4. Names follow torchvision
+//! under `model.backbones.0.0.body`.
+
+use candle_core::{Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+const BN_EPS: f64 = 1e-5;
+
+/// Names of the backbone's frozen buffers: never handed to the optimiser.
+pub fn is_frozen(name: &str) -> bool {
+    name.contains(".body.") && (name.contains(".bn") || name.contains("downsample.1"))
+}
+
+/// A bias-free convolution followed by frozen BatchNorm, folded into one
+/// convolution at every forward so the convolution weight still trains.
+#[derive(Debug, Clone)]
+struct ConvBn {
+    weight: Tensor,
+    gamma: Tensor,
+    beta: Tensor,
+    mean: Tensor,
+    var: Tensor,
+    stride: usize,
+    padding: usize,
+}
+
+impl ConvBn {
+    fn new(c_in: usize, c_out: usize, k: usize, stride: usize, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
+        let fan_in = (c_in * k * k) as f64;
+        let init = Init::Randn { mean: 0.0, stdev: (2.0 / fan_in).sqrt() };
+        let weight = conv.get_with_hints((c_out, c_in, k, k), "weight", init)?;
+        let gamma = bn.get_with_hints(c_out, "weight", Init::Const(1.0))?;
+        let beta = bn.get_with_hints(c_out, "bias", Init::Const(0.0))?;
+        let mean = bn.get_with_hints(c_out, "running_mean", Init::Const(0.0))?;
+        let var = bn.get_with_hints(c_out, "running_var", Init::Const(1.0))?;
+        Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2 })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        // Detached: the statistics are constants, as in DETR. Computed here
+        // (a few hundred values) so that loaded weights take effect.
+        let scale = (self.gamma.detach() * (self.var.detach() + BN_EPS)?.sqrt()?.recip()?)?;
+        let shift = (self.beta.detach() - (self.mean.detach() * &scale)?)?;
+        let w = self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
+        let y = match train {
+            true => conv2d_unfolded(x, &w, self.padding, self.stride)?,
+            false => x.conv2d(&w, self.padding, self.stride, 1, 1)?,
+        };
+        y.broadcast_add(&shift.reshape((1, (), 1, 1))?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct BasicBlock {
+    conv1: ConvBn,
+    conv2: ConvBn,
+    downsample: Option<ConvBn>,
+}
+
+impl BasicBlock {
+    fn new(c_in: usize, c_out: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
+        let conv1 = ConvBn::new(c_in, c_out, 3, stride, vb.pp("conv1"), vb.pp("bn1"))?;
+        let conv2 = ConvBn::new(c_out, c_out, 3, 1, vb.pp("conv2"), vb.pp("bn2"))?;
+        let downsample = if stride != 1 || c_in != c_out {
+            Some(ConvBn::new(c_in, c_out, 1, stride, vb.pp("downsample.0"), vb.pp("downsample.1"))?)
+        } else {
+            None
+        };
+        Ok(Self { conv1, conv2, downsample })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.conv2.forward(&self.conv1.forward(x, train)?.relu()?, train)?;
+        let skip = match &self.downsample {
+            Some(d) => d.forward(x, train)?,
+            None => x.clone(),
+        };
+        (y + skip)?.relu()
+    }
+}
+
+/// ResNet-18 body: `[B, 3, H, W]` (ImageNet-normalised) → `[B, 8·width, H/32, W/32]`.
+#[derive(Debug, Clone)]
+pub struct ResNet18 {
+    stem: ConvBn,
+    layers: Vec<Vec<BasicBlock>>,
+}
+
+impl ResNet18 {
+    pub fn new(width: usize, vb: VarBuilder) -> Result<Self> {
+        let stem = ConvBn::new(3, width, 7, 2, vb.pp("conv1"), vb.pp("bn1"))?;
+        let mut layers = Vec::new();
+        let mut c_in = width;
+        for (i, mult) in [1, 2, 4, 8].into_iter().enumerate() {
+            let c_out = width * mult;
+            let stride = if i == 0 { 1 } else { 2 };
+            let vb = vb.pp(format!("layer{}", i + 1));
+            let blocks =
+                vec![BasicBlock::new(c_in, c_out, stride, vb.pp("0"))?, BasicBlock::new(c_out, c_out, 1, vb.pp("1"))?];
+            layers.push(blocks);
+            c_in = c_out;
+        }
+        Ok(Self { stem, layers })
+    }
+
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let x = self.stem.forward(x, train)?.relu()?;
+        let mut x = max_pool_3x3_stride_2(&x, train)?;
+        for layer in &self.layers {
+            for block in layer {
+                x = block.forward(&x, train)?;
+            }
+        }
+        Ok(x)
+    }
+}
+
+/// ResNet's 3×3/2 max-pool with padding 1; zero padding is exact after a
+/// ReLU. candle has no gradient for overlapping pooling, so training takes
+/// the maximum of the nine strided views instead.
+fn max_pool_3x3_stride_2(x: &Tensor, train: bool) -> Result<Tensor> {
+    let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+    if !train {
+        return padded.max_pool2d_with_stride(3, 2);
+    }
+    let (b, c, h, w) = x.dims4()?;
+    let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+    // One more zero row and column so every view has 2·oh rows to pair up.
+    let padded = padded.pad_with_zeros(2, 0, 1)?.pad_with_zeros(3, 0, 1)?;
+    let mut out: Option<Tensor> = None;
+    for dy in 0..3 {
+        for dx in 0..3 {
+            let view = padded
+                .narrow(2, dy, 2 * oh)?
+                .narrow(3, dx, 2 * ow)?
+                .reshape((b, c, oh, 2, ow, 2))?
+                .narrow(3, 0, 1)?
+                .narrow(5, 0, 1)?
+                .reshape((b, c, oh, ow))?;
+            out = Some(match out {
+                Some(m) => m.maximum(&view)?,
+                None => view,
+            });
+        }
+    }
+    Ok(out.expect("nine views"))
+}
+
+/// The same convolution as gathered patches times a matrix, built from
+/// operations whose gradients are matrix products and copies. candle's own
+/// convolution gradient is slow on the CPU (a naive transposed convolution)
+/// and wrong when height and width need different output paddings (a
+/// stride-2 convolution of an 80×120 map), so training uses this one.
+fn conv2d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
+    let (b, c, h, wd) = x.dims4()?;
+    let (c_out, _, k, _) = w.dims4()?;
+    let oh = (h + 2 * padding - k) / stride + 1;
+    let ow = (wd + 2 * padding - k) / stride + 1;
+    // Room for every view to take `stride · out` rows before keeping one in `stride`.
+    let extra_h = (k - 1 + stride * oh).saturating_sub(h + 2 * padding);
+    let extra_w = (k - 1 + stride * ow).saturating_sub(wd + 2 * padding);
+    let xp = x.pad_with_zeros(2, padding, padding + extra_h)?.pad_with_zeros(3, padding, padding + extra_w)?;
+    let mut views = Vec::with_capacity(k * k);
+    for dy in 0..k {
+        for dx in 0..k {
+            let v = xp.narrow(2, dy, stride * oh)?.narrow(3, dx, stride * ow)?;
+            let v = match stride {
+                1 => v,
+                s => v.reshape((b, c, oh, s, ow, s))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((b, c, oh, ow))?,
+            };
+            views.push(v);
+        }
+    }
+    // [B, C·k·k, positions], channel-major like the kernel's [C_out, C, k, k].
+    let patches = Tensor::stack(&views, 2)?.reshape((b, c * k * k, oh * ow))?;
+    let kernel = w.reshape((c_out, c * k * k))?;
+    kernel.broadcast_matmul(&patches)?.reshape((b, c_out, oh, ow))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn trainable_max_pool_matches_candles() {
+        let dev = Device::Cpu;
+        for (h, w) in [(40, 60), (7, 10), (9, 9)] {
+            let x = Tensor::rand(0f32, 1f32, (1, 2, h, w), &dev).unwrap();
+            let a = max_pool_3x3_stride_2(&x, false).unwrap();
+            let b = max_pool_3x3_stride_2(&x, true).unwrap();
+            assert_eq!(a.dims(), b.dims());
+            let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+            assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{h}×{w}");
+        }
+    }
+
+    #[test]
+    fn unfolded_convolution_matches_and_its_gradient_has_the_input_shape() {
+        let dev = Device::Cpu;
+        for (h, w, k, p, s) in
+            [(5, 8, 3, 1, 2), (10, 15, 3, 1, 2), (30, 40, 1, 0, 2), (9, 12, 7, 3, 2), (6, 7, 3, 1, 1)]
+        {
+            let x = Var::from_tensor(&Tensor::randn(0f32, 1f32, (2, 3, h, w), &dev).unwrap()).unwrap();
+            let kernel = Tensor::randn(0f32, 1f32, (4, 3, k, k), &dev).unwrap();
+            let direct = x.as_tensor().conv2d(&kernel, p, s, 1, 1).unwrap();
+            let exact = conv2d_unfolded(x.as_tensor(), &kernel, p, s).unwrap();
+            assert_eq!(direct.dims(), exact.dims());
+            let d = (direct - &exact).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+            assert!(d.to_scalar::<f32>().unwrap() < 1e-4, "{h}×{w} k{k}");
+            let grads = exact.sum_all().unwrap().backward().unwrap();
+            assert_eq!(grads.get(x.as_tensor()).unwrap().dims(), &[2, 3, h, w]);
+        }
+    }
+}

@@ -1,0 +1,182 @@
+//! `Policy`: a loaded checkpoint that turns observations into action chunks
+//! (`predict`) or into action chunks and future video codes (`imagine`).
+//! The observation is encoded once; the 10 DDIM steps run the decoder only.
+
+use std::path::Path;
+
+use candle_core::{Device, Result, Tensor};
+
+use super::checkpoint::{self, CheckpointError};
+use super::config::{AttentionMask, PolicyConfig};
+use super::diffusion::{Ddim, NoiseSchedule};
+use super::masks;
+use super::model::{EncodedObservation, ImaginationModel};
+use super::stats::NormStats;
+
+/// A batch of observations: `images` `[B, cameras, 3, H, W]` in [0, 1],
+/// `qpos` `[B, state_dim]` in raw units.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    pub images: Tensor,
+    pub qpos: Tensor,
+}
+
+/// Optional initial samples; drawn from N(0, 1) when absent.
+#[derive(Debug, Clone, Default)]
+pub struct Noise {
+    pub actions: Option<Tensor>,
+    pub tokens: Option<Tensor>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// `[B, chunk, action_dim]`, raw units.
+    pub actions: Tensor,
+    /// The sampler's result in [-1, 1].
+    pub actions_normalized: Tensor,
+    /// `[B, video tokens, token_dim]`: predicted codes (`imagine` only).
+    pub tokens: Option<Tensor>,
+}
+
+pub struct Policy {
+    pub config: PolicyConfig,
+    pub stats: NormStats,
+    pub model: ImaginationModel,
+    ddim: Ddim,
+}
+
+impl Policy {
+    pub fn new(model: ImaginationModel, stats: NormStats) -> Self {
+        let config = model.config.clone();
+        let schedule = NoiseSchedule::squaredcos_cap_v2(config.diffusion.train_steps);
+        let ddim = Ddim::new(schedule, config.diffusion.inference_steps);
+        Self { config, stats, model, ddim }
+    }
+
+    /// Loads a checkpoint directory (see [`checkpoint`]).
+    pub fn load(dir: &Path, device: &Device) -> std::result::Result<Self, CheckpointError> {
+        let config = checkpoint::read_config(dir)?;
+        let stats = checkpoint::read_stats(dir, &config)?;
+        let path = dir.join(checkpoint::WEIGHTS);
+        let tensors = checkpoint::read_tensors(&path, device)?;
+        let model = checkpoint::model_from_tensors(&config, tensors, &path, device)?;
+        Ok(Self::new(model, stats))
+    }
+
+    pub fn device(&self) -> &Device {
+        self.model.device()
+    }
+
+    fn normalized_qpos(&self, qpos: &Tensor) -> Result<Tensor> {
+        let mean = Tensor::new(self.stats.qpos_mean.as_slice(), qpos.device())?;
+        let std = Tensor::new(self.stats.qpos_std.as_slice(), qpos.device())?;
+        qpos.broadcast_sub(&mean)?.broadcast_div(&std)
+    }
+
+    pub fn encode(&self, obs: &Observation) -> Result<EncodedObservation> {
+        self.model.encode(&obs.images, &self.normalized_qpos(&obs.qpos)?, false)
+    }
+
+    fn initial(&self, given: Option<&Tensor>, shape: &[usize]) -> Result<Tensor> {
+        match given {
+            Some(t) if t.dims() == shape => Ok(t.clone()),
+            Some(t) => candle_core::bail!("noise is {:?}, expected {:?}", t.dims(), shape),
+            None => Tensor::randn(0f32, 1f32, shape, self.device()),
+        }
+    }
+
+    fn denormalize(&self, normalized: &Tensor) -> Result<Tensor> {
+        let lo = Tensor::new(self.stats.action_min.as_slice(), normalized.device())?;
+        let hi = Tensor::new(self.stats.action_max.as_slice(), normalized.device())?;
+        let range = (hi - &lo)?.clamp(1e-4f32, f32::MAX)?;
+        ((normalized + 1.0)? / 2.0)?.broadcast_mul(&range)?.broadcast_add(&lo)
+    }
+
+    /// Runs the sampler from `obs`, encoded once (`encoded`) or, when it is
+    /// `None`, re-encoded at every step as the public implementation does.
+    fn sample(
+        &self,
+        obs: &Observation,
+        encoded: Option<&EncodedObservation>,
+        noise: &Noise,
+        with_video: bool,
+    ) -> Result<Prediction> {
+        let c = &self.config;
+        let b = obs.qpos.dim(0)?;
+        let mut actions = self.initial(noise.actions.as_ref(), &[b, c.chunk, c.action_dim])?;
+        let mut tokens = match with_video {
+            true => Some(self.initial(noise.tokens.as_ref(), &[b, c.video_tokens(), c.token_dim()])?),
+            false => None,
+        };
+        let mask = masks::additive(c, with_video, None, self.device())?;
+        for &t in &self.ddim.timesteps {
+            let fresh;
+            let memory = match encoded {
+                Some(e) => e,
+                None => {
+                    fresh = self.encode(obs)?;
+                    &fresh
+                }
+            };
+            let steps = vec![t; b];
+            let out = self.model.denoise(memory, &actions, tokens.as_ref(), &steps, mask.as_ref(), false)?;
+            actions = self.ddim.step(&out.actions, &actions, t)?;
+            if let (Some(x), Some(x0)) = (tokens.as_ref(), out.tokens.as_ref()) {
+                tokens = Some(self.ddim.step(x0, x, t)?);
+            }
+        }
+        let tokens = match tokens {
+            Some(t) => Some(self.denormalize_tokens(&t)?),
+            None => None,
+        };
+        Ok(Prediction { actions: self.denormalize(&actions)?, actions_normalized: actions, tokens })
+    }
+
+    fn denormalize_tokens(&self, t: &Tensor) -> Result<Tensor> {
+        match (&self.stats.token_min, &self.stats.token_max) {
+            (Some(lo), Some(hi)) => {
+                let lo = Tensor::new(lo.as_slice(), t.device())?;
+                let hi = Tensor::new(hi.as_slice(), t.device())?;
+                let range = (hi - &lo)?.clamp(1e-4f32, f32::MAX)?;
+                ((t + 1.0)? / 2.0)?.broadcast_mul(&range)?.broadcast_add(&lo)
+            }
+            _ => Ok(t.clone()),
+        }
+    }
+
+    /// An action chunk: the observation is encoded once and only the action
+    /// queries are denoised. Under unidirectional, decoupled and causal
+    /// attention this equals `imagine`'s actions for the same noise; under
+    /// full attention the actions were trained beside the video queries, so
+    /// the two differ and [`Policy::chunk_needs_video`] says so.
+    pub fn predict(&self, obs: &Observation, noise: &Noise) -> Result<Prediction> {
+        let encoded = self.encode(obs)?;
+        self.predict_encoded(obs, &encoded, noise)
+    }
+
+    pub fn predict_encoded(
+        &self,
+        obs: &Observation,
+        encoded: &EncodedObservation,
+        noise: &Noise,
+    ) -> Result<Prediction> {
+        self.sample(obs, Some(encoded), noise, false)
+    }
+
+    /// Whether faithful actions need the video queries (full attention).
+    pub fn chunk_needs_video(&self) -> bool {
+        self.config.attention == AttentionMask::Full
+    }
+
+    /// Actions and future video codes, denoised jointly.
+    pub fn imagine(&self, obs: &Observation, noise: &Noise) -> Result<Prediction> {
+        let encoded = self.encode(obs)?;
+        self.sample(obs, Some(&encoded), noise, true)
+    }
+
+    /// The public implementation's way: backbone and encoder re-run inside
+    /// every denoising step (for the benchmark's comparison).
+    pub fn predict_recomputing_encoder(&self, obs: &Observation, noise: &Noise) -> Result<Prediction> {
+        self.sample(obs, None, noise, false)
+    }
+}

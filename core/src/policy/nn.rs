@@ -1,0 +1,66 @@
+//! Small layers shared by the backbone and the transformer. Each has a
+//! `train` flag where the fused inference kernels (candle's layer-norm and
+//! last-dim softmax) have no gradient.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    candle_nn::linear(in_dim, out_dim, vb)
+}
+
+/// `nn.LayerNorm` (eps 1e-5), names `weight` and `bias`.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
+        let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+
+    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if train || !x.is_contiguous() {
+            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+        } else {
+            candle_nn::ops::layer_norm(x, &self.weight, &self.bias, 1e-5)
+        }
+    }
+}
+
+pub fn softmax_last_dim(x: &Tensor, train: bool) -> Result<Tensor> {
+    if train {
+        candle_nn::ops::softmax(x, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
+}
+
+pub fn dropout(x: &Tensor, p: f64, train: bool) -> Result<Tensor> {
+    if train && p > 0.0 {
+        candle_nn::ops::dropout(x, p as f32)
+    } else {
+        Ok(x.clone())
+    }
+}
+
+/// `Sequential(Linear, SiLU, Linear)`: names `0` and `2`.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    fc0: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(in_dim: usize, hidden: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { fc0: linear(in_dim, hidden, vb.pp("0"))?, fc2: linear(hidden, out_dim, vb.pp("2"))? })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc0.forward(x)?.silu()?)
+    }
+}

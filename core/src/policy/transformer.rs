@@ -1,0 +1,183 @@
+//! DETR's post-norm transformer layers, batch-first (`[B, L, d]`).
+//! Attention weights use PyTorch's packed `in_proj_weight` (q; k; v).
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
+
+use super::nn::{dropout, linear, softmax_last_dim, LayerNorm};
+
+#[derive(Debug, Clone)]
+pub struct MultiHeadAttention {
+    wq: Tensor,
+    wk: Tensor,
+    wv: Tensor,
+    bq: Tensor,
+    bk: Tensor,
+    bv: Tensor,
+    out_proj: Linear,
+    heads: usize,
+    dropout: f64,
+}
+
+/// Keys and values already split into heads: `[B, heads, L, d/heads]`.
+#[derive(Debug, Clone)]
+pub struct KeyValues {
+    pub k: Tensor,
+    pub v: Tensor,
+}
+
+impl KeyValues {
+    /// Keys followed by `other`'s along the sequence.
+    pub fn concat(&self, other: &KeyValues) -> Result<KeyValues> {
+        Ok(KeyValues { k: Tensor::cat(&[&self.k, &other.k], 2)?, v: Tensor::cat(&[&self.v, &other.v], 2)? })
+    }
+}
+
+impl MultiHeadAttention {
+    pub fn new(d: usize, heads: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
+        let bound = (6.0 / (2 * d) as f64).sqrt();
+        let w = vb.get_with_hints((3 * d, d), "in_proj_weight", Init::Uniform { lo: -bound, up: bound })?;
+        let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
+        let out_proj = linear(d, d, vb.pp("out_proj"))?;
+        Ok(Self {
+            wq: w.narrow(0, 0, d)?,
+            wk: w.narrow(0, d, d)?,
+            wv: w.narrow(0, 2 * d, d)?,
+            bq: b.narrow(0, 0, d)?,
+            bk: b.narrow(0, d, d)?,
+            bv: b.narrow(0, 2 * d, d)?,
+            out_proj,
+            heads,
+            dropout,
+        })
+    }
+
+    fn project(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+        x.broadcast_matmul(&w.t()?)?.broadcast_add(b)
+    }
+
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, l, d) = x.dims3()?;
+        x.reshape((b, l, self.heads, d / self.heads))?.transpose(1, 2)?.contiguous()
+    }
+
+    /// Keys from `key` (positions already added) and values from `value`.
+    pub fn key_values(&self, key: &Tensor, value: &Tensor) -> Result<KeyValues> {
+        Ok(KeyValues {
+            k: self.split_heads(&Self::project(key, &self.wk, &self.bk)?)?,
+            v: self.split_heads(&Self::project(value, &self.wv, &self.bv)?)?,
+        })
+    }
+
+    /// Attention of `query` over `kv`; `mask` is additive, `[B|1, 1, Q, K]`.
+    pub fn attend(&self, query: &Tensor, kv: &KeyValues, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let (b, l, d) = query.dims3()?;
+        let q = self.split_heads(&Self::project(query, &self.wq, &self.bq)?)?;
+        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
+        let mut scores = ((q * scale)?.matmul(&kv.k.t()?))?;
+        if let Some(m) = mask {
+            scores = scores.broadcast_add(m)?;
+        }
+        let weights = dropout(&softmax_last_dim(&scores, train)?, self.dropout, train)?;
+        let out = weights.matmul(&kv.v)?.transpose(1, 2)?.reshape((b, l, d))?;
+        self.out_proj.forward(&out)
+    }
+
+    pub fn forward(&self, q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        self.attend(q, &self.key_values(k, v)?, mask, train)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct FeedForward {
+    linear1: Linear,
+    linear2: Linear,
+    dropout: f64,
+}
+
+impl FeedForward {
+    fn new(d: usize, ff: usize, dropout: f64, vb: &VarBuilder) -> Result<Self> {
+        Ok(Self { linear1: linear(d, ff, vb.pp("linear1"))?, linear2: linear(ff, d, vb.pp("linear2"))?, dropout })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let h = dropout(&self.linear1.forward(x)?.relu()?, self.dropout, train)?;
+        self.linear2.forward(&h)
+    }
+}
+
+/// `TransformerEncoderLayer` (post-norm): q = k = x + pos, v = x.
+#[derive(Debug, Clone)]
+pub struct EncoderLayer {
+    self_attn: MultiHeadAttention,
+    ff: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    dropout: f64,
+}
+
+impl EncoderLayer {
+    pub fn new(d: usize, heads: usize, ff: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: MultiHeadAttention::new(d, heads, dropout, vb.pp("self_attn"))?,
+            ff: FeedForward::new(d, ff, dropout, &vb)?,
+            norm1: LayerNorm::new(d, vb.pp("norm1"))?,
+            norm2: LayerNorm::new(d, vb.pp("norm2"))?,
+            dropout,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, pos: &Tensor, train: bool) -> Result<Tensor> {
+        let qk = x.broadcast_add(pos)?;
+        let a = self.self_attn.forward(&qk, &qk, x, None, train)?;
+        let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)?)?, train)?;
+        let f = self.ff.forward(&x, train)?;
+        self.norm2.forward(&(&x + dropout(&f, self.dropout, train)?)?, train)
+    }
+}
+
+/// `TransformerDecoderLayer` (post-norm): masked self-attention with the
+/// query positions on q and k, cross-attention to the memory (positions on
+/// its keys), feed-forward.
+#[derive(Debug, Clone)]
+pub struct DecoderLayer {
+    self_attn: MultiHeadAttention,
+    pub cross_attn: MultiHeadAttention,
+    ff: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    norm3: LayerNorm,
+    dropout: f64,
+}
+
+impl DecoderLayer {
+    pub fn new(d: usize, heads: usize, ff: usize, dropout: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: MultiHeadAttention::new(d, heads, dropout, vb.pp("self_attn"))?,
+            cross_attn: MultiHeadAttention::new(d, heads, dropout, vb.pp("multihead_attn"))?,
+            ff: FeedForward::new(d, ff, dropout, &vb)?,
+            norm1: LayerNorm::new(d, vb.pp("norm1"))?,
+            norm2: LayerNorm::new(d, vb.pp("norm2"))?,
+            norm3: LayerNorm::new(d, vb.pp("norm3"))?,
+            dropout,
+        })
+    }
+
+    /// `memory`: the cross-attention keys and values (see `CrossMemory`).
+    pub fn forward(
+        &self,
+        tgt: &Tensor,
+        query_pos: &Tensor,
+        memory: &KeyValues,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let qk = tgt.broadcast_add(query_pos)?;
+        let a = self.self_attn.forward(&qk, &qk, tgt, mask, train)?;
+        let tgt = self.norm1.forward(&(tgt + dropout(&a, self.dropout, train)?)?, train)?;
+        let c = self.cross_attn.attend(&tgt.broadcast_add(query_pos)?, memory, None, train)?;
+        let tgt = self.norm2.forward(&(&tgt + dropout(&c, self.dropout, train)?)?, train)?;
+        let f = self.ff.forward(&tgt, train)?;
+        self.norm3.forward(&(&tgt + dropout(&f, self.dropout, train)?)?, train)
+    }
+}

@@ -1,0 +1,317 @@
+//! The policy's behaviour: shapes per preset, mask semantics, overfitting a
+//! batch, checkpoints that round-trip and errors that name the tensor.
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use foresight_core::policy::checkpoint::{self, CheckpointError};
+use foresight_core::policy::model::ImaginationModel;
+use foresight_core::policy::train::{Trainer, TrainingEpisode};
+use foresight_core::policy::{AttentionMask, Noise, NormStats, Observation, Policy, PolicyConfig};
+
+fn stats(c: &PolicyConfig) -> NormStats {
+    NormStats {
+        qpos_mean: vec![0.1; c.state_dim],
+        qpos_std: vec![0.5; c.state_dim],
+        action_min: vec![-1.5; c.action_dim],
+        action_max: vec![2.0; c.action_dim],
+        token_min: None,
+        token_max: None,
+    }
+}
+
+fn random_policy(c: &PolicyConfig) -> Policy {
+    let varmap = VarMap::new();
+    let model = ImaginationModel::new(c, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
+    Policy::new(model, stats(c))
+}
+
+fn observation(c: &PolicyConfig, batch: usize, seed: f64) -> Observation {
+    let dev = Device::Cpu;
+    let n = batch * c.cameras.len() * 3 * c.image_height * c.image_width;
+    let images: Vec<f32> = (0..n).map(|i| ((i as f64 * 0.37 + seed).sin() * 0.5 + 0.5) as f32).collect();
+    let qpos: Vec<f32> = (0..batch * c.state_dim).map(|i| (i as f64 * 0.1 + seed).cos() as f32).collect();
+    Observation {
+        images: Tensor::from_vec(images, (batch, c.cameras.len(), 3, c.image_height, c.image_width), &dev).unwrap(),
+        qpos: Tensor::from_vec(qpos, (batch, c.state_dim), &dev).unwrap(),
+    }
+}
+
+fn noise(c: &PolicyConfig, batch: usize) -> Noise {
+    let dev = Device::Cpu;
+    Noise {
+        actions: Some(Tensor::randn(0f32, 1f32, (batch, c.chunk, c.action_dim), &dev).unwrap()),
+        tokens: Some(Tensor::randn(0f32, 1f32, (batch, c.video_tokens(), c.token_dim()), &dev).unwrap()),
+    }
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+#[test]
+fn every_preset_has_the_papers_shapes() {
+    for name in PolicyConfig::PRESETS {
+        let mut c = PolicyConfig::preset(name).unwrap();
+        // Fewer layers keep the full-size presets quick; the shapes do not change.
+        c.encoder_layers = 1;
+        c.decoder_layers = 1;
+        let p = random_policy(&c);
+        let obs = observation(&c, 1, 0.0);
+        let encoded = p.encode(&obs).unwrap();
+        assert_eq!(encoded.memory.dims(), &[1, c.memory_tokens(), c.hidden_dim], "{name}");
+        let out = p.imagine(&obs, &noise(&c, 1)).unwrap();
+        assert_eq!(out.actions.dims(), &[1, c.chunk, c.action_dim], "{name}");
+        assert_eq!(out.tokens.unwrap().dims(), &[1, c.video_tokens(), c.token_dim()], "{name}");
+        let range = out.actions_normalized.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+        assert!(range.to_scalar::<f32>().unwrap() <= 1.0 + 1e-5, "{name}: x0 is clipped");
+    }
+    let a = PolicyConfig::preset("aloha").unwrap();
+    assert_eq!((a.memory_tokens(), a.video_tokens(), a.token_dim()), (302, 384, 150));
+}
+
+#[test]
+fn predict_equals_imagine_unless_attention_is_full() {
+    for mask in [AttentionMask::Unidirectional, AttentionMask::Decoupled, AttentionMask::Causal, AttentionMask::Full] {
+        let mut c = PolicyConfig::preset("tiny").unwrap();
+        c.attention = mask;
+        let p = random_policy(&c);
+        let obs = observation(&c, 2, 1.0);
+        let n = noise(&c, 2);
+        let predicted = p.predict(&obs, &n).unwrap();
+        let imagined = p.imagine(&obs, &n).unwrap();
+        let again = p.predict(&obs, &n).unwrap();
+        assert_eq!(max_diff(&predicted.actions, &again.actions), 0.0, "{mask:?}: given noise is deterministic");
+        assert!(predicted.tokens.is_none() && imagined.tokens.is_some());
+        let d = max_diff(&predicted.actions_normalized, &imagined.actions_normalized);
+        if mask == AttentionMask::Full {
+            assert!(d > 1e-4, "full attention mixes the video into the actions");
+            assert!(p.chunk_needs_video());
+        } else {
+            assert!(d < 1e-5, "{mask:?}: predict and imagine differ by {d}");
+            assert!(!p.chunk_needs_video());
+        }
+    }
+}
+
+#[test]
+fn masks_hide_video_from_actions_in_the_model() {
+    // Changing the video noise changes no action under the unidirectional mask.
+    let c = PolicyConfig::preset("tiny").unwrap();
+    let p = random_policy(&c);
+    let obs = observation(&c, 1, 2.0);
+    let a = noise(&c, 1);
+    let mut b = a.clone();
+    b.tokens = Some(Tensor::randn(0f32, 1f32, (1, c.video_tokens(), c.token_dim()), &Device::Cpu).unwrap());
+    let ia = p.imagine(&obs, &a).unwrap();
+    let ib = p.imagine(&obs, &b).unwrap();
+    assert!(max_diff(&ia.actions, &ib.actions) < 1e-5);
+    assert!(max_diff(ia.tokens.as_ref().unwrap(), ib.tokens.as_ref().unwrap()) > 1e-3);
+}
+
+fn synthetic_episodes(c: &PolicyConfig, episodes: usize, frames: usize) -> Vec<TrainingEpisode> {
+    (0..episodes)
+        .map(|e| {
+            let states: Vec<Vec<f32>> =
+                (0..frames).map(|t| (0..c.state_dim).map(|j| ((t + j + e) as f32 * 0.05).sin()).collect()).collect();
+            let actions = states.iter().map(|s| s.iter().map(|x| x * 0.9 + 0.1).collect()).collect();
+            let image = |t: usize| -> Vec<u8> {
+                (0..c.image_height * c.image_width * 3).map(|i| ((i * 7 + t * 13 + e * 31) % 251) as u8).collect()
+            };
+            TrainingEpisode { states, actions, images: vec![(0..frames).map(image).collect()], tokens: None }
+        })
+        .collect()
+}
+
+fn tiny_without_tokens() -> PolicyConfig {
+    let mut c = PolicyConfig::preset("tiny").unwrap();
+    c.train.token_loss_weight = 0.0;
+    c
+}
+
+#[test]
+fn tiny_overfits_one_fixed_batch() {
+    let mut c = tiny_without_tokens();
+    c.train.batch_size = 2;
+    let episodes = synthetic_episodes(&c, 2, 30);
+    let s = NormStats::from_rows(
+        episodes.iter().flat_map(|e| e.states.iter().map(|r| r.as_slice())),
+        episodes.iter().flat_map(|e| e.actions.iter().map(|r| r.as_slice())),
+    )
+    .unwrap();
+    let mut trainer = Trainer::new(c.clone(), s, &Device::Cpu, 7).unwrap();
+    // One batch, its noise and steps fixed: the loss is a deterministic function of the weights.
+    let batch = trainer.sample_batch(&episodes).unwrap();
+    let initial = trainer.loss(&batch, false).unwrap().1;
+    for _ in 0..200 {
+        trainer.train_step(&batch).unwrap();
+    }
+    let last = trainer.loss(&batch, false).unwrap().1;
+    assert!(last <= 0.1 * initial, "loss {initial} → {last}: less than a 90% reduction");
+}
+
+#[test]
+fn checkpoints_round_trip_and_resume() {
+    let c = tiny_without_tokens();
+    let episodes = synthetic_episodes(&c, 1, 25);
+    let mut trainer = Trainer::new(c.clone(), stats(&c), &Device::Cpu, 3).unwrap();
+    for _ in 0..2 {
+        let b = trainer.sample_batch(&episodes).unwrap();
+        trainer.train_step(&b).unwrap();
+    }
+    let dir = tempdir("roundtrip");
+    trainer.save(&dir, Some(1.0)).unwrap();
+    let before = trainer.policy().unwrap();
+    let loaded = Policy::load(&dir, &Device::Cpu).unwrap();
+    let obs = observation(&c, 1, 3.0);
+    let n = noise(&c, 1);
+    let (a, b) = (before.imagine(&obs, &n).unwrap(), loaded.imagine(&obs, &n).unwrap());
+    assert_eq!(max_diff(&a.actions, &b.actions), 0.0);
+    assert_eq!(max_diff(a.tokens.as_ref().unwrap(), b.tokens.as_ref().unwrap()), 0.0);
+    // Resuming continues from the same weights, step and optimiser state.
+    let mut resumed = Trainer::resume(&dir, &Device::Cpu).unwrap();
+    assert_eq!(resumed.step, 2);
+    let batch = trainer.sample_batch(&episodes).unwrap();
+    let r1 = trainer.train_step(&batch).unwrap();
+    let r2 = resumed.train_step(&batch).unwrap();
+    assert_eq!(r1.loss, r2.loss);
+    let (w1, w2) = (trainer.weights(), resumed.weights());
+    let name = "model.transformer.decoder.layers.0.linear1.weight";
+    assert!(max_diff(&w1[name], &w2[name]) < 1e-6, "one more step lands on the same weights");
+    // The state dict uses the public implementation's names.
+    for name in [
+        "model.backbones.0.0.body.conv1.weight",
+        "model.backbones.0.0.body.layer2.0.downsample.1.running_var",
+        "model.input_proj.weight",
+        "model.input_proj_robot_state.weight",
+        "model.latent_out_proj.bias",
+        "model.transformer.encoder.layers.0.self_attn.in_proj_weight",
+        "model.transformer.decoder.layers.1.multihead_attn.out_proj.weight",
+        "model.transformer.decoder.norm.weight",
+        "model.query_embed.weight",
+        "model.additional_pos_embed.weight",
+        "model.denoise_step_pos_embed.weight",
+        "model.transformer.time_embed.2.weight",
+        "model.transformer.action_embed.0.weight",
+        "model.transformer.token_embed.0.weight",
+        "model.action_head.weight",
+        "model.token_head.2.bias",
+    ] {
+        assert!(w1.contains_key(name), "state dict lacks {name}");
+    }
+    assert_eq!(w1["model.transformer.encoder.layers.0.self_attn.in_proj_weight"].dims(), &[96, 32]);
+}
+
+fn tempdir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("foresight-policy-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn saved_tiny(name: &str) -> (std::path::PathBuf, HashMap<String, Tensor>) {
+    let c = tiny_without_tokens();
+    let trainer = Trainer::new(c.clone(), stats(&c), &Device::Cpu, 1).unwrap();
+    let dir = tempdir(name);
+    trainer.save(&dir, None).unwrap();
+    (dir, trainer.weights())
+}
+
+fn load_err(dir: &std::path::Path) -> String {
+    match Policy::load(dir, &Device::Cpu) {
+        Ok(_) => panic!("loaded a broken checkpoint"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn broken_checkpoints_name_the_tensor() {
+    let (dir, mut weights) = saved_tiny("broken");
+    let path = dir.join(checkpoint::WEIGHTS);
+    // Wrong shape and missing tensor, reported together, with the unexpected one.
+    let wrong = "model.action_head.weight";
+    weights.insert(wrong.into(), Tensor::zeros((3, 32), DType::F32, &Device::Cpu).unwrap());
+    weights.remove("model.query_embed.weight");
+    weights.insert("model.encoder.layers.0.linear1.weight".into(), Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap());
+    checkpoint::write_tensors(&weights, &path).unwrap();
+    let e = load_err(&dir);
+    assert!(e.contains("`model.action_head.weight` has shape [3, 32], the model expects [14, 32]"), "{e}");
+    assert!(e.contains("`model.query_embed.weight` is missing"), "{e}");
+    assert!(e.contains("`model.encoder.layers.0.linear1.weight` is not part of the model"), "{e}");
+    assert!(e.contains("model.safetensors"), "{e}");
+
+    // A config that does not match the weights.
+    let (dir, _) = saved_tiny("mismatch");
+    let mut c: PolicyConfig = checkpoint::read_json(&dir.join(checkpoint::CONFIG)).unwrap();
+    c.hidden_dim = 64;
+    checkpoint::write_json(&c, &dir.join(checkpoint::CONFIG)).unwrap();
+    let e = load_err(&dir);
+    assert!(e.contains("the weights do not fit the config") && e.contains("the model expects [64"), "{e}");
+
+    // A broken config and stats name the file and field.
+    let (dir, _) = saved_tiny("config");
+    std::fs::write(dir.join(checkpoint::CONFIG), "{\"preset\": \"tiny\"}").unwrap();
+    let e = load_err(&dir);
+    assert!(e.contains("config.json") && e.contains("missing field `cameras`"), "{e}");
+    let (dir, _) = saved_tiny("stats");
+    let mut s = stats(&tiny_without_tokens());
+    s.action_max.pop();
+    checkpoint::write_json(&s, &dir.join(checkpoint::STATS)).unwrap();
+    let e = load_err(&dir);
+    assert!(e.contains("stats.json") && e.contains("action_max"), "{e}");
+    assert!(matches!(Policy::load(&tempdir("empty"), &Device::Cpu), Err(CheckpointError::File { .. })));
+}
+
+#[test]
+fn the_official_output_layer_ignores_later_layers() {
+    // A checkpoint with 3 decoder layers read at layer 0 equals a 1-layer model.
+    let mut c = tiny_without_tokens();
+    c.decoder_layers = 3;
+    let trainer = Trainer::new(c.clone(), stats(&c), &Device::Cpu, 5).unwrap();
+    let dir = tempdir("official");
+    trainer.save(&dir, None).unwrap();
+    let mut official = c.clone();
+    official.decoder_output_layer = Some(0);
+    checkpoint::write_json(&official, &dir.join(checkpoint::CONFIG)).unwrap();
+    let p0 = Policy::load(&dir, &Device::Cpu).unwrap();
+    let mut one: HashMap<String, Tensor> = trainer.weights();
+    one.retain(|k, _| {
+        !k.starts_with("model.transformer.decoder.layers.1") && !k.starts_with("model.transformer.decoder.layers.2")
+    });
+    let mut single = c.clone();
+    single.decoder_layers = 1;
+    let p1 = Policy::new(checkpoint::model_from_tensors(&single, one, &dir, &Device::Cpu).unwrap(), stats(&c));
+    let obs = observation(&c, 1, 4.0);
+    let n = noise(&c, 1);
+    assert_eq!(max_diff(&p0.predict(&obs, &n).unwrap().actions, &p1.predict(&obs, &n).unwrap().actions), 0.0);
+    // The native read of the last layer differs.
+    let p_last = trainer.policy().unwrap();
+    assert!(max_diff(&p0.predict(&obs, &n).unwrap().actions, &p_last.predict(&obs, &n).unwrap().actions) > 1e-5);
+}
+
+/// The converter (core/scripts/convert_official.py) on a synthetic state
+/// dict with the public names and shapes: its output loads, reads decoder
+/// layer 0 only and uses the official timestep embedding.
+#[test]
+fn converted_official_checkpoints_load() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let venv = root.join(".venv/bin/python");
+    let python = if venv.exists() { venv } else { "python3".into() };
+    let dir = tempdir("converted");
+    let out = std::process::Command::new(&python)
+        .arg(root.join("core/scripts/test_convert_official.py"))
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .expect("python runs");
+    assert!(out.status.success(), "converter failed: {}", String::from_utf8_lossy(&out.stderr));
+    let p = Policy::load(&dir, &Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(p.config.decoder_output_layer, Some(0));
+    assert_eq!(p.config.timestep_embedding, foresight_core::policy::config::TimestepEmbedding::Official);
+    let obs = observation(&p.config, 1, 5.0);
+    let out = p.imagine(&obs, &noise(&p.config, 1)).unwrap();
+    assert_eq!(out.actions.dims(), &[1, p.config.chunk, p.config.action_dim]);
+    let v = out.actions.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(v.iter().all(|x| x.is_finite()));
+}

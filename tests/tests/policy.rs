@@ -1,0 +1,130 @@
+//! The policy through the real binary: train a tiny policy on a recorded
+//! dataset, inspect it with `policy predict`, and let it drive the stand-in
+//! followers in a headless run.
+
+use std::collections::HashMap;
+use std::process::Command;
+use std::time::Duration;
+
+use candle_core::{Device, Tensor};
+use foresight_e2e::*;
+
+fn stderr(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn record_and_train(test: &str) -> (TestSetup, std::path::PathBuf) {
+    let setup =
+        TestSetup::from_asset("standin.toml", test, |t| format!("{t}\n[recorder]\nepisode_s = 2.0\nreset_s = 0.2\n"));
+    let dataset = setup.file("dataset");
+    let out = wait_output(
+        setup.spawn(&["--duration", "30", "--record", dataset.to_str().unwrap(), "--episodes", "1"]),
+        Duration::from_secs(60),
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let ckpt = setup.file("ckpt");
+    let out = Command::new(bin())
+        .args(["train", "--dataset", dataset.to_str().unwrap(), "--preset", "tiny", "--steps", "12"])
+        .args(["--out", ckpt.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let log = stderr(&out);
+    assert!(log.contains("training without video prediction"), "{log}");
+    assert!(log.contains("step 12/12") && log.contains("loss"), "{log}");
+    for f in ["model.safetensors", "config.json", "stats.json", "training.json", "optimizer.safetensors"] {
+        assert!(ckpt.join(f).exists(), "{f} missing");
+    }
+    (setup, ckpt)
+}
+
+#[test]
+fn a_trained_policy_predicts_resumes_and_drives_the_followers() {
+    let _serial = serial();
+    let (setup, ckpt) = record_and_train("policy");
+    let config = read_json(&ckpt.join("config.json"));
+    let (chunk, dim) = (config["chunk"].as_u64().unwrap() as usize, config["action_dim"].as_u64().unwrap() as usize);
+    assert_eq!(dim, 14, "the dataset's action size");
+
+    // Resume continues the step count.
+    let out = Command::new(bin())
+        .args(["train", "--dataset", setup.file("dataset").to_str().unwrap(), "--resume", "--steps", "14"])
+        .args(["--out", ckpt.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(read_json(&ckpt.join("training.json"))["step"], 14);
+
+    // predict with given noise is deterministic; imagine adds the tokens.
+    let dev = Device::Cpu;
+    let mut input = HashMap::new();
+    input.insert("image".to_string(), Tensor::rand(0f32, 1f32, (2, 1, 3, 80, 120), &dev).unwrap());
+    input.insert("qpos".to_string(), Tensor::randn(0f32, 1f32, (2, 14), &dev).unwrap());
+    input.insert("noise".to_string(), Tensor::randn(0f32, 1f32, (2, chunk, dim), &dev).unwrap());
+    let in_path = setup.file("in.safetensors");
+    candle_core::safetensors::save(&input, &in_path).unwrap();
+    let predict = |out: &str, imagine: bool| {
+        let mut cmd = Command::new(bin());
+        cmd.args(["policy", "predict", "--checkpoint", ckpt.to_str().unwrap(), "--input", in_path.to_str().unwrap()]);
+        cmd.args(["--output", setup.file(out).to_str().unwrap()]);
+        if imagine {
+            cmd.arg("--imagine");
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        candle_core::safetensors::load(setup.file(out), &dev).unwrap()
+    };
+    let a = predict("a.safetensors", false);
+    let b = predict("b.safetensors", false);
+    assert_eq!(a["actions"].dims(), &[2, chunk, dim]);
+    assert_eq!(a["actions"].to_vec3::<f32>().unwrap(), b["actions"].to_vec3::<f32>().unwrap());
+    let n = a["actions_normalized"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(n.iter().all(|x| x.abs() <= 1.0 + 1e-5));
+    assert!(!a.contains_key("tokens"));
+    let i = predict("i.safetensors", true);
+    assert_eq!(i["tokens"].dims()[0], 2);
+    let (pa, ia) = (a["actions"].to_vec3::<f32>().unwrap(), i["actions"].to_vec3::<f32>().unwrap());
+    let d = pa
+        .iter()
+        .flatten()
+        .flatten()
+        .zip(ia.iter().flatten().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(d < 1e-4, "unidirectional attention: imagine's actions equal predict's ({d})");
+
+    // A run in policy mode: chunks arrive, the followers move, the report has the latency.
+    let report = setup.file("run.json");
+    let out = wait_output(
+        setup.spawn(&["--policy", ckpt.to_str().unwrap(), "--duration", "6", "--report", report.to_str().unwrap()]),
+        Duration::from_secs(60),
+    );
+    let r = read_json(&report);
+    assert!(out.status.success(), "{}\n{:#}", stderr(&out), r["failures"]);
+    let chunks = r["policy"]["chunks"].as_u64().unwrap();
+    assert!(chunks >= 3, "{:#}", r["policy"]);
+    let p50 = r["policy"]["inference_ms"]["p50"].as_f64().unwrap();
+    assert!(p50 > 0.0 && p50 < 2000.0, "{:#}", r["policy"]);
+    let modes: Vec<&str> = r["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|e| e["what"].as_str())
+        .filter(|w| w.starts_with("mode "))
+        .collect();
+    assert_eq!(modes.first(), Some(&"mode policy"), "starts in policy mode: {modes:?}");
+}
+
+#[test]
+fn a_broken_policy_checkpoint_stops_the_run_at_once() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("standin.toml", "policy-broken", |t| t);
+    let ckpt = setup.file("ckpt");
+    std::fs::create_dir_all(&ckpt).unwrap();
+    std::fs::write(ckpt.join("config.json"), "{\"preset\": \"tiny\"}").unwrap();
+    let out =
+        wait_output(setup.spawn(&["--policy", ckpt.to_str().unwrap(), "--duration", "5"]), Duration::from_secs(30));
+    assert!(!out.status.success());
+    let e = stderr(&out);
+    assert!(e.contains("config.json") && e.contains("missing field"), "{e}");
+}
