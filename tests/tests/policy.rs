@@ -93,10 +93,13 @@ fn a_trained_policy_predicts_resumes_and_drives_the_followers() {
         .fold(0f32, f32::max);
     assert!(d < 1e-4, "unidirectional attention: imagine's actions equal predict's ({d})");
 
-    // A run in policy mode: chunks arrive, the followers move, the report has the latency.
-    let report = setup.file("run.json");
+    // A run in policy mode, e-stopped and resumed by the operator: chunks
+    // arrive, the e-stop reaches both followers, the report has the latency.
+    let (report, control) = (setup.file("run.json"), setup.file("control.txt"));
+    std::fs::write(&control, "2 estop\n3.5 policy\n").unwrap();
+    let args = ["--policy", ckpt.to_str().unwrap(), "--duration", "6", "--report", report.to_str().unwrap()];
     let out = wait_output(
-        setup.spawn(&["--policy", ckpt.to_str().unwrap(), "--duration", "6", "--report", report.to_str().unwrap()]),
+        setup.spawn(&[&args[..], &["--control", control.to_str().unwrap()]].concat()),
         Duration::from_secs(60),
     );
     let r = read_json(&report);
@@ -112,7 +115,9 @@ fn a_trained_policy_predicts_resumes_and_drives_the_followers() {
         .filter_map(|e| e["what"].as_str())
         .filter(|w| w.starts_with("mode "))
         .collect();
-    assert_eq!(modes.first(), Some(&"mode policy"), "starts in policy mode: {modes:?}");
+    assert_eq!(modes, ["mode policy", "mode estop", "mode policy", "mode hold"], "{:#}", r["events"]);
+    let acks = r["events"].as_array().unwrap().iter().filter(|e| e["what"] == "follower e-stopped").count();
+    assert_eq!(acks, 2, "both followers acknowledge the e-stop: {:#}", r["events"]);
 }
 
 #[test]

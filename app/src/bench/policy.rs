@@ -117,7 +117,7 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
     let tiny_rate = train_rate(&tiny, o.train_steps.max(10), &dev)?;
     let mut full = c.clone();
     full.train.batch_size = o.train_batch;
-    let full_rate = train_rate(&full, o.train_steps.min(3).max(1), &dev)?;
+    let full_rate = train_rate(&full, o.train_steps.clamp(1, 3), &dev)?;
     let p50 = |v: &serde_json::Value| v["p50"].as_f64().unwrap_or(f64::NAN);
     let out = json!({
         "preset": c.preset,

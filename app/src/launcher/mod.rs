@@ -124,8 +124,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(dir) = &args.policy {
         let dir = std::path::absolute(dir).with_context(|| format!("--policy {}", dir.display()))?;
-        // Checked here so a bad checkpoint fails the run at once, not in a restarting node.
-        foresight_core::policy::checkpoint::read_config(&dir)?;
         let spec = setup.policy.get_or_insert(foresight_core::setup::PolicySpec {
             checkpoint: dir.clone(),
             start: true,
@@ -136,6 +134,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         });
         spec.checkpoint = dir;
         spec.start = true;
+    }
+    if let Some(dir) = setup.policy_checkpoint() {
+        // Checked here so a bad checkpoint fails the run at once, not in a restarting node.
+        foresight_core::policy::checkpoint::read_config(&dir).context("policy")?;
     }
     if !args.headless {
         let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();

@@ -254,10 +254,10 @@ impl PolicyConfig {
         if !self.cameras.contains(&self.video_camera) {
             return err("video_camera", format!("`{}` is not one of `cameras`", self.video_camera));
         }
-        if self.hidden_dim == 0 || self.hidden_dim % self.heads.max(1) != 0 || self.heads == 0 {
+        if self.hidden_dim == 0 || !self.hidden_dim.is_multiple_of(self.heads.max(1)) || self.heads == 0 {
             return err("hidden_dim", format!("{} must be a multiple of heads ({})", self.hidden_dim, self.heads));
         }
-        if self.hidden_dim % 4 != 0 {
+        if !self.hidden_dim.is_multiple_of(4) {
             return err("hidden_dim", "must be a multiple of 4 (sine positions)".into());
         }
         for (name, v) in [
@@ -287,7 +287,7 @@ impl PolicyConfig {
         }
         let v = &self.video;
         let per_latent = v.frame_stride * v.temporal_compression;
-        if per_latent == 0 || v.predict_frames % per_latent != 0 || v.predict_frames == 0 {
+        if per_latent == 0 || !v.predict_frames.is_multiple_of(per_latent) || v.predict_frames == 0 {
             return err(
                 "video.predict_frames",
                 format!(
@@ -297,7 +297,7 @@ impl PolicyConfig {
             );
         }
         let s = v.spatial_compression * v.patch;
-        if s == 0 || self.image_height % s != 0 || self.image_width % s != 0 {
+        if s == 0 || !self.image_height.is_multiple_of(s) || !self.image_width.is_multiple_of(s) {
             return err(
                 "image_height",
                 format!(
@@ -306,7 +306,9 @@ impl PolicyConfig {
                 ),
             );
         }
-        if self.diffusion.inference_steps == 0 || self.diffusion.train_steps % self.diffusion.inference_steps != 0 {
+        if self.diffusion.inference_steps == 0
+            || !self.diffusion.train_steps.is_multiple_of(self.diffusion.inference_steps)
+        {
             return err(
                 "diffusion.inference_steps",
                 format!("{} must divide train_steps ({})", self.diffusion.inference_steps, self.diffusion.train_steps),

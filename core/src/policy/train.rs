@@ -279,8 +279,10 @@ impl Trainer {
     }
 }
 
+type Params = Vec<(String, Var)>;
+
 /// (backbone convolutions, everything else); frozen BatchNorm buffers are in neither.
-fn split_params(varmap: &VarMap) -> (Vec<(String, Var)>, Vec<(String, Var)>) {
+fn split_params(varmap: &VarMap) -> (Params, Params) {
     let mut all: Vec<(String, Var)> =
         varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     all.sort_by(|a, b| a.0.cmp(&b.0));
