@@ -275,7 +275,8 @@ fn the_official_output_layer_ignores_later_layers() {
     official.decoder_output_layer = Some(0);
     checkpoint::write_json(&official, &dir.join(checkpoint::CONFIG)).unwrap();
     let p0 = Policy::load(&dir, &Device::Cpu).unwrap();
-    let mut one: HashMap<String, Tensor> = trainer.weights();
+    // Plain tensors, as loaded from a file (not the trainer's variables).
+    let mut one: HashMap<String, Tensor> = trainer.weights().into_iter().map(|(k, v)| (k, v.detach())).collect();
     one.retain(|k, _| {
         !k.starts_with("model.transformer.decoder.layers.1") && !k.starts_with("model.transformer.decoder.layers.2")
     });

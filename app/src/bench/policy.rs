@@ -1,4 +1,4 @@
-//! `foresight bench policy`: latency of `predict` (observation encoded once),
+//! `foresight bench policy`: latency of the observation encoding, of `predict` (encoded once),
 //! `imagine`, predict with the encoder re-run at every denoising step (the
 //! public implementation's way), an imported checkpoint's predict
 //! (`decoder_output_layer = 0`), and training steps per second.
@@ -98,6 +98,8 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
             eprintln!("{what} …")
         }
     };
+    say("encode (backbone + encoder + cached cross-attention keys/values)");
+    let encode = time_ms(o.runs, || p.encode(&obs).map(drop).map_err(Into::into))?;
     say("predict");
     let predict = time_ms(o.runs, || p.predict(&obs, &noise).map(drop).map_err(Into::into))?;
     say("imagine");
@@ -123,6 +125,7 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         "preset": c.preset,
         "device": format!("{dev:?}"),
         "threads": candle_core::utils::get_num_threads(),
+        "encode_ms": encode,
         "predict_ms": predict,
         "imagine_ms": imagine,
         "predict_recompute_encoder_ms": recompute,
