@@ -441,16 +441,28 @@ impl EpisodeRecorder {
     }
 
     /// Stops recording: flushes the videos and computes the statistics.
+    /// When a video cannot be flushed (a full disk), the episode's staged
+    /// files go, so nothing of it is left for the dataset check to find.
     pub fn finish(mut self) -> Result<FinishedEpisode, DataError> {
         let finished_at = Instant::now();
         let n = self.rows.len();
-        for (k, enc) in std::mem::take(&mut self.encoders).into_iter().enumerate() {
-            let frames = enc.finish()?;
-            if frames as usize != n {
-                return Err(DataError::Video(format!(
-                    "episode {}: camera {k} encoded {frames} of {n} frames",
-                    self.index
-                )));
+        let mut encoders = std::mem::take(&mut self.encoders).into_iter().enumerate();
+        while let Some((k, enc)) = encoders.next() {
+            let flushed = match enc.finish() {
+                Ok(frames) if frames as usize == n => Ok(()),
+                Ok(frames) => {
+                    Err(DataError::Video(format!("episode {}: camera {k} encoded {frames} of {n} frames", self.index)))
+                }
+                Err(e) => Err(e),
+            };
+            if let Err(e) = flushed {
+                // The other cameras' encoders stop first: nothing writes into what goes.
+                drop(encoders);
+                let _ = std::fs::remove_dir_all(&self.staging);
+                if let Some(parent) = self.staging.parent() {
+                    let _ = std::fs::remove_dir(parent);
+                }
+                return Err(e);
             }
         }
         let mut stats = DatasetStats::default();
