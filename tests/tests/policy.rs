@@ -133,3 +133,51 @@ fn a_broken_policy_checkpoint_stops_the_run_at_once() {
     let e = stderr(&out);
     assert!(e.contains("config.json") && e.contains("missing field"), "{e}");
 }
+
+#[test]
+fn act_hdf5_episodes_train_and_bad_cameras_are_named() {
+    use foresight_data::{CameraFrames, Episode};
+    let dir = scratch("policy-hdf5");
+    std::fs::create_dir_all(dir.join("act")).unwrap();
+    for k in 0..2 {
+        let n = 12;
+        let e = Episode {
+            index: k,
+            task: String::new(),
+            fps: 50,
+            timestamps: vec![],
+            states: (0..n).map(|i| vec![i as f32 * 0.1; 6]).collect(),
+            actions: (0..n).map(|i| vec![i as f32 * 0.1 + 0.05; 6]).collect(),
+            images: vec![CameraFrames {
+                camera: "top".into(),
+                width: 64,
+                height: 48,
+                frames: (0..n).map(|i| vec![(i * 20) as u8; 64 * 48 * 3]).collect(),
+            }],
+        };
+        foresight_data::hdf5::write_act_episode(&dir.join(format!("act/episode_{k}.hdf5")), &e).unwrap();
+    }
+    let train = |extra: &[&str]| {
+        Command::new(bin())
+            .args(["train", "--dataset", dir.join("act").to_str().unwrap(), "--preset", "tiny", "--steps", "3"])
+            .args(["--out", dir.join("ckpt").to_str().unwrap()])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = train(&[]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let config = read_json(&dir.join("ckpt/config.json"));
+    assert_eq!(
+        (config["state_dim"].as_u64(), config["action_dim"].as_u64()),
+        (Some(6), Some(6)),
+        "sizes follow the data"
+    );
+    let stats = read_json(&dir.join("ckpt/stats.json"));
+    assert!((stats["action_max"][0].as_f64().unwrap() - 1.15).abs() < 1e-5, "{stats}");
+
+    let out = train(&["--camera", "wrist"]);
+    assert!(!out.status.success());
+    let e = stderr(&out);
+    assert!(e.contains("no camera `wrist`") && e.contains("top"), "{e}");
+}
