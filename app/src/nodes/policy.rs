@@ -151,6 +151,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     let mut prefetch = spec.as_ref().and_then(|p| p.prefetch_actions).unwrap_or(config.chunk / 2).max(1);
     let fixed_prefetch = spec.as_ref().and_then(|p| p.prefetch_actions).is_some();
     let mut ran_out = 0u64;
+    // Latest inference times: imagination must not make the next chunk late.
+    let (mut predict_took, mut imagine_took) = (Duration::ZERO, None::<Duration>);
 
     while !signals::stop_requested() {
         let now = if lockstep {
@@ -185,8 +187,10 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             in_flight = false;
             if answer.imagine {
                 tracing::debug!("imagined in {:.0} ms", answer.took.as_secs_f64() * 1e3);
+                imagine_took = Some(answer.took);
                 continue;
             }
+            predict_took = answer.took;
             let took_ms = answer.took.as_secs_f64() * 1e3;
             latency_ms.push(took_ms);
             if !fixed_prefetch {
@@ -208,7 +212,12 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         let remaining = running.as_ref().map_or(0, |r| r.chunk.len().saturating_sub(r.next));
         if ready && !in_flight {
             let want_chunk = mode == Mode::Policy && remaining <= prefetch;
-            let want_imagination = imagine_hz > 0.0 && last_imagine.elapsed().as_secs_f64() >= 1.0 / imagine_hz;
+            // In policy mode only while the current chunk outlasts an imagination
+            // plus the next prediction (imagine is about 3× predict).
+            let imagine_cost = imagine_took.unwrap_or(predict_took * 3) + predict_took;
+            let fits =
+                mode != Mode::Policy || Duration::from_nanos(remaining as u64 * period_ns) > imagine_cost.mul_f64(1.5);
+            let want_imagination = fits && imagine_hz > 0.0 && last_imagine.elapsed().as_secs_f64() >= 1.0 / imagine_hz;
             if want_chunk || want_imagination {
                 let mut images = Vec::with_capacity(frames.len() * 3 * config.image_height * config.image_width);
                 for f in frames.iter().flatten() {

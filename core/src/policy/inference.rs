@@ -85,13 +85,6 @@ impl Policy {
         }
     }
 
-    fn denormalize(&self, normalized: &Tensor) -> Result<Tensor> {
-        let lo = Tensor::new(self.stats.action_min.as_slice(), normalized.device())?;
-        let hi = Tensor::new(self.stats.action_max.as_slice(), normalized.device())?;
-        let range = (hi - &lo)?.clamp(1e-4f32, f32::MAX)?;
-        ((normalized + 1.0)? / 2.0)?.broadcast_mul(&range)?.broadcast_add(&lo)
-    }
-
     /// Runs the sampler from `obs`, encoded once (`encoded`) or, when it is
     /// `None`, re-encoded at every step as the public implementation does.
     fn sample(
@@ -125,23 +118,13 @@ impl Policy {
                 tokens = Some(self.ddim.step(x0, x, t)?);
             }
         }
-        let tokens = match tokens {
-            Some(t) => Some(self.denormalize_tokens(&t)?),
-            None => None,
+        let s = &self.stats;
+        let tokens = match (tokens, &s.token_min, &s.token_max) {
+            (Some(t), Some(lo), Some(hi)) => Some(from_unit_range(&t, lo, hi)?),
+            (t, _, _) => t,
         };
-        Ok(Prediction { actions: self.denormalize(&actions)?, actions_normalized: actions, tokens })
-    }
-
-    fn denormalize_tokens(&self, t: &Tensor) -> Result<Tensor> {
-        match (&self.stats.token_min, &self.stats.token_max) {
-            (Some(lo), Some(hi)) => {
-                let lo = Tensor::new(lo.as_slice(), t.device())?;
-                let hi = Tensor::new(hi.as_slice(), t.device())?;
-                let range = (hi - &lo)?.clamp(1e-4f32, f32::MAX)?;
-                ((t + 1.0)? / 2.0)?.broadcast_mul(&range)?.broadcast_add(&lo)
-            }
-            _ => Ok(t.clone()),
-        }
+        let raw = from_unit_range(&actions, &s.action_min, &s.action_max)?;
+        Ok(Prediction { actions: raw, actions_normalized: actions, tokens })
     }
 
     /// An action chunk: the observation is encoded once and only the action
@@ -179,4 +162,12 @@ impl Policy {
     pub fn predict_recomputing_encoder(&self, obs: &Observation, noise: &Noise) -> Result<Prediction> {
         self.sample(obs, None, noise, false)
     }
+}
+
+/// Undoes the min–max normalisation to [-1, 1] over the last dimension.
+fn from_unit_range(x: &Tensor, lo: &[f32], hi: &[f32]) -> Result<Tensor> {
+    let lo = Tensor::new(lo, x.device())?;
+    let hi = Tensor::new(hi, x.device())?;
+    let range = (hi - &lo)?.clamp(1e-4f32, f32::MAX)?;
+    ((x + 1.0)? / 2.0)?.broadcast_mul(&range)?.broadcast_add(&lo)
 }
