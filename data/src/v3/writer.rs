@@ -254,9 +254,7 @@ impl DatasetWriter {
         self.stats.merge(&ep.stats);
         self.totals = Totals { episodes: ep.index + 1, frames: from + n, tasks: self.tasks.len() };
         self.write_meta()?;
-        let _ = std::fs::remove_dir_all(&ep.staging);
-        // Only succeeds when no other episode is recording.
-        let _ = std::fs::remove_dir(self.root.join(".staging"));
+        remove_staged(&ep.staging);
         Ok(EpisodeSummary {
             index: ep.index,
             task: ep.task,
@@ -301,6 +299,15 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
     let mut f = std::fs::File::create(path).map_err(|e| DataError::file(path, e))?;
     f.write_all(bytes).map_err(|e| DataError::file(path, e))?;
     f.sync_all().map_err(|e| DataError::file(path, e))
+}
+
+/// Removes an episode's staging directory, and `.staging` itself when that
+/// was the last one (it stays while another episode is recording).
+fn remove_staged(staging: &Path) {
+    let _ = std::fs::remove_dir_all(staging);
+    if let Some(parent) = staging.parent() {
+        let _ = std::fs::remove_dir(parent);
+    }
 }
 
 fn move_into(from: &Path, to: &Path) -> Result<(), DataError> {
@@ -458,10 +465,7 @@ impl EpisodeRecorder {
             if let Err(e) = flushed {
                 // The other cameras' encoders stop first: nothing writes into what goes.
                 drop(encoders);
-                let _ = std::fs::remove_dir_all(&self.staging);
-                if let Some(parent) = self.staging.parent() {
-                    let _ = std::fs::remove_dir(parent);
-                }
+                remove_staged(&self.staging);
                 return Err(e);
             }
         }
