@@ -118,12 +118,11 @@ impl Policy {
                 tokens = Some(self.ddim.step(x0, x, t)?);
             }
         }
-        let s = &self.stats;
-        let tokens = match (tokens, &s.token_min, &s.token_max) {
-            (Some(t), Some(lo), Some(hi)) => Some(from_unit_range(&t, lo, hi)?),
-            (t, _, _) => t,
+        let tokens = match tokens {
+            Some(t) => Some(self.stats.denormalize_tokens(&t)?),
+            None => None,
         };
-        let raw = from_unit_range(&actions, &s.action_min, &s.action_max)?;
+        let raw = self.stats.denormalize_actions(&actions)?;
         Ok(Prediction { actions: raw, actions_normalized: actions, tokens })
     }
 
@@ -162,12 +161,4 @@ impl Policy {
     pub fn predict_recomputing_encoder(&self, obs: &Observation, noise: &Noise) -> Result<Prediction> {
         self.sample(obs, None, noise, false)
     }
-}
-
-/// Undoes the min–max normalisation to [-1, 1] over the last dimension.
-fn from_unit_range(x: &Tensor, lo: &[f32], hi: &[f32]) -> Result<Tensor> {
-    let lo = Tensor::new(lo, x.device())?;
-    let hi = Tensor::new(hi, x.device())?;
-    let range = (hi - &lo)?.clamp(1e-4f32, f32::MAX)?;
-    ((x + 1.0)? / 2.0)?.broadcast_mul(&range)?.broadcast_add(&lo)
 }

@@ -2,6 +2,7 @@
 //! with the checkpoint: qpos mean/std, actions (and video-token dims)
 //! min–max to [-1, 1].
 
+use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 /// Smallest std and min–max range used, so constant dimensions stay finite.
@@ -77,10 +78,6 @@ impl NormStats {
         minmax(action, &self.action_min, &self.action_max)
     }
 
-    pub fn denormalize_action(&self, action: &[f32]) -> Vec<f32> {
-        unminmax(action, &self.action_min, &self.action_max)
-    }
-
     pub fn normalize_tokens(&self, token: &[f32]) -> Vec<f32> {
         match (&self.token_min, &self.token_max) {
             (Some(lo), Some(hi)) => {
@@ -91,13 +88,16 @@ impl NormStats {
         }
     }
 
-    pub fn denormalize_tokens(&self, token: &[f32]) -> Vec<f32> {
+    /// Actions `[…, action_dim]` from [-1, 1] back to raw units.
+    pub fn denormalize_actions(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        from_unit_range(x, &self.action_min, &self.action_max)
+    }
+
+    /// Tokens `[…, token_dim]` back from [-1, 1]; as they are without token statistics.
+    pub fn denormalize_tokens(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         match (&self.token_min, &self.token_max) {
-            (Some(lo), Some(hi)) => {
-                let d = lo.len();
-                token.chunks(d).flat_map(|t| unminmax(t, lo, hi)).collect()
-            }
-            _ => token.to_vec(),
+            (Some(lo), Some(hi)) => from_unit_range(x, lo, hi),
+            _ => Ok(x.clone()),
         }
     }
 
@@ -132,8 +132,12 @@ fn minmax(x: &[f32], lo: &[f32], hi: &[f32]) -> Vec<f32> {
     x.iter().zip(lo).zip(hi).map(|((x, l), h)| 2.0 * (x - l) / (h - l).max(MIN_RANGE) - 1.0).collect()
 }
 
-fn unminmax(x: &[f32], lo: &[f32], hi: &[f32]) -> Vec<f32> {
-    x.iter().zip(lo).zip(hi).map(|((x, l), h)| (x + 1.0) / 2.0 * (h - l).max(MIN_RANGE) + l).collect()
+/// The inverse of `minmax` over the last dimension.
+fn from_unit_range(x: &Tensor, lo: &[f32], hi: &[f32]) -> candle_core::Result<Tensor> {
+    let lo = Tensor::new(lo, x.device())?;
+    let hi = Tensor::new(hi, x.device())?;
+    let range = (hi - &lo)?.clamp(MIN_RANGE, f32::MAX)?;
+    ((x + 1.0)? / 2.0)?.broadcast_mul(&range)?.broadcast_add(&lo)
 }
 
 #[cfg(test)]
@@ -149,7 +153,8 @@ mod tests {
         assert_eq!(s.qpos_std, vec![1.0, MIN_STD]);
         assert_eq!(s.normalize_action(&[-1.0, 5.0]), vec![-1.0, -1.0]);
         assert_eq!(s.normalize_action(&[3.0, 5.0])[0], 1.0);
-        let back = s.denormalize_action(&s.normalize_action(&[0.5, 5.0]));
+        let unit = Tensor::new(s.normalize_action(&[0.5, 5.0]).as_slice(), &candle_core::Device::Cpu).unwrap();
+        let back = s.denormalize_actions(&unit).unwrap().to_vec1::<f32>().unwrap();
         assert!((back[0] - 0.5).abs() < 1e-6 && (back[1] - 5.0).abs() < 1e-6);
         assert!(s.check(2, 2, 150).is_ok());
         assert!(s.check(14, 2, 150).unwrap_err().contains("qpos_mean"));
