@@ -124,14 +124,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(dir) = &args.policy {
         let dir = std::path::absolute(dir).with_context(|| format!("--policy {}", dir.display()))?;
-        let spec = setup.policy.get_or_insert(foresight_core::setup::PolicySpec {
-            checkpoint: dir.clone(),
-            start: true,
-            imagine_hz: 0.5,
-            prefetch_actions: None,
-            restart: Default::default(),
-            max_restarts: 0,
-        });
+        let spec = setup.policy.get_or_insert_with(|| foresight_core::setup::PolicySpec::new(dir.clone()));
         spec.checkpoint = dir;
         spec.start = true;
     }

@@ -15,7 +15,7 @@ use foresight_core::clock::{now_ns, Ticker};
 use foresight_core::msg::{ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, Mode, PixelFormat};
 use foresight_core::policy::train::{resize_rgb, shifted_chw};
 use foresight_core::policy::{Noise, Observation, Policy};
-use foresight_core::setup::Setup;
+use foresight_core::setup::{PolicySpec, Setup};
 
 use crate::signals;
 
@@ -72,8 +72,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     let device = device();
     let policy = Policy::load(&dir, &device).with_context(|| format!("policy checkpoint {}", dir.display()))?;
     let config = policy.config.clone();
-    let spec = setup.policy.clone();
-    let imagine_hz = spec.as_ref().map_or(0.5, |p| p.imagine_hz);
+    // The node reads the setup file; `--policy DIR` alone leaves it without [policy].
+    let spec = setup.policy.clone().unwrap_or_else(|| PolicySpec::new(dir.clone()));
 
     let mut cameras: Vec<SliceSubscriber<FrameHeader>> = Vec::new();
     let known: Vec<String> = setup.cameras().into_iter().map(|c| c.name).collect();
@@ -148,8 +148,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     let mut in_flight = false;
     let mut latency_ms: Vec<f64> = Vec::new();
     let mut last_imagine = Instant::now();
-    let mut prefetch = spec.as_ref().and_then(|p| p.prefetch_actions).unwrap_or(config.chunk / 2).max(1);
-    let fixed_prefetch = spec.as_ref().and_then(|p| p.prefetch_actions).is_some();
+    let mut prefetch = spec.prefetch_actions.unwrap_or(config.chunk / 2).max(1);
     let mut ran_out = 0u64;
     // Latest inference times: imagination must not make the next chunk late.
     let (mut predict_took, mut imagine_took) = (Duration::ZERO, None::<Duration>);
@@ -193,7 +192,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             predict_took = answer.took;
             let took_ms = answer.took.as_secs_f64() * 1e3;
             latency_ms.push(took_ms);
-            if !fixed_prefetch {
+            if spec.prefetch_actions.is_none() {
                 // Start the next inference early enough for it to finish, with margin.
                 let need = (answer.took.as_nanos() as f64 * 1.5 / period_ns as f64).ceil() as usize + 1;
                 prefetch = need.clamp(1, config.chunk.saturating_sub(1).max(1));
@@ -217,7 +216,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             let imagine_cost = imagine_took.unwrap_or(predict_took * 3) + predict_took;
             let fits =
                 mode != Mode::Policy || Duration::from_nanos(remaining as u64 * period_ns) > imagine_cost.mul_f64(1.5);
-            let want_imagination = fits && imagine_hz > 0.0 && last_imagine.elapsed().as_secs_f64() >= 1.0 / imagine_hz;
+            let want_imagination =
+                fits && spec.imagine_hz > 0.0 && last_imagine.elapsed().as_secs_f64() >= 1.0 / spec.imagine_hz;
             if want_chunk || want_imagination {
                 let mut images = Vec::with_capacity(frames.len() * 3 * config.image_height * config.image_width);
                 for f in frames.iter().flatten() {

@@ -426,3 +426,18 @@ pub struct PolicySpec {
 fn default_imagine_hz() -> f64 {
     0.5
 }
+
+impl PolicySpec {
+    /// A checkpoint with every other field at its default (what `--policy DIR`
+    /// gives a setup without `[policy]`).
+    pub fn new(checkpoint: PathBuf) -> Self {
+        Self {
+            checkpoint,
+            start: false,
+            imagine_hz: default_imagine_hz(),
+            prefetch_actions: None,
+            restart: Restart::default(),
+            max_restarts: 0,
+        }
+    }
+}
