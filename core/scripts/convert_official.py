@@ -20,10 +20,12 @@ import json
 import os
 import pickle
 import re
-import struct
 import sys
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from safetensors_np import safetensors_bytes, write_atomic  # noqa: E402
 
 BODY = "model.backbones.0.0.body."
 BN = ("weight", "bias", "running_mean", "running_var")
@@ -108,27 +110,6 @@ def count_layers(names, stack):
 
 def predict_frames(chunk):
     return 40 if chunk >= 40 else max(20, chunk // 20 * 20)
-
-
-def write_atomic(path, data):
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def safetensors_bytes(tensors, metadata=None):
-    header, offset = {}, 0
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
-    for name in sorted(tensors):
-        size = tensors[name].size * 4
-        header[name] = {"dtype": "F32", "shape": list(tensors[name].shape), "data_offsets": [offset, offset + size]}
-        offset += size
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-(8 + len(text)) % 8)
-    body = b"".join(np.ascontiguousarray(tensors[n], dtype="<f4").tobytes() for n in sorted(tensors))
-    return struct.pack("<Q", len(text)) + text + body
 
 
 def convert(state_dict, stats, out_dir, heads=8, image_size=(480, 640), cameras=("top",),

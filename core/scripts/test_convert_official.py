@@ -10,7 +10,6 @@ import contextlib
 import io
 import json
 import os
-import struct
 import sys
 import tempfile
 import unittest
@@ -19,6 +18,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import convert_official  # noqa: E402
+from safetensors_np import read_safetensors  # noqa: E402
 
 D, HEADS, FF, WIDTH, ENC, DEC, CHUNK, STATE, ACTION = 32, 2, 64, 8, 1, 3, 20, 14, 14
 BODY = "model.backbones.0.0.body."
@@ -108,15 +108,6 @@ def run(sd, st, out, **kw):
     kw = {"heads": HEADS, "image_size": (80, 120), **kw}
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         return convert_official.convert(sd, st, out, **kw)
-
-
-def read_safetensors(path):
-    with open(path, "rb") as f:
-        raw = f.read()
-    (n,) = struct.unpack("<Q", raw[:8])
-    header = json.loads(raw[8:8 + n])
-    header.pop("__metadata__", None)
-    return n, header, raw[8 + n:]
 
 
 class ConvertTest(unittest.TestCase):

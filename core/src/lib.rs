@@ -14,5 +14,6 @@ pub mod python;
 pub mod robots;
 pub mod setup;
 pub mod stats;
+pub mod weights;
 
 pub use msg::{ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat};
