@@ -14,6 +14,7 @@ pub mod python;
 pub mod robots;
 pub mod setup;
 pub mod stats;
+pub mod tokenizer;
 pub mod weights;
 
 pub use msg::{ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat};

@@ -152,7 +152,7 @@ fn max_pool_3x3_stride_2(x: &Tensor, train: bool) -> Result<Tensor> {
 /// convolution gradient is slow on the CPU (a naive transposed convolution)
 /// and wrong when height and width need different output paddings (a
 /// stride-2 convolution of an 80×120 map), so training uses this one.
-fn conv2d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
+pub(crate) fn conv2d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
     let (b, c, h, wd) = x.dims4()?;
     let (c_out, _, k, _) = w.dims4()?;
     let oh = (h + 2 * padding - k) / stride + 1;
