@@ -115,7 +115,7 @@ pub fn predict(checkpoint: &Path, input: &Path, output: &Path, imagine: bool) ->
     Ok(())
 }
 
-fn open_dataset(dir: &Path) -> anyhow::Result<Box<dyn EpisodeSource>> {
+pub(crate) fn open_dataset(dir: &Path) -> anyhow::Result<Box<dyn EpisodeSource>> {
     if dir.join("meta").join("info.json").exists() {
         return Ok(Box::new(foresight_data::v3::Dataset::open(dir)?));
     }

@@ -6,3 +6,4 @@ pub mod control;
 pub mod policy;
 pub mod record;
 pub mod sim;
+pub mod tokenizer;

@@ -40,7 +40,7 @@ fn observation(c: &PolicyConfig, dev: &Device) -> anyhow::Result<Observation> {
     })
 }
 
-fn time_ms(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<serde_json::Value> {
+pub(crate) fn time_ms(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<serde_json::Value> {
     f()?; // warm-up: allocations, thread pools
     let mut ms = Vec::with_capacity(runs);
     for _ in 0..runs {
