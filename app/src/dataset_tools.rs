@@ -40,6 +40,16 @@ pub enum DatasetCommand {
         episode: usize,
         #[arg(long)]
         out: PathBuf,
+        /// Also log what this policy imagines (`policy/imagined`) beside the
+        /// real future frames (`policy/real_future`) and their PSNR.
+        #[arg(long)]
+        policy: Option<PathBuf>,
+        /// The tokenizer that decodes the imagined codes (default: `<policy>/tokenizer`).
+        #[arg(long, requires = "policy")]
+        tokenizer: Option<PathBuf>,
+        /// Imagine at every N-th frame.
+        #[arg(long, default_value_t = 25)]
+        imagine_every: usize,
     },
     /// Check a dataset (schema, counts, index continuity, video frames and
     /// times); with --repair, remove what a crash left. Exit 1 when a
@@ -130,7 +140,7 @@ pub fn run(cmd: &DatasetCommand) -> Result<bool> {
             );
             Ok(report.ok)
         }
-        DatasetCommand::Rrd { dir, episode, out } => {
+        DatasetCommand::Rrd { dir, episode, out, policy, tokenizer, imagine_every } => {
             use foresight_data::EpisodeSource;
             let ds = v3::Dataset::open(dir)?;
             let e = ds.episode(*episode, true)?;
@@ -143,6 +153,11 @@ pub fn run(cmd: &DatasetCommand) -> Result<bool> {
                 for c in &e.images {
                     log.image(&c.camera, t_ns, c.width, c.height, &c.frames[i])?;
                 }
+            }
+            if let Some(p) = policy {
+                let tok = tokenizer.clone().unwrap_or_else(|| p.join("tokenizer"));
+                let psnr = crate::imagination::replay(&log, &e, p, &tok, (*imagine_every).max(1))?;
+                println!("imagined vs real future frames: mean PSNR {psnr:.2} dB");
             }
             log.event(0, &format!("episode {episode}: {}", e.task))?;
             log.finish()?;

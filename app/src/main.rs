@@ -7,6 +7,7 @@ mod can_tools;
 mod console;
 mod dataset_tools;
 mod episodes;
+mod imagination;
 mod launcher;
 mod nodes;
 mod operator;
@@ -14,6 +15,7 @@ mod policy_tools;
 mod report;
 mod rrd;
 mod signals;
+mod tokenizer_tools;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -70,6 +72,11 @@ enum Command {
         #[command(subcommand)]
         which: policy_tools::PolicyCommand,
     },
+    /// The video tokenizer: train, eval, encode, decode.
+    Tokenizer {
+        #[command(subcommand)]
+        which: tokenizer_tools::TokenizerCommand,
+    },
 }
 
 #[derive(Subcommand)]
@@ -102,8 +109,6 @@ enum BenchCommand {
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
     },
-    /// Recording test-pattern cameras into a LeRobotDataset: dropped frames,
-    /// encoder speed, stop→saved time, disk use.
     /// Policy latency (predict, imagine, the encoder re-run per step) and training rate.
     Policy {
         #[arg(long, default_value = "aloha")]
@@ -118,6 +123,24 @@ enum BenchCommand {
         #[arg(long, default_value_t = 2)]
         train_batch: usize,
     },
+    /// Video tokenizer: encode/decode latency of 9 frames at 480×640 and
+    /// 240×320, training steps per second.
+    Tokenizer {
+        /// A preset (random weights) …
+        #[arg(long, default_value = "small")]
+        config: String,
+        /// … or a trained checkpoint.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        #[arg(long, default_value_t = 10)]
+        train_steps: usize,
+    },
+    /// Recording test-pattern cameras into a LeRobotDataset: dropped frames,
+    /// encoder speed, stop→saved time, disk use.
     Record {
         #[arg(long)]
         json: bool,
@@ -171,6 +194,7 @@ fn main() -> ExitCode {
             dataset_tools::run(&which).map(|ok| if ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Command::Train(args) => policy_tools::train(&args).map(|()| ExitCode::SUCCESS),
+        Command::Tokenizer { which } => tokenizer_tools::run(which).map(|()| ExitCode::SUCCESS),
         Command::Policy { which: policy_tools::PolicyCommand::Predict { checkpoint, input, output, imagine } } => {
             policy_tools::predict(&checkpoint, &input, &output, imagine).map(|()| ExitCode::SUCCESS)
         }
@@ -190,6 +214,10 @@ fn main() -> ExitCode {
             BenchCommand::Policy { preset, json, runs, train_steps, train_batch } => {
                 let o = bench::policy::PolicyBenchOptions { preset, json, runs, train_steps, train_batch };
                 bench::policy::run(&o).map(|()| ExitCode::SUCCESS)
+            }
+            BenchCommand::Tokenizer { config, checkpoint, json, runs, train_steps } => {
+                let o = bench::tokenizer::TokenizerBenchOptions { config, checkpoint, json, runs, train_steps };
+                bench::tokenizer::run(&o).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Control { json, seconds } => bench::control::run(json, seconds).map(|()| ExitCode::SUCCESS),
             BenchCommand::BusSender { transport, width, height, rate, seconds, setup_name, socket } => {

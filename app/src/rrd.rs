@@ -48,6 +48,44 @@ impl RrdLog {
         Ok(())
     }
 
+    /// The policy's imagined future frames (RGB, back to back), side by side
+    /// in one strip at the observation's time under `policy/imagined`, and
+    /// each frame at the time it imagines under `policy/imagined_frame`.
+    pub fn imagined(&self, h: &foresight_core::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
+        let (w, ht, n) = (h.width as usize, h.height as usize, h.frames as usize);
+        if rgb.len() < n * w * ht * 3 || n == 0 {
+            anyhow::bail!("an imagined-frames sample has {} bytes for {n} frames of {w}×{ht}", rgb.len());
+        }
+        let frames: Vec<&[u8]> = rgb.chunks(w * ht * 3).take(n).collect();
+        self.strip("policy/imagined", h.observation_ns, w, ht, &frames)?;
+        for (i, frame) in frames.iter().enumerate() {
+            self.at(h.observation_ns + (i as u64 + 1) * h.frame_period_ns);
+            self.rec.log("policy/imagined_frame", &rerun::Image::from_rgb24(frame.to_vec(), [w as u32, ht as u32]))?;
+        }
+        Ok(())
+    }
+
+    /// Frames of `width`×`height` side by side in one image.
+    pub fn strip(&self, entity: &str, t_ns: u64, width: usize, height: usize, frames: &[&[u8]]) -> anyhow::Result<()> {
+        let n = frames.len();
+        let mut strip = vec![0u8; n * width * height * 3];
+        for (i, frame) in frames.iter().enumerate() {
+            for y in 0..height {
+                let dst = (y * n * width + i * width) * 3;
+                strip[dst..dst + width * 3].copy_from_slice(&frame[y * width * 3..(y + 1) * width * 3]);
+            }
+        }
+        self.at(t_ns);
+        self.rec.log(entity, &rerun::Image::from_rgb24(strip, [(n * width) as u32, height as u32]))?;
+        Ok(())
+    }
+
+    pub fn scalar(&self, entity: &str, t_ns: u64, v: f64) -> anyhow::Result<()> {
+        self.at(t_ns);
+        self.rec.log(entity, &rerun::Scalars::single(v))?;
+        Ok(())
+    }
+
     pub fn event(&self, t_ns: u64, text: &str) -> anyhow::Result<()> {
         self.at(t_ns);
         self.rec.log("events", &rerun::TextLog::new(text.to_string()))?;

@@ -51,6 +51,9 @@ struct PolicyWatch {
     latency_ms: Vec<f64>,
     /// The run was in policy mode at some point.
     entered: bool,
+    /// Decoded imagined future frames (when the policy has a tokenizer).
+    imagined: SliceSubscriber<foresight_core::msg::ImaginedHeader>,
+    imagined_count: usize,
 }
 
 /// The run report's `policy` section.
@@ -60,6 +63,8 @@ pub struct PolicyReport {
     /// Observation taken → action chunk published (inference and queueing), ms.
     pub inference_ms: foresight_core::stats::LatencySummary,
     pub inference_p90_ms: f64,
+    /// Imagined-frame strips received (0 without a tokenizer).
+    pub imagined: usize,
 }
 
 struct Follower {
@@ -247,6 +252,8 @@ impl Console {
                 chunks: bus.subscriber(topic::POLICY_CHUNK)?,
                 latency_ms: Vec::new(),
                 entered: false,
+                imagined: bus.slice_subscriber(topic::POLICY_IMAGINATION)?,
+                imagined_count: 0,
             }),
             None => None,
         };
@@ -449,6 +456,12 @@ impl Console {
         if let Some(p) = &mut self.policy {
             while let Some(c) = p.chunks.try_recv()? {
                 p.latency_ms.push(c.header.publish_ns.saturating_sub(c.observation_ns) as f64 / 1e6);
+            }
+            while let Some(strip) = p.imagined.try_recv()? {
+                p.imagined_count += 1;
+                if let Some(rrd) = &self.rrd {
+                    rrd.imagined(strip.header(), strip.bytes())?;
+                }
             }
         }
         for i in 0..self.followers.len() {

@@ -100,6 +100,7 @@ impl Console {
                     max: l.last().copied().unwrap_or(0.0),
                 },
                 inference_p90_ms: percentile(l, 0.9),
+                imagined: p.imagined_count,
             }
         });
         if let Some(p) = &policy {

@@ -52,6 +52,10 @@ pub struct RunArgs {
     /// mode; `teleop`/`policy` commands switch).
     #[arg(long)]
     pub policy: Option<PathBuf>,
+    /// Decode the policy's imagined video codes with this tokenizer checkpoint
+    /// (default: the setup's `[policy] tokenizer`, else `<policy>/tokenizer`).
+    #[arg(long, requires = "policy")]
+    pub tokenizer: Option<PathBuf>,
     /// Operator commands (`[SECONDS] estop|hold|teleop|policy` per line) from this
     /// file, or from stdin with `-`.
     #[arg(long)]
@@ -127,6 +131,12 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         let spec = setup.policy.get_or_insert_with(|| foresight_core::setup::PolicySpec::new(dir.clone()));
         spec.checkpoint = dir;
         spec.start = true;
+        if let Some(t) = &args.tokenizer {
+            spec.tokenizer = Some(std::path::absolute(t).with_context(|| format!("--tokenizer {}", t.display()))?);
+        }
+    }
+    if let Some(dir) = setup.policy_tokenizer() {
+        foresight_core::tokenizer::checkpoint::read_config(&dir).context("policy tokenizer")?;
     }
     if let Some(dir) = setup.policy_checkpoint() {
         // Checked here so a bad checkpoint fails the run at once, not in a restarting node.

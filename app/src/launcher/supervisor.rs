@@ -94,6 +94,7 @@ pub struct Supervisor {
     nodes: Vec<Node>,
     record: Option<foresight_core::setup::RecordOptions>,
     policy_checkpoint: Option<PathBuf>,
+    policy_tokenizer: Option<PathBuf>,
 }
 
 impl Supervisor {
@@ -121,6 +122,7 @@ impl Supervisor {
             nodes,
             record: setup.record.clone(),
             policy_checkpoint: setup.policy_checkpoint(),
+            policy_tokenizer: setup.policy_tokenizer(),
         })
     }
 
@@ -153,6 +155,9 @@ impl Supervisor {
         }
         if let (NodeKind::Policy, Some(dir)) = (node.spec.kind, &self.policy_checkpoint) {
             cmd.env(crate::nodes::policy::ENV_CHECKPOINT, dir);
+        }
+        if let (NodeKind::Policy, Some(dir)) = (node.spec.kind, &self.policy_tokenizer) {
+            cmd.env(crate::nodes::policy::ENV_TOKENIZER, dir);
         }
         // SAFETY: only async-signal-safe calls between fork and exec.
         unsafe {

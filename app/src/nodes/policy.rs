@@ -10,17 +10,24 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
-use foresight_core::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber};
+use foresight_core::bus::{topic, Bus, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
 use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, Mode, PixelFormat};
+use foresight_core::msg::{
+    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat,
+};
 use foresight_core::policy::train::{resize_rgb, shifted_chw};
 use foresight_core::policy::{Noise, Observation, Policy};
 use foresight_core::setup::{PolicySpec, Setup};
+use foresight_core::tokenizer::imagine::{check_compatible, current_codes, imagined_frames};
+use foresight_core::tokenizer::patching::tensor_to_frames;
+use foresight_core::tokenizer::VideoTokenizer;
 
 use crate::signals;
 
 /// Overrides the setup's `[policy] checkpoint` (set by `foresight run --policy DIR`).
 pub const ENV_CHECKPOINT: &str = "FORESIGHT_POLICY_CHECKPOINT";
+/// Overrides the setup's tokenizer for imagined frames (`foresight run --tokenizer DIR`).
+pub const ENV_TOKENIZER: &str = "FORESIGHT_POLICY_TOKENIZER";
 
 pub fn checkpoint_dir(setup: &Setup) -> anyhow::Result<PathBuf> {
     match std::env::var_os(ENV_CHECKPOINT) {
@@ -41,15 +48,24 @@ pub fn device() -> Device {
 struct Request {
     images: Vec<f32>,
     qpos: Vec<f32>,
+    /// The video camera's frame at the policy's size, when imagining.
+    video_frame: Option<Vec<u8>>,
     observation_ns: u64,
     imagine: bool,
 }
 
 struct Answer {
     actions: Vec<Vec<f32>>,
+    /// Decoded imagined future frames (RGB at the policy's size).
+    imagined: Option<Vec<Vec<u8>>>,
     observation_ns: u64,
     imagine: bool,
     took: Duration,
+}
+
+/// The tokenizer for imagined frames: the environment's, else the setup's.
+fn tokenizer_dir(setup: &Setup) -> Option<PathBuf> {
+    std::env::var_os(ENV_TOKENIZER).map(PathBuf::from).or_else(|| setup.policy_tokenizer())
 }
 
 struct Arm {
@@ -108,14 +124,34 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     }
     let mut mode_in: Subscriber<ControlMode> = bus.subscriber(topic::CONTROL_MODE)?;
     let mut chunks_out: Publisher<ActionChunk> = bus.publisher(topic::POLICY_CHUNK)?;
+    let tokenizer = match tokenizer_dir(setup) {
+        Some(t) => {
+            let tok = foresight_core::tokenizer::load(&t, &device)
+                .with_context(|| format!("policy tokenizer {}", t.display()))?;
+            check_compatible(&tok, &config).map_err(|e| anyhow::anyhow!("{}: {e}", t.display()))?;
+            tracing::info!("imagined frames decoded by tokenizer {} ({})", t.display(), tok.config.preset);
+            Some(tok)
+        }
+        None => {
+            tracing::info!("no tokenizer: imagined video codes are not decoded into frames");
+            None
+        }
+    };
+    let video_index = config.cameras.iter().position(|c| *c == config.video_camera).unwrap_or(0);
+    let imagined_len = 4 * config.latent_frames() * config.image_height * config.image_width * 3;
+    let mut imagined_out: Option<SlicePublisher<ImaginedHeader>> = match tokenizer.is_some() {
+        true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION, imagined_len)?),
+        false => None,
+    };
 
     let (req_tx, req_rx) = mpsc::channel::<Request>();
     let (ans_tx, ans_rx) = mpsc::channel::<anyhow::Result<Answer>>();
     let worker = std::thread::Builder::new().name("inference".into()).spawn(move || {
         for r in req_rx {
             let started = Instant::now();
-            let answer = infer(&policy, &r).map(|actions| Answer {
+            let answer = infer(&policy, tokenizer.as_ref(), &r).map(|(actions, imagined)| Answer {
                 actions,
+                imagined,
                 observation_ns: r.observation_ns,
                 imagine: r.imagine,
                 took: started.elapsed(),
@@ -184,6 +220,17 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         while let Ok(answer) = ans_rx.try_recv() {
             let answer = answer?;
             in_flight = false;
+            if let (Some(out), Some(frames)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
+                let stride_ns = config.video.frame_stride as u64 * period_ns;
+                publish_imagined(
+                    out,
+                    frames,
+                    answer.observation_ns,
+                    stride_ns,
+                    config.image_height,
+                    config.image_width,
+                )?;
+            }
             if answer.imagine {
                 tracing::debug!("imagined in {:.0} ms", answer.took.as_secs_f64() * 1e3);
                 imagine_took = Some(answer.took);
@@ -230,7 +277,10 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                 if imagine {
                     last_imagine = Instant::now();
                 }
-                req_tx.send(Request { images, qpos, observation_ns, imagine }).context("the inference thread ended")?;
+                let video_frame = imagined_out.as_ref().and_then(|_| frames.get(video_index).cloned().flatten());
+                req_tx
+                    .send(Request { images, qpos, video_frame, observation_ns, imagine })
+                    .context("the inference thread ended")?;
                 in_flight = true;
             }
         }
@@ -273,8 +323,13 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One request on the inference thread: raw joint targets, per action.
-fn infer(policy: &Policy, r: &Request) -> anyhow::Result<Vec<Vec<f32>>> {
+/// One request on the inference thread: raw joint targets per action, and
+/// the imagined frames when the request imagines and a tokenizer decodes.
+fn infer(
+    policy: &Policy,
+    tokenizer: Option<&VideoTokenizer>,
+    r: &Request,
+) -> anyhow::Result<(Vec<Vec<f32>>, Option<Vec<Vec<u8>>>)> {
     let c = &policy.config;
     let dev = policy.device();
     let obs = Observation {
@@ -286,7 +341,50 @@ fn infer(policy: &Policy, r: &Request) -> anyhow::Result<Vec<Vec<f32>>> {
     } else {
         policy.predict(&obs, &Noise::default())?
     };
-    Ok(p.actions.squeeze(0)?.to_vec2::<f32>()?)
+    let actions = p.actions.squeeze(0)?.to_vec2::<f32>()?;
+    let imagined = match (tokenizer, &p.tokens, &r.video_frame) {
+        (Some(tok), Some(tokens), Some(frame)) => {
+            let started = Instant::now();
+            let current = current_codes(tok, frame, c.image_height, c.image_width)?;
+            let frames = imagined_frames(tok, &current, &tokens.squeeze(0)?, c.video.patch, c.patch_grid())?;
+            tracing::debug!(
+                "decoded {} imagined frames in {:.0} ms",
+                frames.dim(0)?,
+                started.elapsed().as_secs_f64() * 1e3
+            );
+            Some(tensor_to_frames(&frames)?)
+        }
+        _ => None,
+    };
+    Ok((actions, imagined))
+}
+
+/// Imagined frames, one after another, `stride_ns` apart from the observation on.
+fn publish_imagined(
+    out: &mut SlicePublisher<ImaginedHeader>,
+    frames: &[Vec<u8>],
+    observation_ns: u64,
+    stride_ns: u64,
+    height: usize,
+    width: usize,
+) -> anyhow::Result<()> {
+    let mut header = ImaginedHeader {
+        observation_ns,
+        frame_period_ns: stride_ns,
+        frames: frames.len() as u32,
+        width: width as u32,
+        height: height as u32,
+        format: PixelFormat::Rgb8,
+        ..Default::default()
+    };
+    header.header.timestamp_ns = observation_ns;
+    let len: usize = frames.iter().map(|f| f.len()).sum();
+    out.publish_with(header, len, |bytes| {
+        for (dst, f) in bytes.chunks_mut(height * width * 3).zip(frames) {
+            dst.copy_from_slice(f);
+        }
+    })?;
+    Ok(())
 }
 
 fn publish_chunk(out: &mut Publisher<ActionChunk>, answer: &Answer, period_ns: u64) -> anyhow::Result<()> {

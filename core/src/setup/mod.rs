@@ -189,6 +189,15 @@ impl Setup {
         Some(self.path.parent().unwrap_or(Path::new(".")).join(&p.checkpoint))
     }
 
+    /// The tokenizer that decodes the policy's imagined codes, if any.
+    pub fn policy_tokenizer(&self) -> Option<PathBuf> {
+        let p = self.policy.as_ref()?;
+        match &p.tokenizer {
+            Some(t) => Some(self.path.parent().unwrap_or(Path::new(".")).join(t)),
+            None => Some(self.policy_checkpoint()?.join("tokenizer")).filter(|d| d.is_dir()),
+        }
+    }
+
     pub fn calibration_dir(&self) -> PathBuf {
         if let Some(dir) = std::env::var_os("FORESIGHT_CALIBRATION_DIR") {
             return PathBuf::from(dir);

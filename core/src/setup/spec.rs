@@ -417,6 +417,10 @@ pub struct PolicySpec {
     /// current one remain; absent: measured from the inference latency.
     #[serde(default)]
     pub prefetch_actions: Option<usize>,
+    /// Tokenizer checkpoint that decodes the imagined codes into frames
+    /// (relative to the setup file); absent: `<checkpoint>/tokenizer` if it exists.
+    #[serde(default)]
+    pub tokenizer: Option<PathBuf>,
     #[serde(default)]
     pub restart: Restart,
     #[serde(default)]
@@ -436,6 +440,7 @@ impl PolicySpec {
             start: false,
             imagine_hz: default_imagine_hz(),
             prefetch_actions: None,
+            tokenizer: None,
             restart: Restart::default(),
             max_restarts: 0,
         }
