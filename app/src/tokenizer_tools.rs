@@ -36,6 +36,9 @@ pub struct TokenizerTrainArgs {
     pub steps: Option<usize>,
     #[arg(long)]
     pub batch_size: Option<usize>,
+    /// Peak learning rate (default 1e-3).
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Training crop, ROWSxCOLUMNS (multiples of 8).
     #[arg(long)]
     pub crop: Option<String>,
@@ -220,6 +223,9 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         }
         if let Some(c) = &args.crop {
             o.crop = parse_size(c).context("--crop")?;
+        }
+        if let Some(lr) = args.lr {
+            o.lr = lr;
         }
         TokenizerTrainer::new(read_config(&args.config)?, o, &dev, args.seed)?
     };

@@ -323,13 +323,12 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One request on the inference thread: raw joint targets per action, and
-/// the imagined frames when the request imagines and a tokenizer decodes.
-fn infer(
-    policy: &Policy,
-    tokenizer: Option<&VideoTokenizer>,
-    r: &Request,
-) -> anyhow::Result<(Vec<Vec<f32>>, Option<Vec<Vec<u8>>>)> {
+/// Raw joint targets per action, and the imagined frames (RGB) when there are any.
+type Inferred = (Vec<Vec<f32>>, Option<Vec<Vec<u8>>>);
+
+/// One request on the inference thread: the actions, and the imagined frames
+/// when the request imagines and a tokenizer decodes.
+fn infer(policy: &Policy, tokenizer: Option<&VideoTokenizer>, r: &Request) -> anyhow::Result<Inferred> {
     let c = &policy.config;
     let dev = policy.device();
     let obs = Observation {

@@ -113,7 +113,7 @@ impl TokenizerConfig {
     /// Frames in → latent frames out: 1 + T·k → 1 + k.
     pub fn latent_frames(&self, frames: usize) -> Option<usize> {
         let t = self.temporal_compression;
-        (frames >= 1 && (frames - 1) % t == 0).then(|| 1 + (frames - 1) / t)
+        (frames >= 1 && (frames - 1).is_multiple_of(t)).then(|| 1 + (frames - 1) / t)
     }
 
     pub fn frames_for_latents(&self, latents: usize) -> usize {
