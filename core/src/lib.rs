@@ -7,6 +7,7 @@
 
 pub mod bus;
 pub mod clock;
+pub mod kinematics;
 pub mod msg;
 pub mod policy;
 #[cfg(feature = "python")]

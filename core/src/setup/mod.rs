@@ -295,6 +295,11 @@ impl Setup {
                 lower: a.lower.clone(),
                 upper: a.upper.clone(),
                 gripper: None,
+                robot: match a.driver {
+                    ArmDriver::Standin => Some("vx300s"),
+                    ArmDriver::Piper => Some("piper"),
+                    ArmDriver::Damiao => None,
+                },
             })
             .collect();
         if let Some(sim) = &self.sim {
@@ -305,6 +310,7 @@ impl Setup {
                     lower: crate::robots::vx300s::LOWER.to_vec(),
                     upper: crate::robots::vx300s::UPPER.to_vec(),
                     gripper: Some(crate::robots::vx300s::GRIPPER),
+                    robot: Some("vx300s"),
                 });
             }
         }
@@ -366,6 +372,9 @@ pub struct Follower {
     /// The gripper joint, if any: commands to it are clamped like any joint,
     /// but a finger pushed by an object may measure past its range.
     pub gripper: Option<usize>,
+    /// Its description under `assets/robots/` (for drawing), if there is one.
+    /// Stand-ins have ViperX 300 s joints, so they are drawn as one.
+    pub robot: Option<&'static str>,
 }
 
 /// A leader arm as the console sees it.
