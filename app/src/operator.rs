@@ -135,7 +135,23 @@ pub struct OperatorInputs {
     file_latched: bool,
     script: Vec<(f64, Command)>,
     stdin: Option<Receiver<Command>>,
+    window: Option<Receiver<foresight_ui::UiCommand>>,
     start_ns: u64,
+}
+
+/// The window's buttons and keys are the same commands as a script's.
+fn from_window(c: foresight_ui::UiCommand) -> Command {
+    use foresight_ui::UiCommand as U;
+    match c {
+        U::EStop => Command::EStop,
+        U::Hold => Command::Hold,
+        U::Teleop => Command::Teleop,
+        U::Policy => Command::Policy,
+        U::Next => Command::Next,
+        U::Rerecord => Command::Rerecord,
+        U::Discard => Command::Discard,
+        U::StopRecording => Command::StopRecording,
+    }
 }
 
 impl OperatorInputs {
@@ -145,7 +161,13 @@ impl OperatorInputs {
             Control::Script(s) => (s, None),
             Control::Stdin => (Vec::new(), Some(spawn_stdin_reader())),
         };
-        Self { estop_file: run_dir.join("estop"), file_latched: false, script, stdin, start_ns }
+        Self { estop_file: run_dir.join("estop"), file_latched: false, script, stdin, window: None, start_ns }
+    }
+
+    /// Also take the window's commands.
+    pub fn with_window(mut self, window: Option<Receiver<foresight_ui::UiCommand>>) -> Self {
+        self.window = window;
+        self
     }
 
     pub fn estop_file(&self) -> &Path {
@@ -176,6 +198,11 @@ impl OperatorInputs {
         if let Some(rx) = &self.stdin {
             while let Ok(command) = rx.try_recv() {
                 out.push(Request { command, source: "stdin".into() });
+            }
+        }
+        if let Some(rx) = &self.window {
+            while let Ok(c) = rx.try_recv() {
+                out.push(Request { command: from_window(c), source: "window".into() });
             }
         }
         out

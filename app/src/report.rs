@@ -27,6 +27,9 @@ pub struct Report {
     /// `--record`: where, how many episodes, how the recorder ended.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub recording: Option<crate::console::recording::RecordingReport>,
+    /// The window's frame timer, when the run had a window.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub window: Option<foresight_ui::WindowSummary>,
     pub events: Vec<Event>,
     pub files: BTreeMap<String, String>,
 }

@@ -80,6 +80,13 @@ impl RrdLog {
         Ok(())
     }
 
+    /// One 3-D polyline (m, world frame).
+    pub fn path3d(&self, entity: &str, t_ns: u64, points: &[[f32; 3]]) -> anyhow::Result<()> {
+        self.at(t_ns);
+        self.rec.log(entity, &rerun::LineStrips3D::new([points.to_vec()]))?;
+        Ok(())
+    }
+
     pub fn scalar(&self, entity: &str, t_ns: u64, v: f64) -> anyhow::Result<()> {
         self.at(t_ns);
         self.rec.log(entity, &rerun::Scalars::single(v))?;

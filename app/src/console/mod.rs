@@ -31,6 +31,8 @@ pub struct ConsoleOptions {
     /// Simulated episodes to play (None: until the run ends).
     pub episodes: Option<u32>,
     pub control: Control,
+    /// The window's commands, when there is a window.
+    pub window: Option<std::sync::mpsc::Receiver<foresight_ui::UiCommand>>,
 }
 
 /// What the console saw, for the report.
@@ -54,6 +56,9 @@ struct PolicyWatch {
     /// Decoded imagined future frames (when the policy has a tokenizer).
     imagined: SliceSubscriber<foresight_core::msg::ImaginedHeader>,
     imagined_count: usize,
+    /// Per follower: name, joints and, when it can be drawn, its chain, for
+    /// the chunk's end-effector paths in the `.rrd`.
+    arms: Vec<(String, usize, Option<foresight_core::kinematics::PlacedArm>)>,
 }
 
 /// The run report's `policy` section.
@@ -254,13 +259,20 @@ impl Console {
                 entered: false,
                 imagined: bus.slice_subscriber(topic::POLICY_IMAGINATION)?,
                 imagined_count: 0,
+                arms: setup
+                    .followers()
+                    .into_iter()
+                    .zip(foresight_core::kinematics::placed_followers(&setup))
+                    .map(|(f, placed)| (f.name, f.lower.len(), placed))
+                    .collect(),
             }),
             None => None,
         };
         let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
         let wake = bus.wake_listener()?;
         let control = std::mem::replace(&mut opts.control, Control::None);
-        let operator = OperatorInputs::new(&foresight_core::bus::run_dir(setup.name()), control, opts.start_ns);
+        let operator = OperatorInputs::new(&foresight_core::bus::run_dir(setup.name()), control, opts.start_ns)
+            .with_window(opts.window.take());
         tracing::info!("e-stop: SIGUSR1 to pid {}, or create {}", std::process::id(), operator.estop_file().display());
         let mut console = Console {
             _bus: bus,
@@ -456,6 +468,9 @@ impl Console {
         if let Some(p) = &mut self.policy {
             while let Some(c) = p.chunks.try_recv()? {
                 p.latency_ms.push(c.header.publish_ns.saturating_sub(c.observation_ns) as f64 / 1e6);
+                if let Some(rrd) = &self.rrd {
+                    log_tool_paths(rrd, &p.arms, &c)?;
+                }
             }
             while let Some(strip) = p.imagined.try_recv()? {
                 p.imagined_count += 1;
@@ -534,6 +549,29 @@ impl Console {
         }
         Ok(())
     }
+}
+
+/// The chunk's end-effector path of every drawable follower, as a 3-D line
+/// at the chunk's observation time (the window draws the same paths).
+fn log_tool_paths(
+    rrd: &RrdLog,
+    arms: &[(String, usize, Option<foresight_core::kinematics::PlacedArm>)],
+    c: &foresight_core::msg::ActionChunk,
+) -> anyhow::Result<()> {
+    let (rows, dim) = ((c.horizon as usize).min(c.actions.len()), (c.action_dim as usize).min(c.actions[0].len()));
+    let actions: Vec<Vec<f32>> = c.actions[..rows].iter().map(|r| r[..dim].to_vec()).collect();
+    let mut offset = 0;
+    for (name, joints, placed) in arms {
+        if let Some(arm) = placed {
+            let path = arm.tool_path(&actions, offset, *joints);
+            if path.len() > 1 {
+                let points: Vec<[f32; 3]> = path.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
+                rrd.path3d(&format!("policy/ee_path/{name}"), c.observation_ns, &points)?;
+            }
+        }
+        offset += joints;
+    }
+    Ok(())
 }
 
 impl Drop for Console {

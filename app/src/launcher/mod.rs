@@ -5,7 +5,7 @@
 pub mod lock;
 mod supervisor;
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,6 +18,7 @@ use foresight_core::bus::{self, Qos};
 use foresight_core::clock::now_ns;
 use foresight_core::msg::FrameHeader;
 use foresight_core::setup::Setup;
+use foresight_ui::NodeStatus;
 
 use crate::console::{self, ConsoleOptions};
 use crate::report::Report;
@@ -60,6 +61,9 @@ pub struct RunArgs {
     /// file, or from stdin with `-`.
     #[arg(long)]
     pub control: Option<PathBuf>,
+    /// Save the window as rendered at the end of the run to this PNG (needs the window).
+    #[arg(long, conflicts_with = "headless")]
+    pub screenshot: Option<PathBuf>,
 }
 
 /// What the supervisor tells the console.
@@ -69,12 +73,24 @@ pub enum SupervisorEvent {
     Restarted { node: String, at_ns: u64 },
 }
 
-/// State shared by the supervisor (main thread) and the console thread.
+/// State shared by the supervisor (main thread), the console thread and the window.
 #[derive(Default)]
 pub struct Shared {
     stopping: AtomicBool,
     finished: AtomicBool,
+    window_closed: AtomicBool,
     events: Mutex<VecDeque<SupervisorEvent>>,
+    nodes: Mutex<BTreeMap<String, NodeStatus>>,
+}
+
+impl foresight_ui::RunView for Shared {
+    fn nodes(&self) -> Vec<NodeStatus> {
+        self.nodes.lock().expect("nodes lock").values().cloned().collect()
+    }
+
+    fn stopping(&self) -> bool {
+        Shared::stopping(self)
+    }
 }
 
 impl Shared {
@@ -97,6 +113,20 @@ impl Shared {
 
     pub fn take_events(&self) -> Vec<SupervisorEvent> {
         self.events.lock().expect("events lock").drain(..).collect()
+    }
+
+    /// What the window shows of a node.
+    pub fn set_node(&self, status: NodeStatus) {
+        self.nodes.lock().expect("nodes lock").insert(status.name.clone(), status);
+    }
+
+    /// The operator closed the window: the run ends.
+    pub fn close_window(&self) {
+        self.window_closed.store(true, Ordering::SeqCst);
+    }
+
+    pub fn window_closed(&self) -> bool {
+        self.window_closed.load(Ordering::SeqCst)
     }
 }
 
@@ -142,11 +172,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         // Checked here so a bad checkpoint fails the run at once, not in a restarting node.
         foresight_core::policy::checkpoint::read_config(&dir).context("policy")?;
     }
-    if !args.headless {
-        let display = std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
-        if display {
-            tracing::warn!("this build has no window yet; running headless");
-        }
+    // A window where there is a display (X11; Wayland through Xwayland), unless --headless.
+    let display = std::env::var_os("DISPLAY").is_some_and(|d| !d.is_empty());
+    let window = !args.headless && display;
+    if args.screenshot.is_some() && !window {
+        anyhow::bail!("--screenshot needs the window, but DISPLAY is not set (start an X server, e.g. `xvfb-run`)");
     }
     preflight(&setup)?;
     for path in args.report.iter().chain(args.rrd.iter()) {
@@ -169,21 +199,37 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let start_ns = now_ns();
     let started = Instant::now();
     let shared = Arc::new(Shared::default());
+    let (window_tx, window_rx) = match window {
+        true => {
+            let (tx, rx) = std::sync::mpsc::channel();
+            (Some(tx), Some(rx))
+        }
+        false => (None, None),
+    };
     let console = console::spawn(
         setup.clone(),
         shared.clone(),
-        ConsoleOptions { start_ns, rrd: args.rrd.clone(), episodes: args.episodes, control },
+        ConsoleOptions { start_ns, rrd: args.rrd.clone(), episodes: args.episodes, control, window: window_rx },
     )?;
     let mut sup = Supervisor::new(&setup, shared.clone())?;
+    let window = match window_tx {
+        Some(commands) => Some(spawn_window(&setup, start_ns, &shared, commands, args.screenshot.clone())?),
+        None => None,
+    };
     let outcome = match sup.start_all() {
         Ok(()) => sup.watch(args.duration.map(Duration::from_secs_f64)),
         Err(e) => Outcome::StartFailed(format!("{e:#}")),
     };
     tracing::info!("stopping: {}", outcome.describe());
 
-    // Order matters: the console puts the followers on hold, then nodes stop,
-    // then the console reports what it saw until the end.
+    // Order matters: the console puts the followers on hold (the window
+    // saves its screenshot and closes), then nodes stop, then the console
+    // reports what it saw until the end.
     shared.stopping.store(true, Ordering::SeqCst);
+    let window = window.map(|w| match w.join() {
+        Ok(r) => r,
+        Err(_) => Err(anyhow::anyhow!("the window thread panicked")),
+    });
     let summary = console.join().map_err(|_| anyhow::anyhow!("the console thread panicked"))?;
     sup.stop_all(Duration::from_secs(3));
     let leftover = bus::remove_stale(setup.name()).context("cannot remove this run's shared memory")?;
@@ -193,6 +239,19 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let mut failures = summary.failures;
     if let Some(f) = outcome.failure() {
         failures.insert(0, f);
+    }
+    let window = match window {
+        Some(Ok(w)) => Some(w),
+        Some(Err(e)) => {
+            failures.push(format!("{e:#}"));
+            None
+        }
+        None => None,
+    };
+    if let Some(p) = window.as_ref().and(args.screenshot.as_ref()) {
+        if window.as_ref().is_some_and(|w| w.screenshot.is_none()) {
+            failures.push(format!("the screenshot {} was not saved (see the log)", p.display()));
+        }
     }
     let mut files = std::collections::BTreeMap::new();
     if let Some(p) = &args.report {
@@ -213,6 +272,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         task: summary.task,
         policy: summary.policy,
         recording: summary.recording,
+        window,
         events: summary.events,
         files,
     };
@@ -222,6 +282,29 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     print_summary(&report);
     Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
+
+/// The window on a thread of its own; the run ends when it is closed.
+fn spawn_window(
+    setup: &Setup,
+    start_ns: u64,
+    shared: &Arc<Shared>,
+    commands: std::sync::mpsc::Sender<foresight_ui::UiCommand>,
+    screenshot: Option<PathBuf>,
+) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<foresight_ui::WindowSummary>>> {
+    let opts = foresight_ui::WindowOptions {
+        setup: setup.clone(),
+        start_ns,
+        run: shared.clone(),
+        commands,
+        screenshot: screenshot.map(|p| std::path::absolute(&p).unwrap_or(p)),
+    };
+    let shared = shared.clone();
+    Ok(std::thread::Builder::new().name("window".into()).spawn(move || {
+        let r = foresight_ui::run_window(opts);
+        shared.close_window();
+        r
+    })?)
 }
 
 fn print_summary(r: &Report) {

@@ -14,6 +14,8 @@ use foresight_core::bus;
 use foresight_core::clock::now_ns;
 use foresight_core::setup::{NodeKind, NodeSpec, Restart, Setup};
 
+use foresight_ui::NodeStatus;
+
 use super::{Shared, SupervisorEvent};
 use crate::report::NodeReport;
 use crate::signals;
@@ -31,6 +33,8 @@ pub enum Outcome {
     /// The console finished what the run was for (all episodes).
     Finished,
     Signal(i32),
+    /// The operator closed the window.
+    WindowClosed,
     NodeLost(String),
     StartFailed(String),
 }
@@ -41,6 +45,7 @@ impl Outcome {
             Outcome::Duration => "duration reached".into(),
             Outcome::Finished => "all episodes played".into(),
             Outcome::Signal(s) => format!("signal {}", signal_name(*s)),
+            Outcome::WindowClosed => "window closed".into(),
             Outcome::NodeLost(m) | Outcome::StartFailed(m) => m.clone(),
         }
     }
@@ -48,7 +53,7 @@ impl Outcome {
     /// A failure the report must carry, if this outcome is one.
     pub fn failure(&self) -> Option<String> {
         match self {
-            Outcome::Duration | Outcome::Finished | Outcome::Signal(_) => None,
+            Outcome::Duration | Outcome::Finished | Outcome::Signal(_) | Outcome::WindowClosed => None,
             Outcome::NodeLost(m) | Outcome::StartFailed(m) => Some(m.clone()),
         }
     }
@@ -187,6 +192,15 @@ impl Supervisor {
         node.child = Some(child);
         node.started = Instant::now();
         node.exit = "running".into();
+        let last_exit = node.history.last().cloned();
+        self.shared.set_node(NodeStatus {
+            name: node.spec.name.clone(),
+            kind: node.spec.kind.as_str().to_string(),
+            running: true,
+            restarts: node.restarts,
+            exit: last_exit,
+            last_lines: Vec::new(),
+        });
         Ok(())
     }
 
@@ -203,6 +217,9 @@ impl Supervisor {
             }
             if self.shared.finished() {
                 return Outcome::Finished;
+            }
+            if self.shared.window_closed() {
+                return Outcome::WindowClosed;
             }
             if let Some(lost) = self.poll() {
                 return lost;
@@ -235,7 +252,16 @@ impl Supervisor {
             self.shared.push(SupervisorEvent::Down { node: node.spec.name.clone(), at_ns, exit: exit.clone() });
 
             let name = node.spec.name.clone();
-            let last_line = node.log_tail.lock().expect("log tail").back().cloned().unwrap_or_default();
+            let tail: Vec<String> = node.log_tail.lock().expect("log tail").iter().cloned().collect();
+            let last_line = tail.last().cloned().unwrap_or_default();
+            self.shared.set_node(NodeStatus {
+                name: name.clone(),
+                kind: node.spec.kind.as_str().to_string(),
+                running: false,
+                restarts: node.restarts,
+                exit: Some(exit.clone()),
+                last_lines: tail[tail.len().saturating_sub(8)..].to_vec(),
+            });
             if uptime < MIN_UPTIME && !status.success() {
                 return Some(Outcome::StartFailed(format!(
                     "node `{name}` ({}) {exit} during start-up: {last_line}",

@@ -1,0 +1,187 @@
+//! The window's own subscriptions: every stream it shows, read without
+//! blocking once per frame into the [`Model`].
+
+use std::time::{Duration, Instant};
+
+use foresight_core::bus::{topic, Bus, SliceSubscriber, StreamStats, Subscriber};
+use foresight_core::clock::now_ns;
+use foresight_core::msg::{ActionChunk, ArmState, ControlMode, FrameHeader, ImaginedHeader, RecorderStatus};
+use foresight_core::setup::Setup;
+
+use crate::model::{ArmView, CameraView, ChunkView, ImaginedFrames, Model, PolicyView, StreamStatus};
+
+struct ArmPorts {
+    follower: Subscriber<ArmState>,
+    leader: Option<Subscriber<ArmState>>,
+}
+
+struct PolicyPorts {
+    chunks: Subscriber<ActionChunk>,
+    imagined: SliceSubscriber<ImaginedHeader>,
+}
+
+pub struct Feed {
+    start_ns: u64,
+    cameras: Vec<SliceSubscriber<FrameHeader>>,
+    arms: Vec<ArmPorts>,
+    policy: Option<PolicyPorts>,
+    mode: Subscriber<ControlMode>,
+    recorder: Option<Subscriber<RecorderStatus>>,
+    last_stats: Instant,
+    /// Declared last: dropped after every port made from it.
+    _bus: Bus,
+}
+
+impl Feed {
+    /// Subscribes to what `setup` publishes and lays out the model for it.
+    pub fn open(setup: &Setup, start_ns: u64) -> anyhow::Result<(Feed, Model)> {
+        let bus = Bus::open(setup.name(), "window")?;
+        let mut model = Model { setup: setup.name().to_string(), ..Default::default() };
+        let mut cameras = Vec::new();
+        for c in setup.cameras() {
+            cameras.push(bus.slice_subscriber(&topic::camera_frame(&c.name))?);
+            model.cameras.push(CameraView::new(&c.name));
+        }
+        let mut arms = Vec::new();
+        let placed = foresight_core::kinematics::placed_followers(setup);
+        for (f, kinematics) in setup.followers().into_iter().zip(placed) {
+            let leader =
+                setup.teleop.iter().find(|p| p.follower.get_ref() == &f.name).map(|p| p.leader.get_ref().clone());
+            arms.push(ArmPorts {
+                follower: bus.subscriber(&topic::arm_state(&f.name))?,
+                leader: match &leader {
+                    Some(l) => Some(bus.subscriber(&topic::arm_state(l))?),
+                    None => None,
+                },
+            });
+            model.arms.push(ArmView {
+                kinematics,
+                name: f.name.clone(),
+                leader_name: leader,
+                lower: f.lower.clone(),
+                upper: f.upper.clone(),
+                ..Default::default()
+            });
+        }
+        let policy = match &setup.policy {
+            Some(_) => {
+                model.policy =
+                    Some(PolicyView { has_tokenizer: setup.policy_tokenizer().is_some(), ..Default::default() });
+                Some(PolicyPorts {
+                    chunks: bus.subscriber(topic::POLICY_CHUNK)?,
+                    imagined: bus.slice_subscriber(topic::POLICY_IMAGINATION)?,
+                })
+            }
+            None => None,
+        };
+        let recorder = match &setup.record {
+            Some(_) => {
+                model.recorder = Some(None);
+                Some(bus.subscriber(topic::RECORDER_STATUS)?)
+            }
+            None => None,
+        };
+        let feed = Feed {
+            start_ns,
+            cameras,
+            arms,
+            policy,
+            mode: bus.subscriber(topic::CONTROL_MODE)?,
+            recorder,
+            last_stats: Instant::now() - Duration::from_secs(1),
+            _bus: bus,
+        };
+        Ok((feed, model))
+    }
+
+    fn t_s(&self, ns: u64) -> f64 {
+        ns as f64 / 1e9 - self.start_ns as f64 / 1e9
+    }
+
+    /// Takes everything that arrived since the last call.
+    pub fn poll(&mut self, model: &mut Model) -> anyhow::Result<()> {
+        model.now_s = self.t_s(now_ns());
+        for (sub, view) in self.cameras.iter_mut().zip(&mut model.cameras) {
+            // Only the newest frame is drawn; older ones are skipped, not copied.
+            if let Some(frame) = sub.latest()? {
+                let h = *frame.header();
+                let t = h.header.timestamp_ns as f64 / 1e9 - self.start_ns as f64 / 1e9;
+                view.set_frame(h.width as usize, h.height as usize, frame.bytes(), t);
+            }
+        }
+        for (ports, view) in self.arms.iter_mut().zip(&mut model.arms) {
+            while let Some(s) = ports.follower.try_recv()? {
+                let t = s.header.timestamp_ns as f64 / 1e9 - self.start_ns as f64 / 1e9;
+                view.follower.push(t, s.positions(), s.flags);
+            }
+            if let Some(leader) = &mut ports.leader {
+                while let Some(s) = leader.try_recv()? {
+                    let t = s.header.timestamp_ns as f64 / 1e9 - self.start_ns as f64 / 1e9;
+                    view.leader.push(t, s.positions(), s.flags);
+                }
+            }
+        }
+        while let Some(m) = self.mode.try_recv()? {
+            model.mode = Some((m.mode, m.reason().to_string()));
+        }
+        if let (Some(sub), Some(status)) = (&mut self.recorder, &mut model.recorder) {
+            if let Some(s) = sub.latest()? {
+                *status = Some(s);
+            }
+        }
+        if let (Some(ports), Some(view)) = (&mut self.policy, &mut model.policy) {
+            while let Some(c) = ports.chunks.try_recv()? {
+                view.chunks += 1;
+                let rows = (c.horizon as usize).min(c.actions.len());
+                let dim = (c.action_dim as usize).min(c.actions[0].len());
+                view.chunk = Some(ChunkView {
+                    observation_s: c.observation_ns as f64 / 1e9 - self.start_ns as f64 / 1e9,
+                    period_s: c.period_ns as f64 / 1e9,
+                    actions: c.actions[..rows].iter().map(|r| r[..dim].to_vec()).collect(),
+                    latency_ms: c.header.publish_ns.saturating_sub(c.observation_ns) as f64 / 1e6,
+                });
+            }
+            if let Some(strip) = ports.imagined.latest()? {
+                let h = *strip.header();
+                let (w, hgt, n) = (h.width as usize, h.height as usize, h.frames as usize);
+                let size = w * hgt * 3;
+                let bytes = strip.bytes();
+                if size > 0 && bytes.len() >= size * n {
+                    let version = view.imagined.as_ref().map_or(0, |i| i.version) + 1;
+                    view.imagined = Some(ImaginedFrames {
+                        observation_s: h.observation_ns as f64 / 1e9 - self.start_ns as f64 / 1e9,
+                        frame_period_s: h.frame_period_ns as f64 / 1e9,
+                        width: w,
+                        height: hgt,
+                        frames: bytes[..size * n].chunks_exact(size).map(<[u8]>::to_vec).collect(),
+                        version,
+                    });
+                }
+            }
+        }
+        if self.last_stats.elapsed() >= Duration::from_millis(500) {
+            self.last_stats = Instant::now();
+            self.refresh_stats(model);
+        }
+        Ok(())
+    }
+
+    fn refresh_stats(&self, model: &mut Model) {
+        let mut put = |s: &StreamStats| {
+            let status =
+                StreamStatus { rate_hz: s.rate_hz(), drops: s.drops(), latency_p50_us: s.latency.summary().p50 };
+            model.streams.insert(s.service.clone(), status);
+        };
+        self.cameras.iter().for_each(|c| put(c.stats()));
+        for a in &self.arms {
+            put(a.follower.stats());
+            if let Some(l) = &a.leader {
+                put(l.stats());
+            }
+        }
+        if let Some(p) = &self.policy {
+            put(p.chunks.stats());
+            put(p.imagined.stats());
+        }
+    }
+}

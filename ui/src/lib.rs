@@ -1,0 +1,256 @@
+//! Foresight's workstation window (eframe/egui on wgpu): live cameras, a
+//! panel per arm, the policy's imagination (action chunk beside the decoded
+//! imagined frames), node and stream status, and the operator's controls.
+//!
+//! The window is a view and a source of operator commands: it reads the bus
+//! through its own subscribers ([`feed::Feed`]) and sends [`UiCommand`]s to
+//! the console, which owns the mode and the safety checks. So the window can
+//! do nothing a headless control script cannot.
+
+pub mod feed;
+pub mod model;
+pub mod panels;
+mod window;
+
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::mpsc::Sender;
+use std::sync::Arc;
+use std::time::Instant;
+
+use eframe::egui;
+
+pub use model::{Model, NodeStatus, RunView};
+pub use window::{run_window, WindowOptions, WindowSummary};
+
+/// What an operator can ask of the run from the window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum UiCommand {
+    EStop,
+    Hold,
+    Teleop,
+    Policy,
+    Next,
+    Rerecord,
+    Discard,
+    StopRecording,
+}
+
+/// The window's own frame timer: time between frames, over the last frames.
+#[derive(Debug, Default)]
+pub struct FrameTimer {
+    last: Option<Instant>,
+    recent_ms: VecDeque<f64>,
+    /// Every frame interval of the run, for the report.
+    pub all_ms: Vec<f64>,
+}
+
+impl FrameTimer {
+    const RECENT: usize = 120;
+
+    pub fn tick(&mut self) {
+        let now = Instant::now();
+        if let Some(last) = self.last {
+            let ms = (now - last).as_secs_f64() * 1e3;
+            self.recent_ms.push_back(ms);
+            if self.recent_ms.len() > Self::RECENT {
+                self.recent_ms.pop_front();
+            }
+            self.all_ms.push(ms);
+        }
+        self.last = Some(now);
+    }
+
+    pub fn percentiles_ms(&self) -> (f64, f64) {
+        let mut v: Vec<f64> = self.recent_ms.iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        (foresight_core::stats::percentile(&v, 0.5), foresight_core::stats::percentile(&v, 0.99))
+    }
+
+    pub fn fps(&self) -> f64 {
+        let n = self.recent_ms.len();
+        let total: f64 = self.recent_ms.iter().sum();
+        if n == 0 || total <= 0.0 {
+            0.0
+        } else {
+            n as f64 * 1e3 / total
+        }
+    }
+}
+
+/// The window's state between frames.
+pub struct Workstation {
+    pub model: Model,
+    feed: Option<feed::Feed>,
+    run: Option<Arc<dyn RunView>>,
+    commands: Sender<UiCommand>,
+    textures: panels::Textures,
+    /// Shared time cursor of the imagination panel (s after the observation).
+    cursor: Option<f64>,
+    selected_joint: HashMap<String, usize>,
+    orbit: panels::scene::Orbit,
+    pub frames: FrameTimer,
+    /// The last command given, shown in the bottom bar.
+    last_command: Option<UiCommand>,
+    feed_error: Option<String>,
+    screenshot: Option<PathBuf>,
+    /// Set once the screenshot is on disk (or failed), from eframe's callback.
+    screenshot_done: Arc<std::sync::atomic::AtomicBool>,
+    screenshot_asked: bool,
+}
+
+impl Workstation {
+    pub fn new(model: Model, commands: Sender<UiCommand>) -> Self {
+        Self {
+            model,
+            feed: None,
+            run: None,
+            commands,
+            textures: panels::Textures::default(),
+            cursor: None,
+            selected_joint: HashMap::new(),
+            orbit: panels::scene::Orbit::default(),
+            frames: FrameTimer::default(),
+            last_command: None,
+            feed_error: None,
+            screenshot: None,
+            screenshot_done: Arc::new(std::sync::atomic::AtomicBool::new(false)),
+            screenshot_asked: false,
+        }
+    }
+
+    pub fn with_feed(mut self, feed: feed::Feed, run: Arc<dyn RunView>) -> Self {
+        self.feed = Some(feed);
+        self.run = Some(run);
+        self
+    }
+
+    /// Save the window as rendered to this PNG when the run ends.
+    pub fn with_screenshot(mut self, path: Option<PathBuf>) -> Self {
+        self.screenshot = path;
+        self
+    }
+
+    /// The imagination panel's time cursor (s after the chunk's observation).
+    pub fn cursor(&self) -> Option<f64> {
+        self.cursor
+    }
+
+    fn send(&mut self, cmd: UiCommand) {
+        self.last_command = Some(cmd);
+        if self.commands.send(cmd).is_err() {
+            self.feed_error = Some("the console is gone: commands cannot reach the run".into());
+        }
+    }
+
+    /// Reads what arrived on the bus since the last frame.
+    pub fn poll(&mut self) {
+        if let Some(feed) = &mut self.feed {
+            if let Err(e) = feed.poll(&mut self.model) {
+                self.feed_error = Some(format!("{e:#}"));
+            }
+        }
+        if let Some(run) = &self.run {
+            self.model.nodes = run.nodes();
+        }
+    }
+
+    /// Draws one frame of the whole window into `ui`.
+    pub fn show(&mut self, ui: &mut egui::Ui) {
+        self.frames.tick();
+        // On a CPU rasteriser every filled pixel costs: the clear colour is
+        // the panels' background, so they need not paint it again.
+        ui.style_mut().visuals.panel_fill = egui::Color32::TRANSPARENT;
+        // Keys first: the e-stop must not depend on anything drawn below.
+        for cmd in panels::controls::pressed(ui.ctx()) {
+            self.send(cmd);
+        }
+        let commands = egui::Panel::top("controls").show(ui, |ui| panels::controls::show(ui, &self.model)).inner;
+        for cmd in commands {
+            self.send(cmd);
+        }
+        egui::Panel::bottom("help").show(ui, |ui| {
+            ui.horizontal(|ui| {
+                let keys: Vec<String> = panels::controls::SHORTCUTS
+                    .iter()
+                    .map(|(_, c, k)| format!("{k} {}", format!("{c:?}").to_lowercase()))
+                    .collect();
+                ui.label(egui::RichText::new(keys.join(" · ")).small().weak());
+                if let Some(c) = self.last_command {
+                    ui.label(egui::RichText::new(format!("sent: {c:?}")).small());
+                }
+                if let Some(e) = &self.feed_error {
+                    ui.label(egui::RichText::new(e).small().color(egui::Color32::from_rgb(240, 60, 60)));
+                }
+            });
+        });
+        egui::Panel::right("status").default_size(300.0).show(ui, |ui| {
+            egui::ScrollArea::vertical().id_salt("status scroll").show(ui, |ui| {
+                ui.heading("Status");
+                panels::status::show(ui, &self.model, &self.frames);
+            });
+        });
+        egui::Panel::left("arms").default_size(340.0).show(ui, |ui| {
+            egui::ScrollArea::vertical().id_salt("arms scroll").show(ui, |ui| {
+                ui.heading("Arms");
+                panels::arms::show(ui, &self.model, &mut self.selected_joint);
+            });
+        });
+        egui::Panel::bottom("imagination").default_size(300.0).resizable(true).show(ui, |ui| {
+            ui.heading("Imagination");
+            panels::imagination::show(ui, &self.model, &mut self.textures, &mut self.cursor);
+        });
+        egui::CentralPanel::default().show(ui, |ui| {
+            let cameras_h = ui.available_height() * 0.55;
+            ui.allocate_ui(egui::vec2(ui.available_width(), cameras_h), |ui| {
+                ui.heading("Cameras");
+                panels::cameras::show(ui, &mut self.model, &mut self.textures);
+            });
+            ui.separator();
+            panels::scene::show(ui, &self.model, &mut self.orbit);
+        });
+    }
+
+    /// True once the window may close: the run ended and the screenshot
+    /// (if one was asked for) is saved.
+    fn handle_end(&mut self, ctx: &egui::Context) -> bool {
+        let stopping = self.run.as_ref().is_some_and(|r| r.stopping());
+        if !stopping {
+            return false;
+        }
+        let Some(path) = self.screenshot.clone() else { return true };
+        if !self.screenshot_asked {
+            self.screenshot_asked = true;
+            let done = self.screenshot_done.clone();
+            ctx.request_screenshot(move |image| {
+                if let Err(e) = window::save_png(&path, &image) {
+                    tracing::error!("screenshot: {e:#}");
+                }
+                done.store(true, std::sync::atomic::Ordering::SeqCst);
+            });
+        }
+        self.screenshot_done.load(std::sync::atomic::Ordering::SeqCst)
+    }
+}
+
+/// What the window clears to; panels are left unfilled on top of it.
+pub const BACKGROUND: egui::Color32 = egui::Color32::from_rgb(27, 27, 27);
+
+impl eframe::App for Workstation {
+    fn clear_color(&self, _visuals: &egui::Visuals) -> [f32; 4] {
+        // egui-wgpu renders to a non-sRGB target: colours are gamma-encoded.
+        BACKGROUND.to_normalized_gamma_f32()
+    }
+
+    fn logic(&mut self, ctx: &egui::Context, _frame: &mut eframe::Frame) {
+        self.poll();
+        if self.handle_end(ctx) {
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+        }
+        ctx.request_repaint();
+    }
+
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        self.show(ui);
+    }
+}
