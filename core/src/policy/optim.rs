@@ -30,14 +30,16 @@ impl AdamW {
         let c1 = 1.0 - BETA1.powi(self.steps as i32);
         let c2 = 1.0 - BETA2.powi(self.steps as i32);
         for (i, (_, p)) in self.params.iter().enumerate() {
-            let Some(g) = grads.get(p.as_tensor()) else { continue };
-            let m = ((&self.m[i] * BETA1)? + (g * (1.0 - BETA1))?)?;
+            // Gradients carry the op graph of the step that made them; a
+            // moment built from them would keep every step's graph alive.
+            let Some(g) = grads.get(p.as_tensor()).map(Tensor::detach) else { continue };
+            let m = ((&self.m[i] * BETA1)? + (&g * (1.0 - BETA1))?)?;
             let v = ((&self.v[i] * BETA2)? + (g.sqr()? * (1.0 - BETA2))?)?;
             let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + EPS)?)?;
             let decayed = (p.as_tensor() * (1.0 - self.lr * self.weight_decay))?;
             p.set(&(decayed - (update * self.lr)?)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            self.m[i] = m.detach();
+            self.v[i] = v.detach();
         }
         Ok(())
     }
@@ -101,5 +103,18 @@ mod tests {
         }
         let v = x.as_tensor().to_vec1::<f32>().unwrap();
         assert!(v.iter().all(|x| x.abs() < 0.05), "{v:?}");
+    }
+
+    #[test]
+    fn moments_keep_no_graph_between_steps() {
+        // A moment that remembered how it was computed would hold every
+        // earlier step's activations: training memory would grow without end.
+        let x = Var::new(&[3f32, -2.0], &Device::Cpu).unwrap();
+        let mut opt = AdamW::new(vec![("x".into(), x.clone())], 0.1, 0.0).unwrap();
+        for _ in 0..3 {
+            let loss = (x.as_tensor().sqr().unwrap() * 2.0).unwrap().sum_all().unwrap();
+            opt.step(&loss.backward().unwrap()).unwrap();
+        }
+        assert!(!opt.m[0].track_op() && !opt.v[0].track_op());
     }
 }
