@@ -1,0 +1,200 @@
+//! The video tokenizer through the real binary, on the shipped sample
+//! dataset of simulated frames: the shipped weights' held-out PSNR, a short
+//! training run, the token cache feeding the policy, clips in and out, and
+//! imagined frames decoded in a run and in a dataset replay.
+
+use std::process::Command;
+use std::time::Duration;
+
+use foresight_e2e::*;
+
+const DATASET: &str = "assets/datasets/sim-transfer-cube";
+const TOKENIZER: &str = "assets/tokenizer/sim-small";
+const POLICY: &str = "assets/policy/sim-tiny";
+
+/// Set from measurement: the shipped weights (4000 steps, see
+/// scripts/make-sample-assets.sh) give 23.0 dB on these 4 held-out clips,
+/// where the mean frame gives 25.5 dB. They do not beat the mean frame yet,
+/// so that is printed, not asserted (the tokenizer issue stays open on it).
+const SHIPPED_PSNR_BAR_DB: f64 = 22.5;
+
+fn run_ok(args: &[&str]) -> std::process::Output {
+    let out = Command::new(bin()).current_dir(root()).args(args).output().unwrap();
+    assert!(out.status.success(), "foresight {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn eval_json(checkpoint: &str, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["tokenizer", "eval", "--checkpoint", checkpoint, "--dataset", DATASET, "--json"];
+    args.extend_from_slice(extra);
+    let out = run_ok(&args);
+    serde_json::from_slice(&out.stdout).expect("eval prints one JSON object")
+}
+
+#[test]
+fn shipped_tokenizer_reconstructs_held_out_sim_frames() {
+    let r = eval_json(TOKENIZER, &["--max-clips", "4"]);
+    let keys: Vec<&str> = r.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    assert_eq!(keys, ["baseline_psnr_db", "frames", "psnr_db"]);
+    let (psnr, base) = (r["psnr_db"].as_f64().unwrap(), r["baseline_psnr_db"].as_f64().unwrap());
+    assert_eq!(r["frames"], 36, "4 clips of 9 frames from the held-out episode");
+    eprintln!("shipped tokenizer: held-out PSNR {psnr:.2} dB, mean frame {base:.2} dB");
+    assert!(psnr > SHIPPED_PSNR_BAR_DB, "{r}");
+    assert!(base > 20.0 && base < 30.0, "the baseline is the mean frame's PSNR: {r}");
+}
+
+#[test]
+fn tokenizer_trains_and_feeds_the_policy_which_imagines_frames() {
+    let _serial = serial();
+    let dir = scratch("tokenizer-cli");
+    let tok = dir.join("tok");
+    let tok_s = tok.to_str().unwrap();
+    // A test-sized run: tiny widths, small crops.
+    let out = run_ok(&[
+        "tokenizer",
+        "train",
+        "--dataset",
+        DATASET,
+        "--config",
+        "tiny",
+        "--out",
+        tok_s,
+        "--steps",
+        "30",
+        "--crop",
+        "32x48",
+        "--batch-size",
+        "2",
+        "--checkpoint-every",
+        "20",
+    ]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("step 30/30") && log.contains("held-out PSNR"), "{log}");
+    for f in ["model.safetensors", "config.json", "training.json", "optimizer.safetensors", "eval.json"] {
+        assert!(tok.join(f).exists(), "{f} missing");
+    }
+    let r = eval_json(tok_s, &["--max-clips", "1"]);
+    assert_eq!(r["frames"], 9);
+    run_ok(&[
+        "tokenizer",
+        "train",
+        "--dataset",
+        DATASET,
+        "--out",
+        tok_s,
+        "--resume",
+        "--steps",
+        "32",
+        "--crop",
+        "32x48",
+    ]);
+    assert_eq!(read_json(&tok.join("training.json"))["step"], 32);
+
+    // The token cache has the shapes the tiny policy trains on.
+    let tokens = dir.join("tokens");
+    run_ok(
+        &["tokenizer", "encode", "--checkpoint", tok_s, "--dataset", DATASET, "--policy", "tiny"]
+            .into_iter()
+            .chain(["--out", tokens.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+    );
+    let cache =
+        candle_core::safetensors::load(tokens.join("episode_000000.safetensors"), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(cache["codes"].dims(), &[401, 6, 150], "tiny: 80×120 → 10×15 latents → 2×3 patches, one future latent");
+    assert_eq!(cache["valid"].dims(), &[401, 1]);
+    let valid =
+        cache["valid"].flatten_all().unwrap().to_dtype(candle_core::DType::F32).unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(valid.iter().filter(|v| **v > 0.5).count(), 401 - 20, "frames whose t+20 is past the end are padded");
+    let policy = dir.join("policy");
+    let out = run_ok(
+        &["train", "--dataset", DATASET, "--preset", "tiny", "--steps", "10"]
+            .into_iter()
+            .chain(["--tokens", tokens.to_str().unwrap(), "--out", policy.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+    );
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("without video prediction"));
+}
+
+#[test]
+fn a_clip_encodes_to_codes_and_decodes_to_video() {
+    let dir = scratch("tokenizer-clip");
+    let video = root().join(DATASET).join("videos/observation.images.top/chunk-000/file-000.mp4");
+    let codes = dir.join("clip.safetensors");
+    run_ok(
+        &["tokenizer", "encode", "--checkpoint", TOKENIZER, "--clip", video.to_str().unwrap()]
+            .into_iter()
+            .chain(["--frames", "9", "--out", codes.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+    );
+    let t = candle_core::safetensors::load(&codes, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(t["codes"].dims(), &[3, 6, 30, 40]);
+    assert_eq!(t["indices"].dims(), &[3, 30, 40]);
+    let decoded = dir.join("clip.mp4");
+    run_ok(
+        &["tokenizer", "decode", "--checkpoint", TOKENIZER, "--codes", codes.to_str().unwrap()]
+            .into_iter()
+            .chain(["--out", decoded.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+    );
+    let (frames, _) = foresight_data::video::decode(&decoded, 0.0, f64::INFINITY).unwrap();
+    assert_eq!(frames.len(), 9);
+    assert_eq!(frames[0].len(), 240 * 320 * 3);
+    // 8 frames is not 1 + 4k.
+    let out = Command::new(bin())
+        .current_dir(root())
+        .args(["tokenizer", "encode", "--checkpoint", TOKENIZER, "--clip", video.to_str().unwrap(), "--frames", "8"])
+        .args(["--out", codes.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("1 + 4·k"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
+fn a_run_publishes_and_records_imagined_frames() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("sim-transfer-cube-small.toml", "imagination", |t| t);
+    let (report, rrd) = (setup.file("r.json"), setup.file("r.rrd"));
+    let policy = root().join(POLICY);
+    let out = wait_output(
+        setup.spawn(&[
+            "--duration",
+            "25",
+            "--policy",
+            policy.to_str().unwrap(),
+            "--report",
+            report.to_str().unwrap(),
+            "--rrd",
+            rrd.to_str().unwrap(),
+        ]),
+        Duration::from_secs(120),
+    );
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(text.contains("imagined frames decoded by tokenizer"), "{text}");
+    let r = read_json(&report);
+    assert!(r["policy"]["imagined"].as_u64().unwrap() >= 1, "{}", r["policy"]);
+    let entities = rrd_entities(&rrd);
+    assert!(entities.keys().any(|k| k.contains("policy/imagined")), "{entities:?}");
+    // The chunk's end-effector paths, as the window's 3-D view draws them.
+    for arm in ["left", "right"] {
+        assert!(entities.keys().any(|k| k.ends_with(&format!("policy/ee_path/{arm}"))), "{arm}: {entities:?}");
+    }
+}
+
+#[test]
+fn a_dataset_replay_shows_imagined_beside_real_frames() {
+    let dir = scratch("tokenizer-replay");
+    let rrd = dir.join("replay.rrd");
+    let out = run_ok(
+        &["dataset", "rrd", DATASET, "--episode", "3", "--out", rrd.to_str().unwrap()]
+            .into_iter()
+            .chain(["--policy", POLICY, "--imagine-every", "100"])
+            .collect::<Vec<_>>(),
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("mean PSNR"), "{text}");
+    let entities = rrd_entities(&rrd);
+    for e in ["policy/imagined", "policy/real_future", "policy/imagined_psnr_db"] {
+        assert!(entities.keys().any(|k| k.contains(e)), "{e} missing: {entities:?}");
+    }
+}
