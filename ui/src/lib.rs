@@ -97,6 +97,8 @@ pub struct Workstation {
     /// Set once the screenshot is on disk (or failed), from eframe's callback.
     screenshot_done: Arc<std::sync::atomic::AtomicBool>,
     screenshot_asked: bool,
+    /// When the window first saw the run ending.
+    stopping_since: Option<Instant>,
 }
 
 impl Workstation {
@@ -116,6 +118,7 @@ impl Workstation {
             screenshot: None,
             screenshot_done: Arc::new(std::sync::atomic::AtomicBool::new(false)),
             screenshot_asked: false,
+            stopping_since: None,
         }
     }
 
@@ -218,7 +221,14 @@ impl Workstation {
         if !stopping {
             return false;
         }
+        let since = *self.stopping_since.get_or_insert_with(Instant::now);
         let Some(path) = self.screenshot.clone() else { return true };
+        // A hidden window renders nothing, so its screenshot never comes:
+        // the run must still end.
+        if since.elapsed() > std::time::Duration::from_secs(3) {
+            tracing::warn!("the screenshot did not arrive within 3 s; closing without it");
+            return true;
+        }
         if !self.screenshot_asked {
             self.screenshot_asked = true;
             let done = self.screenshot_done.clone();
