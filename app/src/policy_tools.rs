@@ -314,13 +314,7 @@ fn run_training(mut trainer: Trainer, episodes: &[TrainingEpisode], args: &Train
         trainer.config.train.batch_size,
         args.out.display()
     );
-    let bar = indicatif::ProgressBar::new(total as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")
-            .expect("template")
-            .progress_chars("=> "),
-    );
-    bar.set_position(trainer.step as u64);
+    let bar = training_bar(total, trainer.step);
     let started = Instant::now();
     let first = trainer.step;
     let mut last = None;
@@ -348,4 +342,16 @@ fn run_training(mut trainer: Trainer, episodes: &[TrainingEpisode], args: &Train
     }
     eprintln!("checkpoint: {} (step {})", args.out.display(), trainer.step);
     Ok(())
+}
+
+/// The training commands' progress bar, at `step` of `total`.
+pub(crate) fn training_bar(total: usize, step: usize) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    bar.set_position(step as u64);
+    bar
 }

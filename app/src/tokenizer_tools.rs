@@ -258,13 +258,7 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         o.crop.0,
         o.crop.1
     );
-    let bar = indicatif::ProgressBar::new(o.steps as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")
-            .expect("template")
-            .progress_chars("=> "),
-    );
-    bar.set_position(trainer.step as u64);
+    let bar = crate::policy_tools::training_bar(o.steps, trainer.step);
     let started = Instant::now();
     let first = trainer.step;
     let mut last = None;

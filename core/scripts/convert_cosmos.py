@@ -23,7 +23,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from safetensors_np import safetensors_bytes, write_atomic  # noqa: E402
+from safetensors_np import safetensors_bytes, state_dict_arrays, write_atomic  # noqa: E402
 
 DV4X8X8 = {
     "preset": "dv4x8x8",
@@ -184,13 +184,7 @@ def load_torch(path):
         obj = torch.jit.load(path, map_location="cpu")
     else:
         obj = torch.load(path, map_location="cpu", weights_only=False)
-        for key in ("state_dict", "model", "ema"):
-            if isinstance(obj, dict) and isinstance(obj.get(key), dict):
-                obj = obj[key]
-                break
-    if hasattr(obj, "state_dict"):
-        obj = obj.state_dict()
-    return {k: v.detach().float().cpu().numpy() for k, v in obj.items() if hasattr(v, "detach")}
+    return state_dict_arrays(obj, ("state_dict", "model", "ema"))
 
 
 def main(argv=None):

@@ -25,7 +25,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from safetensors_np import safetensors_bytes, write_atomic  # noqa: E402
+from safetensors_np import safetensors_bytes, state_dict_arrays, write_atomic  # noqa: E402
 
 BODY = "model.backbones.0.0.body."
 BN = ("weight", "bias", "running_mean", "running_var")
@@ -204,13 +204,7 @@ def load_ckpt(path):
         obj = torch.load(path, map_location="cpu", weights_only=False)
     except TypeError:  # torch < 1.13 has no weights_only
         obj = torch.load(path, map_location="cpu")
-    for key in ("state_dict", "model", "policy"):
-        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
-            obj = obj[key]
-            break
-    if hasattr(obj, "state_dict"):
-        obj = obj.state_dict()
-    return {k: v.detach().float().cpu().numpy() for k, v in obj.items() if hasattr(v, "detach")}
+    return state_dict_arrays(obj, ("state_dict", "model", "policy"))
 
 
 def main(argv=None):

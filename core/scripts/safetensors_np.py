@@ -37,3 +37,15 @@ def read_safetensors(path):
     header = json.loads(raw[8:8 + n])
     header.pop("__metadata__", None)
     return n, header, raw[8 + n:]
+
+
+def state_dict_arrays(obj, wrappers):
+    """A torch checkpoint's tensors as float32 arrays: the state dict under
+    the first of `wrappers` that holds one (or the object's own), unwrapped."""
+    for key in wrappers:
+        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
+            obj = obj[key]
+            break
+    if hasattr(obj, "state_dict"):
+        obj = obj.state_dict()
+    return {k: v.detach().float().cpu().numpy() for k, v in obj.items() if hasattr(v, "detach")}
