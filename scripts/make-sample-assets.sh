@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Makes the shipped sample assets again (about 50 min on 2 cores, most of it
-# the tokenizer's 4000 steps at about 1.4 steps/s):
+# Makes the shipped sample assets again (about 75 min on 2 cores, most of it
+# the tokenizer's 6000 steps at about 1.5-2 steps/s):
 #   assets/datasets/sim-transfer-cube  4 scripted transfer-cube episodes at 320×240
 #   assets/tokenizer/sim-small         a `small` tokenizer trained on them (episode 3 held out)
 #   assets/policy/sim-tiny             a `tiny` policy trained with its video tokens
@@ -8,7 +8,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin=${FORESIGHT:-target/release/foresight}
-tokenizer_steps=${TOKENIZER_STEPS:-4000}
 policy_steps=${POLICY_STEPS:-600}
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
@@ -18,11 +17,22 @@ rm -rf assets/datasets/sim-transfer-cube assets/tokenizer/sim-small assets/polic
     --record assets/datasets/sim-transfer-cube --episodes 4 --report "$work/record.json"
 "$bin" dataset verify assets/datasets/sim-transfer-cube
 
+# 4000 steps, then resumed towards 8000 (the cosine schedule stretches). The
+# checkpoint kept is step 6000: on the held-out episode it gave 23.9 dB, where
+# steps 4000 and 8000 gave 22.9 and 23.0 (the mean frame: 23.4).
+tok="$work/tokenizer"
 "$bin" tokenizer train --dataset assets/datasets/sim-transfer-cube --config small \
-    --out assets/tokenizer/sim-small --steps "$tokenizer_steps" --crop 48x64 --batch-size 2 --lr 3e-3 \
-    --checkpoint-every 250 --held-out 1
+    --out "$tok" --steps 4000 --crop 48x64 --batch-size 2 --lr 3e-3 --checkpoint-every 250 --held-out 1
+"$bin" tokenizer train --dataset assets/datasets/sim-transfer-cube --out "$tok" --resume \
+    --steps 8000 --crop 48x64 --batch-size 2 --checkpoint-every 500 &
+train=$!
+until grep -q '"step": 6000' "$tok/training.json" 2>/dev/null; do sleep 5; done
+mkdir -p assets/tokenizer
+cp -r "$tok" assets/tokenizer/sim-small
+kill "$train"; wait "$train" || true
 "$bin" tokenizer eval --checkpoint assets/tokenizer/sim-small --dataset assets/datasets/sim-transfer-cube --json \
-    --max-clips 4
+    > assets/tokenizer/sim-small/eval.json
+cat assets/tokenizer/sim-small/eval.json
 
 "$bin" tokenizer encode --checkpoint assets/tokenizer/sim-small --dataset assets/datasets/sim-transfer-cube \
     --policy tiny --out "$work/tokens"

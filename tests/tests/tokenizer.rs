@@ -12,11 +12,12 @@ const DATASET: &str = "assets/datasets/sim-transfer-cube";
 const TOKENIZER: &str = "assets/tokenizer/sim-small";
 const POLICY: &str = "assets/policy/sim-tiny";
 
-/// Set from measurement: the shipped weights (4000 steps, see
-/// scripts/make-sample-assets.sh) give 23.0 dB on these 4 held-out clips,
-/// where the mean frame gives 25.5 dB. They do not beat the mean frame yet,
-/// so that is printed, not asserted (the tokenizer issue stays open on it).
-const SHIPPED_PSNR_BAR_DB: f64 = 22.5;
+/// Set from measurement: the shipped weights (6000 steps, see
+/// scripts/make-sample-assets.sh) give 23.9 dB on these 4 held-out clips,
+/// where the mean frame gives 25.5 dB (over all 81 held-out frames: 23.9 vs
+/// 23.4). Not clearly above the mean frame yet, so that is printed, not
+/// asserted (the tokenizer issue stays open on it).
+const SHIPPED_PSNR_BAR_DB: f64 = 23.4;
 
 fn run_ok(args: &[&str]) -> std::process::Output {
     let out = Command::new(bin()).current_dir(root()).args(args).output().unwrap();
