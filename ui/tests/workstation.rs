@@ -271,13 +271,18 @@ fn a_new_camera_frame_reaches_the_screen() {
     assert!(h.state().model.cameras[0].pending.is_none(), "the frame went to its texture");
 }
 
+/// The window's own fps line changes from run to run, and so does its
+/// width: hide the whole row to the window's edge.
+fn hide_frame_timer(h: &mut Harness<'static, Workstation>) {
+    let r = h.get_by_label_contains("window:").rect();
+    h.mask(egui::Rect::from_min_max(r.min, egui::pos2(1280.0, r.max.y)));
+}
+
 #[test]
 fn main_screen_snapshot() {
     let (mut h, _rx) = harness(busy_model());
     h.run();
-    // The window's own fps line changes from run to run: hide it.
-    let fps = h.get_by_label_contains("window:").rect();
-    h.mask(fps);
+    hide_frame_timer(&mut h);
     h.snapshot("main_screen");
 }
 
@@ -285,7 +290,6 @@ fn main_screen_snapshot() {
 fn empty_run_snapshot() {
     let (mut h, _rx) = harness(Model { setup: "empty".into(), ..Default::default() });
     h.run();
-    let fps = h.get_by_label_contains("window:").rect();
-    h.mask(fps);
+    hide_frame_timer(&mut h);
     h.snapshot("empty_run");
 }
