@@ -18,40 +18,7 @@ use anyhow::{bail, Context};
 
 use crate::signals;
 
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Command {
-    EStop,
-    Hold,
-    Teleop,
-    /// Followers execute the policy's action chunks.
-    Policy,
-    /// Recording: save this episode, go on to the next.
-    Next,
-    /// Recording: throw this episode away and record it again.
-    Rerecord,
-    /// Recording: throw this episode away and stop recording.
-    Discard,
-    /// Recording: save this episode and stop recording.
-    StopRecording,
-    /// Recording: the task text of the episodes from the next one on.
-    Task(String),
-}
-
-impl Command {
-    fn parse(word: &str) -> Option<Command> {
-        match word {
-            "estop" | "e-stop" | "e" => Some(Command::EStop),
-            "hold" | "h" => Some(Command::Hold),
-            "teleop" | "resume" | "t" => Some(Command::Teleop),
-            "policy" | "p" => Some(Command::Policy),
-            "next" | "n" => Some(Command::Next),
-            "rerecord" | "r" => Some(Command::Rerecord),
-            "discard" => Some(Command::Discard),
-            "stop-recording" => Some(Command::StopRecording),
-            _ => None,
-        }
-    }
-}
+pub use foresight_core::operator::Command;
 
 /// A command and where it came from (for the event log).
 #[derive(Debug, Clone, PartialEq)]
@@ -135,23 +102,8 @@ pub struct OperatorInputs {
     file_latched: bool,
     script: Vec<(f64, Command)>,
     stdin: Option<Receiver<Command>>,
-    window: Option<Receiver<foresight_ui::UiCommand>>,
+    window: Option<Receiver<Command>>,
     start_ns: u64,
-}
-
-/// The window's buttons and keys are the same commands as a script's.
-fn from_window(c: foresight_ui::UiCommand) -> Command {
-    use foresight_ui::UiCommand as U;
-    match c {
-        U::EStop => Command::EStop,
-        U::Hold => Command::Hold,
-        U::Teleop => Command::Teleop,
-        U::Policy => Command::Policy,
-        U::Next => Command::Next,
-        U::Rerecord => Command::Rerecord,
-        U::Discard => Command::Discard,
-        U::StopRecording => Command::StopRecording,
-    }
 }
 
 impl OperatorInputs {
@@ -165,7 +117,7 @@ impl OperatorInputs {
     }
 
     /// Also take the window's commands.
-    pub fn with_window(mut self, window: Option<Receiver<foresight_ui::UiCommand>>) -> Self {
+    pub fn with_window(mut self, window: Option<Receiver<Command>>) -> Self {
         self.window = window;
         self
     }
@@ -190,7 +142,7 @@ impl OperatorInputs {
             out.push(Request { command: Command::EStop, source: format!("file {}", self.estop_file.display()) });
         }
         self.file_latched = present;
-        let t = now_ns.saturating_sub(self.start_ns) as f64 / 1e9;
+        let t = foresight_core::clock::seconds_since(self.start_ns, now_ns);
         while self.script.first().is_some_and(|(at, _)| *at <= t) {
             let (at, command) = self.script.remove(0);
             out.push(Request { command, source: format!("control script at {at} s") });
@@ -201,8 +153,8 @@ impl OperatorInputs {
             }
         }
         if let Some(rx) = &self.window {
-            while let Ok(c) = rx.try_recv() {
-                out.push(Request { command: from_window(c), source: "window".into() });
+            while let Ok(command) = rx.try_recv() {
+                out.push(Request { command, source: "window".into() });
             }
         }
         out

@@ -24,7 +24,7 @@ impl RrdLog {
     }
 
     fn at(&self, t_ns: u64) {
-        self.rec.set_duration_secs("time", t_ns.saturating_sub(self.start_ns) as f64 / 1e9);
+        self.rec.set_duration_secs("time", foresight_core::clock::seconds_since(self.start_ns, t_ns));
     }
 
     /// Joint positions of an arm (leader or follower) under `arms/<name>/q<j>`.

@@ -10,6 +10,11 @@ pub fn now_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// Seconds from `start_ns` to `t_ns` on the monotonic clock (0 before the start).
+pub fn seconds_since(start_ns: u64, t_ns: u64) -> f64 {
+    t_ns.saturating_sub(start_ns) as f64 / 1e9
+}
+
 /// Sleeps until the monotonic clock reads `deadline_ns` (returns at once if past).
 pub fn sleep_until_ns(deadline_ns: u64) {
     let now = now_ns();

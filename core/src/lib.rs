@@ -9,6 +9,7 @@ pub mod bus;
 pub mod clock;
 pub mod kinematics;
 pub mod msg;
+pub mod operator;
 pub mod policy;
 #[cfg(feature = "python")]
 pub mod python;

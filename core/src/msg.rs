@@ -207,6 +207,15 @@ pub struct ActionChunk {
     pub actions: [[f32; MAX_ACTION_DIM]; MAX_HORIZON],
 }
 
+impl ActionChunk {
+    /// The `horizon` rows of `action_dim` values that are in use.
+    pub fn rows(&self) -> Vec<Vec<f32>> {
+        let rows = (self.horizon as usize).min(MAX_HORIZON);
+        let dim = (self.action_dim as usize).min(MAX_ACTION_DIM);
+        self.actions[..rows].iter().map(|r| r[..dim].to_vec()).collect()
+    }
+}
+
 impl Default for ActionChunk {
     fn default() -> Self {
         Self {

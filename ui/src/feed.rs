@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use foresight_core::bus::{topic, Bus, SliceSubscriber, StreamStats, Subscriber};
-use foresight_core::clock::now_ns;
+use foresight_core::clock::{now_ns, seconds_since};
 use foresight_core::msg::{ActionChunk, ArmState, ControlMode, FrameHeader, ImaginedHeader, RecorderStatus};
 use foresight_core::setup::Setup;
 
@@ -94,30 +94,25 @@ impl Feed {
         Ok((feed, model))
     }
 
-    fn t_s(&self, ns: u64) -> f64 {
-        ns as f64 / 1e9 - self.start_ns as f64 / 1e9
-    }
-
     /// Takes everything that arrived since the last call.
     pub fn poll(&mut self, model: &mut Model) -> anyhow::Result<()> {
-        model.now_s = self.t_s(now_ns());
+        let start = self.start_ns;
+        let t_s = |ns: u64| seconds_since(start, ns);
+        model.now_s = t_s(now_ns());
         for (sub, view) in self.cameras.iter_mut().zip(&mut model.cameras) {
             // Only the newest frame is drawn; older ones are skipped, not copied.
             if let Some(frame) = sub.latest()? {
                 let h = *frame.header();
-                let t = h.header.timestamp_ns as f64 / 1e9 - self.start_ns as f64 / 1e9;
-                view.set_frame(h.width as usize, h.height as usize, frame.bytes(), t);
+                view.set_frame(h.width as usize, h.height as usize, frame.bytes(), t_s(h.header.timestamp_ns));
             }
         }
         for (ports, view) in self.arms.iter_mut().zip(&mut model.arms) {
             while let Some(s) = ports.follower.try_recv()? {
-                let t = s.header.timestamp_ns as f64 / 1e9 - self.start_ns as f64 / 1e9;
-                view.follower.push(t, s.positions(), s.flags);
+                view.follower.push(t_s(s.header.timestamp_ns), s.positions(), s.flags);
             }
             if let Some(leader) = &mut ports.leader {
                 while let Some(s) = leader.try_recv()? {
-                    let t = s.header.timestamp_ns as f64 / 1e9 - self.start_ns as f64 / 1e9;
-                    view.leader.push(t, s.positions(), s.flags);
+                    view.leader.push(t_s(s.header.timestamp_ns), s.positions(), s.flags);
                 }
             }
         }
@@ -130,14 +125,17 @@ impl Feed {
             }
         }
         if let (Some(ports), Some(view)) = (&mut self.policy, &mut model.policy) {
+            // Every chunk is counted; only the newest is shown.
+            let mut newest = None;
             while let Some(c) = ports.chunks.try_recv()? {
                 view.chunks += 1;
-                let rows = (c.horizon as usize).min(c.actions.len());
-                let dim = (c.action_dim as usize).min(c.actions[0].len());
+                newest = Some(c);
+            }
+            if let Some(c) = newest {
                 view.chunk = Some(ChunkView {
-                    observation_s: c.observation_ns as f64 / 1e9 - self.start_ns as f64 / 1e9,
+                    observation_s: t_s(c.observation_ns),
                     period_s: c.period_ns as f64 / 1e9,
-                    actions: c.actions[..rows].iter().map(|r| r[..dim].to_vec()).collect(),
+                    actions: c.rows(),
                     latency_ms: c.header.publish_ns.saturating_sub(c.observation_ns) as f64 / 1e6,
                 });
             }
@@ -149,7 +147,7 @@ impl Feed {
                 if size > 0 && bytes.len() >= size * n {
                     let version = view.imagined.as_ref().map_or(0, |i| i.version) + 1;
                     view.imagined = Some(ImaginedFrames {
-                        observation_s: h.observation_ns as f64 / 1e9 - self.start_ns as f64 / 1e9,
+                        observation_s: t_s(h.observation_ns),
                         frame_period_s: h.frame_period_ns as f64 / 1e9,
                         width: w,
                         height: hgt,

@@ -3,7 +3,7 @@
 //! imagined frames), node and stream status, and the operator's controls.
 //!
 //! The window is a view and a source of operator commands: it reads the bus
-//! through its own subscribers ([`feed::Feed`]) and sends [`UiCommand`]s to
+//! through its own subscribers ([`feed::Feed`]) and sends operator [`Command`]s to
 //! the console, which owns the mode and the safety checks. So the window can
 //! do nothing a headless control script cannot.
 
@@ -20,21 +20,9 @@ use std::time::Instant;
 
 use eframe::egui;
 
+pub use foresight_core::operator::Command;
 pub use model::{Model, NodeStatus, RunView};
 pub use window::{run_window, WindowOptions, WindowSummary};
-
-/// What an operator can ask of the run from the window.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum UiCommand {
-    EStop,
-    Hold,
-    Teleop,
-    Policy,
-    Next,
-    Rerecord,
-    Discard,
-    StopRecording,
-}
 
 /// The window's own frame timer: time between frames, over the last frames.
 #[derive(Debug, Default)]
@@ -83,7 +71,7 @@ pub struct Workstation {
     pub model: Model,
     feed: Option<feed::Feed>,
     run: Option<Arc<dyn RunView>>,
-    commands: Sender<UiCommand>,
+    commands: Sender<Command>,
     textures: panels::Textures,
     /// Shared time cursor of the imagination panel (s after the observation).
     cursor: Option<f64>,
@@ -91,7 +79,7 @@ pub struct Workstation {
     orbit: panels::scene::Orbit,
     pub frames: FrameTimer,
     /// The last command given, shown in the bottom bar.
-    last_command: Option<UiCommand>,
+    last_command: Option<Command>,
     feed_error: Option<String>,
     screenshot: Option<PathBuf>,
     /// Set once the screenshot is on disk (or failed), from eframe's callback.
@@ -99,10 +87,12 @@ pub struct Workstation {
     screenshot_asked: bool,
     /// When the window first saw the run ending.
     stopping_since: Option<Instant>,
+    /// Where the frame timer goes when eframe ends the app.
+    leftover: Option<Arc<std::sync::Mutex<window::Leftover>>>,
 }
 
 impl Workstation {
-    pub fn new(model: Model, commands: Sender<UiCommand>) -> Self {
+    pub fn new(model: Model, commands: Sender<Command>) -> Self {
         Self {
             model,
             feed: None,
@@ -119,6 +109,7 @@ impl Workstation {
             screenshot_done: Arc::new(std::sync::atomic::AtomicBool::new(false)),
             screenshot_asked: false,
             stopping_since: None,
+            leftover: None,
         }
     }
 
@@ -134,13 +125,18 @@ impl Workstation {
         self
     }
 
+    pub(crate) fn with_leftover(mut self, out: Arc<std::sync::Mutex<window::Leftover>>) -> Self {
+        self.leftover = Some(out);
+        self
+    }
+
     /// The imagination panel's time cursor (s after the chunk's observation).
     pub fn cursor(&self) -> Option<f64> {
         self.cursor
     }
 
-    fn send(&mut self, cmd: UiCommand) {
-        self.last_command = Some(cmd);
+    fn send(&mut self, cmd: Command) {
+        self.last_command = Some(cmd.clone());
         if self.commands.send(cmd).is_err() {
             self.feed_error = Some("the console is gone: commands cannot reach the run".into());
         }
@@ -179,7 +175,7 @@ impl Workstation {
                     .map(|(_, c, k)| format!("{k} {}", format!("{c:?}").to_lowercase()))
                     .collect();
                 ui.label(egui::RichText::new(keys.join(" · ")).small().weak());
-                if let Some(c) = self.last_command {
+                if let Some(c) = &self.last_command {
                     ui.label(egui::RichText::new(format!("sent: {c:?}")).small());
                 }
                 if let Some(e) = &self.feed_error {
@@ -262,5 +258,14 @@ impl eframe::App for Workstation {
 
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
         self.show(ui);
+    }
+
+    fn on_exit(&mut self) {
+        if let Some(out) = &self.leftover {
+            *out.lock().expect("leftover") = window::Leftover {
+                frame_ms: std::mem::take(&mut self.frames.all_ms),
+                camera_frames: self.model.cameras.iter().map(|c| (c.name.clone(), c.frames)).collect(),
+            };
+        }
     }
 }

@@ -10,13 +10,13 @@ use anyhow::Context;
 use eframe::egui;
 use foresight_core::setup::Setup;
 
-use crate::{feed::Feed, RunView, UiCommand, Workstation};
+use crate::{feed::Feed, Command, RunView, Workstation};
 
 pub struct WindowOptions {
     pub setup: Setup,
     pub start_ns: u64,
     pub run: Arc<dyn RunView>,
-    pub commands: Sender<UiCommand>,
+    pub commands: Sender<Command>,
     /// Save the window as rendered at the end of the run.
     pub screenshot: Option<PathBuf>,
 }
@@ -33,45 +33,21 @@ pub struct WindowSummary {
     pub screenshot: Option<String>,
 }
 
-/// What the app leaves behind when eframe drops it.
+/// What the app leaves behind when eframe ends it (see `Workstation::on_exit`).
 #[derive(Default)]
-struct Leftover {
-    frame_ms: Vec<f64>,
-    camera_frames: BTreeMap<String, u64>,
-}
-
-/// Hands the frame timer back when eframe drops the app.
-struct Reporting {
-    app: Workstation,
-    out: Arc<Mutex<Leftover>>,
-}
-
-impl eframe::App for Reporting {
-    fn clear_color(&self, visuals: &egui::Visuals) -> [f32; 4] {
-        self.app.clear_color(visuals)
-    }
-
-    fn logic(&mut self, ctx: &egui::Context, frame: &mut eframe::Frame) {
-        self.app.logic(ctx, frame);
-    }
-
-    fn ui(&mut self, ui: &mut egui::Ui, frame: &mut eframe::Frame) {
-        self.app.ui(ui, frame);
-    }
-
-    fn on_exit(&mut self) {
-        *self.out.lock().expect("leftover") = Leftover {
-            frame_ms: std::mem::take(&mut self.app.frames.all_ms),
-            camera_frames: self.app.model.cameras.iter().map(|c| (c.name.clone(), c.frames)).collect(),
-        };
-    }
+pub(crate) struct Leftover {
+    pub frame_ms: Vec<f64>,
+    pub camera_frames: BTreeMap<String, u64>,
 }
 
 /// Runs the window until it is closed or the run ends (any thread).
 pub fn run_window(opts: WindowOptions) -> anyhow::Result<WindowSummary> {
     let (feed, model) = Feed::open(&opts.setup, opts.start_ns).context("the window cannot open the bus")?;
-    let app = Workstation::new(model, opts.commands).with_feed(feed, opts.run).with_screenshot(opts.screenshot.clone());
     let out = Arc::new(Mutex::new(Leftover::default()));
+    let app = Workstation::new(model, opts.commands)
+        .with_feed(feed, opts.run)
+        .with_screenshot(opts.screenshot.clone())
+        .with_leftover(out.clone());
     let native = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_title(format!("Foresight — {}", opts.setup.name()))
@@ -92,7 +68,6 @@ pub fn run_window(opts: WindowOptions) -> anyhow::Result<WindowSummary> {
         })),
         ..Default::default()
     };
-    let reporting = Reporting { app, out: out.clone() };
     eframe::run_native(
         "foresight",
         native,
@@ -100,7 +75,7 @@ pub fn run_window(opts: WindowOptions) -> anyhow::Result<WindowSummary> {
             if let Some(render_state) = cc.wgpu_render_state.as_ref() {
                 crate::panels::scene::SceneResources::register(render_state);
             }
-            Ok(Box::new(reporting))
+            Ok(Box::new(app))
         }),
     )
     .map_err(|e| anyhow::anyhow!("cannot open the window: {e} (use --headless to run without one)"))?;

@@ -12,9 +12,9 @@ use foresight_core::kinematics::{default_base, PlacedArm, RobotModel};
 use foresight_core::msg::{recorder_state, Header, Mode, RecorderStatus};
 use foresight_ui::model::{ArmView, CameraView, ChunkView, ImaginedFrames, NodeStatus, PolicyView};
 use foresight_ui::panels::scene::SceneResources;
-use foresight_ui::{Model, UiCommand, Workstation};
+use foresight_ui::{Command, Model, Workstation};
 
-fn harness(model: Model) -> (Harness<'static, Workstation>, Receiver<UiCommand>) {
+fn harness(model: Model) -> (Harness<'static, Workstation>, Receiver<Command>) {
     let (tx, rx) = mpsc::channel();
     let app = Workstation::new(model, tx);
     // The renderer eframe would give the window, with the 3-D view's pipeline.
@@ -30,7 +30,7 @@ fn harness(model: Model) -> (Harness<'static, Workstation>, Receiver<UiCommand>)
     (h, rx)
 }
 
-fn sent(rx: &Receiver<UiCommand>) -> Vec<UiCommand> {
+fn sent(rx: &Receiver<Command>) -> Vec<Command> {
     rx.try_iter().collect()
 }
 
@@ -147,7 +147,7 @@ fn the_estop_button_sends_estop_within_one_frame() {
     assert!(sent(&rx).is_empty(), "nothing is sent before anyone acts");
     h.get_by_label("E-STOP").click();
     h.step();
-    assert_eq!(sent(&rx), vec![UiCommand::EStop]);
+    assert_eq!(sent(&rx), vec![Command::EStop]);
 }
 
 #[test]
@@ -156,7 +156,7 @@ fn the_estop_is_there_on_an_empty_run_too() {
     h.run();
     h.get_by_label("E-STOP").click();
     h.step();
-    assert_eq!(sent(&rx), vec![UiCommand::EStop]);
+    assert_eq!(sent(&rx), vec![Command::EStop]);
 }
 
 #[test]
@@ -164,14 +164,14 @@ fn single_keys_drive_modes_and_recording() {
     let (mut h, rx) = harness(busy_model());
     h.run();
     for (key, cmd) in [
-        (egui::Key::Space, UiCommand::EStop),
-        (egui::Key::T, UiCommand::Teleop),
-        (egui::Key::P, UiCommand::Policy),
-        (egui::Key::H, UiCommand::Hold),
-        (egui::Key::ArrowRight, UiCommand::Next),
-        (egui::Key::ArrowLeft, UiCommand::Rerecord),
-        (egui::Key::Escape, UiCommand::StopRecording),
-        (egui::Key::Delete, UiCommand::Discard),
+        (egui::Key::Space, Command::EStop),
+        (egui::Key::T, Command::Teleop),
+        (egui::Key::P, Command::Policy),
+        (egui::Key::H, Command::Hold),
+        (egui::Key::ArrowRight, Command::Next),
+        (egui::Key::ArrowLeft, Command::Rerecord),
+        (egui::Key::Escape, Command::StopRecording),
+        (egui::Key::Delete, Command::Discard),
     ] {
         h.key_press(key);
         h.step();
@@ -184,13 +184,13 @@ fn mode_and_recording_buttons_send_their_commands() {
     let (mut h, rx) = harness(busy_model());
     h.run();
     for (label, cmd) in [
-        ("Teleop [T]", UiCommand::Teleop),
-        ("Policy [P]", UiCommand::Policy),
-        ("Hold [H]", UiCommand::Hold),
-        ("Next [Right]", UiCommand::Next),
-        ("Re-record [Left]", UiCommand::Rerecord),
-        ("Discard [Del]", UiCommand::Discard),
-        ("Stop recording [Esc]", UiCommand::StopRecording),
+        ("Teleop [T]", Command::Teleop),
+        ("Policy [P]", Command::Policy),
+        ("Hold [H]", Command::Hold),
+        ("Next [Right]", Command::Next),
+        ("Re-record [Left]", Command::Rerecord),
+        ("Discard [Del]", Command::Discard),
+        ("Stop recording [Esc]", Command::StopRecording),
     ] {
         h.get_by_label(label).click();
         h.step();

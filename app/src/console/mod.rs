@@ -32,7 +32,7 @@ pub struct ConsoleOptions {
     pub episodes: Option<u32>,
     pub control: Control,
     /// The window's commands, when there is a window.
-    pub window: Option<std::sync::mpsc::Receiver<foresight_ui::UiCommand>>,
+    pub window: Option<std::sync::mpsc::Receiver<crate::operator::Command>>,
 }
 
 /// What the console saw, for the report.
@@ -313,7 +313,7 @@ impl Console {
 
 impl Console {
     fn t_s(&self, t_ns: u64) -> f64 {
-        t_ns.saturating_sub(self.opts.start_ns) as f64 / 1e9
+        foresight_core::clock::seconds_since(self.opts.start_ns, t_ns)
     }
 
     fn event(&mut self, t_ns: u64, what: &str, node: &str, detail: &str) {
@@ -558,8 +558,7 @@ fn log_tool_paths(
     arms: &[(String, usize, Option<foresight_core::kinematics::PlacedArm>)],
     c: &foresight_core::msg::ActionChunk,
 ) -> anyhow::Result<()> {
-    let (rows, dim) = ((c.horizon as usize).min(c.actions.len()), (c.action_dim as usize).min(c.actions[0].len()));
-    let actions: Vec<Vec<f32>> = c.actions[..rows].iter().map(|r| r[..dim].to_vec()).collect();
+    let actions = c.rows();
     let mut offset = 0;
     for (name, joints, placed) in arms {
         if let Some(arm) = placed {

@@ -199,13 +199,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let start_ns = now_ns();
     let started = Instant::now();
     let shared = Arc::new(Shared::default());
-    let (window_tx, window_rx) = match window {
-        true => {
-            let (tx, rx) = std::sync::mpsc::channel();
-            (Some(tx), Some(rx))
-        }
-        false => (None, None),
-    };
+    let (window_tx, window_rx) = window.then(std::sync::mpsc::channel).unzip();
     let console = console::spawn(
         setup.clone(),
         shared.clone(),
@@ -248,8 +242,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         }
         None => None,
     };
-    if let Some(p) = window.as_ref().and(args.screenshot.as_ref()) {
-        if window.as_ref().is_some_and(|w| w.screenshot.is_none()) {
+    if let (Some(w), Some(p)) = (&window, &args.screenshot) {
+        if w.screenshot.is_none() {
             failures.push(format!("the screenshot {} was not saved (see the log)", p.display()));
         }
     }
@@ -289,7 +283,7 @@ fn spawn_window(
     setup: &Setup,
     start_ns: u64,
     shared: &Arc<Shared>,
-    commands: std::sync::mpsc::Sender<foresight_ui::UiCommand>,
+    commands: std::sync::mpsc::Sender<crate::operator::Command>,
     screenshot: Option<PathBuf>,
 ) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<foresight_ui::WindowSummary>>> {
     let opts = foresight_ui::WindowOptions {

@@ -91,6 +91,20 @@ struct Node {
     forwarders: Vec<std::thread::JoinHandle<()>>,
 }
 
+impl Node {
+    /// What the window shows of this node; `exit` is how it last ended.
+    fn status(&self, running: bool, last_lines: Vec<String>) -> NodeStatus {
+        NodeStatus {
+            name: self.spec.name.clone(),
+            kind: self.spec.kind.as_str().to_string(),
+            running,
+            restarts: self.restarts,
+            exit: self.history.last().cloned(),
+            last_lines,
+        }
+    }
+}
+
 pub struct Supervisor {
     exe: PathBuf,
     setup_path: PathBuf,
@@ -192,15 +206,7 @@ impl Supervisor {
         node.child = Some(child);
         node.started = Instant::now();
         node.exit = "running".into();
-        let last_exit = node.history.last().cloned();
-        self.shared.set_node(NodeStatus {
-            name: node.spec.name.clone(),
-            kind: node.spec.kind.as_str().to_string(),
-            running: true,
-            restarts: node.restarts,
-            exit: last_exit,
-            last_lines: Vec::new(),
-        });
+        self.shared.set_node(node.status(true, Vec::new()));
         Ok(())
     }
 
@@ -254,14 +260,7 @@ impl Supervisor {
             let name = node.spec.name.clone();
             let tail: Vec<String> = node.log_tail.lock().expect("log tail").iter().cloned().collect();
             let last_line = tail.last().cloned().unwrap_or_default();
-            self.shared.set_node(NodeStatus {
-                name: name.clone(),
-                kind: node.spec.kind.as_str().to_string(),
-                running: false,
-                restarts: node.restarts,
-                exit: Some(exit.clone()),
-                last_lines: tail[tail.len().saturating_sub(8)..].to_vec(),
-            });
+            self.shared.set_node(node.status(false, tail[tail.len().saturating_sub(8)..].to_vec()));
             if uptime < MIN_UPTIME && !status.success() {
                 return Some(Outcome::StartFailed(format!(
                     "node `{name}` ({}) {exit} during start-up: {last_line}",

@@ -6,27 +6,27 @@ use eframe::egui::{self, Color32, Key, RichText};
 use foresight_core::msg::{recorder_state, Mode};
 
 use crate::model::Model;
-use crate::UiCommand;
+use foresight_core::operator::Command;
 
 /// Keys and what they do; also shown in the window's help line.
-pub const SHORTCUTS: &[(Key, UiCommand, &str)] = &[
-    (Key::Space, UiCommand::EStop, "Space"),
-    (Key::T, UiCommand::Teleop, "T"),
-    (Key::P, UiCommand::Policy, "P"),
-    (Key::H, UiCommand::Hold, "H"),
-    (Key::ArrowRight, UiCommand::Next, "Right"),
-    (Key::ArrowLeft, UiCommand::Rerecord, "Left"),
-    (Key::Escape, UiCommand::StopRecording, "Esc"),
-    (Key::Delete, UiCommand::Discard, "Del"),
+pub const SHORTCUTS: &[(Key, Command, &str)] = &[
+    (Key::Space, Command::EStop, "Space"),
+    (Key::T, Command::Teleop, "T"),
+    (Key::P, Command::Policy, "P"),
+    (Key::H, Command::Hold, "H"),
+    (Key::ArrowRight, Command::Next, "Right"),
+    (Key::ArrowLeft, Command::Rerecord, "Left"),
+    (Key::Escape, Command::StopRecording, "Esc"),
+    (Key::Delete, Command::Discard, "Del"),
 ];
 
-pub fn shortcut_of(cmd: UiCommand) -> &'static str {
-    SHORTCUTS.iter().find(|(_, c, _)| *c == cmd).map_or("", |(_, _, k)| k)
+pub fn shortcut_of(cmd: &Command) -> &'static str {
+    SHORTCUTS.iter().find(|(_, c, _)| c == cmd).map_or("", |(_, _, k)| k)
 }
 
 /// Commands whose keys were pressed this frame.
-pub fn pressed(ctx: &egui::Context) -> Vec<UiCommand> {
-    ctx.input(|i| SHORTCUTS.iter().filter(|(k, _, _)| i.key_pressed(*k)).map(|(_, c, _)| *c).collect())
+pub fn pressed(ctx: &egui::Context) -> Vec<Command> {
+    ctx.input(|i| SHORTCUTS.iter().filter(|(k, _, _)| i.key_pressed(*k)).map(|(_, c, _)| c.clone()).collect())
 }
 
 fn mode_color(mode: Mode) -> Color32 {
@@ -39,7 +39,7 @@ fn mode_color(mode: Mode) -> Color32 {
 }
 
 /// Draws the bar; returns the commands its buttons gave.
-pub fn show(ui: &mut egui::Ui, model: &Model) -> Vec<UiCommand> {
+pub fn show(ui: &mut egui::Ui, model: &Model) -> Vec<Command> {
     let mut out = Vec::new();
     // Wrapped, so a narrow window moves the recording controls to a second
     // row instead of cutting them off; the e-stop is first either way.
@@ -48,7 +48,7 @@ pub fn show(ui: &mut egui::Ui, model: &Model) -> Vec<UiCommand> {
             .fill(Color32::from_rgb(200, 30, 30))
             .min_size(egui::vec2(110.0, 36.0));
         if ui.add(estop).on_hover_text("Emergency stop (Space): latched until teleop, policy or hold").clicked() {
-            out.push(UiCommand::EStop);
+            out.push(Command::EStop);
         }
         ui.separator();
         match &model.mode {
@@ -61,9 +61,9 @@ pub fn show(ui: &mut egui::Ui, model: &Model) -> Vec<UiCommand> {
             }
         }
         ui.separator();
-        for (cmd, label) in [(UiCommand::Teleop, "Teleop"), (UiCommand::Policy, "Policy"), (UiCommand::Hold, "Hold")] {
-            let enabled = cmd != UiCommand::Policy || model.policy.is_some();
-            let b = ui.add_enabled(enabled, egui::Button::new(format!("{label} [{}]", shortcut_of(cmd))));
+        for (cmd, label) in [(Command::Teleop, "Teleop"), (Command::Policy, "Policy"), (Command::Hold, "Hold")] {
+            let enabled = cmd != Command::Policy || model.policy.is_some();
+            let b = ui.add_enabled(enabled, egui::Button::new(format!("{label} [{}]", shortcut_of(&cmd))));
             if b.clicked() {
                 out.push(cmd);
             }
@@ -76,7 +76,7 @@ pub fn show(ui: &mut egui::Ui, model: &Model) -> Vec<UiCommand> {
     out
 }
 
-fn recording(ui: &mut egui::Ui, status: Option<&foresight_core::msg::RecorderStatus>, out: &mut Vec<UiCommand>) {
+fn recording(ui: &mut egui::Ui, status: Option<&foresight_core::msg::RecorderStatus>, out: &mut Vec<Command>) {
     let text = match status {
         None => "recorder starting...".to_string(),
         Some(s) => match s.state {
@@ -98,12 +98,12 @@ fn recording(ui: &mut egui::Ui, status: Option<&foresight_core::msg::RecorderSta
     ui.label(RichText::new(text).color(color).monospace());
     let active = status.is_some_and(|s| matches!(s.state, recorder_state::RECORDING | recorder_state::RESETTING));
     for (cmd, label) in [
-        (UiCommand::Next, "Next"),
-        (UiCommand::Rerecord, "Re-record"),
-        (UiCommand::Discard, "Discard"),
-        (UiCommand::StopRecording, "Stop recording"),
+        (Command::Next, "Next"),
+        (Command::Rerecord, "Re-record"),
+        (Command::Discard, "Discard"),
+        (Command::StopRecording, "Stop recording"),
     ] {
-        if ui.add_enabled(active, egui::Button::new(format!("{label} [{}]", shortcut_of(cmd)))).clicked() {
+        if ui.add_enabled(active, egui::Button::new(format!("{label} [{}]", shortcut_of(&cmd)))).clicked() {
             out.push(cmd);
         }
     }
