@@ -37,16 +37,13 @@ impl ConvBn {
         Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2 })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // Detached: the statistics are constants, as in DETR. Computed here
         // (a few hundred values) so that loaded weights take effect.
         let scale = (self.gamma.detach() * (self.var.detach() + BN_EPS)?.sqrt()?.recip()?)?;
         let shift = (self.beta.detach() - (self.mean.detach() * &scale)?)?;
         let w = self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
-        let y = match train {
-            true => conv2d_unfolded(x, &w, self.padding, self.stride)?,
-            false => x.conv2d(&w, self.padding, self.stride, 1, 1)?,
-        };
+        let y = crate::conv::conv2d(x, &w, self.padding, self.stride)?;
         y.broadcast_add(&shift.reshape((1, (), 1, 1))?)
     }
 }
@@ -70,10 +67,10 @@ impl BasicBlock {
         Ok(Self { conv1, conv2, downsample })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.conv2.forward(&self.conv1.forward(x, train)?.relu()?, train)?;
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.conv2.forward(&self.conv1.forward(x)?.relu()?)?;
         let skip = match &self.downsample {
-            Some(d) => d.forward(x, train)?,
+            Some(d) => d.forward(x)?,
             None => x.clone(),
         };
         (y + skip)?.relu()
@@ -105,11 +102,11 @@ impl ResNet18 {
     }
 
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let x = self.stem.forward(x, train)?.relu()?;
+        let x = self.stem.forward(x)?.relu()?;
         let mut x = max_pool_3x3_stride_2(&x, train)?;
         for layer in &self.layers {
             for block in layer {
-                x = block.forward(&x, train)?;
+                x = block.forward(&x)?;
             }
         }
         Ok(x)
@@ -147,41 +144,10 @@ fn max_pool_3x3_stride_2(x: &Tensor, train: bool) -> Result<Tensor> {
     Ok(out.expect("nine views"))
 }
 
-/// The same convolution as gathered patches times a matrix, built from
-/// operations whose gradients are matrix products and copies. candle's own
-/// convolution gradient is slow on the CPU (a naive transposed convolution)
-/// and wrong when height and width need different output paddings (a
-/// stride-2 convolution of an 80×120 map), so training uses this one.
-pub(crate) fn conv2d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
-    let (b, c, h, wd) = x.dims4()?;
-    let (c_out, _, k, _) = w.dims4()?;
-    let oh = (h + 2 * padding - k) / stride + 1;
-    let ow = (wd + 2 * padding - k) / stride + 1;
-    // Room for every view to take `stride · out` rows before keeping one in `stride`.
-    let extra_h = (k - 1 + stride * oh).saturating_sub(h + 2 * padding);
-    let extra_w = (k - 1 + stride * ow).saturating_sub(wd + 2 * padding);
-    let xp = x.pad_with_zeros(2, padding, padding + extra_h)?.pad_with_zeros(3, padding, padding + extra_w)?;
-    let mut views = Vec::with_capacity(k * k);
-    for dy in 0..k {
-        for dx in 0..k {
-            let v = xp.narrow(2, dy, stride * oh)?.narrow(3, dx, stride * ow)?;
-            let v = match stride {
-                1 => v,
-                s => v.reshape((b, c, oh, s, ow, s))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((b, c, oh, ow))?,
-            };
-            views.push(v);
-        }
-    }
-    // [B, C·k·k, positions], channel-major like the kernel's [C_out, C, k, k].
-    let patches = Tensor::stack(&views, 2)?.reshape((b, c * k * k, oh * ow))?;
-    let kernel = w.reshape((c_out, c * k * k))?;
-    kernel.broadcast_matmul(&patches)?.reshape((b, c_out, oh, ow))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::Device;
 
     #[test]
     fn trainable_max_pool_matches_candles() {
@@ -193,24 +159,6 @@ mod tests {
             assert_eq!(a.dims(), b.dims());
             let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
             assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{h}×{w}");
-        }
-    }
-
-    #[test]
-    fn unfolded_convolution_matches_and_its_gradient_has_the_input_shape() {
-        let dev = Device::Cpu;
-        for (h, w, k, p, s) in
-            [(5, 8, 3, 1, 2), (10, 15, 3, 1, 2), (30, 40, 1, 0, 2), (9, 12, 7, 3, 2), (6, 7, 3, 1, 1)]
-        {
-            let x = Var::from_tensor(&Tensor::randn(0f32, 1f32, (2, 3, h, w), &dev).unwrap()).unwrap();
-            let kernel = Tensor::randn(0f32, 1f32, (4, 3, k, k), &dev).unwrap();
-            let direct = x.as_tensor().conv2d(&kernel, p, s, 1, 1).unwrap();
-            let exact = conv2d_unfolded(x.as_tensor(), &kernel, p, s).unwrap();
-            assert_eq!(direct.dims(), exact.dims());
-            let d = (direct - &exact).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-            assert!(d.to_scalar::<f32>().unwrap() < 1e-4, "{h}×{w} k{k}");
-            let grads = exact.sum_all().unwrap().backward().unwrap();
-            assert_eq!(grads.get(x.as_tensor()).unwrap().dims(), &[2, 3, h, w]);
         }
     }
 }

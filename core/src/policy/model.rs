@@ -3,11 +3,11 @@
 //! the public implementation's state dict (`model.…`).
 
 use candle_core::{Device, Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
 use super::backbone::ResNet18;
 use super::config::PolicyConfig;
-use super::nn::{linear, LayerNorm, Mlp};
+use super::nn::{linear, LayerNorm, Linear, Mlp, Pointwise};
 use super::positions;
 use super::transformer::{DecoderLayer, EncoderLayer, KeyValues};
 
@@ -36,7 +36,7 @@ pub struct Denoised {
 pub struct ImaginationModel {
     pub config: PolicyConfig,
     backbone: ResNet18,
-    input_proj: Conv2d,
+    input_proj: Pointwise,
     input_proj_robot_state: Linear,
     latent_token: Tensor,
     additional_pos_embed: Tensor,
@@ -66,9 +66,9 @@ impl ImaginationModel {
         let embedding = |n: usize, name: &str| {
             m.get_with_hints((n, d), &format!("{name}.weight"), Init::Randn { mean: 0.0, stdev: 1.0 })
         };
-        let input_proj = candle_nn::conv2d(c.backbone_channels(), d, 1, Conv2dConfig::default(), m.pp("input_proj"))?;
+        let input_proj = Pointwise::new(c.backbone_channels(), d, m.pp("input_proj"))?;
         let latent_out_proj = linear(LATENT_DIM, d, m.pp("latent_out_proj"))?;
-        let latent_token = latent_out_proj.bias().expect("linear has a bias").clone();
+        let latent_token = latent_out_proj.bias().clone();
         let encoder = (0..c.encoder_layers)
             .map(|i| EncoderLayer::new(d, c.heads, c.feedforward_dim, c.dropout, t.pp(format!("encoder.layers.{i}"))))
             .collect::<Result<_>>()?;

@@ -3,10 +3,58 @@
 //! last-dim softmax) have no gradient.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::blas;
+
+/// `nn.Linear`: names `weight` (`[out, in]`) and `bias`, candle's
+/// initialisation; the product goes through [`blas::linear`].
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        blas::linear(x, &self.weight, Some(&self.bias))
+    }
+}
 
 pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
-    candle_nn::linear(in_dim, out_dim, vb)
+    let l = candle_nn::linear(in_dim, out_dim, vb)?;
+    Ok(Linear { weight: l.weight().clone(), bias: l.bias().expect("candle_nn::linear has a bias").clone() })
+}
+
+/// A 1×1 convolution (`nn.Conv2d(c_in, c_out, 1)`: `weight` `[out, in, 1, 1]`
+/// and `bias`) as one matrix product per image.
+#[derive(Debug, Clone)]
+pub struct Pointwise {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Pointwise {
+    pub fn new(c_in: usize, c_out: usize, vb: VarBuilder) -> Result<Self> {
+        let c = candle_nn::conv2d(c_in, c_out, 1, Default::default(), vb)?;
+        let bias = c.bias().expect("candle_nn::conv2d has a bias").clone();
+        Ok(Self { weight: c.weight().reshape((c_out, c_in))?, bias })
+    }
+}
+
+impl Module for Pointwise {
+    /// `[B, C_in, H, W]` → `[B, C_out, H, W]`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        let y = blas::matmul(&self.weight, &x.reshape((b, c, h * w))?)?;
+        y.broadcast_add(&self.bias.reshape(((), 1))?)?.reshape((b, (), h, w))
+    }
 }
 
 /// `nn.LayerNorm` (eps 1e-5), names `weight` and `bias`.

@@ -2,9 +2,10 @@
 //! Attention weights use PyTorch's packed `in_proj_weight` (q; k; v).
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
-use super::nn::{dropout, linear, softmax_last_dim, LayerNorm};
+use super::nn::{dropout, linear, softmax_last_dim, LayerNorm, Linear};
+use crate::blas;
 
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
@@ -53,7 +54,7 @@ impl MultiHeadAttention {
     }
 
     fn project(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
-        x.broadcast_matmul(&w.t()?)?.broadcast_add(b)
+        blas::linear(x, w, Some(b))
     }
 
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
@@ -74,12 +75,12 @@ impl MultiHeadAttention {
         let (b, l, d) = query.dims3()?;
         let q = self.split_heads(&Self::project(query, &self.wq, &self.bq)?)?;
         let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let mut scores = ((q * scale)?.matmul(&kv.k.t()?))?;
+        let mut scores = (blas::matmul(&(q * scale)?, &kv.k.t()?))?;
         if let Some(m) = mask {
             scores = scores.broadcast_add(m)?;
         }
         let weights = dropout(&softmax_last_dim(&scores, train)?, self.dropout, train)?;
-        let out = weights.matmul(&kv.v)?.transpose(1, 2)?.reshape((b, l, d))?;
+        let out = blas::matmul(&weights, &kv.v)?.transpose(1, 2)?.reshape((b, l, d))?;
         self.out_proj.forward(&out)
     }
 

@@ -7,7 +7,8 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::policy::backbone::conv2d_unfolded;
+use crate::blas;
+use crate::conv::conv2d;
 use crate::policy::nn::softmax_last_dim;
 
 /// `CausalConv3d`: the past is padded by repeating the first frame, so output
@@ -63,7 +64,7 @@ impl CausalConv3d {
         Self::new(c_in, c_out, (1, 1), (1, 1), 0, vb)
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, _, c, _, _) = x.dims5()?;
         let c_out = self.bias.dim(0)?;
         // Causal time padding: k − 1 + (1 − stride) copies of the first frame.
@@ -92,20 +93,15 @@ impl CausalConv3d {
             // [B, T, C, k, H·W], channel-major like the kernel's [C_out, C, k].
             let stacked = Tensor::stack(&views, 3)?.reshape((b * t_out, c * k, h * w))?;
             let kernel = self.weight.reshape((c_out, c * k))?;
-            let y = kernel.broadcast_matmul(&stacked)?.broadcast_add(&self.bias.reshape((c_out, 1))?)?;
+            let y = blas::matmul(&kernel, &stacked)?.broadcast_add(&self.bias.reshape((c_out, 1))?)?;
             return y.reshape((b, t_out, c_out, h, w));
         }
         let frames = x.reshape((b * t, c, h, w))?;
         let y = if self.space_kernel == 1 && self.stride == 1 {
             let kernel = self.weight.reshape((c_out, c))?;
-            kernel.broadcast_matmul(&frames.reshape((b * t, c, h * w))?)?.reshape((b * t, c_out, h, w))?
+            blas::matmul(&kernel, &frames.reshape((b * t, c, h * w))?)?.reshape((b * t, c_out, h, w))?
         } else {
-            let kernel = self.weight.squeeze(2)?;
-            if train {
-                conv2d_unfolded(&frames, &kernel, self.padding, self.stride)?
-            } else {
-                frames.conv2d(&kernel, self.padding, self.stride, 1, 1)?
-            }
+            conv2d(&frames, &self.weight.squeeze(2)?, self.padding, self.stride)?
         };
         let (_, _, oh, ow) = y.dims4()?;
         y.broadcast_add(&self.bias.reshape((1, c_out, 1, 1))?)?.reshape((b, t, c_out, oh, ow))
@@ -159,8 +155,8 @@ impl FactorizedConv {
         })
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.time.forward(&self.space.forward(x, train)?, train)
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.time.forward(&self.space.forward(x)?)
     }
 }
 
@@ -188,11 +184,11 @@ impl ResnetBlock {
         })
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.conv1.forward(&silu(&self.norm1.forward(x)?)?, train)?;
-        let h = self.conv2.forward(&silu(&self.norm2.forward(&h)?)?, train)?;
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.conv1.forward(&silu(&self.norm1.forward(x)?)?)?;
+        let h = self.conv2.forward(&silu(&self.norm2.forward(&h)?)?)?;
         let shortcut = match &self.nin_shortcut {
-            Some(conv) => conv.forward(x, train)?,
+            Some(conv) => conv.forward(x)?,
             None => x.clone(),
         };
         shortcut + h
@@ -227,27 +223,27 @@ impl AttnBlock {
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let (b, t, c, h, w) = x.dims5()?;
         let n = self.norm.forward(x)?;
-        let (q, k, v) = (self.q.forward(&n, train)?, self.k.forward(&n, train)?, self.v.forward(&n, train)?);
+        let (q, k, v) = (self.q.forward(&n)?, self.k.forward(&n)?, self.v.forward(&n)?);
         let scale = (c as f64).powf(-0.5);
         let out = if self.temporal {
             // [B, T, C, H, W] → [B·H·W, T, C]
             let seq = |x: &Tensor| x.permute((0, 3, 4, 1, 2))?.reshape((b * h * w, t, c));
             let (q, k, v) = (seq(&q)?, seq(&k)?, seq(&v)?);
-            let scores = (q.matmul(&k.t()?)? * scale)?;
+            let scores = (blas::matmul(&q, &k.t()?)? * scale)?;
             let future: Vec<f32> =
                 (0..t).flat_map(|i| (0..t).map(move |j| if j > i { f32::NEG_INFINITY } else { 0.0 })).collect();
             let mask = Tensor::from_vec(future, (1, t, t), x.device())?;
             let weights = softmax_last_dim(&scores.broadcast_add(&mask)?, train)?;
-            weights.matmul(&v)?.reshape((b, h, w, t, c))?.permute((0, 3, 4, 1, 2))?
+            blas::matmul(&weights, &v)?.reshape((b, h, w, t, c))?.permute((0, 3, 4, 1, 2))?
         } else {
             // [B·T, H·W, C] queries against [B·T, C, H·W] keys.
             let q = q.reshape((b * t, c, h * w))?.transpose(1, 2)?;
             let k = k.reshape((b * t, c, h * w))?;
             let v = v.reshape((b * t, c, h * w))?;
-            let weights = softmax_last_dim(&(q.matmul(&k)? * scale)?, train)?;
-            v.matmul(&weights.transpose(1, 2)?)?.reshape((b, t, c, h, w))?
+            let weights = softmax_last_dim(&(blas::matmul(&q, &k)? * scale)?, train)?;
+            blas::matmul(&v, &weights.transpose(1, 2)?)?.reshape((b, t, c, h, w))?
         };
-        x + self.proj_out.forward(&out.contiguous()?, train)?
+        x + self.proj_out.forward(&out.contiguous()?)?
     }
 }
 
@@ -309,7 +305,7 @@ impl HybridDownsample {
         })
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if !self.space && !self.time {
             return Ok(x.clone());
         }
@@ -318,7 +314,7 @@ impl HybridDownsample {
             let padded = x.pad_with_zeros(3, 0, 1)?.pad_with_zeros(4, 0, 1)?;
             let (h, w) = (x.dim(3)?, x.dim(4)?);
             let pooled = avg_pool_space(&padded.narrow(3, 0, h)?.narrow(4, 0, w)?)?;
-            x = (self.conv1.forward(&padded, train)? + pooled)?;
+            x = (self.conv1.forward(&padded)? + pooled)?;
         }
         if self.time {
             let padded = repeat_first_frame(&x)?;
@@ -331,9 +327,9 @@ impl HybridDownsample {
                 h,
                 w,
             ))?;
-            x = (self.conv2.forward(&padded, train)? + pooled)?;
+            x = (self.conv2.forward(&padded)? + pooled)?;
         }
-        self.conv3.forward(&x, train)
+        self.conv3.forward(&x)
     }
 }
 
@@ -359,7 +355,7 @@ impl HybridUpsample {
         })
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if !self.space && !self.time {
             return Ok(x.clone());
         }
@@ -371,12 +367,12 @@ impl HybridUpsample {
                 let doubled = x.unsqueeze(2)?.broadcast_as((b, t, 2, c, h, w))?.reshape((b, 2 * t, c, h, w))?;
                 x = doubled.narrow(1, 1, 2 * t - 1)?;
             }
-            x = (self.conv1.forward(&x, train)? + &x)?;
+            x = (self.conv1.forward(&x)? + &x)?;
         }
         if self.space {
             let up = upsample_space(&x)?;
-            x = (self.conv2.forward(&up, train)? + up)?;
+            x = (self.conv2.forward(&up)? + up)?;
         }
-        self.conv3.forward(&x, train)
+        self.conv3.forward(&x)
     }
 }

@@ -38,9 +38,9 @@ impl Middle {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.block_1.forward(x, train)?;
+        let h = self.block_1.forward(x)?;
         let h = self.attn_1.forward(&h, train)?;
-        self.block_2.forward(&h, train)
+        self.block_2.forward(&h)
     }
 }
 
@@ -89,20 +89,20 @@ impl Encoder {
     }
 
     pub fn forward(&self, frames: &Tensor, train: bool) -> Result<Tensor> {
-        let mut h = self.conv_in.forward(&haar_patch(frames, self.patch)?, train)?;
+        let mut h = self.conv_in.forward(&haar_patch(frames, self.patch)?)?;
         for level in &self.down {
             for (j, block) in level.blocks.iter().enumerate() {
-                h = block.forward(&h, train)?;
+                h = block.forward(&h)?;
                 if let Some(attn) = level.attn.get(j) {
                     h = attn.forward(&h, train)?;
                 }
             }
             if let Some(down) = &level.resample {
-                h = down.forward(&h, train)?;
+                h = down.forward(&h)?;
             }
         }
         let h = self.mid.forward(&h, train)?;
-        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?, train)
+        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
     }
 }
 
@@ -155,19 +155,19 @@ impl Decoder {
     }
 
     pub fn forward(&self, z: &Tensor, train: bool) -> Result<Tensor> {
-        let mut h = self.mid.forward(&self.conv_in.forward(z, train)?, train)?;
+        let mut h = self.mid.forward(&self.conv_in.forward(z)?, train)?;
         for level in self.up.iter().rev() {
             for (j, block) in level.blocks.iter().enumerate() {
-                h = block.forward(&h, train)?;
+                h = block.forward(&h)?;
                 if let Some(attn) = level.attn.get(j) {
                     h = attn.forward(&h, train)?;
                 }
             }
             if let Some(up) = &level.resample {
-                h = up.forward(&h, train)?;
+                h = up.forward(&h)?;
             }
         }
-        let h = self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?, train)?;
+        let h = self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)?;
         haar_unpatch(&h, self.patch)
     }
 }
@@ -222,7 +222,7 @@ impl VideoTokenizer {
     /// The encoder's continuous latents before quantisation.
     pub fn encode_latents(&self, frames: &Tensor, train: bool) -> Result<Tensor> {
         self.check_frames(frames)?;
-        self.quant_conv.forward(&self.encoder.forward(frames, train)?, train)
+        self.quant_conv.forward(&self.encoder.forward(frames, train)?)
     }
 
     /// Frames → FSQ codes.
@@ -232,7 +232,7 @@ impl VideoTokenizer {
 
     /// FSQ codes → frames (values are not clamped).
     pub fn decode(&self, codes: &Tensor, train: bool) -> Result<Tensor> {
-        self.decoder.forward(&self.post_quant_conv.forward(codes, train)?, train)
+        self.decoder.forward(&self.post_quant_conv.forward(codes)?, train)
     }
 
     /// Encode, quantise (straight-through when training) and decode.

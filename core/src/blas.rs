@@ -1,0 +1,390 @@
+//! Matrix products through the system's OpenBLAS when one is installed.
+//!
+//! candle's CPU matrix product (the `gemm` crate) reaches about 40 GFLOPS on
+//! this project's 2-core reference machine; OpenBLAS's `sgemm` reaches
+//! 200–290 on the same cores. The library is opened at run time, so nothing
+//! links against it: without it (or with `FORESIGHT_BLAS=off`) every product
+//! falls back to candle's. `FORESIGHT_BLAS=/path/to/libblas.so` picks another
+//! CBLAS library.
+//!
+//! [`matmul`] has `broadcast_matmul`'s semantics and gradient, so the policy
+//! and the tokenizer train through it too.
+
+use std::ffi::{c_char, c_int, c_void, CStr, CString};
+use std::sync::OnceLock;
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+const ROW_MAJOR: c_int = 101;
+const NO_TRANS: c_int = 111;
+const TRANS: c_int = 112;
+
+type Sgemm = unsafe extern "C" fn(
+    order: c_int,
+    trans_a: c_int,
+    trans_b: c_int,
+    m: c_int,
+    n: c_int,
+    k: c_int,
+    alpha: f32,
+    a: *const f32,
+    lda: c_int,
+    b: *const f32,
+    ldb: c_int,
+    beta: f32,
+    c: *mut f32,
+    ldc: c_int,
+);
+
+struct Library {
+    sgemm: Sgemm,
+    name: String,
+}
+
+fn library() -> Option<&'static Library> {
+    static LIBRARY: OnceLock<Option<Library>> = OnceLock::new();
+    LIBRARY.get_or_init(open).as_ref()
+}
+
+fn open() -> Option<Library> {
+    let candidates = match std::env::var("FORESIGHT_BLAS") {
+        Ok(v) if v == "off" || v == "0" => return None,
+        Ok(path) if !path.is_empty() => vec![path],
+        _ => vec!["libopenblas.so.0".to_string(), "libopenblas.so".to_string()],
+    };
+    for path in candidates {
+        let Ok(c_path) = CString::new(path.clone()) else { continue };
+        // SAFETY: dlopen/dlsym with NUL-terminated names; the handle is never
+        // closed, so the function pointers stay valid for the process.
+        unsafe {
+            let handle = libc::dlopen(c_path.as_ptr(), libc::RTLD_NOW | libc::RTLD_LOCAL);
+            if handle.is_null() {
+                continue;
+            }
+            let symbol = |name: &CStr| libc::dlsym(handle, name.as_ptr());
+            let sgemm = symbol(c"cblas_sgemm");
+            if sgemm.is_null() {
+                tracing::warn!("{path} has no cblas_sgemm; using candle's matrix product");
+                continue;
+            }
+            let set_threads = symbol(c"openblas_set_num_threads");
+            // One thread: the products are spread over candle's rayon pool.
+            if !set_threads.is_null() {
+                let set: unsafe extern "C" fn(c_int) = std::mem::transmute(set_threads);
+                set(1);
+            }
+            let core = symbol(c"openblas_get_corename");
+            let name = if core.is_null() {
+                path.clone()
+            } else {
+                let get: unsafe extern "C" fn() -> *const c_char = std::mem::transmute(core);
+                format!("OpenBLAS ({})", CStr::from_ptr(get()).to_string_lossy())
+            };
+            return Some(Library { sgemm: std::mem::transmute::<*mut c_void, Sgemm>(sgemm), name });
+        }
+    }
+    None
+}
+
+/// What computes the CPU matrix products, for reports and benchmarks.
+pub fn backend() -> String {
+    match library() {
+        Some(lib) => lib.name.clone(),
+        None => "candle gemm".to_string(),
+    }
+}
+
+/// `a.broadcast_matmul(b)`, through OpenBLAS for f32 tensors on the CPU.
+pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if library().is_none() || !a.device().is_cpu() || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
+        return a.broadcast_matmul(b);
+    }
+    let (a_shape, b_shape) = broadcast_shapes(a.dims(), b.dims())?;
+    let a = matrix_view(a.broadcast_as(a_shape)?)?;
+    let b = matrix_view(b.broadcast_as(b_shape)?)?;
+    a.apply_op2(&b, Sgemm32)
+}
+
+/// Both operands' shapes with their batch dimensions broadcast to one another.
+fn broadcast_shapes(a: &[usize], b: &[usize]) -> Result<(Vec<usize>, Vec<usize>)> {
+    if a.len() < 2 || b.len() < 2 || a[a.len() - 1] != b[b.len() - 2] {
+        candle_core::bail!("matmul: shapes {a:?} and {b:?} do not multiply");
+    }
+    let (ba, bb) = (&a[..a.len() - 2], &b[..b.len() - 2]);
+    let rank = ba.len().max(bb.len());
+    let mut batch = vec![1; rank];
+    for (i, d) in batch.iter_mut().enumerate() {
+        let x = if i + ba.len() >= rank { ba[i + ba.len() - rank] } else { 1 };
+        let y = if i + bb.len() >= rank { bb[i + bb.len() - rank] } else { 1 };
+        *d = match (x, y) {
+            (x, y) if x == y || y == 1 => x,
+            (1, y) => y,
+            _ => candle_core::bail!("matmul: batch dimensions of {a:?} and {b:?} do not broadcast"),
+        };
+    }
+    let with = |m: &[usize]| batch.iter().chain(&m[m.len() - 2..]).copied().collect::<Vec<_>>();
+    Ok((with(a), with(b)))
+}
+
+/// `x · wᵀ + bias` for `x` of shape `[…, in]` and `w` of shape `[out, in]`,
+/// as one product over all leading dimensions.
+pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let (last, lead) = dims.split_last().expect("linear input has at least one dimension");
+    let rows = lead.iter().product::<usize>();
+    let y = matmul(&x.reshape((rows, *last))?, &w.t()?)?;
+    let y = match bias {
+        Some(b) => y.broadcast_add(b)?,
+        None => y,
+    };
+    let mut out = lead.to_vec();
+    out.push(w.dim(0)?);
+    y.reshape(out)
+}
+
+/// A copy only when the last two dimensions are neither row- nor column-major.
+fn matrix_view(t: Tensor) -> Result<Tensor> {
+    let rank = t.rank();
+    let (rows, cols) = (t.dims()[rank - 2], t.dims()[rank - 1]);
+    let (sr, sc) = (t.stride()[rank - 2], t.stride()[rank - 1]);
+    match leading_dimension(rows, cols, sr, sc) {
+        Some(_) => Ok(t),
+        None => t.contiguous(),
+    }
+}
+
+/// `(transposed, leading dimension)` of a `rows × cols` matrix with strides
+/// `(sr, sc)`, if BLAS can read it in place.
+fn leading_dimension(rows: usize, cols: usize, sr: usize, sc: usize) -> Option<(bool, usize)> {
+    if (sc == 1 || cols == 1) && (rows == 1 || sr >= cols.max(1)) {
+        Some((false, if rows == 1 { cols.max(1) } else { sr }))
+    } else if (sr == 1 || rows == 1) && (cols == 1 || sc >= rows.max(1)) {
+        Some((true, if cols == 1 { rows.max(1) } else { sc }))
+    } else {
+        None
+    }
+}
+
+struct Sgemm32;
+
+/// One `m × n × k` product of a batch, with its operands' layouts.
+#[derive(Clone, Copy)]
+struct Product {
+    ta: bool,
+    tb: bool,
+    m: usize,
+    n: usize,
+    k: usize,
+    lda: usize,
+    ldb: usize,
+}
+
+/// Rows or columns `range` of batch entry `batch`'s product.
+struct Tile {
+    batch: usize,
+    split_rows: bool,
+    range: std::ops::Range<usize>,
+}
+
+struct OutPtr(*mut f32);
+// SAFETY: each tile writes only its own rows or columns of the output.
+unsafe impl Sync for OutPtr {}
+
+/// Products below this many multiply-adds run on one thread.
+const SPLIT_WORK: usize = 1 << 18;
+
+impl Product {
+    /// OpenBLAS runs single-threaded inside candle's rayon pool: a second
+    /// pool of spinning BLAS threads on the same cores cost about a fifth of
+    /// the policy's time. Batches spread over the threads; a lone large
+    /// product splits along its longer side.
+    fn tiles(&self, batches: usize, threads: usize) -> Vec<Tile> {
+        let (m, n) = (self.m, self.n);
+        if m * n == 0 {
+            return vec![];
+        }
+        let split_rows = m >= n;
+        let long = m.max(n);
+        let parts =
+            if batches >= threads || m * n * self.k < SPLIT_WORK { 1 } else { threads.div_ceil(batches).min(long) };
+        let mut tiles = Vec::with_capacity(batches * parts);
+        for batch in 0..batches {
+            for p in 0..parts {
+                let range = long * p / parts..long * (p + 1) / parts;
+                tiles.push(Tile { batch, split_rows, range });
+            }
+        }
+        tiles
+    }
+
+    /// `c` of the whole output; `a` and `b` start at this batch entry.
+    unsafe fn run(&self, sgemm: Sgemm, tile: &Tile, a: &[f32], b: &[f32], c: *mut f32) {
+        let Product { ta, tb, m, n, k, lda, ldb } = *self;
+        let (r, len) = (tile.range.start, tile.range.len());
+        let c = c.add(tile.batch * m * n);
+        let (a, b, c, rows, cols) = match tile.split_rows {
+            true => (a.as_ptr().add(if ta { r } else { r * lda }), b.as_ptr(), c.add(r * n), len, n),
+            false => (a.as_ptr(), b.as_ptr().add(if tb { r * ldb } else { r }), c.add(r), m, len),
+        };
+        let trans = |t: bool| if t { TRANS } else { NO_TRANS };
+        sgemm(
+            ROW_MAJOR,
+            trans(ta),
+            trans(tb),
+            rows as c_int,
+            cols as c_int,
+            k as c_int,
+            1.0,
+            a,
+            lda as c_int,
+            b,
+            ldb as c_int,
+            0.0,
+            c,
+            n as c_int,
+        );
+    }
+}
+
+/// Where each batch entry's matrix starts in the storage.
+fn batch_offsets(l: &Layout, batches: usize) -> Vec<usize> {
+    let rank = l.dims().len();
+    let (dims, strides) = (&l.dims()[..rank - 2], &l.stride()[..rank - 2]);
+    let mut index = vec![0usize; dims.len()];
+    let mut offsets = Vec::with_capacity(batches);
+    for _ in 0..batches {
+        offsets.push(l.start_offset() + index.iter().zip(strides).map(|(i, s)| i * s).sum::<usize>());
+        for d in (0..index.len()).rev() {
+            index[d] += 1;
+            if index[d] < dims[d] {
+                break;
+            }
+            index[d] = 0;
+        }
+    }
+    offsets
+}
+
+impl CustomOp2 for Sgemm32 {
+    fn name(&self) -> &'static str {
+        "openblas-sgemm"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let lib = library().expect("only applied when the library is open");
+        let (a, b) = (s1.as_slice::<f32>()?, s2.as_slice::<f32>()?);
+        let rank = l1.dims().len();
+        let (m, k) = (l1.dims()[rank - 2], l1.dims()[rank - 1]);
+        let n = l2.dims()[rank - 1];
+        let (ta, lda) = leading_dimension(m, k, l1.stride()[rank - 2], l1.stride()[rank - 1])
+            .ok_or_else(|| candle_core::Error::Msg("sgemm: left operand not in matrix layout".into()))?;
+        let (tb, ldb) = leading_dimension(k, n, l2.stride()[rank - 2], l2.stride()[rank - 1])
+            .ok_or_else(|| candle_core::Error::Msg("sgemm: right operand not in matrix layout".into()))?;
+        for d in [m, n, k, lda, ldb] {
+            if d > c_int::MAX as usize {
+                candle_core::bail!("sgemm: dimension {d} exceeds BLAS's 32-bit range");
+            }
+        }
+        let batch_dims = &l1.dims()[..rank - 2];
+        let batches: usize = batch_dims.iter().product();
+        let mut out = vec![0f32; batches * m * n];
+        let product = Product { ta, tb, m, n, k, lda, ldb };
+        let tiles = product.tiles(batches, rayon::current_num_threads());
+        let (a_at, b_at) = (batch_offsets(l1, batches), batch_offsets(l2, batches));
+        let c = OutPtr(out.as_mut_ptr());
+        tiles.par_iter().for_each(|tile| {
+            let c = &c;
+            // SAFETY: offsets and leading dimensions come from the layouts of
+            // `a` and `b`, which candle checked against their storage; tiles
+            // write disjoint parts of `out`.
+            unsafe { product.run(lib.sgemm, tile, &a[a_at[tile.batch]..], &b[b_at[tile.batch]..], c.0) }
+        });
+        let mut shape = batch_dims.to_vec();
+        shape.extend([m, n]);
+        Ok((CpuStorage::F32(out), Shape::from(shape)))
+    }
+
+    fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad_a = matmul(grad, &b.t()?)?;
+        let grad_b = matmul(&a.t()?, grad)?;
+        Ok((Some(grad_a), Some(grad_b)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    #[test]
+    fn products_match_candles_for_every_layout() {
+        let dev = Device::Cpu;
+        let r = |s: &[usize]| Tensor::randn(0f32, 1f32, s, &dev).unwrap();
+        let cases: Vec<(Tensor, Tensor)> = vec![
+            (r(&[5, 7]), r(&[7, 3])),
+            (r(&[7, 5]).t().unwrap(), r(&[7, 3])),
+            (r(&[5, 7]), r(&[3, 7]).t().unwrap()),
+            (r(&[2, 4, 5, 7]), r(&[2, 4, 7, 3])),
+            (r(&[4, 5, 7]), r(&[7, 3])),
+            (r(&[6, 7]), r(&[3, 7, 2])),
+            (r(&[2, 7, 5]).transpose(1, 2).unwrap(), r(&[2, 3, 7]).transpose(1, 2).unwrap()),
+            (r(&[1, 7]), r(&[7, 1])),
+            (r(&[3, 4, 7]).narrow(1, 1, 2).unwrap(), r(&[7, 9]).narrow(1, 2, 4).unwrap()),
+            // Neither row- nor column-major: copied first.
+            (r(&[2, 5, 3, 7]).permute((1, 0, 2, 3)).unwrap().reshape((5, 6, 7)).unwrap(), r(&[7, 2])),
+        ];
+        for (i, (a, b)) in cases.iter().enumerate() {
+            let want = a.broadcast_matmul(b).unwrap();
+            let got = matmul(a, b).unwrap();
+            assert_eq!(got.dims(), want.dims(), "case {i}");
+            assert!(max_diff(&got, &want) < 1e-4, "case {i}");
+        }
+    }
+
+    #[test]
+    fn gradients_match_candles() {
+        let dev = Device::Cpu;
+        let a = Var::from_tensor(&Tensor::randn(0f32, 1f32, (3, 5, 7), &dev).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1f32, (4, 7), &dev).unwrap()).unwrap();
+        let bias = Var::from_tensor(&Tensor::randn(0f32, 1f32, 4, &dev).unwrap()).unwrap();
+        let ours = linear(a.as_tensor(), w.as_tensor(), Some(bias.as_tensor())).unwrap();
+        let theirs = a
+            .as_tensor()
+            .broadcast_matmul(&w.as_tensor().t().unwrap())
+            .unwrap()
+            .broadcast_add(bias.as_tensor())
+            .unwrap();
+        assert!(max_diff(&ours, &theirs) < 1e-4);
+        let weight = Tensor::randn(0f32, 1f32, ours.dims(), &dev).unwrap();
+        let g1 = (&ours * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&theirs * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&a, &w, &bias] {
+            let (x, y) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
+            assert_eq!(x.dims(), v.dims());
+            assert!(max_diff(x, y) < 1e-3);
+        }
+    }
+
+    /// The bootstrap installs OpenBLAS, so these tests exercise it and not
+    /// the fallback (unless a run switches it off on purpose).
+    #[test]
+    fn openblas_is_found_where_installed() {
+        if std::env::var("FORESIGHT_BLAS").is_err() {
+            assert!(backend().starts_with("OpenBLAS"), "backend {}", backend());
+        }
+    }
+
+    #[test]
+    fn layouts_blas_reads_in_place() {
+        assert_eq!(leading_dimension(5, 7, 7, 1), Some((false, 7)));
+        assert_eq!(leading_dimension(5, 7, 9, 1), Some((false, 9)));
+        assert_eq!(leading_dimension(5, 7, 1, 5), Some((true, 5)));
+        assert_eq!(leading_dimension(5, 7, 3, 15), None);
+        assert_eq!(leading_dimension(1, 7, 0, 1), Some((false, 7)));
+    }
+}

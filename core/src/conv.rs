@@ -1,0 +1,215 @@
+//! 2-D convolution as gathered patches (im2col) times the kernel matrix, for
+//! the backbone and the tokenizer, in training and inference alike.
+//!
+//! candle's own CPU convolution multiplies through the slow `gemm` path, and
+//! its gradient is a naive transposed convolution that is wrong when height
+//! and width need different output paddings (a stride-2 convolution of an
+//! 80×120 map). Here the patches are gathered by a native loop, their
+//! gradient scatters back (col2im, the exact adjoint), and the product goes
+//! through [`crate::blas::matmul`].
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// `x` `[B, C, H, W]` convolved with `w` `[C_out, C, k, k]` (zero padding,
+/// no bias, square kernel and stride).
+pub fn conv2d(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
+    let (b, c, h, wd) = x.dims4()?;
+    let (c_out, c_w, k, k2) = w.dims4()?;
+    if c_w != c || k != k2 {
+        candle_core::bail!("conv2d: kernel {:?} does not fit input {:?}", w.dims(), x.dims());
+    }
+    let geometry = Patches { c, h, w: wd, k, stride, padding };
+    let (oh, ow) = geometry.output()?;
+    let kernel = w.reshape((c_out, c * k * k))?;
+    if !x.device().is_cpu() {
+        return x.conv2d(w, padding, stride, 1, 1);
+    }
+    let patches = x.contiguous()?.apply_op1(geometry)?;
+    crate::blas::matmul(&kernel, &patches)?.reshape((b, c_out, oh, ow))
+}
+
+/// im2col: `[B, C, H, W]` → `[B, C·k·k, OH·OW]`, rows ordered like the
+/// kernel's `[C, k, k]`.
+#[derive(Debug, Clone, Copy)]
+struct Patches {
+    c: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl Patches {
+    fn output(&self) -> Result<(usize, usize)> {
+        let (hp, wp) = (self.h + 2 * self.padding, self.w + 2 * self.padding);
+        if self.stride == 0 || hp < self.k || wp < self.k {
+            candle_core::bail!("conv2d: a {0}×{0} kernel does not fit a {1}×{2} input", self.k, self.h, self.w);
+        }
+        Ok(((hp - self.k) / self.stride + 1, (wp - self.k) / self.stride + 1))
+    }
+
+    /// Output columns `ox` whose input column `ox·s + d − p` lies inside the image.
+    fn inside(&self, d: usize, size: usize, out: usize) -> std::ops::Range<usize> {
+        let (s, p) = (self.stride, self.padding);
+        let lo = p.saturating_sub(d).div_ceil(s);
+        let hi = if size + p > d { ((size + p - d - 1) / s + 1).min(out) } else { 0 };
+        lo.min(hi)..hi
+    }
+
+    /// Calls `f(patch row, image row, ox range, x offset)` for every
+    /// in-image run of one channel: `patch[oy·OW + ox] ↔ image[y·W + ox·s + dx − p]`.
+    fn runs(&self, mut f: impl FnMut(usize, usize, std::ops::Range<usize>, usize, usize)) {
+        let (oh, ow) = self.output().expect("checked when the op was built");
+        let (k, s, p) = (self.k, self.stride, self.padding);
+        for dy in 0..k {
+            let rows = self.inside(dy, self.h, oh);
+            for dx in 0..k {
+                let cols = self.inside(dx, self.w, ow);
+                if cols.is_empty() {
+                    continue;
+                }
+                let row = dy * k + dx;
+                for oy in rows.clone() {
+                    let y = oy * s + dy - p;
+                    f(row, oy, cols.clone(), y, dx);
+                }
+            }
+        }
+    }
+}
+
+impl CustomOp1 for Patches {
+    fn name(&self) -> &'static str {
+        "im2col"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("im2col: input must be contiguous");
+        };
+        let x = &storage.as_slice::<f32>()?[start..end];
+        let b = layout.dims()[0];
+        let (oh, ow) = self.output()?;
+        let (kk, plane) = (self.k * self.k, self.h * self.w);
+        let (s, p) = (self.stride, self.padding);
+        // Zeros are the padding: only in-image runs are written.
+        let mut out = vec![0f32; b * self.c * kk * oh * ow];
+        out.par_chunks_mut(kk * oh * ow).zip(x.par_chunks(plane)).for_each(|(dst, src)| {
+            self.runs(|row, oy, cols, y, dx| {
+                let d = &mut dst[row * oh * ow + oy * ow..][cols.clone()];
+                let line = &src[y * self.w..][..self.w];
+                let first = cols.start * s + dx - p;
+                if s == 1 {
+                    d.copy_from_slice(&line[first..first + d.len()]);
+                } else {
+                    for (i, v) in d.iter_mut().enumerate() {
+                        *v = line[first + i * s];
+                    }
+                }
+            });
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, self.c * kk, oh * ow))))
+    }
+
+    fn bwd(&self, _x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1(Scatter(*self))?))
+    }
+}
+
+/// col2im, im2col's adjoint: every patch value added back to its pixel.
+struct Scatter(Patches);
+
+impl CustomOp1 for Scatter {
+    fn name(&self) -> &'static str {
+        "col2im"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = &self.0;
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("col2im: input must be contiguous");
+        };
+        let patches = &storage.as_slice::<f32>()?[start..end];
+        let b = layout.dims()[0];
+        let (oh, ow) = g.output()?;
+        let (kk, plane) = (g.k * g.k, g.h * g.w);
+        let (s, p) = (g.stride, g.padding);
+        let mut out = vec![0f32; b * g.c * plane];
+        out.par_chunks_mut(plane).zip(patches.par_chunks(kk * oh * ow)).for_each(|(dst, src)| {
+            g.runs(|row, oy, cols, y, dx| {
+                let d = &src[row * oh * ow + oy * ow..][cols.clone()];
+                let line = &mut dst[y * g.w..][..g.w];
+                let first = cols.start * s + dx - p;
+                for (i, v) in d.iter().enumerate() {
+                    line[first + i * s] += v;
+                }
+            });
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, g.c, g.h, g.w))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    const CASES: [(usize, usize, usize, usize, usize); 7] = [
+        (5, 8, 3, 1, 2),
+        (10, 15, 3, 1, 2),
+        (30, 40, 1, 0, 2),
+        (9, 12, 7, 3, 2),
+        (6, 7, 3, 1, 1),
+        (4, 4, 3, 0, 1),
+        (3, 5, 3, 2, 3),
+    ];
+
+    #[test]
+    fn matches_candles_convolution() {
+        let dev = Device::Cpu;
+        for (h, w, k, p, s) in CASES {
+            let x = Tensor::randn(0f32, 1f32, (2, 3, h, w), &dev).unwrap();
+            let kernel = Tensor::randn(0f32, 1f32, (4, 3, k, k), &dev).unwrap();
+            let want = x.conv2d(&kernel, p, s, 1, 1).unwrap();
+            let got = conv2d(&x, &kernel, p, s).unwrap();
+            assert_eq!(got.dims(), want.dims(), "{h}×{w} k{k} p{p} s{s}");
+            assert!(max_diff(&got, &want) < 1e-4, "{h}×{w} k{k} p{p} s{s}");
+        }
+    }
+
+    /// ⟨im2col(x), y⟩ = ⟨x, col2im(y)⟩ for every x and y: the gradient is the adjoint.
+    #[test]
+    fn the_gradient_is_the_exact_adjoint() {
+        let dev = Device::Cpu;
+        for (h, w, k, p, s) in CASES {
+            let x = Var::from_tensor(&Tensor::randn(0f32, 1f32, (2, 3, h, w), &dev).unwrap()).unwrap();
+            let g = Patches { c: 3, h, w, k, stride: s, padding: p };
+            let patches = x.as_tensor().apply_op1(g).unwrap();
+            let y = Tensor::randn(0f32, 1f32, patches.dims(), &dev).unwrap();
+            let lhs = (&patches * &y).unwrap().sum_all().unwrap();
+            let grads = lhs.backward().unwrap();
+            let gx = grads.get(x.as_tensor()).unwrap();
+            assert_eq!(gx.dims(), x.dims());
+            let rhs = (x.as_tensor() * gx).unwrap().sum_all().unwrap();
+            let (l, r) = (lhs.to_scalar::<f32>().unwrap(), rhs.to_scalar::<f32>().unwrap());
+            assert!((l - r).abs() < 1e-3 * (1.0 + l.abs()), "{h}×{w} k{k} p{p} s{s}: {l} vs {r}");
+        }
+    }
+
+    #[test]
+    fn kernel_gradient_matches_candles_where_candle_is_right() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1f32, (2, 3, 6, 7), &dev).unwrap();
+        let kernel = Var::from_tensor(&Tensor::randn(0f32, 1f32, (4, 3, 3, 3), &dev).unwrap()).unwrap();
+        let ours = conv2d(&x, kernel.as_tensor(), 1, 1).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let theirs =
+            x.conv2d(kernel.as_tensor(), 1, 1, 1, 1).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(max_diff(ours.get(kernel.as_tensor()).unwrap(), theirs.get(kernel.as_tensor()).unwrap()) < 1e-2);
+    }
+}
