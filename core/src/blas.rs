@@ -100,10 +100,37 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if library().is_none() || !a.device().is_cpu() || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
         return a.broadcast_matmul(b);
     }
-    let (a_shape, b_shape) = broadcast_shapes(a.dims(), b.dims())?;
-    let a = matrix_view(a.broadcast_as(a_shape)?)?;
-    let b = matrix_view(b.broadcast_as(b_shape)?)?;
-    a.apply_op2(&b, Sgemm32)
+    let (ra, rb) = (a.rank(), b.rank());
+    if ra >= 2 && rb >= 2 && a.dim(ra - 1)? != b.dim(rb - 2)? {
+        candle_core::bail!("matmul: shapes {:?} and {:?} do not multiply", a.dims(), b.dims());
+    }
+    match (ra, rb) {
+        // A weight shared by a batch (a linear layer): one product over all rows.
+        (r, 2) if r > 2 && a.is_contiguous() => {
+            let (m, k) = (a.dims()[..r - 1].iter().product::<usize>(), a.dim(r - 1)?);
+            let mut out = a.dims()[..r - 1].to_vec();
+            out.push(b.dim(1)?);
+            matrix_view(a.reshape((m, k))?)?.apply_op2(&matrix_view(b.clone())?, Sgemm32)?.reshape(out)
+        }
+        // A kernel shared by a batch (a convolution), or equal batches: no
+        // broadcast copy, whose gradient candle would reduce slowly.
+        (2, _) | (_, 2) => matrix_view(a.clone())?.apply_op2(&matrix_view(b.clone())?, Sgemm32),
+        _ if a.dims()[..ra - 2] == b.dims()[..rb - 2] => {
+            matrix_view(a.clone())?.apply_op2(&matrix_view(b.clone())?, Sgemm32)
+        }
+        _ => {
+            let (a_shape, b_shape) = broadcast_shapes(a.dims(), b.dims())?;
+            let a = matrix_view(a.broadcast_as(a_shape)?)?;
+            let b = matrix_view(b.broadcast_as(b_shape)?)?;
+            a.apply_op2(&b, Sgemm32)
+        }
+    }
+}
+
+/// `Σᵢ x[i] · y[i]` over the batch dimensions of `x` `[…, p, q]` and `y`
+/// `[…, q, r]`: the gradient of a matrix shared by a batch.
+fn sum_of_products(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    matrix_view(x.clone())?.apply_op2_no_bwd(&matrix_view(y.clone())?, &SumOfProducts)
 }
 
 /// Both operands' shapes with their batch dimensions broadcast to one another.
@@ -195,6 +222,25 @@ unsafe impl Sync for OutPtr {}
 const SPLIT_WORK: usize = 1 << 18;
 
 impl Product {
+    /// The product of `l1` and `l2` (either may lack the batch dimensions:
+    /// one matrix for every entry), and the batch dimensions.
+    fn of(l1: &Layout, l2: &Layout) -> Result<(Self, Vec<usize>)> {
+        let (r1, r2) = (l1.dims().len(), l2.dims().len());
+        let (m, k) = (l1.dims()[r1 - 2], l1.dims()[r1 - 1]);
+        let n = l2.dims()[r2 - 1];
+        let (ta, lda) = leading_dimension(m, k, l1.stride()[r1 - 2], l1.stride()[r1 - 1])
+            .ok_or_else(|| candle_core::Error::Msg("sgemm: left operand not in matrix layout".into()))?;
+        let (tb, ldb) = leading_dimension(k, n, l2.stride()[r2 - 2], l2.stride()[r2 - 1])
+            .ok_or_else(|| candle_core::Error::Msg("sgemm: right operand not in matrix layout".into()))?;
+        for d in [m, n, k, lda, ldb] {
+            if d > c_int::MAX as usize {
+                candle_core::bail!("sgemm: dimension {d} exceeds BLAS's 32-bit range");
+            }
+        }
+        let batch = if r1 >= r2 { &l1.dims()[..r1 - 2] } else { &l2.dims()[..r2 - 2] };
+        Ok((Self { ta, tb, m, n, k, lda, ldb }, batch.to_vec()))
+    }
+
     /// OpenBLAS runs single-threaded inside candle's rayon pool: a second
     /// pool of spinning BLAS threads on the same cores cost about a fifth of
     /// the policy's time. Batches spread over the threads; a lone large
@@ -218,11 +264,11 @@ impl Product {
         tiles
     }
 
-    /// `c` of the whole output; `a` and `b` start at this batch entry.
-    unsafe fn run(&self, sgemm: Sgemm, tile: &Tile, a: &[f32], b: &[f32], c: *mut f32) {
+    /// `c = a·b + beta·c` for the tile's part; `a`, `b` and `c` start at
+    /// its batch entry.
+    unsafe fn run(&self, sgemm: Sgemm, tile: &Tile, a: &[f32], b: &[f32], c: *mut f32, beta: f32) {
         let Product { ta, tb, m, n, k, lda, ldb } = *self;
         let (r, len) = (tile.range.start, tile.range.len());
-        let c = c.add(tile.batch * m * n);
         let (a, b, c, rows, cols) = match tile.split_rows {
             true => (a.as_ptr().add(if ta { r } else { r * lda }), b.as_ptr(), c.add(r * n), len, n),
             false => (a.as_ptr(), b.as_ptr().add(if tb { r * ldb } else { r }), c.add(r), m, len),
@@ -240,7 +286,7 @@ impl Product {
             lda as c_int,
             b,
             ldb as c_int,
-            0.0,
+            beta,
             c,
             n as c_int,
         );
@@ -250,6 +296,9 @@ impl Product {
 /// Where each batch entry's matrix starts in the storage.
 fn batch_offsets(l: &Layout, batches: usize) -> Vec<usize> {
     let rank = l.dims().len();
+    if rank == 2 {
+        return vec![l.start_offset(); batches];
+    }
     let (dims, strides) = (&l.dims()[..rank - 2], &l.stride()[..rank - 2]);
     let mut index = vec![0usize; dims.len()];
     let mut offsets = Vec::with_capacity(batches);
@@ -274,41 +323,74 @@ impl CustomOp2 for Sgemm32 {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let lib = library().expect("only applied when the library is open");
         let (a, b) = (s1.as_slice::<f32>()?, s2.as_slice::<f32>()?);
-        let rank = l1.dims().len();
-        let (m, k) = (l1.dims()[rank - 2], l1.dims()[rank - 1]);
-        let n = l2.dims()[rank - 1];
-        let (ta, lda) = leading_dimension(m, k, l1.stride()[rank - 2], l1.stride()[rank - 1])
-            .ok_or_else(|| candle_core::Error::Msg("sgemm: left operand not in matrix layout".into()))?;
-        let (tb, ldb) = leading_dimension(k, n, l2.stride()[rank - 2], l2.stride()[rank - 1])
-            .ok_or_else(|| candle_core::Error::Msg("sgemm: right operand not in matrix layout".into()))?;
-        for d in [m, n, k, lda, ldb] {
-            if d > c_int::MAX as usize {
-                candle_core::bail!("sgemm: dimension {d} exceeds BLAS's 32-bit range");
-            }
-        }
-        let batch_dims = &l1.dims()[..rank - 2];
+        let (product, batch_dims) = Product::of(l1, l2)?;
+        let Product { m, n, .. } = product;
         let batches: usize = batch_dims.iter().product();
         let mut out = vec![0f32; batches * m * n];
-        let product = Product { ta, tb, m, n, k, lda, ldb };
         let tiles = product.tiles(batches, rayon::current_num_threads());
         let (a_at, b_at) = (batch_offsets(l1, batches), batch_offsets(l2, batches));
         let c = OutPtr(out.as_mut_ptr());
         tiles.par_iter().for_each(|tile| {
             let c = &c;
+            let at = tile.batch * m * n;
             // SAFETY: offsets and leading dimensions come from the layouts of
             // `a` and `b`, which candle checked against their storage; tiles
             // write disjoint parts of `out`.
-            unsafe { product.run(lib.sgemm, tile, &a[a_at[tile.batch]..], &b[b_at[tile.batch]..], c.0) }
+            unsafe { product.run(lib.sgemm, tile, &a[a_at[tile.batch]..], &b[b_at[tile.batch]..], c.0.add(at), 0.0) }
         });
-        let mut shape = batch_dims.to_vec();
+        let mut shape = batch_dims;
         shape.extend([m, n]);
         Ok((CpuStorage::F32(out), Shape::from(shape)))
     }
 
     fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad_a = matmul(grad, &b.t()?)?;
-        let grad_b = matmul(&a.t()?, grad)?;
+        let (ra, rb) = (a.rank(), b.rank());
+        let grad_a = match ra < rb {
+            true => sum_of_products(grad, &b.t()?)?,
+            false => matmul(grad, &b.t()?)?,
+        };
+        let grad_b = match rb < ra {
+            true => sum_of_products(&a.t()?, grad)?,
+            false => matmul(&a.t()?, grad)?,
+        };
         Ok((Some(grad_a), Some(grad_b)))
+    }
+}
+
+struct SumOfProducts;
+
+impl CustomOp2 for SumOfProducts {
+    fn name(&self) -> &'static str {
+        "openblas-sum-of-products"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let lib = library().expect("only applied when the library is open");
+        let (a, b) = (s1.as_slice::<f32>()?, s2.as_slice::<f32>()?);
+        let (product, batch_dims) = Product::of(l1, l2)?;
+        let Product { m, n, .. } = product;
+        let batches: usize = batch_dims.iter().product();
+        let (a_at, b_at) = (batch_offsets(l1, batches), batch_offsets(l2, batches));
+        // Each thread sums its share of the batch into its own matrix.
+        let threads = rayon::current_num_threads().clamp(1, batches.max(1));
+        let whole = Tile { batch: 0, split_rows: true, range: 0..m };
+        let partial: Vec<Vec<f32>> = (0..threads)
+            .into_par_iter()
+            .map(|t| {
+                let mut c = vec![0f32; m * n];
+                for (j, i) in (batches * t / threads..batches * (t + 1) / threads).enumerate() {
+                    let beta = if j == 0 { 0.0 } else { 1.0 };
+                    // SAFETY: as in `Sgemm32`; `c` is this thread's own.
+                    unsafe { product.run(lib.sgemm, &whole, &a[a_at[i]..], &b[b_at[i]..], c.as_mut_ptr(), beta) }
+                }
+                c
+            })
+            .collect();
+        let mut out = vec![0f32; m * n];
+        for p in &partial {
+            out.iter_mut().zip(p).for_each(|(o, v)| *o += v);
+        }
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
 }
 
@@ -376,6 +458,36 @@ mod tests {
     fn openblas_is_found_where_installed() {
         if std::env::var("FORESIGHT_BLAS").is_err() {
             assert!(backend().starts_with("OpenBLAS"), "backend {}", backend());
+        }
+    }
+
+    /// A matrix shared by a batch (a convolution's kernel, a weight under a
+    /// non-contiguous input) gets the batch's summed gradient.
+    #[test]
+    fn shared_operands_get_summed_gradients() {
+        let dev = Device::Cpu;
+        let v = |s: &[usize]| Var::from_tensor(&Tensor::randn(0f32, 1f32, s, &dev).unwrap()).unwrap();
+        let cases = [
+            (v(&[4, 7]), v(&[3, 7, 5]), false),
+            (v(&[2, 3, 5, 7]), v(&[7, 4]), false),
+            (v(&[3, 7, 5]), v(&[7, 4]), true),
+        ];
+        for (i, (a, b, transpose_a)) in cases.iter().enumerate() {
+            let x = match transpose_a {
+                true => a.as_tensor().transpose(1, 2).unwrap(),
+                false => a.as_tensor().clone(),
+            };
+            let ours = matmul(&x, b.as_tensor()).unwrap();
+            let theirs = x.broadcast_matmul(b.as_tensor()).unwrap();
+            assert!(max_diff(&ours, &theirs) < 1e-4, "case {i}");
+            let weight = Tensor::randn(0f32, 1f32, ours.dims(), &dev).unwrap();
+            let g1 = (&ours * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (&theirs * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+            for t in [a, b] {
+                let (x, y) = (g1.get(t.as_tensor()).unwrap(), g2.get(t.as_tensor()).unwrap());
+                assert_eq!(x.dims(), t.dims(), "case {i}");
+                assert!(max_diff(x, y) < 1e-3, "case {i}");
+            }
         }
     }
 
