@@ -183,7 +183,22 @@ fn init_logging() {
         .init();
 }
 
+/// candle allocates a fresh buffer for every tensor operation. glibc serves
+/// the large ones with mmap and returns them at free, so each of the
+/// policy's thousands of operations per chunk faulted in zeroed pages; kept
+/// in the heap they are reused (predict: about 15 % faster).
+fn keep_tensor_buffers() {
+    #[cfg(target_env = "gnu")]
+    // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 fn main() -> ExitCode {
+    keep_tensor_buffers();
     let cli = Cli::parse();
     init_logging();
     let result = match cli.command {
