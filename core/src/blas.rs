@@ -315,30 +315,55 @@ fn batch_offsets(l: &Layout, batches: usize) -> Vec<usize> {
     offsets
 }
 
+/// Both operands of a (batched) product, as the ops receive them.
+struct Operands<'a> {
+    sgemm: Sgemm,
+    a: &'a [f32],
+    b: &'a [f32],
+    product: Product,
+    batch_dims: Vec<usize>,
+    batches: usize,
+    a_at: Vec<usize>,
+    b_at: Vec<usize>,
+}
+
+impl<'a> Operands<'a> {
+    fn new(s1: &'a CpuStorage, l1: &Layout, s2: &'a CpuStorage, l2: &Layout) -> Result<Self> {
+        let sgemm = library().expect("only applied when the library is open").sgemm;
+        let (product, batch_dims) = Product::of(l1, l2)?;
+        let batches = batch_dims.iter().product();
+        let (a_at, b_at) = (batch_offsets(l1, batches), batch_offsets(l2, batches));
+        Ok(Self { sgemm, a: s1.as_slice()?, b: s2.as_slice()?, product, batch_dims, batches, a_at, b_at })
+    }
+
+    /// `tile` of batch entry `i`'s product into `c` (that entry's output).
+    ///
+    /// # Safety
+    /// `c` must hold that entry's `m × n` output and no other thread may
+    /// write the tile's part of it. The offsets and leading dimensions come
+    /// from layouts that candle checked against the storage.
+    unsafe fn run(&self, tile: &Tile, i: usize, c: *mut f32, beta: f32) {
+        self.product.run(self.sgemm, tile, &self.a[self.a_at[i]..], &self.b[self.b_at[i]..], c, beta)
+    }
+}
+
 impl CustomOp2 for Sgemm32 {
     fn name(&self) -> &'static str {
         "openblas-sgemm"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let lib = library().expect("only applied when the library is open");
-        let (a, b) = (s1.as_slice::<f32>()?, s2.as_slice::<f32>()?);
-        let (product, batch_dims) = Product::of(l1, l2)?;
-        let Product { m, n, .. } = product;
-        let batches: usize = batch_dims.iter().product();
-        let mut out = vec![0f32; batches * m * n];
-        let tiles = product.tiles(batches, rayon::current_num_threads());
-        let (a_at, b_at) = (batch_offsets(l1, batches), batch_offsets(l2, batches));
+        let x = Operands::new(s1, l1, s2, l2)?;
+        let Product { m, n, .. } = x.product;
+        let mut out = vec![0f32; x.batches * m * n];
+        let tiles = x.product.tiles(x.batches, rayon::current_num_threads());
         let c = OutPtr(out.as_mut_ptr());
         tiles.par_iter().for_each(|tile| {
             let c = &c;
-            let at = tile.batch * m * n;
-            // SAFETY: offsets and leading dimensions come from the layouts of
-            // `a` and `b`, which candle checked against their storage; tiles
-            // write disjoint parts of `out`.
-            unsafe { product.run(lib.sgemm, tile, &a[a_at[tile.batch]..], &b[b_at[tile.batch]..], c.0.add(at), 0.0) }
+            // SAFETY: tiles write disjoint parts of `out`.
+            unsafe { x.run(tile, tile.batch, c.0.add(tile.batch * m * n), 0.0) }
         });
-        let mut shape = batch_dims;
+        let mut shape = x.batch_dims;
         shape.extend([m, n]);
         Ok((CpuStorage::F32(out), Shape::from(shape)))
     }
@@ -365,12 +390,8 @@ impl CustomOp2 for SumOfProducts {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let lib = library().expect("only applied when the library is open");
-        let (a, b) = (s1.as_slice::<f32>()?, s2.as_slice::<f32>()?);
-        let (product, batch_dims) = Product::of(l1, l2)?;
-        let Product { m, n, .. } = product;
-        let batches: usize = batch_dims.iter().product();
-        let (a_at, b_at) = (batch_offsets(l1, batches), batch_offsets(l2, batches));
+        let x = Operands::new(s1, l1, s2, l2)?;
+        let (Product { m, n, .. }, batches) = (x.product, x.batches);
         // Each thread sums its share of the batch into its own matrix.
         let threads = rayon::current_num_threads().clamp(1, batches.max(1));
         let whole = Tile { batch: 0, split_rows: true, range: 0..m };
@@ -380,8 +401,8 @@ impl CustomOp2 for SumOfProducts {
                 let mut c = vec![0f32; m * n];
                 for (j, i) in (batches * t / threads..batches * (t + 1) / threads).enumerate() {
                     let beta = if j == 0 { 0.0 } else { 1.0 };
-                    // SAFETY: as in `Sgemm32`; `c` is this thread's own.
-                    unsafe { product.run(lib.sgemm, &whole, &a[a_at[i]..], &b[b_at[i]..], c.as_mut_ptr(), beta) }
+                    // SAFETY: `c` is this thread's own.
+                    unsafe { x.run(&whole, i, c.as_mut_ptr(), beta) }
                 }
                 c
             })

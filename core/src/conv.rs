@@ -86,10 +86,7 @@ impl CustomOp1 for Patches {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("im2col: input must be contiguous");
-        };
-        let x = &storage.as_slice::<f32>()?[start..end];
+        let x = contiguous(storage, layout, "im2col")?;
         let b = layout.dims()[0];
         let (oh, ow) = self.output()?;
         let (kk, plane) = (self.k * self.k, self.h * self.w);
@@ -118,6 +115,13 @@ impl CustomOp1 for Patches {
     }
 }
 
+fn contiguous<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{op}: input must be contiguous");
+    };
+    Ok(&storage.as_slice::<f32>()?[start..end])
+}
+
 /// col2im, im2col's adjoint: every patch value added back to its pixel.
 struct Scatter(Patches);
 
@@ -128,10 +132,7 @@ impl CustomOp1 for Scatter {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = &self.0;
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("col2im: input must be contiguous");
-        };
-        let patches = &storage.as_slice::<f32>()?[start..end];
+        let patches = contiguous(storage, layout, "col2im")?;
         let b = layout.dims()[0];
         let (oh, ow) = g.output()?;
         let (kk, plane) = (g.k * g.k, g.h * g.w);
