@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Makes the shipped sample assets again (about 75 min on 2 cores, most of it
-# the tokenizer's 6000 steps at about 1.5-2 steps/s):
+# Makes the shipped sample assets again (about an hour on 2 cores, most of it
+# the tokenizer: 9000 steps on crops at about 3.5 steps/s, then 400 on whole
+# frames at about 0.3 steps/s):
 #   assets/datasets/sim-transfer-cube  4 scripted transfer-cube episodes at 320×240
 #   assets/tokenizer/sim-small         a `small` tokenizer trained on them (episode 3 held out)
 #   assets/policy/sim-tiny             a `tiny` policy trained with its video tokens
@@ -17,19 +18,18 @@ rm -rf assets/datasets/sim-transfer-cube assets/tokenizer/sim-small assets/polic
     --record assets/datasets/sim-transfer-cube --episodes 4 --report "$work/record.json"
 "$bin" dataset verify assets/datasets/sim-transfer-cube
 
-# 4000 steps, then resumed towards 8000 (the cosine schedule stretches). The
-# checkpoint kept is step 6000: on the held-out episode it gave 23.9 dB, where
-# steps 4000 and 8000 gave 22.9 and 23.0 (the mean frame: 23.4).
+# 9000 steps on 48×64 crops (held-out PSNR 24.4 dB; the mean frame 23.4),
+# then 400 on whole 320×240 frames: the mid-block attention and the per-frame
+# norms then see the sizes they are evaluated at (100 of those steps alone
+# gave 25.2 dB). Resuming stretches the cosine schedule, so --lr sets the
+# tail's peak (3e-2 × 0.0045 ≈ 1.4e-4 at step 9000).
 tok="$work/tokenizer"
 "$bin" tokenizer train --dataset assets/datasets/sim-transfer-cube --config small \
-    --out "$tok" --steps 4000 --crop 48x64 --batch-size 2 --lr 3e-3 --checkpoint-every 250 --held-out 1
+    --out "$tok" --steps 9000 --crop 48x64 --batch-size 2 --lr 3e-3 --checkpoint-every 500 --held-out 1
 "$bin" tokenizer train --dataset assets/datasets/sim-transfer-cube --out "$tok" --resume \
-    --steps 8000 --crop 48x64 --batch-size 2 --checkpoint-every 500 &
-train=$!
-until grep -q '"step": 6000' "$tok/training.json" 2>/dev/null; do sleep 5; done
+    --steps 9400 --crop 240x320 --batch-size 1 --lr 3e-2 --checkpoint-every 100 --held-out 1
 mkdir -p assets/tokenizer
 cp -r "$tok" assets/tokenizer/sim-small
-kill "$train"; wait "$train" || true
 "$bin" tokenizer eval --checkpoint assets/tokenizer/sim-small --dataset assets/datasets/sim-transfer-cube --json \
     > assets/tokenizer/sim-small/eval.json
 cat assets/tokenizer/sim-small/eval.json

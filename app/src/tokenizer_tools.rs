@@ -50,7 +50,8 @@ pub struct TokenizerTrainArgs {
     pub held_out: usize,
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: usize,
-    /// Continue from the checkpoint in --out.
+    /// Continue from the checkpoint in --out (its moments and step; --steps,
+    /// --batch-size, --crop and --lr, when given, replace its options).
     #[arg(long)]
     pub resume: bool,
     #[arg(long, default_value_t = 0)]
@@ -218,17 +219,19 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         if let Some(s) = args.steps {
             o.steps = s;
         }
-        if let Some(b) = args.batch_size {
-            o.batch_size = b.max(1);
-        }
-        if let Some(c) = &args.crop {
-            o.crop = parse_size(c).context("--crop")?;
-        }
-        if let Some(lr) = args.lr {
-            o.lr = lr;
-        }
         TokenizerTrainer::new(read_config(&args.config)?, o, &dev, args.seed)?
     };
+    // Given options apply to a resumed run too (to finish on larger crops, say).
+    let o = &mut trainer.options;
+    if let Some(b) = args.batch_size {
+        o.batch_size = b.max(1);
+    }
+    if let Some(c) = &args.crop {
+        o.crop = parse_size(c).context("--crop")?;
+    }
+    if let Some(lr) = args.lr {
+        o.lr = lr;
+    }
     let camera = pick_camera(source.as_ref(), args.camera.as_deref(), &args.dataset)?;
     let held = if n > args.held_out { args.held_out } else { 0 };
     let mut train_eps = Vec::new();

@@ -12,12 +12,13 @@ const DATASET: &str = "assets/datasets/sim-transfer-cube";
 const TOKENIZER: &str = "assets/tokenizer/sim-small";
 const POLICY: &str = "assets/policy/sim-tiny";
 
-/// Set from measurement: the shipped weights (6000 steps, see
-/// scripts/make-sample-assets.sh) give 23.9 dB on these 4 held-out clips,
-/// where the mean frame gives 25.5 dB (over all 81 held-out frames: 23.9 vs
-/// 23.4). Not clearly above the mean frame yet, so that is printed, not
-/// asserted (the tokenizer issue stays open on it).
-const SHIPPED_PSNR_BAR_DB: f64 = 23.4;
+/// Set from measurement: the shipped weights (9000 steps on crops and 400 on
+/// whole frames, see scripts/make-sample-assets.sh) give 25.3 dB on these 4
+/// held-out clips, where the mean frame of this still stretch gives 25.5 dB
+/// (over all 81 held-out frames: 25.2 vs 23.4). Not clearly above the mean
+/// frame on every stretch yet, so that is printed, not asserted (the
+/// tokenizer issue stays open on it).
+const SHIPPED_PSNR_BAR_DB: f64 = 25.0;
 
 fn run_ok(args: &[&str]) -> std::process::Output {
     let out = Command::new(bin()).current_dir(root()).args(args).output().unwrap();
@@ -87,9 +88,14 @@ fn tokenizer_trains_and_feeds_the_policy_which_imagines_frames() {
         "--steps",
         "32",
         "--crop",
-        "32x48",
+        "40x64",
+        "--batch-size",
+        "1",
     ]);
     assert_eq!(read_json(&tok.join("training.json"))["step"], 32);
+    // Options given to a resumed run replace the checkpoint's.
+    let options = read_json(&tok.join("train_options.json"));
+    assert_eq!((options["crop"].clone(), options["batch_size"].clone()), (serde_json::json!([40, 64]), 1.into()));
 
     // The token cache has the shapes the tiny policy trains on.
     let tokens = dir.join("tokens");
