@@ -186,7 +186,7 @@ fn init_logging() {
 /// candle allocates a fresh buffer for every tensor operation. glibc serves
 /// the large ones with mmap and returns them at free, so each of the
 /// policy's thousands of operations per chunk faulted in zeroed pages; kept
-/// in the heap they are reused (predict: about 15 % faster).
+/// in the heap they are reused (the imported predict: 0.61–0.66 s → 0.49–0.51 s).
 fn keep_tensor_buffers() {
     #[cfg(target_env = "gnu")]
     // SAFETY: mallopt only sets allocator parameters; called before any thread starts.

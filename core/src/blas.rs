@@ -2,7 +2,7 @@
 //!
 //! candle's CPU matrix product (the `gemm` crate) reaches about 40 GFLOPS on
 //! this project's 2-core reference machine; OpenBLAS's `sgemm` reaches
-//! 200–290 on the same cores. The library is opened at run time, so nothing
+//! 150–280 on the same cores. The library is opened at run time, so nothing
 //! links against it: without it (or with `FORESIGHT_BLAS=off`) every product
 //! falls back to candle's. `FORESIGHT_BLAS=/path/to/libblas.so` picks another
 //! CBLAS library.
@@ -60,6 +60,9 @@ fn open() -> Option<Library> {
         unsafe {
             let handle = libc::dlopen(c_path.as_ptr(), libc::RTLD_NOW | libc::RTLD_LOCAL);
             if handle.is_null() {
+                if std::env::var_os("FORESIGHT_BLAS").is_some() {
+                    tracing::warn!("FORESIGHT_BLAS={path} cannot be opened; using candle's matrix product");
+                }
                 continue;
             }
             let symbol = |name: &CStr| libc::dlsym(handle, name.as_ptr());
@@ -101,7 +104,8 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
         return a.broadcast_matmul(b);
     }
     let (ra, rb) = (a.rank(), b.rank());
-    if ra >= 2 && rb >= 2 && a.dim(ra - 1)? != b.dim(rb - 2)? {
+    // The ops below read `k` from `a` alone: the shapes are checked here.
+    if ra < 2 || rb < 2 || a.dim(ra - 1)? != b.dim(rb - 2)? {
         candle_core::bail!("matmul: shapes {:?} and {:?} do not multiply", a.dims(), b.dims());
     }
     match (ra, rb) {
@@ -114,8 +118,7 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
         }
         // A kernel shared by a batch (a convolution), or equal batches: no
         // broadcast copy, whose gradient candle would reduce slowly.
-        (2, _) | (_, 2) => matrix_view(a.clone())?.apply_op2(&matrix_view(b.clone())?, Sgemm32),
-        _ if a.dims()[..ra - 2] == b.dims()[..rb - 2] => {
+        _ if ra == 2 || rb == 2 || a.dims()[..ra - 2] == b.dims()[..rb - 2] => {
             matrix_view(a.clone())?.apply_op2(&matrix_view(b.clone())?, Sgemm32)
         }
         _ => {
@@ -135,9 +138,6 @@ fn sum_of_products(x: &Tensor, y: &Tensor) -> Result<Tensor> {
 
 /// Both operands' shapes with their batch dimensions broadcast to one another.
 fn broadcast_shapes(a: &[usize], b: &[usize]) -> Result<(Vec<usize>, Vec<usize>)> {
-    if a.len() < 2 || b.len() < 2 || a[a.len() - 1] != b[b.len() - 2] {
-        candle_core::bail!("matmul: shapes {a:?} and {b:?} do not multiply");
-    }
     let (ba, bb) = (&a[..a.len() - 2], &b[..b.len() - 2]);
     let rank = ba.len().max(bb.len());
     let mut batch = vec![1; rank];
@@ -154,20 +154,14 @@ fn broadcast_shapes(a: &[usize], b: &[usize]) -> Result<(Vec<usize>, Vec<usize>)
     Ok((with(a), with(b)))
 }
 
-/// `x · wᵀ + bias` for `x` of shape `[…, in]` and `w` of shape `[out, in]`,
-/// as one product over all leading dimensions.
+/// `x · wᵀ + bias` for `x` of shape `[…, rows, in]` and `w` of shape
+/// `[out, in]` ([`matmul`] makes one product over all leading dimensions).
 pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let dims = x.dims().to_vec();
-    let (last, lead) = dims.split_last().expect("linear input has at least one dimension");
-    let rows = lead.iter().product::<usize>();
-    let y = matmul(&x.reshape((rows, *last))?, &w.t()?)?;
-    let y = match bias {
-        Some(b) => y.broadcast_add(b)?,
-        None => y,
-    };
-    let mut out = lead.to_vec();
-    out.push(w.dim(0)?);
-    y.reshape(out)
+    let y = matmul(x, &w.t()?)?;
+    match bias {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
 }
 
 /// A copy only when the last two dimensions are neither row- nor column-major.
@@ -407,11 +401,11 @@ impl CustomOp2 for SumOfProducts {
                 c
             })
             .collect();
-        let mut out = vec![0f32; m * n];
-        for p in &partial {
-            out.iter_mut().zip(p).for_each(|(o, v)| *o += v);
-        }
-        Ok((CpuStorage::F32(out), Shape::from((m, n))))
+        let out = partial.into_iter().reduce(|mut sum, p| {
+            sum.iter_mut().zip(&p).for_each(|(s, v)| *s += v);
+            sum
+        });
+        Ok((CpuStorage::F32(out.expect("at least one thread")), Shape::from((m, n))))
     }
 }
 
@@ -441,6 +435,10 @@ mod tests {
             // Neither row- nor column-major: copied first.
             (r(&[2, 5, 3, 7]).permute((1, 0, 2, 3)).unwrap().reshape((5, 6, 7)).unwrap(), r(&[7, 2])),
         ];
+        // Shapes that do not multiply are errors, not panics.
+        assert!(matmul(&r(&[7]), &r(&[7, 3])).is_err());
+        assert!(matmul(&r(&[5, 7]), &r(&[6, 3])).is_err());
+        assert!(matmul(&r(&[2, 5, 7]), &r(&[3, 7, 3])).is_err());
         for (i, (a, b)) in cases.iter().enumerate() {
             let want = a.broadcast_matmul(b).unwrap();
             let got = matmul(a, b).unwrap();

@@ -8,7 +8,7 @@
 //! gradient scatters back (col2im, the exact adjoint), and the product goes
 //! through [`crate::blas::matmul`].
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// `x` `[B, C, H, W]` convolved with `w` `[C_out, C, k, k]` (zero padding,
@@ -19,14 +19,13 @@ pub fn conv2d(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<T
     if c_w != c || k != k2 {
         candle_core::bail!("conv2d: kernel {:?} does not fit input {:?}", w.dims(), x.dims());
     }
-    let geometry = Patches { c, h, w: wd, k, stride, padding };
-    let (oh, ow) = geometry.output()?;
-    let kernel = w.reshape((c_out, c * k * k))?;
-    if !x.device().is_cpu() {
+    if !x.device().is_cpu() || x.dtype() != DType::F32 {
         return x.conv2d(w, padding, stride, 1, 1);
     }
+    let geometry = Patches { c, h, w: wd, k, stride, padding };
+    let (oh, ow) = geometry.output()?;
     let patches = x.contiguous()?.apply_op1(geometry)?;
-    crate::blas::matmul(&kernel, &patches)?.reshape((b, c_out, oh, ow))
+    crate::blas::matmul(&w.reshape((c_out, c * k * k))?, &patches)?.reshape((b, c_out, oh, ow))
 }
 
 /// im2col: `[B, C, H, W]` → `[B, C·k·k, OH·OW]`, rows ordered like the
@@ -58,8 +57,8 @@ impl Patches {
         lo.min(hi)..hi
     }
 
-    /// Calls `f(patch row, image row, ox range, x offset)` for every
-    /// in-image run of one channel: `patch[oy·OW + ox] ↔ image[y·W + ox·s + dx − p]`.
+    /// Calls `f(dy·k + dx, oy, ox range, y, dx)` for every in-image run of
+    /// one channel: `patch[dy·k + dx][oy·OW + ox] ↔ image[y·W + ox·s + dx − p]`.
     fn runs(&self, mut f: impl FnMut(usize, usize, std::ops::Range<usize>, usize, usize)) {
         let (oh, ow) = self.output().expect("checked when the op was built");
         let (k, s, p) = (self.k, self.stride, self.padding);
