@@ -6,26 +6,46 @@
 //! and width need different output paddings (a stride-2 convolution of an
 //! 80×120 map). Here the patches are gathered by a native loop, their
 //! gradient scatters back (col2im, the exact adjoint), and the product goes
-//! through [`crate::blas::matmul`].
+//! through [`crate::blas`].
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::blas::{self, Bias};
+
 /// `x` `[B, C, H, W]` convolved with `w` `[C_out, C, k, k]` (zero padding,
-/// no bias, square kernel and stride).
-pub fn conv2d(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
+/// square kernel and stride), plus `bias` `[C_out]`, then ReLU when `relu`:
+/// the bias and the ReLU ride on the product ([`blas::with_bias`]).
+pub fn conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    relu: bool,
+    padding: usize,
+    stride: usize,
+) -> Result<Tensor> {
     let (b, c, h, wd) = x.dims4()?;
     let (c_out, c_w, k, k2) = w.dims4()?;
     if c_w != c || k != k2 {
         candle_core::bail!("conv2d: kernel {:?} does not fit input {:?}", w.dims(), x.dims());
     }
     if !x.device().is_cpu() || x.dtype() != DType::F32 {
-        return x.conv2d(w, padding, stride, 1, 1);
+        let mut y = x.conv2d(w, padding, stride, 1, 1)?;
+        if let Some(bias) = bias {
+            y = y.broadcast_add(&bias.reshape((1, c_out, 1, 1))?)?;
+        }
+        return if relu { y.relu() } else { Ok(y) };
     }
     let geometry = Patches { c, h, w: wd, k, stride, padding };
     let (oh, ow) = geometry.output()?;
     let patches = x.contiguous()?.apply_op1(geometry)?;
-    crate::blas::matmul(&w.reshape((c_out, c * k * k))?, &patches)?.reshape((b, c_out, oh, ow))
+    let kernel = w.reshape((c_out, c * k * k))?;
+    let y = match bias {
+        Some(bias) => blas::with_bias(&kernel, &patches, bias, Bias::PerRow, relu)?,
+        None if relu => blas::matmul(&kernel, &patches)?.relu()?,
+        None => blas::matmul(&kernel, &patches)?,
+    };
+    y.reshape((b, c_out, oh, ow))
 }
 
 /// im2col: `[B, C, H, W]` → `[B, C·k·k, OH·OW]`, rows ordered like the
@@ -177,9 +197,13 @@ mod tests {
             let x = Tensor::randn(0f32, 1f32, (2, 3, h, w), &dev).unwrap();
             let kernel = Tensor::randn(0f32, 1f32, (4, 3, k, k), &dev).unwrap();
             let want = x.conv2d(&kernel, p, s, 1, 1).unwrap();
-            let got = conv2d(&x, &kernel, p, s).unwrap();
+            let got = conv2d(&x, &kernel, None, false, p, s).unwrap();
             assert_eq!(got.dims(), want.dims(), "{h}×{w} k{k} p{p} s{s}");
             assert!(max_diff(&got, &want) < 1e-4, "{h}×{w} k{k} p{p} s{s}");
+            let bias = Tensor::randn(0f32, 1f32, 4, &dev).unwrap();
+            let want = want.broadcast_add(&bias.reshape((1, 4, 1, 1)).unwrap()).unwrap().relu().unwrap();
+            let got = conv2d(&x, &kernel, Some(&bias), true, p, s).unwrap();
+            assert!(max_diff(&got, &want) < 1e-4, "bias, relu: {h}×{w} k{k} p{p} s{s}");
         }
     }
 
@@ -207,9 +231,14 @@ mod tests {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1f32, (2, 3, 6, 7), &dev).unwrap();
         let kernel = Var::from_tensor(&Tensor::randn(0f32, 1f32, (4, 3, 3, 3), &dev).unwrap()).unwrap();
-        let ours = conv2d(&x, kernel.as_tensor(), 1, 1).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        let theirs =
-            x.conv2d(kernel.as_tensor(), 1, 1, 1, 1).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        assert!(max_diff(ours.get(kernel.as_tensor()).unwrap(), theirs.get(kernel.as_tensor()).unwrap()) < 1e-2);
+        let bias = Var::from_tensor(&Tensor::randn(0f32, 1f32, 4, &dev).unwrap()).unwrap();
+        let ours = conv2d(&x, kernel.as_tensor(), Some(bias.as_tensor()), true, 1, 1).unwrap();
+        let ours = ours.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let theirs = x.conv2d(kernel.as_tensor(), 1, 1, 1, 1).unwrap();
+        let theirs = theirs.broadcast_add(&bias.as_tensor().reshape((1, 4, 1, 1)).unwrap()).unwrap().relu().unwrap();
+        let theirs = theirs.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&kernel, &bias] {
+            assert!(max_diff(ours.get(v.as_tensor()).unwrap(), theirs.get(v.as_tensor()).unwrap()) < 1e-2);
+        }
     }
 }

@@ -5,6 +5,7 @@
 // `!(x > 0.0)` is how validation rejects NaN as well as non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod attention;
 pub mod blas;
 pub mod bus;
 pub mod clock;

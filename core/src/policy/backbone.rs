@@ -2,8 +2,9 @@
 //! affine are buffers, eps 1e-5), up to layer4. Names follow torchvision
 //! under `model.backbones.0.0.body`.
 
-use candle_core::{Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
 
 const BN_EPS: f64 = 1e-5;
 
@@ -37,14 +38,14 @@ impl ConvBn {
         Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2 })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// The convolution and the BatchNorm, then ReLU when `relu`.
+    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         // Detached: the statistics are constants, as in DETR. Computed here
         // (a few hundred values) so that loaded weights take effect.
         let scale = (self.gamma.detach() * (self.var.detach() + BN_EPS)?.sqrt()?.recip()?)?;
         let shift = (self.beta.detach() - (self.mean.detach() * &scale)?)?;
         let w = self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
-        let y = crate::conv::conv2d(x, &w, self.padding, self.stride)?;
-        y.broadcast_add(&shift.reshape((1, (), 1, 1))?)
+        crate::conv::conv2d(x, &w, Some(&shift), relu, self.padding, self.stride)
     }
 }
 
@@ -68,9 +69,9 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv2.forward(&self.conv1.forward(x)?.relu()?)?;
+        let y = self.conv2.forward(&self.conv1.forward(x, true)?, false)?;
         let skip = match &self.downsample {
-            Some(d) => d.forward(x)?,
+            Some(d) => d.forward(x, false)?,
             None => x.clone(),
         };
         (y + skip)?.relu()
@@ -102,7 +103,7 @@ impl ResNet18 {
     }
 
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let x = self.stem.forward(x)?.relu()?;
+        let x = self.stem.forward(x, true)?;
         let mut x = max_pool_3x3_stride_2(&x, train)?;
         for layer in &self.layers {
             for block in layer {
@@ -117,6 +118,9 @@ impl ResNet18 {
 /// ReLU. candle has no gradient for overlapping pooling, so training takes
 /// the maximum of the nine strided views instead.
 fn max_pool_3x3_stride_2(x: &Tensor, train: bool) -> Result<Tensor> {
+    if !train && x.device().is_cpu() && x.dtype() == DType::F32 {
+        return x.contiguous()?.apply_op1_no_bwd(&MaxPool3x3Stride2);
+    }
     let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
     if !train {
         return padded.max_pool2d_with_stride(3, 2);
@@ -144,21 +148,55 @@ fn max_pool_3x3_stride_2(x: &Tensor, train: bool) -> Result<Tensor> {
     Ok(out.expect("nine views"))
 }
 
+/// The inference max-pool in one pass over the map: a window's cells
+/// outside the map are skipped (PyTorch's padding), with no padded copy.
+struct MaxPool3x3Stride2;
+
+impl CustomOp1 for MaxPool3x3Stride2 {
+    fn name(&self) -> &'static str {
+        "max-pool-3x3-stride-2"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = l.shape().dims4()?;
+        let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+        let x = &s.as_slice::<f32>()?[l.start_offset()..][..b * c * h * w];
+        let mut out = vec![0f32; b * c * oh * ow];
+        out.par_chunks_mut(oh * ow).zip(x.par_chunks(h * w)).for_each(|(out, map)| {
+            for oy in 0..oh {
+                let rows = (2 * oy).saturating_sub(1)..(2 * oy + 2).min(h);
+                for ox in 0..ow {
+                    let cols = (2 * ox).saturating_sub(1)..(2 * ox + 2).min(w);
+                    let mut m = f32::NEG_INFINITY;
+                    for y in rows.clone() {
+                        m = map[y * w + cols.start..y * w + cols.end].iter().fold(m, |m, &v| m.max(v));
+                    }
+                    out[oy * ow + ox] = m;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((b, c, oh, ow))))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::Device;
 
     #[test]
-    fn trainable_max_pool_matches_candles() {
+    fn both_max_pools_match_candles() {
         let dev = Device::Cpu;
         for (h, w) in [(40, 60), (7, 10), (9, 9)] {
             let x = Tensor::rand(0f32, 1f32, (1, 2, h, w), &dev).unwrap();
-            let a = max_pool_3x3_stride_2(&x, false).unwrap();
-            let b = max_pool_3x3_stride_2(&x, true).unwrap();
-            assert_eq!(a.dims(), b.dims());
-            let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-            assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{h}×{w}");
+            let candles = x.pad_with_zeros(2, 1, 1).unwrap().pad_with_zeros(3, 1, 1).unwrap();
+            let candles = candles.max_pool2d_with_stride(3, 2).unwrap();
+            for train in [false, true] {
+                let ours = max_pool_3x3_stride_2(&x, train).unwrap();
+                assert_eq!(ours.dims(), candles.dims());
+                let d = (ours - &candles).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+                assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{h}×{w}, train {train}");
+            }
         }
     }
 }

@@ -19,6 +19,11 @@ impl Linear {
     pub fn bias(&self) -> &Tensor {
         &self.bias
     }
+
+    /// `relu(forward(x))` in one pass over the output.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        blas::linear_relu(x, &self.weight, Some(&self.bias))
+    }
 }
 
 impl Module for Linear {

@@ -5,22 +5,21 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::nn::{dropout, linear, softmax_last_dim, LayerNorm, Linear};
-use crate::blas;
+use crate::{attention, blas};
 
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
-    wq: Tensor,
-    wk: Tensor,
+    /// q and k stacked (`[2d, d]`): self-attention projects both from one input.
+    wqk: Tensor,
+    bqk: Tensor,
     wv: Tensor,
-    bq: Tensor,
-    bk: Tensor,
     bv: Tensor,
     out_proj: Linear,
     heads: usize,
     dropout: f64,
 }
 
-/// Keys and values already split into heads: `[B, heads, L, d/heads]`.
+/// Projected keys and values, `[B, L, d]` (heads side by side).
 #[derive(Debug, Clone)]
 pub struct KeyValues {
     pub k: Tensor,
@@ -30,7 +29,7 @@ pub struct KeyValues {
 impl KeyValues {
     /// Keys followed by `other`'s along the sequence.
     pub fn concat(&self, other: &KeyValues) -> Result<KeyValues> {
-        Ok(KeyValues { k: Tensor::cat(&[&self.k, &other.k], 2)?, v: Tensor::cat(&[&self.v, &other.v], 2)? })
+        Ok(KeyValues { k: Tensor::cat(&[&self.k, &other.k], 1)?, v: Tensor::cat(&[&self.v, &other.v], 1)? })
     }
 }
 
@@ -41,11 +40,9 @@ impl MultiHeadAttention {
         let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
         let out_proj = linear(d, d, vb.pp("out_proj"))?;
         Ok(Self {
-            wq: w.narrow(0, 0, d)?,
-            wk: w.narrow(0, d, d)?,
+            wqk: w.narrow(0, 0, 2 * d)?,
+            bqk: b.narrow(0, 0, 2 * d)?,
             wv: w.narrow(0, 2 * d, d)?,
-            bq: b.narrow(0, 0, d)?,
-            bk: b.narrow(0, d, d)?,
             bv: b.narrow(0, 2 * d, d)?,
             out_proj,
             heads,
@@ -53,39 +50,57 @@ impl MultiHeadAttention {
         })
     }
 
-    fn project(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
-        blas::linear(x, w, Some(b))
+    fn d(&self) -> usize {
+        self.wv.dim(0).expect("a matrix")
     }
 
-    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, l, d) = x.dims3()?;
-        x.reshape((b, l, self.heads, d / self.heads))?.transpose(1, 2)?.contiguous()
+    fn project(x: &Tensor, w: &Tensor, b: &Tensor, rows: std::ops::Range<usize>) -> Result<Tensor> {
+        let n = rows.len();
+        blas::linear(x, &w.narrow(0, rows.start, n)?, Some(&b.narrow(0, rows.start, n)?))
     }
 
     /// Keys from `key` (positions already added) and values from `value`.
     pub fn key_values(&self, key: &Tensor, value: &Tensor) -> Result<KeyValues> {
+        let d = self.d();
         Ok(KeyValues {
-            k: self.split_heads(&Self::project(key, &self.wk, &self.bk)?)?,
-            v: self.split_heads(&Self::project(value, &self.wv, &self.bv)?)?,
+            k: Self::project(key, &self.wqk, &self.bqk, d..2 * d)?,
+            v: Self::project(value, &self.wv, &self.bv, 0..d)?,
         })
     }
 
     /// Attention of `query` over `kv`; `mask` is additive, `[B|1, 1, Q, K]`.
     pub fn attend(&self, query: &Tensor, kv: &KeyValues, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
-        let (b, l, d) = query.dims3()?;
-        let q = self.split_heads(&Self::project(query, &self.wq, &self.bq)?)?;
-        let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-        let mut scores = (blas::matmul(&(q * scale)?, &kv.k.t()?))?;
-        if let Some(m) = mask {
-            scores = scores.broadcast_add(m)?;
-        }
-        let weights = dropout(&softmax_last_dim(&scores, train)?, self.dropout, train)?;
-        let out = blas::matmul(&weights, &kv.v)?.transpose(1, 2)?.reshape((b, l, d))?;
-        self.out_proj.forward(&out)
+        let q = Self::project(query, &self.wqk, &self.bqk, 0..self.d())?;
+        self.combine(&q, kv, mask, train)
     }
 
-    pub fn forward(&self, q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
-        self.attend(q, &self.key_values(k, v)?, mask, train)
+    /// Self-attention: q and k from `qk` in one product, v from `value`.
+    pub fn self_attend(&self, qk: &Tensor, value: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let d = self.d();
+        let both = blas::linear(qk, &self.wqk, Some(&self.bqk))?;
+        let kv = KeyValues { k: both.narrow(2, d, d)?, v: Self::project(value, &self.wv, &self.bv, 0..d)? };
+        self.combine(&both.narrow(2, 0, d)?, &kv, mask, train)
+    }
+
+    /// The heads' attention of projected `q` over `kv`, then the output projection.
+    fn combine(&self, q: &Tensor, kv: &KeyValues, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let out = if !train && attention::available(q) {
+            attention::attention(q, &kv.k, &kv.v, self.heads, mask)?
+        } else {
+            let (b, l, d) = q.dims3()?;
+            let split = |x: &Tensor| {
+                let (b, l, d) = x.dims3()?;
+                x.reshape((b, l, self.heads, d / self.heads))?.transpose(1, 2)?.contiguous()
+            };
+            let scale = 1.0 / ((d / self.heads) as f64).sqrt();
+            let mut scores = blas::matmul(&(split(q)? * scale)?, &split(&kv.k)?.t()?)?;
+            if let Some(m) = mask {
+                scores = scores.broadcast_add(m)?;
+            }
+            let weights = dropout(&softmax_last_dim(&scores, train)?, self.dropout, train)?;
+            blas::matmul(&weights, &split(&kv.v)?)?.transpose(1, 2)?.reshape((b, l, d))?
+        };
+        self.out_proj.forward(&out)
     }
 }
 
@@ -102,7 +117,7 @@ impl FeedForward {
     }
 
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = dropout(&self.linear1.forward(x)?.relu()?, self.dropout, train)?;
+        let h = dropout(&self.linear1.forward_relu(x)?, self.dropout, train)?;
         self.linear2.forward(&h)
     }
 }
@@ -130,7 +145,7 @@ impl EncoderLayer {
 
     pub fn forward(&self, x: &Tensor, pos: &Tensor, train: bool) -> Result<Tensor> {
         let qk = x.broadcast_add(pos)?;
-        let a = self.self_attn.forward(&qk, &qk, x, None, train)?;
+        let a = self.self_attn.self_attend(&qk, x, None, train)?;
         let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)?)?, train)?;
         let f = self.ff.forward(&x, train)?;
         self.norm2.forward(&(&x + dropout(&f, self.dropout, train)?)?, train)
@@ -174,7 +189,7 @@ impl DecoderLayer {
         train: bool,
     ) -> Result<Tensor> {
         let qk = tgt.broadcast_add(query_pos)?;
-        let a = self.self_attn.forward(&qk, &qk, tgt, mask, train)?;
+        let a = self.self_attn.self_attend(&qk, tgt, mask, train)?;
         let tgt = self.norm1.forward(&(tgt + dropout(&a, self.dropout, train)?)?, train)?;
         let c = self.cross_attn.attend(&tgt.broadcast_add(query_pos)?, memory, None, train)?;
         let tgt = self.norm2.forward(&(&tgt + dropout(&c, self.dropout, train)?)?, train)?;

@@ -8,6 +8,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::blas;
+use crate::blas::Bias;
 use crate::conv::conv2d;
 use crate::policy::nn::softmax_last_dim;
 
@@ -93,18 +94,19 @@ impl CausalConv3d {
             // [B, T, C, k, H·W], channel-major like the kernel's [C_out, C, k].
             let stacked = Tensor::stack(&views, 3)?.reshape((b * t_out, c * k, h * w))?;
             let kernel = self.weight.reshape((c_out, c * k))?;
-            let y = blas::matmul(&kernel, &stacked)?.broadcast_add(&self.bias.reshape((c_out, 1))?)?;
+            let y = blas::with_bias(&kernel, &stacked, &self.bias, Bias::PerRow, false)?;
             return y.reshape((b, t_out, c_out, h, w));
         }
         let frames = x.reshape((b * t, c, h, w))?;
         let y = if self.space_kernel == 1 && self.stride == 1 {
             let kernel = self.weight.reshape((c_out, c))?;
-            blas::matmul(&kernel, &frames.reshape((b * t, c, h * w))?)?.reshape((b * t, c_out, h, w))?
+            let y = blas::with_bias(&kernel, &frames.reshape((b * t, c, h * w))?, &self.bias, Bias::PerRow, false)?;
+            y.reshape((b * t, c_out, h, w))?
         } else {
-            conv2d(&frames, &self.weight.squeeze(2)?, self.padding, self.stride)?
+            conv2d(&frames, &self.weight.squeeze(2)?, Some(&self.bias), false, self.padding, self.stride)?
         };
         let (_, _, oh, ow) = y.dims4()?;
-        y.broadcast_add(&self.bias.reshape((1, c_out, 1, 1))?)?.reshape((b, t, c_out, oh, ow))
+        y.reshape((b, t, c_out, oh, ow))
     }
 }
 
