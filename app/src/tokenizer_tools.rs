@@ -52,8 +52,13 @@ pub struct TokenizerTrainArgs {
     pub checkpoint_every: usize,
     /// Continue from the checkpoint in --out (its moments and step; --steps,
     /// --batch-size, --crop and --lr, when given, replace its options).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "init")]
     pub resume: bool,
+    /// Start from the weights of the tokenizer checkpoint DIR (its config
+    /// replaces --config) with a fresh optimiser and schedule: fine-tuning,
+    /// a converted public DV4×8×8 or a shipped one on your own frames.
+    #[arg(long, value_name = "DIR")]
+    pub init: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -212,14 +217,14 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
     if n == 0 {
         bail!("{}: no episodes", args.dataset.display());
     }
-    let mut trainer = if args.resume {
-        TokenizerTrainer::resume(&args.out, args.steps, &dev)?
-    } else {
-        let mut o = TrainOptions::default();
-        if let Some(s) = args.steps {
-            o.steps = s;
-        }
-        TokenizerTrainer::new(read_config(&args.config)?, o, &dev, args.seed)?
+    let mut o = TrainOptions::default();
+    if let Some(s) = args.steps {
+        o.steps = s;
+    }
+    let mut trainer = match &args.init {
+        _ if args.resume => TokenizerTrainer::resume(&args.out, args.steps, &dev)?,
+        Some(dir) => TokenizerTrainer::fine_tune(dir, o, &dev, args.seed)?,
+        None => TokenizerTrainer::new(read_config(&args.config)?, o, &dev, args.seed)?,
     };
     // Given options apply to a resumed run too (to finish on larger crops, say).
     let o = &mut trainer.options;

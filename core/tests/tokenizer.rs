@@ -194,6 +194,13 @@ fn a_short_training_run_learns_and_resumes() {
     let batch = resumed.sample_batch(&train, &dev).unwrap();
     resumed.train_step(&batch).unwrap();
     assert_eq!(resumed.step, 301);
+
+    // Fine-tuning starts from the weights with a fresh schedule.
+    let tuned =
+        TokenizerTrainer::fine_tune(&dir.0, TrainOptions { steps: 10, ..resumed.options.clone() }, &dev, 1).unwrap();
+    assert_eq!((tuned.step, tuned.options.steps), (0, 10));
+    let same = evaluate(tuned.tokenizer(), &held_out, 5, 2, 4, &dev).unwrap();
+    assert!((same.psnr_db - after.psnr_db).abs() < 1e-6);
 }
 
 fn python() -> (std::path::PathBuf, std::path::PathBuf) {

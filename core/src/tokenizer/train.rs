@@ -83,6 +83,39 @@ impl TokenizerTrainer {
         Ok(Self { config, options, varmap, model, opt, step: 0, seed, rng: StdRng::seed_from_u64(seed) })
     }
 
+    /// Starts from the weights of the checkpoint in `dir` (any tokenizer
+    /// checkpoint, a converted public one included) with a fresh optimiser
+    /// and schedule: fine-tuning. The checkpoint's config is the model's.
+    pub fn fine_tune(
+        dir: &Path,
+        options: TrainOptions,
+        device: &Device,
+        seed: u64,
+    ) -> std::result::Result<Self, CheckpointError> {
+        let config = checkpoint::read_config(dir)?;
+        Self::with_weights(dir, config, options, device, seed)
+    }
+
+    fn with_weights(
+        dir: &Path,
+        config: TokenizerConfig,
+        options: TrainOptions,
+        device: &Device,
+        seed: u64,
+    ) -> std::result::Result<Self, CheckpointError> {
+        let path = dir.join(checkpoint::WEIGHTS);
+        let tensors = read_tensors(&path, device)?;
+        checkpoint::from_tensors(&config, tensors.clone(), &path, device)?;
+        let candle = |e: candle_core::Error| CheckpointError::file(dir, e);
+        let t = Self::new(config, options, device, seed).map_err(candle)?;
+        for (name, var) in t.varmap.data().lock().unwrap().iter() {
+            if let Some(w) = tensors.get(name) {
+                var.set(w).map_err(candle)?;
+            }
+        }
+        Ok(t)
+    }
+
     /// Continues from a checkpoint written by [`TokenizerTrainer::save`].
     pub fn resume(dir: &Path, steps: Option<usize>, device: &Device) -> std::result::Result<Self, CheckpointError> {
         let config = checkpoint::read_config(dir)?;
@@ -91,16 +124,7 @@ impl TokenizerTrainer {
         if let Some(s) = steps {
             options.steps = s;
         }
-        let path = dir.join(checkpoint::WEIGHTS);
-        let tensors = read_tensors(&path, device)?;
-        checkpoint::from_tensors(&config, tensors.clone(), &path, device)?;
-        let candle = |e: candle_core::Error| CheckpointError::file(dir, e);
-        let mut t = Self::new(config, options, device, state.seed ^ state.step as u64).map_err(candle)?;
-        for (name, var) in t.varmap.data().lock().unwrap().iter() {
-            if let Some(w) = tensors.get(name) {
-                var.set(w).map_err(candle)?;
-            }
-        }
+        let mut t = Self::with_weights(dir, config, options, device, state.seed ^ state.step as u64)?;
         let opt_path = dir.join(checkpoint::OPTIMIZER);
         let moments = read_tensors(&opt_path, device)?;
         t.opt.load_state(&moments, state.step).map_err(|e| CheckpointError::file(&opt_path, e))?;
