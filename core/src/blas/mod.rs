@@ -13,8 +13,11 @@
 use std::ffi::{c_char, c_int, c_void, CStr, CString};
 use std::sync::OnceLock;
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+
+mod affine;
+pub use affine::{linear, linear_relu, with_bias, Bias};
 
 pub(crate) const ROW_MAJOR: c_int = 101;
 pub(crate) const NO_TRANS: c_int = 111;
@@ -157,144 +160,6 @@ fn broadcast_shapes(a: &[usize], b: &[usize]) -> Result<(Vec<usize>, Vec<usize>)
     }
     let with = |m: &[usize]| batch.iter().chain(&m[m.len() - 2..]).copied().collect::<Vec<_>>();
     Ok((with(a), with(b)))
-}
-
-/// `x · wᵀ + bias` for `x` of shape `[…, rows, in]` and `w` of shape
-/// `[out, in]`: one product over all leading dimensions, the bias added to
-/// each tile of the output while it is still in cache.
-pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    affine(x, w, bias, false)
-}
-
-/// `relu(x · wᵀ + bias)`, the bias and the ReLU applied in the same pass.
-pub fn linear_relu(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    affine(x, w, bias, true)
-}
-
-fn affine(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, relu: bool) -> Result<Tensor> {
-    let (r, n) = (x.rank(), w.dim(0)?);
-    let Some(bias) = bias.filter(|_| fusable(&[x, w]) && r >= 2 && w.rank() == 2) else {
-        let y = matmul(x, &w.t()?)?;
-        let y = match bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        return if relu { y.relu() } else { Ok(y) };
-    };
-    let k = x.dim(r - 1)?;
-    let mut out = x.dims().to_vec();
-    out[r - 1] = n;
-    let rows = x.contiguous()?.reshape((x.elem_count() / k, k))?;
-    with_bias(&rows, &w.t()?, bias, Bias::PerColumn, relu)?.reshape(out)
-}
-
-/// Where a bias vector goes in a product's output.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Bias {
-    /// `bias[j]` on column `j` (a linear layer's output features).
-    PerColumn,
-    /// `bias[i]` on row `i` (a convolution's output channels).
-    PerRow,
-}
-
-fn fusable(ts: &[&Tensor]) -> bool {
-    library().is_some() && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
-}
-
-/// `a · b + bias` (then ReLU when `relu`), the bias and the ReLU applied to
-/// each tile of the output while it is still in cache. `a` `[…, m, k]` or
-/// `[m, k]`, `b` `[…, k, n]` or `[k, n]`, as for [`matmul`] with equal or
-/// absent batch dimensions.
-pub fn with_bias(a: &Tensor, b: &Tensor, bias: &Tensor, along: Bias, relu: bool) -> Result<Tensor> {
-    let (ra, rb) = (a.rank(), b.rank());
-    let same_batch = ra == 2 || rb == 2 || a.dims()[..ra - 2] == b.dims()[..rb - 2];
-    if !fusable(&[a, b, bias]) || ra < 2 || rb < 2 || !same_batch || bias.rank() != 1 {
-        let y = matmul(a, b)?;
-        let y = match along {
-            Bias::PerColumn => y.broadcast_add(bias)?,
-            Bias::PerRow => y.broadcast_add(&bias.reshape(((), 1))?)?,
-        };
-        return if relu { y.relu() } else { Ok(y) };
-    }
-    let (m, k, n) = (a.dim(ra - 2)?, a.dim(ra - 1)?, b.dim(rb - 1)?);
-    let want = if along == Bias::PerRow { m } else { n };
-    if b.dim(rb - 2)? != k || bias.dim(0)? != want {
-        candle_core::bail!("matmul: {:?} · {:?} + bias {:?} do not fit", a.dims(), b.dims(), bias.dims());
-    }
-    matrix_view(a.clone())?.apply_op3(&matrix_view(b.clone())?, &bias.contiguous()?, Affine { along, relu })
-}
-
-struct Affine {
-    along: Bias,
-    relu: bool,
-}
-
-impl CustomOp3 for Affine {
-    fn name(&self) -> &'static str {
-        "openblas-sgemm-bias"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = Operands::new(s1, l1, s2, l2)?;
-        let Product { m, n, .. } = x.product;
-        let bias = &s3.as_slice::<f32>()?[l3.start_offset()..];
-        let mut out = vec![0f32; x.batches * m * n];
-        let c = OutPtr(out.as_mut_ptr());
-        x.product.tiles(x.batches, rayon::current_num_threads()).par_iter().for_each(|tile| {
-            let c = &c;
-            let (rows, cols) = match tile.split_rows {
-                true => (tile.range.clone(), 0..n),
-                false => (0..m, tile.range.clone()),
-            };
-            // SAFETY: tiles cover disjoint parts of `out`; each touches only its own.
-            let entry = unsafe { c.0.add(tile.batch * m * n) };
-            let row = |r: usize| unsafe { std::slice::from_raw_parts_mut(entry.add(r * n + cols.start), cols.len()) };
-            for r in rows.clone() {
-                match self.along {
-                    Bias::PerColumn => row(r).copy_from_slice(&bias[cols.clone()]),
-                    Bias::PerRow => row(r).fill(bias[r]),
-                }
-            }
-            // SAFETY: as above; `beta = 1` adds the product to the bias.
-            unsafe { x.run(tile, tile.batch, entry, 1.0) }
-            if self.relu {
-                rows.for_each(|r| row(r).iter_mut().for_each(|y| *y = y.max(0.0)));
-            }
-        });
-        let mut shape = x.batch_dims;
-        shape.extend([m, n]);
-        Ok((CpuStorage::F32(out), Shape::from(shape)))
-    }
-
-    fn bwd(
-        &self,
-        a: &Tensor,
-        b: &Tensor,
-        _bias: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = match self.relu {
-            true => (grad * res.gt(0f64)?.to_dtype(DType::F32)?)?,
-            false => grad.clone(),
-        };
-        let (grad_a, grad_b) = product_grads(a, b, &grad)?;
-        let r = grad.rank();
-        let keep = if self.along == Bias::PerRow { r - 2 } else { r - 1 };
-        let mut grad_bias = grad;
-        for dim in (0..r).rev().filter(|&d| d != keep) {
-            grad_bias = grad_bias.sum(dim)?;
-        }
-        Ok((Some(grad_a), Some(grad_b), Some(grad_bias)))
-    }
 }
 
 /// A copy only when the last two dimensions are neither row- nor column-major.
@@ -584,46 +449,6 @@ mod tests {
             assert_eq!(got.dims(), want.dims(), "case {i}");
             assert!(max_diff(&got, &want) < 1e-4, "case {i}");
         }
-    }
-
-    #[test]
-    fn gradients_match_candles() {
-        let dev = Device::Cpu;
-        let a = Var::from_tensor(&Tensor::randn(0f32, 1f32, (3, 5, 7), &dev).unwrap()).unwrap();
-        let w = Var::from_tensor(&Tensor::randn(0f32, 1f32, (4, 7), &dev).unwrap()).unwrap();
-        let bias = Var::from_tensor(&Tensor::randn(0f32, 1f32, 4, &dev).unwrap()).unwrap();
-        for relu in [false, true] {
-            let ours = match relu {
-                false => linear(a.as_tensor(), w.as_tensor(), Some(bias.as_tensor())).unwrap(),
-                true => linear_relu(a.as_tensor(), w.as_tensor(), Some(bias.as_tensor())).unwrap(),
-            };
-            let mut theirs = a
-                .as_tensor()
-                .broadcast_matmul(&w.as_tensor().t().unwrap())
-                .unwrap()
-                .broadcast_add(bias.as_tensor())
-                .unwrap();
-            if relu {
-                theirs = theirs.relu().unwrap();
-            }
-            assert_eq!(ours.dims(), &[3, 5, 4]);
-            assert!(max_diff(&ours, &theirs) < 1e-4, "relu {relu}");
-            let weight = Tensor::randn(0f32, 1f32, ours.dims(), &dev).unwrap();
-            let g1 = (&ours * &weight).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (&theirs * &weight).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&a, &w, &bias] {
-                let (x, y) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
-                assert_eq!(x.dims(), v.dims());
-                assert!(max_diff(x, y) < 1e-3, "relu {relu}");
-            }
-        }
-        // A transposed input and a weight that is a block of a larger one.
-        let x = Tensor::randn(0f32, 1f32, (7, 5), &dev).unwrap().t().unwrap();
-        let big = Tensor::randn(0f32, 1f32, (9, 7), &dev).unwrap();
-        let (w, b) = (big.narrow(0, 2, 4).unwrap(), Tensor::randn(0f32, 1f32, 4, &dev).unwrap());
-        let want = x.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
-        assert!(max_diff(&linear(&x, &w, Some(&b)).unwrap(), &want) < 1e-4);
-        assert!(linear(&x, &w, Some(&Tensor::zeros(3, DType::F32, &dev).unwrap())).is_err());
     }
 
     /// The bootstrap installs OpenBLAS, so these tests exercise it and not
