@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Makes the shipped sample assets again (about an hour on 2 cores, most of it
-# the tokenizer: 9000 steps on crops at about 3.5 steps/s, then 400 on whole
-# frames at about 0.3 steps/s):
+# Makes the shipped sample assets again (about 1.5 hours on 2 cores, most of
+# it the tokenizer: 9000 steps on crops at about 3.5 steps/s, then 400 on
+# whole frames at about 0.3 steps/s, then a 900-step fine-tune on whole
+# frames at about 0.45 steps/s):
 #   assets/datasets/sim-transfer-cube  4 scripted transfer-cube episodes at 320×240
 #   assets/tokenizer/sim-small         a `small` tokenizer trained on them (episode 3 held out)
 #   assets/policy/sim-tiny             a `tiny` policy trained with its video tokens
@@ -28,8 +29,13 @@ tok="$work/tokenizer"
     --out "$tok" --steps 9000 --crop 48x64 --batch-size 2 --lr 3e-3 --checkpoint-every 500 --held-out 1
 "$bin" tokenizer train --dataset assets/datasets/sim-transfer-cube --out "$tok" --resume \
     --steps 9400 --crop 240x320 --batch-size 1 --lr 3e-2 --checkpoint-every 100 --held-out 1
+# Fine-tuned from those weights with a fresh optimiser and a short cosine
+# schedule (peak 2e-4) on whole frames: the still stretch at the start of
+# the held-out episode went from 25.3 to above the mean frame's 25.5 dB.
+"$bin" tokenizer train --dataset assets/datasets/sim-transfer-cube --init "$tok" --out "$work/tokenizer-ft" \
+    --steps 900 --crop 240x320 --batch-size 1 --lr 2e-4 --checkpoint-every 100 --held-out 1
 mkdir -p assets/tokenizer
-cp -r "$tok" assets/tokenizer/sim-small
+cp -r "$work/tokenizer-ft" assets/tokenizer/sim-small
 "$bin" tokenizer eval --checkpoint assets/tokenizer/sim-small --dataset assets/datasets/sim-transfer-cube --json \
     > assets/tokenizer/sim-small/eval.json
 cat assets/tokenizer/sim-small/eval.json

@@ -12,13 +12,12 @@ const DATASET: &str = "assets/datasets/sim-transfer-cube";
 const TOKENIZER: &str = "assets/tokenizer/sim-small";
 const POLICY: &str = "assets/policy/sim-tiny";
 
-/// Set from measurement: the shipped weights (9000 steps on crops and 400 on
-/// whole frames, see scripts/make-sample-assets.sh) give 25.3 dB on these 4
-/// held-out clips, where the mean frame of this still stretch gives 25.5 dB
-/// (over all 81 held-out frames: 25.2 vs 23.4). Not clearly above the mean
-/// frame on every stretch yet, so that is printed, not asserted (the
-/// tokenizer issue stays open on it).
-const SHIPPED_PSNR_BAR_DB: f64 = 25.0;
+/// Set from measurement: the shipped weights (9000 steps on crops, 400 on
+/// whole frames and a 900-step fine-tune on whole frames, see
+/// scripts/make-sample-assets.sh) give 25.9 dB on these 4 held-out clips,
+/// where the mean frame of this still stretch gives 25.5 dB (over all 81
+/// held-out frames: 25.9 vs 23.4).
+const SHIPPED_PSNR_BAR_DB: f64 = 25.7;
 
 fn run_ok(args: &[&str]) -> std::process::Output {
     let out = Command::new(bin()).current_dir(root()).args(args).output().unwrap();
@@ -43,6 +42,7 @@ fn shipped_tokenizer_reconstructs_held_out_sim_frames() {
     eprintln!("shipped tokenizer: held-out PSNR {psnr:.2} dB, mean frame {base:.2} dB");
     assert!(psnr > SHIPPED_PSNR_BAR_DB, "{r}");
     assert!(base > 20.0 && base < 30.0, "the baseline is the mean frame's PSNR: {r}");
+    assert!(psnr > base + 0.2, "above the mean frame even on this still stretch: {r}");
 }
 
 #[test]
