@@ -217,14 +217,18 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
     if n == 0 {
         bail!("{}: no episodes", args.dataset.display());
     }
-    let mut o = TrainOptions::default();
-    if let Some(s) = args.steps {
-        o.steps = s;
-    }
+    let fresh = || {
+        let mut o = TrainOptions::default();
+        if let Some(s) = args.steps {
+            o.steps = s;
+        }
+        o
+    };
+    // --resume and --init exclude each other (clap checks).
     let mut trainer = match &args.init {
-        _ if args.resume => TokenizerTrainer::resume(&args.out, args.steps, &dev)?,
-        Some(dir) => TokenizerTrainer::fine_tune(dir, o, &dev, args.seed)?,
-        None => TokenizerTrainer::new(read_config(&args.config)?, o, &dev, args.seed)?,
+        None if args.resume => TokenizerTrainer::resume(&args.out, args.steps, &dev)?,
+        Some(dir) => TokenizerTrainer::fine_tune(dir, fresh(), &dev, args.seed)?,
+        None => TokenizerTrainer::new(read_config(&args.config)?, fresh(), &dev, args.seed)?,
     };
     // Given options apply to a resumed run too (to finish on larger crops, say).
     let o = &mut trainer.options;

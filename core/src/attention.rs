@@ -8,14 +8,14 @@
 //! chunk that was a tenth of `predict`. There is no gradient: training keeps
 //! the composed path.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use crate::blas::{self, NO_TRANS, ROW_MAJOR, TRANS};
+use crate::blas::{self, OutPtr, NO_TRANS, ROW_MAJOR, TRANS};
 
 /// Whether [`attention`] can run here (the CPU with a BLAS library, f32).
 pub fn available(x: &Tensor) -> bool {
-    blas::sgemm().is_some() && x.device().is_cpu() && x.dtype() == DType::F32
+    blas::on_blas(&[x])
 }
 
 /// `q` `[B, Lq, d]`, `k` and `v` `[B, Lk, d]` (any row and batch strides),
@@ -78,10 +78,6 @@ impl<'a> Rows<'a> {
         self.data[i * self.batch + h * width..].as_ptr()
     }
 }
-
-struct OutPtr(*mut f32);
-// SAFETY: each (batch item, head) task writes only its own column block.
-unsafe impl Sync for OutPtr {}
 
 /// `row ← softmax(row)`, in place. Written as independent lanes so the
 /// compiler vectorises it: with the scalar `f32::exp` and one running sum

@@ -4,7 +4,7 @@
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{library, matmul, matrix_view, product_grads, Operands, OutPtr, Product};
+use super::{matmul, matrix_view, on_blas, product_grads, Operands, OutPtr, Product};
 
 /// `x · wᵀ + bias` for `x` of shape `[…, rows, in]` and `w` of shape
 /// `[out, in]`: one product over all leading dimensions, the bias added to
@@ -19,20 +19,29 @@ pub fn linear_relu(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tens
 }
 
 fn affine(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, relu: bool) -> Result<Tensor> {
-    let (r, n) = (x.rank(), w.dim(0)?);
-    let Some(bias) = bias.filter(|_| fusable(&[x, w]) && r >= 2 && w.rank() == 2) else {
-        let y = matmul(x, &w.t()?)?;
-        let y = match bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        return if relu { y.relu() } else { Ok(y) };
-    };
-    let k = x.dim(r - 1)?;
-    let mut out = x.dims().to_vec();
-    out[r - 1] = n;
-    let rows = x.contiguous()?.reshape((x.elem_count() / k, k))?;
-    with_bias(&rows, &w.t()?, bias, Bias::PerColumn, relu)?.reshape(out)
+    let r = x.rank();
+    match bias {
+        // All rows in one product ([`with_bias`] falls back on its own).
+        Some(bias) if r >= 2 && w.rank() == 2 && x.dim(r - 1)? > 0 => {
+            let k = x.dim(r - 1)?;
+            let mut out = x.dims().to_vec();
+            out[r - 1] = w.dim(0)?;
+            let rows = x.contiguous()?.reshape((x.elem_count() / k, k))?;
+            with_bias(&rows, &w.t()?, bias, Bias::PerColumn, relu)?.reshape(out)
+        }
+        _ => {
+            let y = matmul(x, &w.t()?)?;
+            let y = match bias {
+                Some(b) => y.broadcast_add(b)?,
+                None => y,
+            };
+            if relu {
+                y.relu()
+            } else {
+                Ok(y)
+            }
+        }
+    }
 }
 
 /// Where a bias vector goes in a product's output.
@@ -44,10 +53,6 @@ pub enum Bias {
     PerRow,
 }
 
-fn fusable(ts: &[&Tensor]) -> bool {
-    library().is_some() && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
-}
-
 /// `a · b + bias` (then ReLU when `relu`), the bias and the ReLU applied to
 /// each tile of the output while it is still in cache. `a` `[…, m, k]` or
 /// `[m, k]`, `b` `[…, k, n]` or `[k, n]`, as for [`matmul`] with equal or
@@ -55,7 +60,7 @@ fn fusable(ts: &[&Tensor]) -> bool {
 pub fn with_bias(a: &Tensor, b: &Tensor, bias: &Tensor, along: Bias, relu: bool) -> Result<Tensor> {
     let (ra, rb) = (a.rank(), b.rank());
     let same_batch = ra == 2 || rb == 2 || a.dims()[..ra - 2] == b.dims()[..rb - 2];
-    if !fusable(&[a, b, bias]) || ra < 2 || rb < 2 || !same_batch || bias.rank() != 1 {
+    if !on_blas(&[a, b, bias]) || ra < 2 || rb < 2 || !same_batch || bias.rank() != 1 {
         let y = matmul(a, b)?;
         let y = match along {
             Bias::PerColumn => y.broadcast_add(bias)?,

@@ -98,6 +98,12 @@ pub(crate) fn sgemm() -> Option<Sgemm> {
     library().map(|lib| lib.sgemm)
 }
 
+/// Whether the library is open and all of `ts` are f32 tensors on the CPU:
+/// what every kernel here needs.
+pub(crate) fn on_blas(ts: &[&Tensor]) -> bool {
+    library().is_some() && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+}
+
 /// What computes the CPU matrix products, for reports and benchmarks.
 pub fn backend() -> String {
     match library() {
@@ -108,7 +114,7 @@ pub fn backend() -> String {
 
 /// `a.broadcast_matmul(b)`, through OpenBLAS for f32 tensors on the CPU.
 pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    if library().is_none() || !a.device().is_cpu() || a.dtype() != DType::F32 || b.dtype() != DType::F32 {
+    if !on_blas(&[a, b]) {
         return a.broadcast_matmul(b);
     }
     let (ra, rb) = (a.rank(), b.rank());
@@ -206,8 +212,10 @@ struct Tile {
     range: std::ops::Range<usize>,
 }
 
-struct OutPtr(*mut f32);
-// SAFETY: each tile writes only its own rows or columns of the output.
+/// An output buffer shared by parallel tasks.
+pub(crate) struct OutPtr(pub(crate) *mut f32);
+// SAFETY: every user has each task write only its own part of the output
+// (a tile's rows or columns, an attention head's columns).
 unsafe impl Sync for OutPtr {}
 
 /// Products below this many multiply-adds run on one thread.
