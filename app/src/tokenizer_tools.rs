@@ -42,6 +42,9 @@ pub struct TokenizerTrainArgs {
     /// Training crop, ROWSxCOLUMNS (multiples of 8).
     #[arg(long)]
     pub crop: Option<String>,
+    /// Frames per training clip, 1 + 4k (default 9; 1 trains on still images)
+    #[arg(long)]
+    pub clip_frames: Option<usize>,
     /// The camera whose frames are learned (default: `top`, else the first).
     #[arg(long)]
     pub camera: Option<String>,
@@ -51,7 +54,7 @@ pub struct TokenizerTrainArgs {
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: usize,
     /// Continue from the checkpoint in --out (its moments and step; --steps,
-    /// --batch-size, --crop and --lr, when given, replace its options).
+    /// --batch-size, --crop, --clip-frames and --lr, when given, replace its options).
     #[arg(long, conflicts_with = "init")]
     pub resume: bool,
     /// Start from the weights of the tokenizer checkpoint DIR (its config
@@ -240,6 +243,13 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
     }
     if let Some(lr) = args.lr {
         o.lr = lr;
+    }
+    if let Some(f) = args.clip_frames {
+        let t = trainer.config.temporal_compression;
+        if f == 0 || (f - 1) % t != 0 {
+            bail!("--clip-frames {f}: a clip has 1 + {t}k frames (1, {}, {}, …)", 1 + t, 1 + 2 * t);
+        }
+        o.clip_frames = f;
     }
     let camera = pick_camera(source.as_ref(), args.camera.as_deref(), &args.dataset)?;
     let held = if n > args.held_out { args.held_out } else { 0 };

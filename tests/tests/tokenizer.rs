@@ -91,11 +91,23 @@ fn tokenizer_trains_and_feeds_the_policy_which_imagines_frames() {
         "40x64",
         "--batch-size",
         "1",
+        "--clip-frames",
+        "5",
     ]);
     assert_eq!(read_json(&tok.join("training.json"))["step"], 32);
     // Options given to a resumed run replace the checkpoint's.
     let options = read_json(&tok.join("train_options.json"));
     assert_eq!((options["crop"].clone(), options["batch_size"].clone()), (serde_json::json!([40, 64]), 1.into()));
+    assert_eq!(options["clip_frames"], 5);
+    // A clip length the causal tokenizer cannot take is refused up front.
+    let out = Command::new(bin())
+        .current_dir(root())
+        .args(["tokenizer", "train", "--dataset", DATASET, "--out", tok_s, "--resume", "--clip-frames", "4"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--clip-frames 4: a clip has 1 + 4k frames"), "{err}");
+    assert_eq!(read_json(&tok.join("training.json"))["step"], 32, "a refused run writes nothing");
 
     // The token cache has the shapes the tiny policy trains on.
     let tokens = dir.join("tokens");
