@@ -1,6 +1,6 @@
 //! The tokenizer's building blocks, as in Cosmos-Tokenizer's `layers3d`:
 //! causal 3-D convolutions (factorised into 1×k×k space and k×1×1 time),
-//! per-frame group norm, residual blocks, spatial and causal temporal
+//! per-frame group norm ([`super::norm`]), residual blocks, spatial and causal temporal
 //! attention, and hybrid down/up-sampling. Tensors are `[B, T, C, H, W]`;
 //! names follow the public modules (`conv3d.weight`, `norm.norm.weight`…).
 
@@ -11,6 +11,8 @@ use crate::blas;
 use crate::blas::Bias;
 use crate::conv::conv2d;
 use crate::policy::nn::softmax_last_dim;
+
+pub use super::norm::CausalNorm;
 
 /// `CausalConv3d`: the past is padded by repeating the first frame, so output
 /// frame t sees input frames ≤ t only. Kernels are either 1×k×k or k×1×1.
@@ -110,38 +112,6 @@ impl CausalConv3d {
     }
 }
 
-/// `CausalNormalize` with one group: GroupNorm over (C, H, W) of each frame
-/// separately, which keeps it causal. eps 1e-6.
-#[derive(Debug, Clone)]
-pub struct CausalNorm {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl CausalNorm {
-    pub fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
-        let vb = vb.pp("norm");
-        let weight = vb.get_with_hints(channels, "weight", candle_nn::Init::Const(1.0))?;
-        let bias = vb.get_with_hints(channels, "bias", candle_nn::Init::Const(0.0))?;
-        Ok(Self { weight, bias })
-    }
-
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, t, c, h, w) = x.dims5()?;
-        let flat = x.reshape((b * t, c * h * w))?;
-        let mean = flat.mean_keepdim(1)?;
-        let centred = flat.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(1)?;
-        let normed = centred.broadcast_div(&(var + 1e-6)?.sqrt()?)?.reshape((b * t, c, h * w))?;
-        let y = normed.broadcast_mul(&self.weight.reshape((c, 1))?)?.broadcast_add(&self.bias.reshape((c, 1))?)?;
-        y.reshape((b, t, c, h, w))
-    }
-}
-
-fn silu(x: &Tensor) -> Result<Tensor> {
-    x.silu()
-}
-
 /// A 1×3×3 then 3×1×1 pair (`Sequential` indices 0 and 1).
 #[derive(Debug, Clone)]
 pub struct FactorizedConv {
@@ -187,8 +157,8 @@ impl ResnetBlock {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.conv1.forward(&silu(&self.norm1.forward(x)?)?)?;
-        let h = self.conv2.forward(&silu(&self.norm2.forward(&h)?)?)?;
+        let h = self.conv1.forward(&self.norm1.forward_silu(x)?)?;
+        let h = self.conv2.forward(&self.norm2.forward_silu(&h)?)?;
         let shortcut = match &self.nin_shortcut {
             Some(conv) => conv.forward(x)?,
             None => x.clone(),

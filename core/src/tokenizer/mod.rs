@@ -11,6 +11,7 @@ pub mod fsq;
 pub mod imagine;
 pub mod layers;
 pub mod model;
+pub mod norm;
 pub mod patching;
 pub mod train;
 

@@ -102,7 +102,7 @@ impl Encoder {
             }
         }
         let h = self.mid.forward(&h, train)?;
-        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
+        self.conv_out.forward(&self.norm_out.forward_silu(&h)?)
     }
 }
 
@@ -167,7 +167,7 @@ impl Decoder {
                 h = up.forward(&h)?;
             }
         }
-        let h = self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)?;
+        let h = self.conv_out.forward(&self.norm_out.forward_silu(&h)?)?;
         haar_unpatch(&h, self.patch)
     }
 }
