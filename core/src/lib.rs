@@ -17,6 +17,7 @@ pub mod policy;
 #[cfg(feature = "python")]
 pub mod python;
 pub mod robots;
+pub mod seeded;
 pub mod setup;
 pub mod stats;
 pub mod tokenizer;

@@ -89,7 +89,7 @@ impl Trainer {
     /// A freshly initialised model.
     pub fn new(config: PolicyConfig, stats: NormStats, device: &Device, seed: u64) -> Result<Self> {
         let varmap = VarMap::new();
-        let model = ImaginationModel::new(&config, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+        let model = ImaginationModel::new(&config, crate::seeded::var_builder(&varmap, seed, DType::F32, device))?;
         let (backbone_params, main_params) = split_params(&varmap);
         let t = &config.train;
         Ok(Self {

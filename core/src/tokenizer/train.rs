@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarMap;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -76,7 +76,7 @@ const OPTIONS: &str = "train_options.json";
 impl TokenizerTrainer {
     pub fn new(config: TokenizerConfig, options: TrainOptions, device: &Device, seed: u64) -> Result<Self> {
         let varmap = VarMap::new();
-        let model = VideoTokenizer::new(&config, VarBuilder::from_varmap(&varmap, DType::F32, device))?;
+        let model = VideoTokenizer::new(&config, crate::seeded::var_builder(&varmap, seed, DType::F32, device))?;
         let params: Vec<(String, Var)> =
             varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         let opt = AdamW::new(params, options.lr, options.weight_decay)?;
