@@ -229,6 +229,7 @@ impl CustomOp3 for FusedAttention {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::max_diff;
     use candle_core::Device;
 
     /// The composed path, as the transformer trains it.
@@ -245,10 +246,6 @@ mod tests {
         }
         let w = candle_nn::ops::softmax_last_dim(&s).unwrap();
         w.matmul(&split(v)).unwrap().transpose(1, 2).unwrap().reshape((b, lq, d)).unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
     }
 
     #[test]

@@ -174,11 +174,8 @@ impl CustomOp1 for Scatter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::max_diff;
     use candle_core::{Device, Var};
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
-    }
 
     const CASES: [(usize, usize, usize, usize, usize); 7] = [
         (5, 8, 3, 1, 2),

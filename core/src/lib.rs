@@ -20,6 +20,8 @@ pub mod robots;
 pub mod seeded;
 pub mod setup;
 pub mod stats;
+#[cfg(test)]
+mod testing;
 pub mod tokenizer;
 pub mod weights;
 
