@@ -181,8 +181,9 @@ fn a_short_training_run_learns_and_resumes() {
     );
     assert_eq!(after.frames, 15);
     // Measured here (random initialisation): 6.3 dB untrained, 12.7 dB after
-    // 300 steps, 13.4 dB for the mean frame. A run this short does not yet
-    // beat the mean frame (see the closing note); the bar is the learning.
+    // 300 steps, 13.4 dB for the mean frame. A run this short on crops does
+    // not beat the mean frame; the bar is the learning. (Beating it takes
+    // whole frames: tests/tests/tokenizer.rs trains from scratch on them.)
     assert!(after.psnr_db > before.psnr_db + 5.0, "{before:?} → {after:?}");
 
     let dir = TempDir::new();

@@ -45,6 +45,58 @@ fn shipped_tokenizer_reconstructs_held_out_sim_frames() {
     assert!(psnr > base + 0.2, "above the mean frame even on this still stretch: {r}");
 }
 
+/// The test-sized run: `small` at 8 channels, trained from scratch for
+/// 700 steps on whole sample frames in clips of 5 (about 9 minutes here),
+/// reconstructs the held-out episode clearly better than that episode's own
+/// mean frame. Set from measurement: 24.33 dB against the mean frame's 23.43
+/// with `--seed 0` (training is repeatable on one machine); other seeds gave
+/// results up to 0.5 dB apart after 500 steps, hence the margin.
+const FROM_SCRATCH_BAR_DB: f64 = 24.0;
+
+#[test]
+fn a_tokenizer_trained_from_scratch_beats_the_mean_frame() {
+    let _serial = serial();
+    let dir = scratch("tokenizer-scratch");
+    let mut config = read_json(&root().join(TOKENIZER).join("config.json"));
+    config["preset"] = "small-8".into();
+    config["channels"] = 8.into();
+    let config_path = dir.join("small-8.json");
+    std::fs::write(&config_path, config.to_string()).unwrap();
+    let tok = dir.join("tok");
+    let out = run_ok(&[
+        "tokenizer",
+        "train",
+        "--dataset",
+        DATASET,
+        "--config",
+        config_path.to_str().unwrap(),
+        "--out",
+        tok.to_str().unwrap(),
+        "--steps",
+        "700",
+        "--crop",
+        "240x320",
+        "--batch-size",
+        "1",
+        "--clip-frames",
+        "5",
+        "--lr",
+        "3e-3",
+        "--checkpoint-every",
+        "1000",
+        "--seed",
+        "0",
+    ]);
+    let log = String::from_utf8_lossy(&out.stderr);
+    // The run's own report: 16 clips of 5 frames from the held-out episode.
+    let r = read_json(&tok.join("eval.json"));
+    let (psnr, base) = (r["psnr_db"].as_f64().unwrap(), r["baseline_psnr_db"].as_f64().unwrap());
+    eprintln!("from scratch: held-out PSNR {psnr:.2} dB, mean frame {base:.2} dB");
+    assert_eq!(r["frames"], 80, "{log}");
+    assert!(psnr > FROM_SCRATCH_BAR_DB, "{r}");
+    assert!(psnr > base + 0.5, "clearly above the mean frame: {r}");
+}
+
 #[test]
 fn tokenizer_trains_and_feeds_the_policy_which_imagines_frames() {
     let _serial = serial();
