@@ -42,7 +42,7 @@ pub struct TokenizerTrainArgs {
     /// Training crop, ROWSxCOLUMNS (multiples of 8).
     #[arg(long)]
     pub crop: Option<String>,
-    /// Frames per training clip, 1 + 4k (default 9; 1 trains on still images)
+    /// Frames per training clip, 1 + 4k (default 9; 1 trains on still images).
     #[arg(long)]
     pub clip_frames: Option<usize>,
     /// The camera whose frames are learned (default: `top`, else the first).

@@ -1,7 +1,7 @@
 //! The tokenizer's building blocks, as in Cosmos-Tokenizer's `layers3d`:
 //! causal 3-D convolutions (factorised into 1×k×k space and k×1×1 time),
-//! per-frame group norm ([`super::norm`]), residual blocks, spatial and causal temporal
-//! attention, and hybrid down/up-sampling. Tensors are `[B, T, C, H, W]`;
+//! residual blocks (with the per-frame group norm of [`super::norm`]),
+//! spatial and causal temporal attention, and hybrid down/up-sampling. Tensors are `[B, T, C, H, W]`;
 //! names follow the public modules (`conv3d.weight`, `norm.norm.weight`…).
 
 use candle_core::{Result, Tensor};
