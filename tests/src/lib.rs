@@ -55,6 +55,8 @@ impl TestSetup {
         let name = format!("t{}-{}", std::process::id() % 100_000, test);
         let original = text.lines().find(|l| l.starts_with("name = ")).expect("setup has a name").to_string();
         let text = edit(text.replacen(&original, &format!("name = \"{name}\""), 1));
+        // Paths in a setup are relative to its file, which moves to `dir`.
+        let text = text.replace("\"../", &format!("\"{}/", root().join("assets").display()));
         let path = dir.join("setup.toml");
         std::fs::write(&path, text).unwrap();
         TestSetup { name, path, dir }

@@ -9,6 +9,15 @@ fn small_camera(t: String) -> String {
     t.replace("width = 640, height = 480", "width = 128, height = 96")
 }
 
+/// The setup without its `[policy]` table (the last one), for runs without
+/// the camera the policy needs.
+fn without_policy(t: String) -> String {
+    match t.find("\n[policy]") {
+        Some(i) => t[..=i].to_string(),
+        None => t,
+    }
+}
+
 #[test]
 fn a_scripted_transfer_succeeds_through_teleop() {
     let _serial = serial();
@@ -73,7 +82,8 @@ fn a_missing_python_package_says_how_to_install_it() {
 fn realtime_paces_the_sim_to_the_wall_clock() {
     let _serial = serial();
     let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-realtime", |t| {
-        t.replace("realtime = false", "realtime = true")
+        without_policy(t)
+            .replace("realtime = false", "realtime = true")
             .replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
     });
     let report = setup.file("r.json");
