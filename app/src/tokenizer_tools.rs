@@ -245,9 +245,10 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         o.lr = lr;
     }
     if let Some(f) = args.clip_frames {
-        let t = trainer.config.temporal_compression;
-        if f == 0 || (f - 1) % t != 0 {
-            bail!("--clip-frames {f}: a clip has 1 + {t}k frames (1, {}, {}, …)", 1 + t, 1 + 2 * t);
+        let c = &trainer.config;
+        if c.latent_frames(f).is_none() {
+            let (t, two, three) = (c.temporal_compression, c.frames_for_latents(2), c.frames_for_latents(3));
+            bail!("--clip-frames {f}: a clip has 1 + {t}k frames (1, {two}, {three}, …)");
         }
         o.clip_frames = f;
     }
