@@ -19,6 +19,7 @@ pub mod python;
 pub mod robots;
 pub mod seeded;
 pub mod setup;
+pub mod simd;
 pub mod stats;
 #[cfg(test)]
 mod testing;

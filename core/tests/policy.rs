@@ -24,7 +24,7 @@ fn stats(c: &PolicyConfig) -> NormStats {
 fn random_policy(c: &PolicyConfig) -> Policy {
     let varmap = VarMap::new();
     let model = ImaginationModel::new(c, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
-    Policy::new(model, stats(c))
+    Policy::new(model, stats(c)).unwrap()
 }
 
 fn observation(c: &PolicyConfig, batch: usize, seed: f64) -> Observation {
@@ -282,7 +282,7 @@ fn the_official_output_layer_ignores_later_layers() {
     });
     let mut single = c.clone();
     single.decoder_layers = 1;
-    let p1 = Policy::new(checkpoint::model_from_tensors(&single, one, &dir, &Device::Cpu).unwrap(), stats(&c));
+    let p1 = Policy::new(checkpoint::model_from_tensors(&single, one, &dir, &Device::Cpu).unwrap(), stats(&c)).unwrap();
     let obs = observation(&c, 1, 4.0);
     let n = noise(&c, 1);
     assert_eq!(max_diff(&p0.predict(&obs, &n).unwrap().actions, &p1.predict(&obs, &n).unwrap().actions), 0.0);

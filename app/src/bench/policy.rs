@@ -30,7 +30,7 @@ fn policy(c: &PolicyConfig, dev: &Device) -> anyhow::Result<Policy> {
     // Plain tensors: inference must not build a gradient graph.
     let tensors = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
     let model = ImaginationModel::new(c, VarBuilder::from_tensors(tensors, DType::F32, dev))?;
-    Ok(Policy::new(model, stats(c)))
+    Ok(Policy::new(model, stats(c))?)
 }
 
 fn observation(c: &PolicyConfig, dev: &Device) -> anyhow::Result<Observation> {

@@ -10,7 +10,7 @@ use super::checkpoint::{self, CheckpointError};
 use super::config::{AttentionMask, PolicyConfig};
 use super::diffusion::{Ddim, NoiseSchedule};
 use super::masks;
-use super::model::{EncodedObservation, ImaginationModel};
+use super::model::{EncodedObservation, ImaginationModel, StepToken};
 use super::stats::NormStats;
 
 /// A batch of observations: `images` `[B, cameras, 3, H, W]` in [0, 1],
@@ -43,14 +43,17 @@ pub struct Policy {
     pub stats: NormStats,
     pub model: ImaginationModel,
     ddim: Ddim,
+    /// The step token of each of the sampler's timesteps, in their order.
+    step_tokens: Vec<StepToken>,
 }
 
 impl Policy {
-    pub fn new(model: ImaginationModel, stats: NormStats) -> Self {
+    pub fn new(model: ImaginationModel, stats: NormStats) -> Result<Self> {
         let config = model.config.clone();
         let schedule = NoiseSchedule::squaredcos_cap_v2(config.diffusion.train_steps);
         let ddim = Ddim::new(schedule, config.diffusion.inference_steps);
-        Self { config, stats, model, ddim }
+        let step_tokens = ddim.timesteps.iter().map(|&t| model.step_token(&[t])).collect::<Result<_>>()?;
+        Ok(Self { config, stats, model, ddim, step_tokens })
     }
 
     /// Loads a checkpoint directory (see [`checkpoint`]).
@@ -60,7 +63,7 @@ impl Policy {
         let path = dir.join(checkpoint::WEIGHTS);
         let tensors = checkpoint::read_tensors(&path, device)?;
         let model = checkpoint::model_from_tensors(&config, tensors, &path, device)?;
-        Ok(Self::new(model, stats))
+        Self::new(model, stats).map_err(|e| CheckpointError::file(&path, e))
     }
 
     pub fn device(&self) -> &Device {
@@ -102,7 +105,7 @@ impl Policy {
             false => None,
         };
         let mask = masks::additive(c, with_video, None, self.device())?;
-        for &t in &self.ddim.timesteps {
+        for (&t, step) in self.ddim.timesteps.iter().zip(&self.step_tokens) {
             let fresh;
             let memory = match encoded {
                 Some(e) => e,
@@ -111,8 +114,7 @@ impl Policy {
                     &fresh
                 }
             };
-            let steps = vec![t; b];
-            let out = self.model.denoise(memory, &actions, tokens.as_ref(), &steps, mask.as_ref(), false)?;
+            let out = self.model.denoise(memory, step, &actions, tokens.as_ref(), mask.as_ref(), false)?;
             actions = self.ddim.step(&out.actions, &actions, t)?;
             if let (Some(x), Some(x0)) = (tokens.as_ref(), out.tokens.as_ref()) {
                 tokens = Some(self.ddim.step(x0, x, t)?);

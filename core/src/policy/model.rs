@@ -25,6 +25,14 @@ pub struct EncodedObservation {
     pub cross: Vec<KeyValues>,
 }
 
+/// The diffusion-step token's cross-attention keys and values, per decoder
+/// layer, `[B|1, 1, d]`. It depends on the step alone, so inference makes
+/// one per DDIM step up front ([`super::Policy`]).
+#[derive(Debug, Clone)]
+pub struct StepToken {
+    pub cross: Vec<KeyValues>,
+}
+
 /// Output of one denoising pass: the model's estimate of the clean sample.
 #[derive(Debug, Clone)]
 pub struct Denoised {
@@ -140,25 +148,32 @@ impl ImaginationModel {
         Ok(EncodedObservation { memory: src, cross })
     }
 
-    /// One denoising pass at diffusion steps `steps` (one per sample):
+    /// The step token at diffusion steps `steps` (one per sample, or one
+    /// for all): the time embedding as its value, plus its own position as
+    /// its key.
+    pub fn step_token(&self, steps: &[usize]) -> Result<StepToken> {
+        let c = &self.config;
+        let k = positions::timestep(steps, c.hidden_dim, c.timestep_embedding, self.device())?;
+        let time = self.time_embed.forward(&k)?.unsqueeze(1)?;
+        let time_key = time.broadcast_add(&self.denoise_step_pos_embed.unsqueeze(0)?)?;
+        let cross = self.decoder.iter().map(|l| l.cross_attn.key_values(&time_key, &time)).collect::<Result<_>>()?;
+        Ok(StepToken { cross })
+    }
+
+    /// One denoising pass at the diffusion step(s) of `step`:
     /// `noisy_actions` `[B, chunk, action_dim]`, optional `noisy_tokens`
     /// `[B, video tokens, token_dim]`, `mask` from [`super::masks::additive`].
     pub fn denoise(
         &self,
         obs: &EncodedObservation,
+        step: &StepToken,
         noisy_actions: &Tensor,
         noisy_tokens: Option<&Tensor>,
-        steps: &[usize],
         mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Denoised> {
         let c = &self.config;
-        let d = c.hidden_dim;
         let b = noisy_actions.dim(0)?;
-        let device = self.device();
-        let k = positions::timestep(steps, d, c.timestep_embedding, device)?;
-        let time = self.time_embed.forward(&k)?.unsqueeze(1)?;
-        let time_key = time.broadcast_add(&self.denoise_step_pos_embed.unsqueeze(0)?)?;
         let mut tgt = self.action_embed.forward(noisy_actions)?;
         let mut query_pos = self.query_embed.clone();
         if let Some(tokens) = noisy_tokens {
@@ -166,9 +181,8 @@ impl ImaginationModel {
             query_pos = Tensor::cat(&[&query_pos, &self.video_pos], 0)?;
         }
         let query_pos = query_pos.unsqueeze(0)?;
-        for (layer, cached) in self.decoder.iter().zip(&obs.cross) {
-            let step_kv = layer.cross_attn.key_values(&time_key, &time)?;
-            tgt = layer.forward(&tgt, &query_pos, &cached.concat(&step_kv)?, mask, train)?;
+        for ((layer, memory), step) in self.decoder.iter().zip(&obs.cross).zip(&step.cross) {
+            tgt = layer.forward(&tgt, &query_pos, memory, step, mask, train)?;
         }
         let out = self.decoder_norm.forward(&tgt, train)?;
         let actions = self.action_head.forward(&out.narrow(1, 0, c.chunk)?)?;

@@ -224,8 +224,8 @@ impl Trainer {
             _ => None,
         };
         let mask = masks::additive(c, noisy_tokens.is_some(), Some(&batch.action_pad), self.device())?;
-        let out =
-            self.model.denoise(&encoded, &noisy_actions, noisy_tokens.as_ref(), &batch.steps, mask.as_ref(), train)?;
+        let step = self.model.step_token(&batch.steps)?;
+        let out = self.model.denoise(&encoded, &step, &noisy_actions, noisy_tokens.as_ref(), mask.as_ref(), train)?;
         let valid: Vec<f32> = batch.action_pad.iter().flatten().map(|&p| if p { 0.0 } else { 1.0 }).collect();
         let valid = Tensor::from_vec(valid, (batch.action_pad.len(), c.chunk, 1), self.device())?;
         let l1 = (out.actions - &batch.actions)?.abs()?.broadcast_mul(&valid)?.mean_all()?;
@@ -275,7 +275,7 @@ impl Trainer {
         let tensors: HashMap<String, Tensor> =
             self.weights().into_iter().map(|(k, v)| Ok((k, v.detach().copy()?))).collect::<Result<_>>()?;
         let model = ImaginationModel::new(&self.config, VarBuilder::from_tensors(tensors, DType::F32, self.device()))?;
-        Ok(Policy::new(model, self.stats.clone()))
+        Policy::new(model, self.stats.clone())
     }
 }
 

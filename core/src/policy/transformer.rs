@@ -27,9 +27,14 @@ pub struct KeyValues {
 }
 
 impl KeyValues {
-    /// Keys followed by `other`'s along the sequence.
+    /// Keys followed by `other`'s along the sequence (`other` may have batch 1).
     pub fn concat(&self, other: &KeyValues) -> Result<KeyValues> {
-        Ok(KeyValues { k: Tensor::cat(&[&self.k, &other.k], 1)?, v: Tensor::cat(&[&self.v, &other.v], 1)? })
+        let cat = |a: &Tensor, b: &Tensor| {
+            let (batch, rows, d) = b.dims3()?;
+            let b = if batch == 1 { b.broadcast_as((a.dim(0)?, rows, d))? } else { b.clone() };
+            Tensor::cat(&[a, &b], 1)
+        };
+        Ok(KeyValues { k: cat(&self.k, &other.k)?, v: cat(&self.v, &other.v)? })
     }
 }
 
@@ -68,10 +73,18 @@ impl MultiHeadAttention {
         })
     }
 
-    /// Attention of `query` over `kv`; `mask` is additive, `[B|1, 1, Q, K]`.
-    pub fn attend(&self, query: &Tensor, kv: &KeyValues, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    /// Attention of `query` over `kv` and then `extra` (fewer rows, read in
+    /// place); `mask` is additive, `[B|1, 1, Q, K]`.
+    pub fn attend(
+        &self,
+        query: &Tensor,
+        kv: &KeyValues,
+        extra: Option<&KeyValues>,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let q = Self::project(query, &self.wqk, &self.bqk, 0..self.d())?;
-        self.combine(&q, kv, mask, train)
+        self.combine(&q, kv, extra, mask, train)
     }
 
     /// Self-attention: q and k from `qk` in one product, v from `value`.
@@ -79,14 +92,29 @@ impl MultiHeadAttention {
         let d = self.d();
         let both = blas::linear(qk, &self.wqk, Some(&self.bqk))?;
         let kv = KeyValues { k: both.narrow(2, d, d)?, v: Self::project(value, &self.wv, &self.bv, 0..d)? };
-        self.combine(&both.narrow(2, 0, d)?, &kv, mask, train)
+        self.combine(&both.narrow(2, 0, d)?, &kv, None, mask, train)
     }
 
     /// The heads' attention of projected `q` over `kv`, then the output projection.
-    fn combine(&self, q: &Tensor, kv: &KeyValues, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    fn combine(
+        &self,
+        q: &Tensor,
+        kv: &KeyValues,
+        extra: Option<&KeyValues>,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let out = if !train && attention::available(q) {
-            attention::attention(q, &kv.k, &kv.v, self.heads, mask)?
+            attention::attention(q, &kv.k, &kv.v, extra.map(|e| (&e.k, &e.v)), self.heads, mask)?
         } else {
+            let joined;
+            let kv = match extra {
+                Some(e) => {
+                    joined = kv.concat(e)?;
+                    &joined
+                }
+                None => kv,
+            };
             let (b, l, d) = q.dims3()?;
             let split = |x: &Tensor| {
                 let (b, l, d) = x.dims3()?;
@@ -179,19 +207,21 @@ impl DecoderLayer {
         })
     }
 
-    /// `memory`: the cross-attention keys and values (see `CrossMemory`).
+    /// `memory`: the observation's cross-attention keys and values, then
+    /// `step`'s (the diffusion-step token).
     pub fn forward(
         &self,
         tgt: &Tensor,
         query_pos: &Tensor,
         memory: &KeyValues,
+        step: &KeyValues,
         mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
         let qk = tgt.broadcast_add(query_pos)?;
         let a = self.self_attn.self_attend(&qk, tgt, mask, train)?;
         let tgt = self.norm1.forward(&(tgt + dropout(&a, self.dropout, train)?)?, train)?;
-        let c = self.cross_attn.attend(&tgt.broadcast_add(query_pos)?, memory, None, train)?;
+        let c = self.cross_attn.attend(&tgt.broadcast_add(query_pos)?, memory, Some(step), None, train)?;
         let tgt = self.norm2.forward(&(&tgt + dropout(&c, self.dropout, train)?)?, train)?;
         let f = self.ff.forward(&tgt, train)?;
         self.norm3.forward(&(&tgt + dropout(&f, self.dropout, train)?)?, train)
