@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use foresight_core::policy::checkpoint::{self, CheckpointError};
+use foresight_core::policy::masks;
 use foresight_core::policy::model::ImaginationModel;
 use foresight_core::policy::train::{Trainer, TrainingEpisode};
 use foresight_core::policy::{AttentionMask, Noise, NormStats, Observation, Policy, PolicyConfig};
@@ -48,6 +49,37 @@ fn noise(c: &PolicyConfig, batch: usize) -> Noise {
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+/// `Policy` freezes its model: packed weights, the query positions' share
+/// of the projections precomputed, the step token passed beside the memory.
+/// That path must compute what the plain one does, with and without video
+/// queries, for per-sample steps.
+#[test]
+fn the_frozen_inference_path_matches_the_plain_one() {
+    let dev = Device::Cpu;
+    for mask in [AttentionMask::Unidirectional, AttentionMask::Full] {
+        let mut c = PolicyConfig::preset("tiny").unwrap();
+        c.attention = mask;
+        let varmap = VarMap::new();
+        let plain = ImaginationModel::new(&c, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+        let mut frozen = plain.clone();
+        frozen.freeze().unwrap();
+        let obs = observation(&c, 2, 0.3);
+        let encoded = plain.encode(&obs.images, &obs.qpos, false).unwrap();
+        let step = plain.step_token(&[37, 5]).unwrap();
+        let n = noise(&c, 2);
+        for tokens in [None, n.tokens.as_ref()] {
+            let m = masks::additive(&c, tokens.is_some(), None, &dev).unwrap();
+            let actions = n.actions.as_ref().unwrap();
+            let a = plain.denoise(&encoded, &step, actions, tokens, m.as_ref(), false).unwrap();
+            let b = frozen.denoise(&encoded, &step, actions, tokens, m.as_ref(), false).unwrap();
+            assert!(max_diff(&a.actions, &b.actions) < 1e-5, "{mask:?}, video {}", tokens.is_some());
+            if let (Some(x), Some(y)) = (&a.tokens, &b.tokens) {
+                assert!(max_diff(x, y) < 1e-5, "{mask:?}: tokens");
+            }
+        }
+    }
 }
 
 #[test]

@@ -17,7 +17,9 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 mod affine;
+mod packed;
 pub use affine::{linear, linear_relu, with_bias, Bias};
+pub use packed::{PackedWeight, RowBias};
 
 pub(crate) const ROW_MAJOR: c_int = 101;
 pub(crate) const NO_TRANS: c_int = 111;

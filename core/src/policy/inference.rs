@@ -48,7 +48,8 @@ pub struct Policy {
 }
 
 impl Policy {
-    pub fn new(model: ImaginationModel, stats: NormStats) -> Result<Self> {
+    pub fn new(mut model: ImaginationModel, stats: NormStats) -> Result<Self> {
+        model.freeze()?;
         let config = model.config.clone();
         let schedule = NoiseSchedule::squaredcos_cap_v2(config.diffusion.train_steps);
         let ddim = Ddim::new(schedule, config.diffusion.inference_steps);

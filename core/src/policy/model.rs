@@ -116,6 +116,15 @@ impl ImaginationModel {
         self.mean.device()
     }
 
+    /// Prepares the decoder's inference path for the action queries alone
+    /// (`predict`) and with the video queries (`imagine`). For a model whose
+    /// weights no longer change: [`super::Policy`] freezes its own copy.
+    pub fn freeze(&mut self) -> Result<()> {
+        let with_video = Tensor::cat(&[&self.query_embed, &self.video_pos], 0)?;
+        let query_sets = [self.query_embed.clone(), with_video];
+        self.decoder.iter_mut().try_for_each(|layer| layer.freeze(&query_sets))
+    }
+
     /// `images`: `[B, cameras, 3, H, W]` in [0, 1]; `qpos`: `[B, state_dim]`
     /// already normalised. Returns the encoder output (`[B, 2 + image tokens, d]`)
     /// and its per-layer cross-attention keys and values.

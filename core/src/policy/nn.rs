@@ -16,6 +16,10 @@ pub struct Linear {
 }
 
 impl Linear {
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
     pub fn bias(&self) -> &Tensor {
         &self.bias
     }

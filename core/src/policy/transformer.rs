@@ -5,6 +5,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::nn::{dropout, linear, softmax_last_dim, LayerNorm, Linear};
+use crate::blas::{PackedWeight, RowBias};
 use crate::{attention, blas};
 
 #[derive(Debug, Clone)]
@@ -192,6 +193,25 @@ pub struct DecoderLayer {
     norm2: LayerNorm,
     norm3: LayerNorm,
     dropout: f64,
+    frozen: Option<FrozenDecoderLayer>,
+}
+
+/// What inference computes once for a layer whose weights no longer change
+/// ([`DecoderLayer::freeze`]): the weights packed for [`PackedWeight`], and
+/// the query positions' share of the projections, since
+/// `(tgt + pos)·Wᵀ + b = tgt·Wᵀ + (pos·Wᵀ + b)`.
+#[derive(Debug, Clone)]
+struct FrozenDecoderLayer {
+    /// q; k; v of the self-attention, in one product.
+    in_proj: PackedWeight,
+    self_out: PackedWeight,
+    cross_q: PackedWeight,
+    cross_out: PackedWeight,
+    linear1: PackedWeight,
+    linear2: PackedWeight,
+    /// Per query set: the self-attention's `[L, 3d]` bias (positions on q
+    /// and k, none on v) and the cross-attention query's `[L, d]`.
+    positions: Vec<(Tensor, Tensor)>,
 }
 
 impl DecoderLayer {
@@ -204,7 +224,71 @@ impl DecoderLayer {
             norm2: LayerNorm::new(d, vb.pp("norm2"))?,
             norm3: LayerNorm::new(d, vb.pp("norm3"))?,
             dropout,
+            frozen: None,
         })
+    }
+
+    /// Prepares the inference path for queries at each of `query_sets`
+    /// (`[L, d]` positions, told apart by their length L). Nothing changes
+    /// where [`PackedWeight`] cannot run. The weights must not change after.
+    pub fn freeze(&mut self, query_sets: &[Tensor]) -> Result<()> {
+        let (sa, ca) = (&self.self_attn, &self.cross_attn);
+        let d = sa.d();
+        let pack = |w: &Tensor| PackedWeight::new(w);
+        let (Some(in_proj), Some(self_out), Some(cross_q), Some(cross_out), Some(linear1), Some(linear2)) = (
+            pack(&Tensor::cat(&[&sa.wqk, &sa.wv], 0)?)?,
+            pack(sa.out_proj.weight())?,
+            pack(&ca.wqk.narrow(0, 0, d)?)?,
+            pack(ca.out_proj.weight())?,
+            pack(self.ff.linear1.weight())?,
+            pack(self.ff.linear2.weight())?,
+        ) else {
+            return Ok(());
+        };
+        let mut positions = Vec::with_capacity(query_sets.len());
+        for pos in query_sets {
+            let l = pos.dim(0)?;
+            let qk = blas::linear(pos, &sa.wqk, Some(&sa.bqk))?;
+            let v = sa.bv.unsqueeze(0)?.broadcast_as((l, d))?;
+            let cross = MultiHeadAttention::project(pos, &ca.wqk, &ca.bqk, 0..d)?;
+            positions.push((Tensor::cat(&[&qk, &v], 1)?.contiguous()?, cross.contiguous()?));
+        }
+        self.frozen = Some(FrozenDecoderLayer { in_proj, self_out, cross_q, cross_out, linear1, linear2, positions });
+        Ok(())
+    }
+
+    /// The frozen layer's pass for `tgt` `[B, L, d]`, if it was frozen for L queries.
+    fn forward_frozen(
+        &self,
+        tgt: &Tensor,
+        memory: &KeyValues,
+        step: &KeyValues,
+        mask: Option<&Tensor>,
+    ) -> Result<Option<Tensor>> {
+        let Some(f) = &self.frozen else { return Ok(None) };
+        let l = tgt.dim(1)?;
+        let Some((self_bias, cross_bias)) = f.positions.iter().find(|(b, _)| b.dim(0).is_ok_and(|n| n == l)) else {
+            return Ok(None);
+        };
+        if !attention::available(tgt) {
+            return Ok(None);
+        }
+        let (d, heads) = (self.self_attn.d(), self.self_attn.heads);
+        fn vector(l: &Linear) -> RowBias<'_> {
+            RowBias::Vector(l.bias())
+        }
+        let qkv = f.in_proj.forward(tgt, RowBias::PerPosition(self_bias), false)?;
+        let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
+        let a = attention::attention(&q, &k, &v, None, heads, mask)?;
+        let a = f.self_out.forward(&a, vector(&self.self_attn.out_proj), false)?;
+        let tgt = self.norm1.forward(&(tgt + a)?, false)?;
+        let q = f.cross_q.forward(&tgt, RowBias::PerPosition(cross_bias), false)?;
+        let c = attention::attention(&q, &memory.k, &memory.v, Some((&step.k, &step.v)), heads, None)?;
+        let c = f.cross_out.forward(&c, vector(&self.cross_attn.out_proj), false)?;
+        let tgt = self.norm2.forward(&(&tgt + c)?, false)?;
+        let h = f.linear1.forward(&tgt, vector(&self.ff.linear1), true)?;
+        let y = f.linear2.forward(&h, vector(&self.ff.linear2), false)?;
+        Ok(Some(self.norm3.forward(&(&tgt + y)?, false)?))
     }
 
     /// `memory`: the observation's cross-attention keys and values, then
@@ -218,6 +302,11 @@ impl DecoderLayer {
         mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
+        if !train {
+            if let Some(out) = self.forward_frozen(tgt, memory, step, mask)? {
+                return Ok(out);
+            }
+        }
         let qk = tgt.broadcast_add(query_pos)?;
         let a = self.self_attn.self_attend(&qk, tgt, mask, train)?;
         let tgt = self.norm1.forward(&(tgt + dropout(&a, self.dropout, train)?)?, train)?;
