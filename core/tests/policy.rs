@@ -51,10 +51,10 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
 }
 
-/// `Policy` freezes its model: packed weights, the query positions' share
-/// of the projections precomputed, the step token passed beside the memory.
-/// That path must compute what the plain one does, with and without video
-/// queries, for per-sample steps.
+/// `Policy` freezes its model: packed weights, the positions' share of the
+/// projections precomputed, the step token passed beside the memory. That
+/// path must compute what the plain one does (encoder, memory keys and
+/// values, decoder), with and without video queries, for per-sample steps.
 #[test]
 fn the_frozen_inference_path_matches_the_plain_one() {
     let dev = Device::Cpu;
@@ -63,17 +63,30 @@ fn the_frozen_inference_path_matches_the_plain_one() {
         c.attention = mask;
         let varmap = VarMap::new();
         let plain = ImaginationModel::new(&c, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+        // Layer norms start alike (1, 0); make each its own.
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.contains("norm") {
+                let t = var.as_tensor();
+                var.set(&(t + Tensor::randn(0f32, 0.2, t.dims(), &dev).unwrap()).unwrap()).unwrap();
+            }
+        }
         let mut frozen = plain.clone();
         frozen.freeze().unwrap();
         let obs = observation(&c, 2, 0.3);
         let encoded = plain.encode(&obs.images, &obs.qpos, false).unwrap();
+        let frozen_encoded = frozen.encode(&obs.images, &obs.qpos, false).unwrap();
+        let dm = max_diff(&encoded.memory, &frozen_encoded.memory);
+        assert!(dm < 1e-4, "{mask:?}: memory differs by {dm}");
+        for (a, b) in encoded.cross.iter().zip(&frozen_encoded.cross) {
+            assert!(max_diff(&a.k, &b.k) < 1e-4 && max_diff(&a.v, &b.v) < 1e-4, "{mask:?}: cross keys, values");
+        }
         let step = plain.step_token(&[37, 5]).unwrap();
         let n = noise(&c, 2);
         for tokens in [None, n.tokens.as_ref()] {
             let m = masks::additive(&c, tokens.is_some(), None, &dev).unwrap();
             let actions = n.actions.as_ref().unwrap();
             let a = plain.denoise(&encoded, &step, actions, tokens, m.as_ref(), false).unwrap();
-            let b = frozen.denoise(&encoded, &step, actions, tokens, m.as_ref(), false).unwrap();
+            let b = frozen.denoise(&frozen_encoded, &step, actions, tokens, m.as_ref(), false).unwrap();
             assert!(max_diff(&a.actions, &b.actions) < 1e-5, "{mask:?}, video {}", tokens.is_some());
             if let (Some(x), Some(y)) = (&a.tokens, &b.tokens) {
                 assert!(max_diff(x, y) < 1e-5, "{mask:?}: tokens");

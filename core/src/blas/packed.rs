@@ -98,7 +98,9 @@ impl PackedWeight {
         let x_rows = cpu_slice(&x_storage, x_layout.start_offset(), m * k)?;
         let bias = cpu_slice(&b_storage, b_layout.start_offset(), period * n)?;
         let blocks = pack_rows(x_rows, m, k);
-        let mut out = vec![0f32; m * n];
+        // The bias is where the products accumulate into.
+        let mut out = Vec::with_capacity(m * n);
+        (0..m).for_each(|row| out.extend_from_slice(&bias[(row % period) * n..][..n]));
         let c = OutPtr(out.as_mut_ptr());
         let panels = n.div_ceil(PANEL);
         let threads = rayon::current_num_threads().min(panels).max(1);
@@ -108,9 +110,6 @@ impl PackedWeight {
                 let cols = PANEL.min(n - p * PANEL);
                 // SAFETY: this task alone writes columns `p·16 ..` of every row.
                 let column = |row: usize| unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * PANEL), cols) };
-                for row in 0..m {
-                    column(row).copy_from_slice(&bias[(row % period) * n + p * PANEL..][..cols]);
-                }
                 let panel = &self.panels[p * k * PANEL..][..k * PANEL];
                 for k0 in (0..k).step_by(K_RUN) {
                     let run = K_RUN.min(k - k0);

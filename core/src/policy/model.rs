@@ -122,7 +122,14 @@ impl ImaginationModel {
     pub fn freeze(&mut self) -> Result<()> {
         let with_video = Tensor::cat(&[&self.query_embed, &self.video_pos], 0)?;
         let query_sets = [self.query_embed.clone(), with_video];
-        self.decoder.iter_mut().try_for_each(|layer| layer.freeze(&query_sets))
+        let memory = [self.memory_positions()?];
+        self.encoder.iter_mut().try_for_each(|layer| layer.freeze(&memory[0]))?;
+        self.decoder.iter_mut().try_for_each(|layer| layer.freeze(&query_sets, &memory))
+    }
+
+    /// The positions of the encoder's tokens (latent, proprioception, image), `[L, d]`.
+    fn memory_positions(&self) -> Result<Tensor> {
+        Tensor::cat(&[&self.additional_pos_embed, &self.image_pos], 0)
     }
 
     /// `images`: `[B, cameras, 3, H, W]` in [0, 1]; `qpos`: `[B, state_dim]`
@@ -148,12 +155,12 @@ impl ImaginationModel {
         let latent = self.latent_token.reshape((1, 1, d))?.broadcast_as((b, 1, d))?;
         let proprio = self.input_proj_robot_state.forward(qpos)?.unsqueeze(1)?;
         let mut src = Tensor::cat(&[&latent, &proprio, &image_tokens], 1)?;
-        let pos = Tensor::cat(&[&self.additional_pos_embed, &self.image_pos], 0)?.unsqueeze(0)?;
+        let pos = self.memory_positions()?.unsqueeze(0)?;
         for layer in &self.encoder {
             src = layer.forward(&src, &pos, train)?;
         }
         let with_pos = src.broadcast_add(&pos)?;
-        let cross = self.decoder.iter().map(|l| l.cross_attn.key_values(&with_pos, &src)).collect::<Result<_>>()?;
+        let cross = self.decoder.iter().map(|l| l.memory_key_values(&src, &with_pos)).collect::<Result<_>>()?;
         Ok(EncodedObservation { memory: src, cross })
     }
 

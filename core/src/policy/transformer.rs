@@ -5,8 +5,10 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::nn::{dropout, linear, softmax_last_dim, LayerNorm, Linear};
-use crate::blas::{PackedWeight, RowBias};
 use crate::{attention, blas};
+
+mod frozen;
+use frozen::{FrozenCrossAttention, FrozenFeedForward, FrozenSelfAttention};
 
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
@@ -159,6 +161,7 @@ pub struct EncoderLayer {
     norm1: LayerNorm,
     norm2: LayerNorm,
     dropout: f64,
+    frozen: Option<(FrozenSelfAttention, FrozenFeedForward)>,
 }
 
 impl EncoderLayer {
@@ -169,10 +172,27 @@ impl EncoderLayer {
             norm1: LayerNorm::new(d, vb.pp("norm1"))?,
             norm2: LayerNorm::new(d, vb.pp("norm2"))?,
             dropout,
+            frozen: None,
         })
     }
 
+    /// Prepares the inference path for inputs at positions `pos` `[L, d]`
+    /// (see [`DecoderLayer::freeze`]).
+    pub fn freeze(&mut self, pos: &Tensor) -> Result<()> {
+        let attention = FrozenSelfAttention::new(&self.self_attn, std::slice::from_ref(pos))?;
+        if let (Some(a), Some(f)) = (attention, FrozenFeedForward::new(&self.ff)?) {
+            self.frozen = Some((a, f));
+        }
+        Ok(())
+    }
+
     pub fn forward(&self, x: &Tensor, pos: &Tensor, train: bool) -> Result<Tensor> {
+        if let (false, Some((a, f))) = (train, &self.frozen) {
+            if a.fits(x.dim(1)?) && attention::available(x) {
+                let x = self.norm1.forward_residual(x, &a.forward(&self.self_attn, x, None)?, false)?;
+                return self.norm2.forward_residual(&x, &f.forward(&self.ff, &x)?, false);
+            }
+        }
         let qk = x.broadcast_add(pos)?;
         let a = self.self_attn.self_attend(&qk, x, None, train)?;
         let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)?)?, train)?;
@@ -196,22 +216,11 @@ pub struct DecoderLayer {
     frozen: Option<FrozenDecoderLayer>,
 }
 
-/// What inference computes once for a layer whose weights no longer change
-/// ([`DecoderLayer::freeze`]): the weights packed for [`PackedWeight`], and
-/// the query positions' share of the projections, since
-/// `(tgt + pos)·Wᵀ + b = tgt·Wᵀ + (pos·Wᵀ + b)`.
 #[derive(Debug, Clone)]
 struct FrozenDecoderLayer {
-    /// q; k; v of the self-attention, in one product.
-    in_proj: PackedWeight,
-    self_out: PackedWeight,
-    cross_q: PackedWeight,
-    cross_out: PackedWeight,
-    linear1: PackedWeight,
-    linear2: PackedWeight,
-    /// Per query set: the self-attention's `[L, 3d]` bias (positions on q
-    /// and k, none on v) and the cross-attention query's `[L, d]`.
-    positions: Vec<(Tensor, Tensor)>,
+    self_attn: FrozenSelfAttention,
+    cross_attn: FrozenCrossAttention,
+    ff: FrozenFeedForward,
 }
 
 impl DecoderLayer {
@@ -228,33 +237,31 @@ impl DecoderLayer {
         })
     }
 
-    /// Prepares the inference path for queries at each of `query_sets`
-    /// (`[L, d]` positions, told apart by their length L). Nothing changes
-    /// where [`PackedWeight`] cannot run. The weights must not change after.
-    pub fn freeze(&mut self, query_sets: &[Tensor]) -> Result<()> {
-        let (sa, ca) = (&self.self_attn, &self.cross_attn);
-        let d = sa.d();
-        let pack = |w: &Tensor| PackedWeight::new(w);
-        let (Some(in_proj), Some(self_out), Some(cross_q), Some(cross_out), Some(linear1), Some(linear2)) = (
-            pack(&Tensor::cat(&[&sa.wqk, &sa.wv], 0)?)?,
-            pack(sa.out_proj.weight())?,
-            pack(&ca.wqk.narrow(0, 0, d)?)?,
-            pack(ca.out_proj.weight())?,
-            pack(self.ff.linear1.weight())?,
-            pack(self.ff.linear2.weight())?,
-        ) else {
-            return Ok(());
-        };
-        let mut positions = Vec::with_capacity(query_sets.len());
-        for pos in query_sets {
-            let l = pos.dim(0)?;
-            let qk = blas::linear(pos, &sa.wqk, Some(&sa.bqk))?;
-            let v = sa.bv.unsqueeze(0)?.broadcast_as((l, d))?;
-            let cross = MultiHeadAttention::project(pos, &ca.wqk, &ca.bqk, 0..d)?;
-            positions.push((Tensor::cat(&[&qk, &v], 1)?.contiguous()?, cross.contiguous()?));
+    /// Prepares the inference path for queries at each of `query_sets` and
+    /// a memory at each of `memory_sets` (`[L, d]` positions, told apart by
+    /// their length L). Nothing changes where [`PackedWeight`] cannot run.
+    /// The weights must not change after.
+    pub fn freeze(&mut self, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<()> {
+        let parts = (
+            FrozenSelfAttention::new(&self.self_attn, query_sets)?,
+            FrozenCrossAttention::new(&self.cross_attn, query_sets, memory_sets)?,
+            FrozenFeedForward::new(&self.ff)?,
+        );
+        if let (Some(self_attn), Some(cross_attn), Some(ff)) = parts {
+            self.frozen = Some(FrozenDecoderLayer { self_attn, cross_attn, ff });
         }
-        self.frozen = Some(FrozenDecoderLayer { in_proj, self_out, cross_q, cross_out, linear1, linear2, positions });
         Ok(())
+    }
+
+    /// The cross-attention keys and values of `memory` `[B, L, d]`;
+    /// `with_pos` is `memory` plus its positions.
+    pub fn memory_key_values(&self, memory: &Tensor, with_pos: &Tensor) -> Result<KeyValues> {
+        if let Some(f) = &self.frozen {
+            if let Some(kv) = f.cross_attn.memory(&self.cross_attn, memory)? {
+                return Ok(kv);
+            }
+        }
+        self.cross_attn.key_values(with_pos, memory)
     }
 
     /// The frozen layer's pass for `tgt` `[B, L, d]`, if it was frozen for L queries.
@@ -267,28 +274,15 @@ impl DecoderLayer {
     ) -> Result<Option<Tensor>> {
         let Some(f) = &self.frozen else { return Ok(None) };
         let l = tgt.dim(1)?;
-        let Some((self_bias, cross_bias)) = f.positions.iter().find(|(b, _)| b.dim(0).is_ok_and(|n| n == l)) else {
-            return Ok(None);
-        };
-        if !attention::available(tgt) {
+        if !f.self_attn.fits(l) || !f.cross_attn.fits(l) || !attention::available(tgt) {
             return Ok(None);
         }
-        let (d, heads) = (self.self_attn.d(), self.self_attn.heads);
-        fn vector(l: &Linear) -> RowBias<'_> {
-            RowBias::Vector(l.bias())
-        }
-        let qkv = f.in_proj.forward(tgt, RowBias::PerPosition(self_bias), false)?;
-        let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
-        let a = attention::attention(&q, &k, &v, None, heads, mask)?;
-        let a = f.self_out.forward(&a, vector(&self.self_attn.out_proj), false)?;
-        let tgt = self.norm1.forward(&(tgt + a)?, false)?;
-        let q = f.cross_q.forward(&tgt, RowBias::PerPosition(cross_bias), false)?;
-        let c = attention::attention(&q, &memory.k, &memory.v, Some((&step.k, &step.v)), heads, None)?;
-        let c = f.cross_out.forward(&c, vector(&self.cross_attn.out_proj), false)?;
-        let tgt = self.norm2.forward(&(&tgt + c)?, false)?;
-        let h = f.linear1.forward(&tgt, vector(&self.ff.linear1), true)?;
-        let y = f.linear2.forward(&h, vector(&self.ff.linear2), false)?;
-        Ok(Some(self.norm3.forward(&(&tgt + y)?, false)?))
+        let a = f.self_attn.forward(&self.self_attn, tgt, mask)?;
+        let tgt = self.norm1.forward_residual(tgt, &a, false)?;
+        let c = f.cross_attn.forward(&self.cross_attn, &tgt, memory, step)?;
+        let tgt = self.norm2.forward_residual(&tgt, &c, false)?;
+        let y = f.ff.forward(&self.ff, &tgt)?;
+        Ok(Some(self.norm3.forward_residual(&tgt, &y, false)?))
     }
 
     /// `memory`: the observation's cross-attention keys and values, then
