@@ -111,23 +111,9 @@ impl PackedWeight {
                 // SAFETY: this task alone writes columns `p·16 ..` of every row.
                 let column = |row: usize| unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * PANEL), cols) };
                 let panel = &self.panels[p * k * PANEL..][..k * PANEL];
-                for k0 in (0..k).step_by(K_RUN) {
-                    let run = K_RUN.min(k - k0);
-                    for (b, block) in blocks.chunks_exact(k * ROWS).enumerate() {
-                        let rows = ROWS.min(m - b * ROWS);
-                        // SAFETY: the block's rows and this panel's columns
-                        // lie inside `out`; only this task writes them.
-                        let tile = unsafe { c.0.add(b * ROWS * n + p * PANEL) };
-                        tile_product(
-                            &block[k0 * ROWS..][..run * ROWS],
-                            &panel[k0 * PANEL..][..run * PANEL],
-                            tile,
-                            n,
-                            rows,
-                            cols,
-                        );
-                    }
-                }
+                // SAFETY: this panel's columns of all `m` rows lie inside
+                // `out`; only this task writes them.
+                unsafe { panel_product(&blocks, panel, m, k, c.0.add(p * PANEL), n, cols) };
                 if relu {
                     (0..m).for_each(|row| column(row).iter_mut().for_each(|y| *y = y.max(0.0)));
                 }
@@ -143,6 +129,22 @@ fn cpu_slice(storage: &Storage, start: usize, len: usize) -> Result<&[f32]> {
     match storage {
         Storage::Cpu(s) => Ok(&s.as_slice::<f32>()?[start..][..len]),
         _ => candle_core::bail!("packed linear: an operand is not on the CPU"),
+    }
+}
+
+/// `c[i][j] += Σₖ x[i][k] · w[j][k]` for one panel (`cols` ≤ 16 columns
+/// of `c`, rows `ld` apart) and all `m` rows of `blocks`.
+///
+/// # Safety
+/// `c` must hold `m` rows of `cols` values `ld` apart, written by no one else.
+unsafe fn panel_product(blocks: &[f32], panel: &[f32], m: usize, k: usize, c: *mut f32, ld: usize, cols: usize) {
+    for k0 in (0..k).step_by(K_RUN) {
+        let run = K_RUN.min(k - k0);
+        for (b, block) in blocks.chunks_exact(k * ROWS).enumerate() {
+            let rows = ROWS.min(m - b * ROWS);
+            let tile = c.add(b * ROWS * ld);
+            tile_product(&block[k0 * ROWS..][..run * ROWS], &panel[k0 * PANEL..][..run * PANEL], tile, ld, rows, cols);
+        }
     }
 }
 
