@@ -8,10 +8,10 @@
 //! gradient scatters back (col2im, the exact adjoint), and the product goes
 //! through [`crate::blas`].
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use crate::blas::{self, Bias};
+use crate::blas::{self, Bias, OutPtr};
 
 /// `x` `[B, C, H, W]` convolved with `w` `[C_out, C, k, k]` (zero padding,
 /// square kernel and stride), plus `bias` `[C_out]`, then ReLU when `relu`:
@@ -38,14 +38,95 @@ pub fn conv2d(
     }
     let geometry = Patches { c, h, w: wd, k, stride, padding };
     let (oh, ow) = geometry.output()?;
-    let patches = x.contiguous()?.apply_op1(geometry)?;
     let kernel = w.reshape((c_out, c * k * k))?;
+    let tracked = x.track_op() || w.track_op() || bias.is_some_and(|b| b.track_op());
+    if !tracked && blas::sgemm().is_some() {
+        return banded(&x.contiguous()?, &kernel.contiguous()?, bias, relu, geometry, (b, c_out, oh, ow));
+    }
+    let patches = x.contiguous()?.apply_op1(geometry)?;
     let y = match bias {
         Some(bias) => blas::with_bias(&kernel, &patches, bias, Bias::PerRow, relu)?,
         None if relu => blas::matmul(&kernel, &patches)?.relu()?,
         None => blas::matmul(&kernel, &patches)?,
     };
     y.reshape((b, c_out, oh, ow))
+}
+
+/// Patch values per band at inference: about 4 MB, so that a band's
+/// patches are still in cache when its product reads them.
+const BAND_VALUES: usize = 1 << 20;
+
+/// The convolution where no gradient is needed, band by band of output
+/// rows: each band's patches are gathered into a buffer of its task and
+/// multiplied at once, instead of a patch matrix nine images large written
+/// to memory and read back (44 MB for the backbone's first layer at 480×640).
+fn banded(
+    x: &Tensor,
+    kernel: &Tensor,
+    bias: Option<&Tensor>,
+    relu: bool,
+    g: Patches,
+    (b, c_out, oh, ow): (usize, usize, usize, usize),
+) -> Result<Tensor> {
+    let sgemm = blas::sgemm().expect("checked by the caller");
+    let ckk = g.c * g.k * g.k;
+    let bias = match bias {
+        Some(t) if t.dims() == [c_out] => Some(t.to_vec1::<f32>()?),
+        Some(t) => candle_core::bail!("conv2d: bias {:?} does not fit {c_out} channels", t.dims()),
+        None => None,
+    };
+    let (xs, xl) = x.storage_and_layout();
+    let (ks, kl) = kernel.storage_and_layout();
+    let (Storage::Cpu(xs), Storage::Cpu(ks)) = (&*xs, &*ks) else {
+        candle_core::bail!("conv2d: the input is not on the CPU");
+    };
+    let image = contiguous(xs, xl, "conv2d")?;
+    let weights = contiguous(ks, kl, "conv2d")?;
+    let rows_per_band = (BAND_VALUES / ckk / ow).clamp(1, oh.div_ceil(rayon::current_num_threads()).max(1));
+    let bands: Vec<(usize, std::ops::Range<usize>)> = (0..b)
+        .flat_map(|i| (0..oh).step_by(rows_per_band).map(move |y0| (i, y0..(y0 + rows_per_band).min(oh))))
+        .collect();
+    let plane = oh * ow;
+    let mut out = vec![0f32; b * c_out * plane];
+    let c = OutPtr(out.as_mut_ptr());
+    bands.par_iter().for_each_init(Vec::new, |patches, (i, rows)| {
+        let c = &c;
+        let pixels = rows.len() * ow;
+        patches.clear();
+        patches.resize(ckk * pixels, 0.0);
+        let src = &image[i * g.c * g.h * g.w..][..g.c * g.h * g.w];
+        g.gather(src, rows.clone(), patches);
+        // SAFETY: this band's columns of item `i`'s output rows are written
+        // by this task alone; the operands' extents were checked above.
+        let band = unsafe { c.0.add(i * c_out * plane + rows.start * ow) };
+        let row = |ch: usize| unsafe { std::slice::from_raw_parts_mut(band.add(ch * plane), pixels) };
+        if let Some(bias) = &bias {
+            (0..c_out).for_each(|ch| row(ch).fill(bias[ch]));
+        }
+        let n = |x: usize| x as i32;
+        unsafe {
+            sgemm(
+                blas::ROW_MAJOR,
+                blas::NO_TRANS,
+                blas::NO_TRANS,
+                n(c_out),
+                n(pixels),
+                n(ckk),
+                1.0,
+                weights.as_ptr(),
+                n(ckk),
+                patches.as_ptr(),
+                n(pixels),
+                1.0,
+                band,
+                n(plane),
+            );
+        }
+        if relu {
+            (0..c_out).for_each(|ch| row(ch).iter_mut().for_each(|y| *y = y.max(0.0)));
+        }
+    });
+    Tensor::from_vec(out, (b, c_out, oh, ow), x.device())
 }
 
 /// im2col: `[B, C, H, W]` → `[B, C·k·k, OH·OW]`, rows ordered like the
@@ -79,11 +160,22 @@ impl Patches {
 
     /// Calls `f(dy·k + dx, oy, ox range, y, dx)` for every in-image run of
     /// one channel: `patch[dy·k + dx][oy·OW + ox] ↔ image[y·W + ox·s + dx − p]`.
-    fn runs(&self, mut f: impl FnMut(usize, usize, std::ops::Range<usize>, usize, usize)) {
+    fn runs(&self, f: impl FnMut(usize, usize, std::ops::Range<usize>, usize, usize)) {
+        let (oh, _) = self.output().expect("checked when the op was built");
+        self.runs_in(0..oh, f)
+    }
+
+    /// [`Self::runs`] for the output rows `band` only.
+    fn runs_in(
+        &self,
+        band: std::ops::Range<usize>,
+        mut f: impl FnMut(usize, usize, std::ops::Range<usize>, usize, usize),
+    ) {
         let (oh, ow) = self.output().expect("checked when the op was built");
         let (k, s, p) = (self.k, self.stride, self.padding);
         for dy in 0..k {
-            let rows = self.inside(dy, self.h, oh);
+            let inside = self.inside(dy, self.h, oh);
+            let rows = inside.start.max(band.start)..inside.end.min(band.end);
             for dx in 0..k {
                 let cols = self.inside(dx, self.w, ow);
                 if cols.is_empty() {
@@ -95,6 +187,29 @@ impl Patches {
                     f(row, oy, cols.clone(), y, dx);
                 }
             }
+        }
+    }
+}
+
+impl Patches {
+    /// The patches of output rows `band` of one item (`src` `[C, H, W]`)
+    /// into `dst` `[C·k·k, band·OW]`, which holds zeros (the padding).
+    fn gather(&self, src: &[f32], band: std::ops::Range<usize>, dst: &mut [f32]) {
+        let (_, ow) = self.output().expect("checked by the caller");
+        let (kk, plane, pixels) = (self.k * self.k, self.h * self.w, band.len() * ow);
+        let (s, p, y0) = (self.stride, self.padding, band.start);
+        for (ci, dst) in dst.chunks_exact_mut(kk * pixels).enumerate() {
+            let src = &src[ci * plane..][..plane];
+            self.runs_in(band.clone(), |row, oy, cols, y, dx| {
+                let d = &mut dst[row * pixels + (oy - y0) * ow..][cols.clone()];
+                let line = &src[y * self.w..][..self.w];
+                let first = cols.start * s + dx - p;
+                if s == 1 {
+                    d.copy_from_slice(&line[first..first + d.len()]);
+                } else {
+                    d.iter_mut().enumerate().for_each(|(i, v)| *v = line[first + i * s]);
+                }
+            });
         }
     }
 }
@@ -201,6 +316,10 @@ mod tests {
             let want = want.broadcast_add(&bias.reshape((1, 4, 1, 1)).unwrap()).unwrap().relu().unwrap();
             let got = conv2d(&x, &kernel, Some(&bias), true, p, s).unwrap();
             assert!(max_diff(&got, &want) < 1e-4, "bias, relu: {h}×{w} k{k} p{p} s{s}");
+            // A variable input takes the training path (whole patch matrix).
+            let var = Var::from_tensor(&x).unwrap();
+            let got = conv2d(var.as_tensor(), &kernel, Some(&bias), true, p, s).unwrap();
+            assert!(max_diff(&got, &want) < 1e-4, "tracked: {h}×{w} k{k} p{p} s{s}");
         }
     }
 

@@ -14,7 +14,8 @@ pub fn is_frozen(name: &str) -> bool {
 }
 
 /// A bias-free convolution followed by frozen BatchNorm, folded into one
-/// convolution at every forward so the convolution weight still trains.
+/// convolution at every forward so the convolution weight still trains
+/// (once, at [`ResNet18::freeze`], for inference).
 #[derive(Debug, Clone)]
 struct ConvBn {
     weight: Tensor,
@@ -24,6 +25,8 @@ struct ConvBn {
     var: Tensor,
     stride: usize,
     padding: usize,
+    /// The folded kernel and bias, once the weights no longer change.
+    folded: Option<(Tensor, Tensor)>,
 }
 
 impl ConvBn {
@@ -35,16 +38,23 @@ impl ConvBn {
         let beta = bn.get_with_hints(c_out, "bias", Init::Const(0.0))?;
         let mean = bn.get_with_hints(c_out, "running_mean", Init::Const(0.0))?;
         let var = bn.get_with_hints(c_out, "running_var", Init::Const(1.0))?;
-        Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2 })
+        Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2, folded: None })
     }
 
     /// The convolution and the BatchNorm, then ReLU when `relu`.
-    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        // Detached: the statistics are constants, as in DETR. Computed here
-        // (a few hundred values) so that loaded weights take effect.
+    /// The convolution kernel scaled by the BatchNorm, and its bias.
+    fn fold(&self) -> Result<(Tensor, Tensor)> {
+        // Detached: the statistics are constants, as in DETR.
         let scale = (self.gamma.detach() * (self.var.detach() + BN_EPS)?.sqrt()?.recip()?)?;
         let shift = (self.beta.detach() - (self.mean.detach() * &scale)?)?;
-        let w = self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
+        Ok((self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?, shift))
+    }
+
+    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let (w, shift) = match &self.folded {
+            Some((w, shift)) => (w.clone(), shift.clone()),
+            None => self.fold()?,
+        };
         crate::conv::conv2d(x, &w, Some(&shift), relu, self.padding, self.stride)
     }
 }
@@ -100,6 +110,17 @@ impl ResNet18 {
             c_in = c_out;
         }
         Ok(Self { stem, layers })
+    }
+
+    /// Folds every BatchNorm into its convolution once (11 M weights that
+    /// were scaled again at every encode). For weights that no longer change.
+    pub fn freeze(&mut self) -> Result<()> {
+        let blocks = self.layers.iter_mut().flatten();
+        let convs = blocks.flat_map(|b| [Some(&mut b.conv1), Some(&mut b.conv2), b.downsample.as_mut()]).flatten();
+        for conv in std::iter::once(&mut self.stem).chain(convs) {
+            conv.folded = Some(conv.fold()?);
+        }
+        Ok(())
     }
 
     pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {

@@ -116,12 +116,16 @@ impl ImaginationModel {
         self.mean.device()
     }
 
-    /// Prepares the decoder's inference path for the action queries alone
-    /// (`predict`) and with the video queries (`imagine`). For a model whose
-    /// weights no longer change: [`super::Policy`] freezes its own copy.
+    /// Prepares the inference path: BatchNorm folded into the backbone's
+    /// convolutions, the transformer's weights packed and its positions'
+    /// share of the projections precomputed, for the memory and for the
+    /// action queries alone (`predict`) and with the video queries
+    /// (`imagine`). For a model whose weights no longer change:
+    /// [`super::Policy`] freezes its own copy.
     pub fn freeze(&mut self) -> Result<()> {
         let with_video = Tensor::cat(&[&self.query_embed, &self.video_pos], 0)?;
         let query_sets = [self.query_embed.clone(), with_video];
+        self.backbone.freeze()?;
         let memory = [self.memory_positions()?];
         self.encoder.iter_mut().try_for_each(|layer| layer.freeze(&memory[0]))?;
         self.decoder.iter_mut().try_for_each(|layer| layer.freeze(&query_sets, &memory))
