@@ -187,16 +187,11 @@ fn init_logging() {
 /// the large ones with mmap and returns them at free, so each of the
 /// policy's thousands of operations per chunk faulted in zeroed pages; kept
 /// in the heap they are reused (the imported predict: 0.61–0.66 s → 0.49–0.51 s).
-/// glibc caps the mmap threshold at 32 MiB, and the backbone's largest
-/// buffer at 480×640 is 44 MB, so mmap is switched off altogether: with
-/// the packed decoder weights taking the heap's free space, that buffer
-/// alone cost 43 000 page faults (70 ms) per encode.
 fn keep_tensor_buffers() {
     #[cfg(target_env = "gnu")]
     // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-        libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
         libc::mallopt(libc::M_TOP_PAD, 64 << 20);
     }
