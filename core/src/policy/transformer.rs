@@ -239,8 +239,8 @@ impl DecoderLayer {
 
     /// Prepares the inference path for queries at each of `query_sets` and
     /// a memory at each of `memory_sets` (`[L, d]` positions, told apart by
-    /// their length L). Nothing changes where [`PackedWeight`] cannot run.
-    /// The weights must not change after.
+    /// their length L). Nothing changes where [`crate::blas::PackedWeight`]
+    /// cannot run. The weights must not change after.
     pub fn freeze(&mut self, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<()> {
         let parts = (
             FrozenSelfAttention::new(&self.self_attn, query_sets)?,
