@@ -244,7 +244,7 @@ impl CustomOp3 for FusedAttention {
         let guards = self.extra.as_ref().map(|(ek, ev)| (ek.storage_and_layout(), ev.storage_and_layout()));
         let extra = match &guards {
             None => None,
-            Some(((sk, lk), (sv, lv))) => Some((Rows::of(sk, lk)?, Rows::of(sv, lv)?, lk.dims()[1])),
+            Some(((sk, kl), (sv, vl))) => Some((Rows::of(sk, kl)?, Rows::of(sv, vl)?, kl.dims()[1])),
         };
         // Keys: the memory's `lm`, then the extra ones.
         let lm = l2.dims()[1];
