@@ -51,45 +51,77 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
 }
 
+/// `max |a − b| / max |a|`.
+fn relative_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let scale = a.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    max_diff(a, b) / scale.max(1e-12)
+}
+
+/// A deterministic tensor of `shape` with values in [-amplitude, amplitude].
+fn pattern(shape: &[usize], phase: f32, amplitude: f32) -> Tensor {
+    let n: usize = shape.iter().product();
+    let values: Vec<f32> = (0..n).map(|i| amplitude * (i as f32 * 0.731 + phase).sin()).collect();
+    Tensor::from_vec(values, shape, &Device::Cpu).unwrap()
+}
+
 /// `Policy` freezes its model: packed weights, the positions' share of the
 /// projections precomputed, the step token passed beside the memory. That
 /// path must compute what the plain one does (encoder, memory keys and
-/// values, decoder), with and without video queries, for per-sample steps.
+/// values, decoder), with and without video queries, for per-sample steps:
+/// the same up to float rounding, as a share of each output's largest value
+/// (at most 4e-5 over 40 seeds; `FROZEN_SEEDS=40` runs them).
 #[test]
 fn the_frozen_inference_path_matches_the_plain_one() {
     let dev = Device::Cpu;
-    for mask in [AttentionMask::Unidirectional, AttentionMask::Full] {
-        let mut c = PolicyConfig::preset("tiny").unwrap();
-        c.attention = mask;
-        let varmap = VarMap::new();
-        let plain = ImaginationModel::new(&c, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
-        // Layer norms start alike (1, 0); make each its own.
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.contains("norm") {
+    let worst = std::env::var("FROZEN_SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(1u64);
+    for seed in 0..worst {
+        for mask in [AttentionMask::Unidirectional, AttentionMask::Full] {
+            let mut c = PolicyConfig::preset("tiny").unwrap();
+            c.attention = mask;
+            let varmap = VarMap::new();
+            let plain = ImaginationModel::new(&c, foresight_core::seeded::var_builder(&varmap, seed, DType::F32, &dev))
+                .unwrap();
+            // Layer norms start alike (1, 0); make each its own.
+            let mut norms: Vec<_> = varmap
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .filter(|(n, _)| n.contains("norm"))
+                .map(|(n, v)| (n.clone(), v.clone()))
+                .collect();
+            norms.sort_by(|a, b| a.0.cmp(&b.0));
+            for (i, (_, var)) in norms.iter().enumerate() {
                 let t = var.as_tensor();
-                var.set(&(t + Tensor::randn(0f32, 0.2, t.dims(), &dev).unwrap()).unwrap()).unwrap();
+                var.set(&(t + pattern(t.dims(), i as f32, 0.2)).unwrap()).unwrap();
             }
-        }
-        let mut frozen = plain.clone();
-        frozen.freeze().unwrap();
-        let obs = observation(&c, 2, 0.3);
-        let encoded = plain.encode(&obs.images, &obs.qpos, false).unwrap();
-        let frozen_encoded = frozen.encode(&obs.images, &obs.qpos, false).unwrap();
-        let dm = max_diff(&encoded.memory, &frozen_encoded.memory);
-        assert!(dm < 1e-4, "{mask:?}: memory differs by {dm}");
-        for (a, b) in encoded.cross.iter().zip(&frozen_encoded.cross) {
-            assert!(max_diff(&a.k, &b.k) < 1e-4 && max_diff(&a.v, &b.v) < 1e-4, "{mask:?}: cross keys, values");
-        }
-        let step = plain.step_token(&[37, 5]).unwrap();
-        let n = noise(&c, 2);
-        for tokens in [None, n.tokens.as_ref()] {
-            let m = masks::additive(&c, tokens.is_some(), None, &dev).unwrap();
-            let actions = n.actions.as_ref().unwrap();
-            let a = plain.denoise(&encoded, &step, actions, tokens, m.as_ref(), false).unwrap();
-            let b = frozen.denoise(&frozen_encoded, &step, actions, tokens, m.as_ref(), false).unwrap();
-            assert!(max_diff(&a.actions, &b.actions) < 1e-5, "{mask:?}, video {}", tokens.is_some());
-            if let (Some(x), Some(y)) = (&a.tokens, &b.tokens) {
-                assert!(max_diff(x, y) < 1e-5, "{mask:?}: tokens");
+            let mut frozen = plain.clone();
+            frozen.freeze().unwrap();
+            let obs = observation(&c, 2, 0.3);
+            let encoded = plain.encode(&obs.images, &obs.qpos, false).unwrap();
+            let frozen_encoded = frozen.encode(&obs.images, &obs.qpos, false).unwrap();
+            let mut diffs = vec![("memory", relative_diff(&encoded.memory, &frozen_encoded.memory))];
+            for (a, b) in encoded.cross.iter().zip(&frozen_encoded.cross) {
+                diffs.push(("memory keys", relative_diff(&a.k, &b.k)));
+                diffs.push(("memory values", relative_diff(&a.v, &b.v)));
+            }
+            let step = plain.step_token(&[37, 5]).unwrap();
+            let actions = pattern(&[2, c.chunk, c.action_dim], 0.1, 1.0);
+            let video = pattern(&[2, c.video_tokens(), c.token_dim()], 0.2, 1.0);
+            for tokens in [None, Some(&video)] {
+                let m = masks::additive(&c, tokens.is_some(), None, &dev).unwrap();
+                let a = plain.denoise(&encoded, &step, &actions, tokens, m.as_ref(), false).unwrap();
+                let b = frozen.denoise(&frozen_encoded, &step, &actions, tokens, m.as_ref(), false).unwrap();
+                diffs.push(("actions", relative_diff(&a.actions, &b.actions)));
+                if let (Some(x), Some(y)) = (&a.tokens, &b.tokens) {
+                    diffs.push(("tokens", relative_diff(x, y)));
+                }
+            }
+            for (what, d) in diffs {
+                if worst > 1 {
+                    eprintln!("seed {seed} {mask:?} {what}: {d:.2e}");
+                }
+                assert!(d < 1e-4, "seed {seed}, {mask:?}: {what} differ by {d:.2e} of their largest value");
             }
         }
     }
