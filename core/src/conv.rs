@@ -94,8 +94,11 @@ fn banded(
         let pixels = rows.len() * ow;
         patches.clear();
         patches.resize(ckk * pixels, 0.0);
-        let src = &image[i * g.c * g.h * g.w..][..g.c * g.h * g.w];
-        g.gather(src, rows.clone(), patches);
+        let channel = g.h * g.w;
+        let item = &image[i * g.c * channel..][..g.c * channel];
+        for (src, dst) in item.chunks_exact(channel).zip(patches.chunks_exact_mut(g.k * g.k * pixels)) {
+            g.gather(src, rows.clone(), dst);
+        }
         // SAFETY: this band's columns of item `i`'s output rows are written
         // by this task alone; the operands' extents were checked above.
         let band = unsafe { c.0.add(i * c_out * plane + rows.start * ow) };
@@ -192,25 +195,21 @@ impl Patches {
 }
 
 impl Patches {
-    /// The patches of output rows `band` of one item (`src` `[C, H, W]`)
-    /// into `dst` `[C·k·k, band·OW]`, which holds zeros (the padding).
+    /// The patches of output rows `band` of one channel (`src` `[H, W]`)
+    /// into `dst` `[k·k, band·OW]`, which holds zeros (the padding).
     fn gather(&self, src: &[f32], band: std::ops::Range<usize>, dst: &mut [f32]) {
-        let (_, ow) = self.output().expect("checked by the caller");
-        let (kk, plane, pixels) = (self.k * self.k, self.h * self.w, band.len() * ow);
-        let (s, p, y0) = (self.stride, self.padding, band.start);
-        for (ci, dst) in dst.chunks_exact_mut(kk * pixels).enumerate() {
-            let src = &src[ci * plane..][..plane];
-            self.runs_in(band.clone(), |row, oy, cols, y, dx| {
-                let d = &mut dst[row * pixels + (oy - y0) * ow..][cols.clone()];
-                let line = &src[y * self.w..][..self.w];
-                let first = cols.start * s + dx - p;
-                if s == 1 {
-                    d.copy_from_slice(&line[first..first + d.len()]);
-                } else {
-                    d.iter_mut().enumerate().for_each(|(i, v)| *v = line[first + i * s]);
-                }
-            });
-        }
+        let (_, ow) = self.output().expect("checked when the op was built");
+        let (s, p, y0, pixels) = (self.stride, self.padding, band.start, band.len() * ow);
+        self.runs_in(band, |row, oy, cols, y, dx| {
+            let d = &mut dst[row * pixels + (oy - y0) * ow..][cols.clone()];
+            let line = &src[y * self.w..][..self.w];
+            let first = cols.start * s + dx - p;
+            if s == 1 {
+                d.copy_from_slice(&line[first..first + d.len()]);
+            } else {
+                d.iter_mut().enumerate().for_each(|(i, v)| *v = line[first + i * s]);
+            }
+        });
     }
 }
 
@@ -224,23 +223,9 @@ impl CustomOp1 for Patches {
         let b = layout.dims()[0];
         let (oh, ow) = self.output()?;
         let (kk, plane) = (self.k * self.k, self.h * self.w);
-        let (s, p) = (self.stride, self.padding);
         // Zeros are the padding: only in-image runs are written.
         let mut out = vec![0f32; b * self.c * kk * oh * ow];
-        out.par_chunks_mut(kk * oh * ow).zip(x.par_chunks(plane)).for_each(|(dst, src)| {
-            self.runs(|row, oy, cols, y, dx| {
-                let d = &mut dst[row * oh * ow + oy * ow..][cols.clone()];
-                let line = &src[y * self.w..][..self.w];
-                let first = cols.start * s + dx - p;
-                if s == 1 {
-                    d.copy_from_slice(&line[first..first + d.len()]);
-                } else {
-                    for (i, v) in d.iter_mut().enumerate() {
-                        *v = line[first + i * s];
-                    }
-                }
-            });
-        });
+        out.par_chunks_mut(kk * oh * ow).zip(x.par_chunks(plane)).for_each(|(dst, src)| self.gather(src, 0..oh, dst));
         Ok((CpuStorage::F32(out), Shape::from((b, self.c * kk, oh * ow))))
     }
 

@@ -65,10 +65,6 @@ impl PackedWeight {
         Ok(Some(Self { panels: Arc::new(panels), out, inner }))
     }
 
-    pub fn out_dim(&self) -> usize {
-        self.out
-    }
-
     /// `x` `[…, in]` → `[…, out]`, `relu` applied when asked.
     pub fn forward(&self, x: &Tensor, bias: RowBias, relu: bool) -> Result<Tensor> {
         let (n, k) = (self.out, self.inner);
