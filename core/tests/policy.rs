@@ -4,12 +4,13 @@
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarMap;
 use foresight_core::policy::checkpoint::{self, CheckpointError};
 use foresight_core::policy::masks;
 use foresight_core::policy::model::ImaginationModel;
 use foresight_core::policy::train::{Trainer, TrainingEpisode};
 use foresight_core::policy::{AttentionMask, Noise, NormStats, Observation, Policy, PolicyConfig};
+use foresight_core::seeded;
 
 fn stats(c: &PolicyConfig) -> NormStats {
     NormStats {
@@ -22,10 +23,19 @@ fn stats(c: &PolicyConfig) -> NormStats {
     }
 }
 
+/// Weights and noise come from seeds, so that each test sees the same
+/// numbers on every run (candle's own CPU random tensors are unseeded).
 fn random_policy(c: &PolicyConfig) -> Policy {
     let varmap = VarMap::new();
-    let model = ImaginationModel::new(c, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
+    let model = ImaginationModel::new(c, seeded::var_builder(&varmap, 0, DType::F32, &Device::Cpu)).unwrap();
     Policy::new(model, stats(c)).unwrap()
+}
+
+/// N(0, 1) values of `shape`, drawn from `seed`.
+fn normal(shape: &[usize], seed: u64) -> Tensor {
+    let init = candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 };
+    let vb = seeded::var_builder(&VarMap::new(), seed, DType::F32, &Device::Cpu);
+    vb.get_with_hints(shape, "noise", init).unwrap().detach()
 }
 
 fn observation(c: &PolicyConfig, batch: usize, seed: f64) -> Observation {
@@ -40,10 +50,9 @@ fn observation(c: &PolicyConfig, batch: usize, seed: f64) -> Observation {
 }
 
 fn noise(c: &PolicyConfig, batch: usize) -> Noise {
-    let dev = Device::Cpu;
     Noise {
-        actions: Some(Tensor::randn(0f32, 1f32, (batch, c.chunk, c.action_dim), &dev).unwrap()),
-        tokens: Some(Tensor::randn(0f32, 1f32, (batch, c.video_tokens(), c.token_dim()), &dev).unwrap()),
+        actions: Some(normal(&[batch, c.chunk, c.action_dim], 1)),
+        tokens: Some(normal(&[batch, c.video_tokens(), c.token_dim()], 2)),
     }
 }
 
@@ -79,8 +88,7 @@ fn the_frozen_inference_path_matches_the_plain_one() {
             let mut c = PolicyConfig::preset("tiny").unwrap();
             c.attention = mask;
             let varmap = VarMap::new();
-            let plain = ImaginationModel::new(&c, foresight_core::seeded::var_builder(&varmap, seed, DType::F32, &dev))
-                .unwrap();
+            let plain = ImaginationModel::new(&c, seeded::var_builder(&varmap, seed, DType::F32, &dev)).unwrap();
             // Layer norms start alike (1, 0); make each its own.
             let mut norms: Vec<_> = varmap
                 .data()
@@ -180,7 +188,7 @@ fn masks_hide_video_from_actions_in_the_model() {
     let obs = observation(&c, 1, 2.0);
     let a = noise(&c, 1);
     let mut b = a.clone();
-    b.tokens = Some(Tensor::randn(0f32, 1f32, (1, c.video_tokens(), c.token_dim()), &Device::Cpu).unwrap());
+    b.tokens = Some(normal(&[1, c.video_tokens(), c.token_dim()], 3));
     let ia = p.imagine(&obs, &a).unwrap();
     let ib = p.imagine(&obs, &b).unwrap();
     assert!(max_diff(&ia.actions, &ib.actions) < 1e-5);
