@@ -141,6 +141,7 @@ pub fn run(cmd: TokenizerCommand) -> anyhow::Result<()> {
                     "PSNR {:.2} dB on {} held-out frames (mean-frame baseline {:.2} dB)",
                     report.psnr_db, report.frames, report.baseline_psnr_db
                 );
+                println!("{}", where_it_matters(&report));
             }
             Ok(())
         }
@@ -316,7 +317,22 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         report.frames,
         report.baseline_psnr_db
     );
+    eprintln!("{}", where_it_matters(&report));
     Ok(())
+}
+
+/// The moving-pixel and cube figures of a report, in one line.
+fn where_it_matters(r: &EvalReport) -> String {
+    let db = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2} dB"));
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0} %", 100.0 * v));
+    format!(
+        "moving pixels ({} of them): PSNR {} (mean frame {}); cube pixels kept {} of {:.1} per frame",
+        pct(r.moving_fraction),
+        db(r.moving_psnr_db),
+        db(r.baseline_moving_psnr_db),
+        pct(r.cube_kept),
+        r.cube_pixels_per_frame.unwrap_or(0.0)
+    )
 }
 
 fn eval(

@@ -32,11 +32,37 @@ fn eval_json(checkpoint: &str, extra: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).expect("eval prints one JSON object")
 }
 
+fn psnr_of(r: &serde_json::Value) -> f64 {
+    r["psnr_db"].as_f64().unwrap()
+}
+
 #[test]
 fn shipped_tokenizer_reconstructs_held_out_sim_frames() {
     let r = eval_json(TOKENIZER, &["--max-clips", "4"]);
     let keys: Vec<&str> = r.as_object().unwrap().keys().map(|k| k.as_str()).collect();
-    assert_eq!(keys, ["baseline_psnr_db", "frames", "psnr_db"]);
+    assert_eq!(
+        keys,
+        [
+            "baseline_moving_psnr_db",
+            "baseline_psnr_db",
+            "cube_kept",
+            "cube_pixels_per_frame",
+            "frames",
+            "moving_fraction",
+            "moving_psnr_db",
+            "psnr_db"
+        ]
+    );
+    // Where the task happens: the moving pixels (a few per cent of them)
+    // and the cube (about 84 red pixels per 240×320 frame here).
+    let moving = r["moving_fraction"].as_f64().unwrap();
+    assert!(moving > 0.005 && moving < 0.3, "{r}");
+    let (m, mb) = (r["moving_psnr_db"].as_f64().unwrap(), r["baseline_moving_psnr_db"].as_f64().unwrap());
+    assert!(m < psnr_of(&r) && mb < r["baseline_psnr_db"].as_f64().unwrap(), "moving pixels are the hard ones: {r}");
+    assert!(r["cube_pixels_per_frame"].as_f64().unwrap() > 40.0, "{r}");
+    let kept = r["cube_kept"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&kept), "{r}");
+    eprintln!("shipped tokenizer: moving-pixel PSNR {m:.2} dB (mean frame {mb:.2}), cube pixels kept {kept:.2}");
     let (psnr, base) = (r["psnr_db"].as_f64().unwrap(), r["baseline_psnr_db"].as_f64().unwrap());
     assert_eq!(r["frames"], 36, "4 clips of 9 frames from the held-out episode");
     eprintln!("shipped tokenizer: held-out PSNR {psnr:.2} dB, mean frame {base:.2} dB");

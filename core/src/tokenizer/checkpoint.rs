@@ -35,6 +35,21 @@ pub struct EvalReport {
     /// PSNR of predicting every frame as the mean frame of the held-out set.
     pub baseline_psnr_db: f64,
     pub frames: usize,
+    /// PSNR on the moving pixels (those that differ from the held-out set's
+    /// mean frame, see [`super::metrics`]), of the reconstruction and of the
+    /// mean frame; absent in reports written before they were measured.
+    #[serde(default)]
+    pub moving_psnr_db: Option<f64>,
+    #[serde(default)]
+    pub baseline_moving_psnr_db: Option<f64>,
+    #[serde(default)]
+    pub moving_fraction: Option<f64>,
+    /// The red cube's pixels per true frame, and the share of them that are
+    /// red in the reconstruction too.
+    #[serde(default)]
+    pub cube_pixels_per_frame: Option<f64>,
+    #[serde(default)]
+    pub cube_kept: Option<f64>,
 }
 
 pub fn read_config(dir: &Path) -> Result<TokenizerConfig, CheckpointError> {

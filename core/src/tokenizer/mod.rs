@@ -10,6 +10,7 @@ pub mod config;
 pub mod fsq;
 pub mod imagine;
 pub mod layers;
+pub mod metrics;
 pub mod model;
 pub mod norm;
 pub mod patching;

@@ -14,8 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{self, EvalReport, TrainingState};
 use super::config::TokenizerConfig;
+use super::metrics::{self, FrameScore};
 use super::model::VideoTokenizer;
-use super::patching::frames_to_tensor;
+use super::patching::{frames_to_tensor, tensor_to_frames};
 use crate::policy::optim::{learning_rate, AdamW};
 use crate::weights::{read_json, read_tensors, write_json, write_tensors, CheckpointError};
 
@@ -246,6 +247,9 @@ pub fn evaluate(
     let mut count = 0usize;
     let mut frames_total = 0usize;
     let mut frames_seen: Vec<Tensor> = Vec::new();
+    // RGB8 originals and reconstructions, for the moving-pixel and cube scores.
+    let mut originals: Vec<Vec<u8>> = Vec::new();
+    let mut decoded: Vec<Vec<u8>> = Vec::new();
     let span = (clip_frames - 1) * stride + 1;
     let mut clips = 0;
     'outer: for e in episodes {
@@ -265,6 +269,8 @@ pub fn evaluate(
             let recon = tokenizer.decode(&tokenizer.encode(&x)?, false)?.clamp(-1f32, 1f32)?;
             sq_err += (&recon - &x)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
             count += x.elem_count();
+            decoded.extend(tensor_to_frames(&recon.squeeze(0)?)?);
+            originals.extend(frames);
             frames_seen.push(x.squeeze(0)?);
             clips += 1;
             frames_total += clip_frames;
@@ -280,9 +286,21 @@ pub fn evaluate(
     let all = Tensor::cat(&same, 0)?;
     let mean = all.mean_keepdim(0)?;
     let base_mse = all.broadcast_sub(&mean)?.sqr()?.mean_all()?.to_scalar::<f32>()? as f64;
+    let mean_rgb = metrics::mean_frame(originals.iter().map(|f| f.as_slice())).expect("frames were scored");
+    let (mut recon_score, mut mean_score) = (FrameScore::default(), FrameScore::default());
+    for (want, got) in originals.iter().zip(&decoded).filter(|(w, _)| w.len() == mean_rgb.len()) {
+        recon_score.add(got, want, &mean_rgb);
+        mean_score.add(&mean_rgb, want, &mean_rgb);
+    }
+    let scored = originals.iter().filter(|w| w.len() == mean_rgb.len()).count().max(1);
     Ok(EvalReport {
         psnr_db: psnr_from_mse(sq_err / count as f64),
         baseline_psnr_db: psnr_from_mse(base_mse),
         frames: frames_total,
+        moving_psnr_db: recon_score.moving_psnr_db(),
+        baseline_moving_psnr_db: mean_score.moving_psnr_db(),
+        moving_fraction: Some(recon_score.moving_fraction()),
+        cube_pixels_per_frame: Some(recon_score.red as f64 / scored as f64),
+        cube_kept: recon_score.cube_kept(),
     })
 }
