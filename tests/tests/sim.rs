@@ -132,6 +132,14 @@ fn recording_the_sim_makes_one_episode_per_demonstration_on_the_sim_clock() {
     assert_eq!(i["tasks"][0], "pick up the cube with the right arm and hand it to the left arm");
     let state = &i["features"];
     assert!(state.as_array().unwrap().iter().any(|f| f == "observation.images.top"), "{state}");
+    // Joints named and the robot typed as ALOHA's own datasets are, for LeRobot's tools.
+    let info = read_json(&dir.join("meta/info.json"));
+    assert_eq!(info["robot_type"], "aloha");
+    let names = &info["features"]["observation.state"]["names"];
+    assert_eq!(names[0], "left_waist", "{names}");
+    assert_eq!(names[6], "left_gripper", "{names}");
+    assert_eq!(names[13], "right_gripper", "{names}");
+    assert_eq!(info["features"]["action"]["names"], *names);
     let verify = std::process::Command::new(bin()).args(["dataset", "verify", dir.to_str().unwrap()]).status().unwrap();
     assert!(verify.success());
 }

@@ -69,14 +69,11 @@ fn dataset_spec(setup: &Setup) -> anyhow::Result<(DatasetSpec, Vec<String>)> {
     // A simulated setup has a row per sim step.
     let native = if setup.sim.is_some() { Some(setup.control_hz) } else { camera_fps };
     let fps = r.fps.unwrap_or_else(|| native.unwrap_or(setup.control_hz).round() as u32);
-    let mut names = Vec::new();
+    let names = setup.joint_names();
     let followers = setup.followers();
-    for f in &followers {
-        names.extend((0..f.lower.len()).map(|j| format!("{}.q{j}", f.name)));
-    }
     let spec = DatasetSpec {
         fps,
-        robot_type: r.robot_type.clone(),
+        robot_type: setup.robot_type(),
         state_names: names.clone(),
         action_names: names,
         cameras: cameras

@@ -317,6 +317,39 @@ impl Setup {
         v
     }
 
+    /// The dataset's `robot_type`: the recorder's setting, else what the
+    /// followers are (LeRobot's names: `aloha` for a ViperX pair or the
+    /// ALOHA sim).
+    pub fn robot_type(&self) -> String {
+        if let Some(t) = &self.recorder.robot_type {
+            return t.clone();
+        }
+        let followers = self.followers();
+        let robots: Vec<_> = followers.iter().map(|f| f.robot).collect();
+        match robots.as_slice() {
+            _ if self.sim.is_some() => "aloha".into(),
+            [Some("vx300s"), Some("vx300s")] => "aloha".into(),
+            [Some(r), rest @ ..] if rest.iter().all(|x| x == &Some(*r)) => r.to_string(),
+            _ => "foresight".into(),
+        }
+    }
+
+    /// One name per follower joint, `<arm>_<joint>` (`left_waist`, …,
+    /// `left_gripper`) for known robots, `<arm>_q<j>` otherwise.
+    pub fn joint_names(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        for f in self.followers() {
+            let known = f.robot.and_then(crate::robots::joint_names).filter(|n| n.len() == f.lower.len());
+            for j in 0..f.lower.len() {
+                names.push(match known {
+                    Some(n) => format!("{}_{}", f.name, n[j]),
+                    None => format!("{}_q{j}", f.name),
+                });
+            }
+        }
+        names
+    }
+
     /// Every leader arm with the node that publishes it and its joint count.
     pub fn leader_arms(&self) -> Vec<LeaderArm> {
         let mut v = Vec::new();

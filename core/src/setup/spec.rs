@@ -367,8 +367,9 @@ pub struct RecorderSpec {
     pub task: String,
     /// Cameras recorded, in this order; all when absent.
     pub cameras: Option<Vec<Spanned<String>>>,
-    /// `robot_type` in info.json.
-    pub robot_type: String,
+    /// `robot_type` in info.json; absent: what the followers are
+    /// (`aloha` for the ALOHA sim or two ViperX arms, `piper`, …).
+    pub robot_type: Option<String>,
     /// x264 preset and quality (lower crf: larger files, better frames).
     pub preset: String,
     pub crf: u32,
@@ -384,7 +385,7 @@ impl Default for RecorderSpec {
             reset_s: 3.0,
             task: "teleoperated demonstration".into(),
             cameras: None,
-            robot_type: "foresight".into(),
+            robot_type: None,
             preset: "ultrafast".into(),
             crf: 23,
             restart: Restart::Never,
