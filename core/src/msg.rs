@@ -203,6 +203,9 @@ pub struct ActionChunk {
     pub period_ns: u64,
     pub horizon: u32,
     pub action_dim: u32,
+    /// 1 when the followers execute this chunk; 0 when it was only imagined
+    /// (teleop or hold: the policy shows what it would do).
+    pub executing: u32,
     /// Row `k` is the target for `observation_ns + k·period_ns`.
     pub actions: [[f32; MAX_ACTION_DIM]; MAX_HORIZON],
 }
@@ -224,6 +227,7 @@ impl Default for ActionChunk {
             period_ns: 0,
             horizon: 0,
             action_dim: 0,
+            executing: 0,
             actions: [[0.0; MAX_ACTION_DIM]; MAX_HORIZON],
         }
     }
@@ -422,7 +426,87 @@ pub mod recorder_command {
     pub const SET_TASK: u32 = 5;
 }
 
+/// Most imagined frames one [`ImaginationScore`] carries (ALOHA's preset imagines 8).
+pub const MAX_IMAGINED: usize = 16;
+
+/// How one imagination compared with what then happened, per horizon
+/// frame `i` (at `observation + (i + 1) · frame_period`): PSNR in dB of the
+/// imagined frame, of the tokenizer's reconstruction of the real frame (the
+/// ceiling) and of the observed frame held still (the floor), over all
+/// pixels and over the moving ones. NaN: not measured (no reconstruction,
+/// or nothing moved). The real frames travel on `policy/imagination_real`.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("foresight::ImaginationScore")]
+pub struct ImaginationScore {
+    pub header: Header,
+    /// The imagination's observation (as in its [`ImaginedHeader`]).
+    pub observation_ns: u64,
+    pub frame_period_ns: u64,
+    pub frames: u32,
+    pub imagined_db: [f32; MAX_IMAGINED],
+    pub ceiling_db: [f32; MAX_IMAGINED],
+    pub floor_db: [f32; MAX_IMAGINED],
+    pub imagined_moving_db: [f32; MAX_IMAGINED],
+    pub ceiling_moving_db: [f32; MAX_IMAGINED],
+    pub floor_moving_db: [f32; MAX_IMAGINED],
+}
+
+impl ImaginationScore {
+    pub fn new(observation_ns: u64, frame_period_ns: u64, s: &crate::policy::imagination::ImaginationScores) -> Self {
+        let n = s.frames().min(MAX_IMAGINED);
+        let fill = |v: &mut [f32; MAX_IMAGINED], src: &mut dyn Iterator<Item = Option<f64>>| {
+            for (slot, x) in v.iter_mut().zip(src) {
+                *slot = x.map_or(f32::NAN, |x| x as f32);
+            }
+        };
+        let mut m = Self {
+            header: Header::default(),
+            observation_ns,
+            frame_period_ns,
+            frames: n as u32,
+            imagined_db: [f32::NAN; MAX_IMAGINED],
+            ceiling_db: [f32::NAN; MAX_IMAGINED],
+            floor_db: [f32::NAN; MAX_IMAGINED],
+            imagined_moving_db: [f32::NAN; MAX_IMAGINED],
+            ceiling_moving_db: [f32::NAN; MAX_IMAGINED],
+            floor_moving_db: [f32::NAN; MAX_IMAGINED],
+        };
+        m.header.timestamp_ns = observation_ns;
+        fill(&mut m.imagined_db, &mut s.imagined_db.iter().map(|v| Some(*v)));
+        fill(&mut m.ceiling_db, &mut s.ceiling_db.iter().map(|v| Some(*v)));
+        fill(&mut m.floor_db, &mut s.floor_db.iter().map(|v| Some(*v)));
+        fill(&mut m.imagined_moving_db, &mut s.imagined_moving_db.iter().copied());
+        fill(&mut m.ceiling_moving_db, &mut s.ceiling_moving_db.iter().copied());
+        fill(&mut m.floor_moving_db, &mut s.floor_moving_db.iter().copied());
+        m
+    }
+
+    /// Back to per-frame values (NaN → None; an all-NaN ceiling → empty).
+    pub fn scores(&self) -> crate::policy::imagination::ImaginationScores {
+        let n = (self.frames as usize).min(MAX_IMAGINED);
+        let opt = |v: &[f32; MAX_IMAGINED]| -> Vec<Option<f64>> {
+            v[..n].iter().map(|x| (!x.is_nan()).then_some(*x as f64)).collect()
+        };
+        let whole = |v: &[f32; MAX_IMAGINED]| -> Vec<f64> { v[..n].iter().map(|x| *x as f64).collect() };
+        let ceiling: Vec<f64> = match self.ceiling_db[..n].iter().all(|x| x.is_nan()) {
+            true => Vec::new(),
+            false => whole(&self.ceiling_db),
+        };
+        let ceiling_moving = if ceiling.is_empty() { Vec::new() } else { opt(&self.ceiling_moving_db) };
+        crate::policy::imagination::ImaginationScores {
+            imagined_db: whole(&self.imagined_db),
+            ceiling_db: ceiling,
+            floor_db: whole(&self.floor_db),
+            imagined_moving_db: opt(&self.imagined_moving_db),
+            ceiling_moving_db: ceiling_moving,
+            floor_moving_db: opt(&self.floor_moving_db),
+        }
+    }
+}
+
 impl_message!(
+    ImaginationScore,
     ArmState,
     ArmCommand,
     ActionChunk,
@@ -449,9 +533,28 @@ mod tests {
         assert_eq!(size_of::<ArmCommand>(), size_of::<ArmState>());
         assert_eq!(offset_of!(ArmState, position), 32);
         assert_eq!(size_of::<FrameHeader>(), 24 + 16);
-        assert_eq!(size_of::<ActionChunk>(), 24 + 16 + 8 + 4 * MAX_ACTION_DIM * MAX_HORIZON);
+        assert_eq!(size_of::<ActionChunk>(), (24 + 16 + 12 + 4 * MAX_ACTION_DIM * MAX_HORIZON).next_multiple_of(8));
+        assert_eq!(size_of::<ImaginationScore>(), (24 + 16 + 4 + 6 * 4 * MAX_IMAGINED).next_multiple_of(8));
         assert_eq!(size_of::<ControlMode>(), 24 + 8 + 96);
         assert_eq!(align_of::<ActionChunk>(), 8);
+    }
+
+    #[test]
+    fn imagination_scores_survive_the_bus_message() {
+        use crate::policy::imagination::ImaginationScores;
+        let s = ImaginationScores {
+            imagined_db: vec![20.0, 18.5],
+            ceiling_db: vec![30.0, 29.0],
+            floor_db: vec![15.0, 12.0],
+            imagined_moving_db: vec![Some(14.0), None],
+            ceiling_moving_db: vec![Some(25.0), None],
+            floor_moving_db: vec![Some(9.0), None],
+        };
+        let m = ImaginationScore::new(7, 100, &s);
+        assert_eq!((m.frames, m.header.timestamp_ns), (2, 7));
+        assert_eq!(m.scores(), s);
+        let without = ImaginationScores { ceiling_db: vec![], ceiling_moving_db: vec![], ..s.clone() };
+        assert_eq!(ImaginationScore::new(7, 100, &without).scores(), without, "no reconstruction: no ceiling");
     }
 
     #[test]

@@ -44,8 +44,8 @@ impl Seeded {
     }
 }
 
-/// Box–Muller pairs.
-fn normal(rng: &mut StdRng, n: usize, mean: f64, stdev: f64) -> Vec<f32> {
+/// `n` draws from N(mean, stdev²) (Box–Muller), for seeded noise as well as weights.
+pub fn normal(rng: &mut StdRng, n: usize, mean: f64, stdev: f64) -> Vec<f32> {
     let mut out = Vec::with_capacity(n + 1);
     while out.len() < n {
         let (u, v): (f64, f64) = (rng.random_range(f64::EPSILON..1.0), rng.random());

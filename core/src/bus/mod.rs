@@ -40,6 +40,9 @@ pub mod topic {
     }
     pub const POLICY_CHUNK: &str = "policy/chunk";
     pub const POLICY_IMAGINATION: &str = "policy/imagination";
+    /// The real frames at the imagined times, once they happened (same header as the imagination's).
+    pub const POLICY_IMAGINATION_REAL: &str = "policy/imagination_real";
+    pub const POLICY_IMAGINATION_SCORE: &str = "policy/imagination_score";
     pub const CONTROL_MODE: &str = "control/mode";
     pub const RECORDER_STATUS: &str = "recorder/status";
     pub const RECORDER_CONTROL: &str = "recorder/control";

@@ -135,6 +135,20 @@ impl Setup {
                 self.error(format!("policy.imagine_hz: {} is not a rate (0 turns imagination off)", p.imagine_hz))
             );
         }
+        if p.execute_actions == Some(0) {
+            return Err(
+                self.error("policy.execute_actions: 0 would never move the arms (absent: the whole chunk)".into())
+            );
+        }
+        if let Some(k) = p.temporal_ensemble.filter(|k| !(*k >= 0.0) || !k.is_finite()) {
+            return Err(self.error(format!("policy.temporal_ensemble: {k} is not a weight exponent (ACT uses 0.01)")));
+        }
+        if p.execute_actions.is_some() && p.temporal_ensemble.is_some() {
+            return Err(self.error(
+                "policy: execute_actions (open loop) and temporal_ensemble (a chunk every step) exclude each other"
+                    .into(),
+            ));
+        }
         if self.followers().is_empty() {
             return Err(self.error("[policy] needs follower arms to drive ([[arm]] or [sim])".into()));
         }

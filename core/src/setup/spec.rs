@@ -418,6 +418,15 @@ pub struct PolicySpec {
     /// current one remain; absent: measured from the inference latency.
     #[serde(default)]
     pub prefetch_actions: Option<usize>,
+    /// Open loop: execute this many actions of each chunk, then ask for the
+    /// next; absent: the whole chunk (the paper).
+    #[serde(default)]
+    pub execute_actions: Option<usize>,
+    /// ACT's temporal ensembling instead of open loop: a chunk every step,
+    /// their actions for a step averaged with weights `exp(-k·i)`, oldest
+    /// first (ACT: k = 0.01).
+    #[serde(default)]
+    pub temporal_ensemble: Option<f64>,
     /// Tokenizer checkpoint that decodes the imagined codes into frames
     /// (relative to the setup file); absent: `<checkpoint>/tokenizer` if it exists.
     #[serde(default)]
@@ -433,6 +442,14 @@ fn default_imagine_hz() -> f64 {
 }
 
 impl PolicySpec {
+    /// How the node turns chunks into commands.
+    pub fn execution(&self) -> crate::policy::Execution {
+        match self.temporal_ensemble {
+            Some(k) => crate::policy::Execution::TemporalEnsemble { k },
+            None => crate::policy::Execution::OpenLoop { actions: self.execute_actions },
+        }
+    }
+
     /// A checkpoint with every other field at its default (what `--policy DIR`
     /// gives a setup without `[policy]`).
     pub fn new(checkpoint: PathBuf) -> Self {
@@ -441,6 +458,8 @@ impl PolicySpec {
             start: false,
             imagine_hz: default_imagine_hz(),
             prefetch_actions: None,
+            execute_actions: None,
+            temporal_ensemble: None,
             tokenizer: None,
             restart: Restart::default(),
             max_restarts: 0,
