@@ -3,18 +3,28 @@
 //! task's reward come out after every 20 ms control step.
 //!
 //! `realtime = true` steps on the wall clock. Otherwise a step is taken as
-//! soon as fresh commands arrive (so a scripted leader and the sim run in
+//! soon as a fresh command has arrived for every arm that is commanded at
+//! all (so a scripted leader and the sim run in
 //! lockstep, as fast as the CPU allows), or, without any, an idle step every
 //! `watchdog_periods` control periods. In lockstep the safety gates run on
 //! the simulation's clock, so a slow render never looks like a silent leader
 //! while a leader that really stops still trips the watchdog.
+//!
+//! In policy mode a lockstep sim takes no idle steps: simulated time waits
+//! for the policy's next command, so inference time never shows in the
+//! task's outcome. After a reset the new episode's first observation is
+//! published at once; after an episode's last step the sim takes no more
+//! until the next episode begins, and commands meant for the old one are
+//! dropped.
 
 use foresight_core::bus::{topic, Bus};
 use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{arm_flags, ArmCommand, ArmState, ControlMode, Episode, FrameHeader, PixelFormat, SimStatus};
+use foresight_core::msg::{
+    arm_flags, ArmCommand, ArmState, ControlMode, Episode, FrameHeader, Mode, PixelFormat, SimStatus,
+};
 use foresight_core::robots::vx300s;
 use foresight_core::setup::{Setup, SimSpec};
-use foresight_drivers::sim::{JointWorld, JOINTS, MAX_REWARD};
+use foresight_drivers::sim::{JointWorld, EPISODE_STEPS, JOINTS, MAX_REWARD};
 use foresight_drivers::{JointLimits, SafetyGate};
 use std::time::Duration;
 
@@ -77,6 +87,11 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
     let (mut started, mut episode_start_ns, mut physics_steps, mut last_step_ns) = (false, now_ns(), 0u64, 0u64);
     // The simulation's own clock: one control period per step.
     let mut sim_ns = 0u64;
+    let mut mode = Mode::Hold;
+    // Arms that have been commanded, and those with a command not yet stepped on.
+    let (mut commanded, mut waiting) = ([false; 2], [false; 2]);
+    // A reset's first observation is still to be published.
+    let mut show_reset = false;
     while !signals::stop_requested() {
         if spec.realtime {
             ticker.wait();
@@ -101,45 +116,69 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
                     ..status
                 };
                 (started, episode_start_ns, physics_steps) = (false, now, 0);
+                // Commands sent for the last episode must not move this one.
+                drain(&mut commands)?;
+                waiting = [false; 2];
+                show_reset = true;
             }
         }
         while let Some(m) = modes.try_recv()? {
             gates.iter_mut().for_each(|g| g.on_mode(m.mode));
+            mode = m.mode;
         }
-        let mut fresh = false;
-        for (gate, sub) in gates.iter_mut().zip(commands.iter_mut()) {
-            while let Some(c) = sub.try_recv()? {
-                gate.on_command(&c, clock);
-                fresh = true;
-            }
-        }
-        if !spec.realtime && !fresh && now < last_step_ns + watchdog_ns {
+        let over = !spec.realtime && status.episode != u32::MAX && status.step as usize > EPISODE_STEPS;
+        if over {
+            drain(&mut commands)?;
+            waiting = [false; 2];
             continue;
         }
-        last_step_ns = now;
+        for (i, (gate, sub)) in gates.iter_mut().zip(commands.iter_mut()).enumerate() {
+            while let Some(c) = sub.try_recv()? {
+                gate.on_command(&c, clock);
+                (commanded[i], waiting[i]) = (true, true);
+            }
+        }
+        // One step per command to every arm that is commanded at all: the two
+        // arms' commands are published one after the other, and a step between
+        // them would take one arm's new target with the other's old one.
+        let fresh = waiting.iter().any(|w| *w) && (0..2).all(|i| waiting[i] || !commanded[i]);
+        if fresh || spec.realtime {
+            waiting = [false; 2];
+        }
+        // Lockstep without fresh commands: show a reset, take an idle step
+        // once the watchdog period has passed, or (policy mode) wait.
+        let idle = !spec.realtime && !fresh;
+        let step = !idle || (!show_reset && mode != Mode::Policy && now >= last_step_ns + watchdog_ns);
+        if idle && !step && !show_reset {
+            continue;
+        }
+        show_reset = false;
 
-        let measured = world.qpos()?;
-        let mut target = [0.0f32; JOINTS];
-        let mut flags = [0u32; 2];
-        for (i, gate) in gates.iter_mut().enumerate() {
-            let out = gate.step(clock, &measured[7 * i..7 * i + 7]);
-            target[7 * i..7 * i + 7].copy_from_slice(&out.target);
-            flags[i] = out.flags | arm_flags::ENABLED;
+        let mut flags = [arm_flags::ENABLED; 2];
+        if step {
+            last_step_ns = now;
+            let measured = world.qpos()?;
+            let mut target = [0.0f32; JOINTS];
+            for (i, gate) in gates.iter_mut().enumerate() {
+                let out = gate.step(clock, &measured[7 * i..7 * i + 7]);
+                target[7 * i..7 * i + 7].copy_from_slice(&out.target);
+                flags[i] |= out.flags;
+            }
+            let reward = world.step(&target)? as u32;
+            physics_steps += 1;
+            sim_ns += period_ns;
+            // Lockstep counts commanded steps only; real time counts them all
+            // once the leader has started.
+            started |= fresh;
+            if (spec.realtime && started) || fresh {
+                status.step += 1;
+            }
+            status.reward = reward;
+            status.max_reward = status.max_reward.max(reward);
+            status.success = (status.max_reward >= MAX_REWARD as u32) as u32;
+            let wall = (now_ns() - episode_start_ns) as f64;
+            status.realtime_factor = (physics_steps as f64 * period_ns as f64 / wall.max(1.0)) as f32;
         }
-        let reward = world.step(&target)? as u32;
-        physics_steps += 1;
-        sim_ns += period_ns;
-        // Lockstep counts commanded steps only; real time counts them all
-        // once the leader has started.
-        started |= fresh;
-        if (spec.realtime && started) || fresh {
-            status.step += 1;
-        }
-        status.reward = reward;
-        status.max_reward = status.max_reward.max(reward);
-        status.success = (status.max_reward >= MAX_REWARD as u32) as u32;
-        let wall = (now_ns() - episode_start_ns) as f64;
-        status.realtime_factor = (physics_steps as f64 * period_ns as f64 / wall.max(1.0)) as f32;
 
         let (q, dq) = (world.qpos()?, world.qvel()?);
         let stamp = now_ns();
@@ -151,7 +190,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
             states[i].publish(s)?;
         }
         if let Some((cam, out)) = frames.as_mut() {
-            if physics_steps % cam.every as u64 == 0 {
+            if !step || physics_steps % cam.every as u64 == 0 {
                 let mut header = FrameHeader::new(cam.width, cam.height, PixelFormat::Rgb8);
                 header.header.timestamp_ns = stamp;
                 let mut result = Ok(());
@@ -164,5 +203,13 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         status_out.publish(status)?;
     }
     tracing::info!("sim `{}` stopped", spec.name.get_ref());
+    Ok(())
+}
+
+/// Drops every queued command.
+fn drain(commands: &mut [foresight_core::bus::Subscriber<ArmCommand>]) -> anyhow::Result<()> {
+    for sub in commands {
+        while sub.try_recv()?.is_some() {}
+    }
     Ok(())
 }
