@@ -15,7 +15,11 @@ pub struct EpisodeResult {
     pub seed: u32,
     pub max_reward: u32,
     pub success: bool,
+    /// Wall time from the episode's announcement to its last step.
     pub seconds: f64,
+    /// Commanded control steps, and the simulated time they make.
+    pub steps: u32,
+    pub sim_s: f64,
     pub realtime_factor: f32,
 }
 
@@ -32,6 +36,7 @@ pub struct TaskReport {
 pub struct Episodes {
     task: String,
     first_seed: u32,
+    period_s: f64,
     /// Stop after this many; None plays until the run ends.
     total: Option<u32>,
     out: Publisher<Episode>,
@@ -42,10 +47,11 @@ pub struct Episodes {
 }
 
 impl Episodes {
-    pub fn new(bus: &Bus, sim: &SimSpec, total: Option<u32>) -> anyhow::Result<Self> {
+    pub fn new(bus: &Bus, sim: &SimSpec, control_hz: f64, total: Option<u32>) -> anyhow::Result<Self> {
         Ok(Self {
             task: sim.task.as_str().to_string(),
             first_seed: sim.seed,
+            period_s: 1.0 / control_hz,
             total,
             out: bus.publisher(topic::SIM_EPISODE)?,
             status: bus.subscriber(topic::SIM_STATUS)?,
@@ -87,6 +93,8 @@ impl Episodes {
                 max_reward: s.max_reward,
                 success: s.success != 0,
                 seconds: (now_ns() - started) as f64 / 1e9,
+                steps: s.step,
+                sim_s: s.step as f64 * self.period_s,
                 realtime_factor: s.realtime_factor,
             };
             self.results.push(r.clone());

@@ -7,6 +7,7 @@ mod can_tools;
 mod console;
 mod dataset_tools;
 mod episodes;
+mod eval;
 mod imagination;
 mod launcher;
 mod nodes;
@@ -65,6 +66,9 @@ enum Command {
         #[command(subcommand)]
         which: BenchCommand,
     },
+    /// A policy's success rate on a simulated task, independent of the
+    /// machine's speed (lockstep sim, fresh policy per episode, own seeds).
+    Eval(eval::EvalArgs),
     /// Train the policy on a dataset.
     Train(policy_tools::TrainArgs),
     /// Run a policy checkpoint outside a setup.
@@ -203,6 +207,7 @@ fn main() -> ExitCode {
     init_logging();
     let result = match cli.command {
         Command::Run(args) => launcher::run(&args),
+        Command::Eval(args) => eval::run(&args),
         Command::Node { kind, setup, name } => nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS),
         Command::Calibrate { setup, arm } => calibrate::run(&setup, &arm).map(|()| ExitCode::SUCCESS),
         Command::Dataset { which } => {

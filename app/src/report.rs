@@ -18,12 +18,19 @@ pub struct Report {
     pub streams: BTreeMap<String, StreamReport>,
     pub nodes: BTreeMap<String, NodeReport>,
     pub teleop: BTreeMap<String, TrackingReport>,
+    /// `foresight eval`: the policy, the seeds and how chunks were executed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub eval: Option<crate::eval::EvalReport>,
     /// Simulated task episodes, when the setup has a [sim].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub task: Option<crate::episodes::TaskReport>,
     /// The policy's action chunks and their inference latency.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub policy: Option<crate::console::PolicyReport>,
+    /// The policy's imagined futures against what then happened, per horizon
+    /// frame (with a tokenizer, once a future has been seen).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub imagination: Option<foresight_core::policy::imagination::ImaginationReport>,
     /// `--record`: where, how many episodes, how the recorder ended.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub recording: Option<crate::console::recording::RecordingReport>,

@@ -65,6 +65,49 @@ impl RrdLog {
         Ok(())
     }
 
+    /// The real frames at an imagination's times: a strip beside the imagined
+    /// one, and each frame at its own time beside `policy/imagined_frame`.
+    pub fn real_future(&self, h: &foresight_core::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
+        let (w, ht, n) = (h.width as usize, h.height as usize, h.frames as usize);
+        if rgb.len() < n * w * ht * 3 || n == 0 {
+            anyhow::bail!("a real-future sample has {} bytes for {n} frames of {w}×{ht}", rgb.len());
+        }
+        let frames: Vec<&[u8]> = rgb.chunks(w * ht * 3).take(n).collect();
+        self.strip("policy/real_future", h.observation_ns, w, ht, &frames)?;
+        for (i, frame) in frames.iter().enumerate() {
+            self.at(h.observation_ns + (i as u64 + 1) * h.frame_period_ns);
+            self.rec.log("policy/real_frame", &rerun::Image::from_rgb24(frame.to_vec(), [w as u32, ht as u32]))?;
+        }
+        Ok(())
+    }
+
+    /// One imagination's PSNR per horizon frame, each at its frame's time.
+    pub fn imagination_scores(
+        &self,
+        observation_ns: u64,
+        period_ns: u64,
+        s: &foresight_core::policy::imagination::ImaginationScores,
+    ) -> anyhow::Result<()> {
+        for i in 0..s.frames() {
+            let t = observation_ns + (i as u64 + 1) * period_ns;
+            self.scalar("policy/imagination_psnr/imagined", t, s.imagined_db[i])?;
+            self.scalar("policy/imagination_psnr/floor", t, s.floor_db[i])?;
+            if let Some(c) = s.ceiling_db.get(i) {
+                self.scalar("policy/imagination_psnr/ceiling", t, *c)?;
+            }
+            if let Some(m) = s.imagined_moving_db[i] {
+                self.scalar("policy/imagination_psnr_moving/imagined", t, m)?;
+            }
+            if let Some(m) = s.floor_moving_db[i] {
+                self.scalar("policy/imagination_psnr_moving/floor", t, m)?;
+            }
+            if let Some(Some(m)) = s.ceiling_moving_db.get(i) {
+                self.scalar("policy/imagination_psnr_moving/ceiling", t, *m)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Frames of `width`×`height` side by side in one image.
     pub fn strip(&self, entity: &str, t_ns: u64, width: usize, height: usize, frames: &[&[u8]]) -> anyhow::Result<()> {
         let n = frames.len();

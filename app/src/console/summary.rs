@@ -94,6 +94,8 @@ impl Console {
             let l = &p.latency_ms;
             super::PolicyReport {
                 chunks: l.len(),
+                executed_chunks: p.executed,
+                executed_digest: format!("{:016x}", p.digest),
                 inference_ms: foresight_core::stats::LatencySummary {
                     p50: percentile(l, 0.5),
                     p99: percentile(l, 0.99),
@@ -108,9 +110,16 @@ impl Console {
                 failures.push("the run was in policy mode but the policy published no action chunk".into());
             }
         }
+        // Imaginations whose future never came (the run or the episode ended first).
+        let imagination = self.policy.as_ref().and_then(|p| {
+            let mut r = p.tally.as_ref()?.report();
+            r.unfinished = (p.imagined_count as u64).saturating_sub(r.scored);
+            Some(r)
+        });
         Ok(ConsoleSummary {
             task,
             policy,
+            imagination,
             streams,
             teleop,
             recording,

@@ -143,6 +143,11 @@ fn preflight(setup: &Setup) -> anyhow::Result<()> {
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
+    run_with(args, None)
+}
+
+/// A run whose report also says what was evaluated (`foresight eval`).
+pub fn run_with(args: &RunArgs, eval: Option<crate::eval::EvalReport>) -> anyhow::Result<ExitCode> {
     let mut setup = Setup::load(&args.setup)?;
     let control = crate::operator::Control::from_arg(args.control.as_deref())?;
     if args.episodes.is_some() && setup.sim.is_none() && args.record.is_none() {
@@ -263,9 +268,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         streams: summary.streams,
         nodes: sup.reports(),
         teleop: summary.teleop,
+        eval,
         task: summary.task,
         policy: summary.policy,
         recording: summary.recording,
+        imagination: summary.imagination,
         window,
         events: summary.events,
         files,
@@ -312,11 +319,33 @@ fn print_summary(r: &Report) {
             100.0 * t.success_rate
         );
     }
+    if let (Some(e), Some(p)) = (&r.eval, &r.policy) {
+        eprintln!(
+            "  policy {} (seeds {}–{}, {}): {} chunks, inference p50 {:.0} ms, p99 {:.0} ms",
+            e.policy, e.first_seed, e.last_seed, e.execution, p.chunks, p.inference_ms.p50, p.inference_ms.p99
+        );
+    }
     for (name, s) in &r.streams {
         eprintln!(
             "  {name:<44} {:>6} msgs {:>7.1} Hz  drops {:<3} latency p50 {:>6.0} µs  p99 {:>6.0} µs",
             s.messages, s.rate_hz, s.drops, s.latency_us.p50, s.latency_us.p99
         );
+    }
+    if let Some(im) = &r.imagination {
+        for h in &im.horizon {
+            let db = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
+            eprintln!(
+                "  imagined +{:.2} s ({} scored): {:.1} dB (ceiling {}, floor {:.1}); moving pixels {} (ceiling {}, floor {})",
+                h.seconds_ahead,
+                h.count,
+                h.imagined_db,
+                db(h.ceiling_db),
+                h.floor_db,
+                db(h.imagined_moving_db),
+                db(h.ceiling_moving_db),
+                db(h.floor_moving_db)
+            );
+        }
     }
     for f in &r.failures {
         eprintln!("  failed: {f}");

@@ -1,9 +1,15 @@
 //! The policy node: camera frames and follower states in, action chunks out.
-//! In policy mode it executes each chunk open loop at the control rate; the
-//! arm nodes' safety gates still clamp, limit the step and hold the arm when
-//! commands stop. Inference runs on its own thread, started before the
-//! current chunk runs out, so the next chunk is ready in time.
+//! In policy mode it executes the chunks at the control rate (open loop or
+//! temporally ensembled, [`ActionSchedule`]); the arm nodes' safety gates
+//! still clamp, limit the step and hold the arm when commands stop.
+//! Inference runs on its own thread. On the wall clock it starts before the
+//! current chunk runs out, so the next is ready in time; against a lockstep
+//! sim it runs when the chunk has run out, and the sim waits for it.
+//! Imagined chunks (actions and the future frames) are the executed ones in
+//! policy mode; in teleop they are only shown. A sim's new episode starts
+//! the policy afresh.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -13,14 +19,20 @@ use candle_core::{Device, Tensor};
 use foresight_core::bus::{topic, Bus, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
 use foresight_core::clock::{now_ns, Ticker};
 use foresight_core::msg::{
-    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat,
+    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginationScore, ImaginedHeader, Mode, PixelFormat,
+    SimStatus,
 };
+use foresight_core::policy::imagination::{Arrived, FutureWatch, HorizonScores};
 use foresight_core::policy::train::{resize_rgb, shifted_chw};
-use foresight_core::policy::{Noise, Observation, Policy};
+use foresight_core::policy::{ActionSchedule, Noise, Observation, Policy};
 use foresight_core::setup::{PolicySpec, Setup};
 use foresight_core::tokenizer::imagine::{check_compatible, current_codes, imagined_frames};
-use foresight_core::tokenizer::patching::tensor_to_frames;
+use foresight_core::tokenizer::patching::{frames_to_tensor, tensor_to_frames};
 use foresight_core::tokenizer::VideoTokenizer;
+use foresight_core::{seeded, stats};
+use foresight_drivers::sim::EPISODE_STEPS;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
 
 use crate::signals;
 
@@ -50,8 +62,35 @@ struct Request {
     qpos: Vec<f32>,
     /// The video camera's frame at the policy's size, when imagining.
     video_frame: Option<Vec<u8>>,
+    /// N(0, 1) draws for the actions and, when imagining, the video tokens.
+    action_noise: Vec<f32>,
+    token_noise: Option<Vec<f32>>,
     observation_ns: u64,
+    /// The step the observation was taken at (see [`ActionSchedule`]).
+    step: u64,
+    /// Where the observation is on the clock real frames are matched on.
+    watch_t: u64,
+    /// The episode (or run) the request belongs to; answers of an earlier one are dropped.
+    generation: u64,
     imagine: bool,
+    /// The followers run this chunk (policy mode); otherwise it is only shown.
+    execute: bool,
+}
+
+/// Work for the inference thread.
+enum Job {
+    Infer(Request),
+    /// The tokenizer's reconstruction of an imagination's real future
+    /// (`frames`: the observed frame, then the real ones).
+    Reconstruct {
+        id: u64,
+        frames: Vec<Vec<u8>>,
+    },
+}
+
+enum Done {
+    Inferred(Answer),
+    Reconstructed { id: u64, frames: Vec<Vec<u8>> },
 }
 
 struct Answer {
@@ -59,8 +98,14 @@ struct Answer {
     /// Decoded imagined future frames (RGB at the policy's size).
     imagined: Option<Vec<Vec<u8>>>,
     observation_ns: u64,
+    step: u64,
+    watch_t: u64,
+    generation: u64,
     imagine: bool,
+    execute: bool,
     took: Duration,
+    /// The frame the imagination started from.
+    observed: Option<Vec<u8>>,
 }
 
 /// The tokenizer for imagined frames: the environment's, else the setup's.
@@ -73,14 +118,51 @@ struct Arm {
     states: Subscriber<ArmState>,
     commands: Publisher<ArmCommand>,
     latest: Option<ArmState>,
-    /// A state arrived since the last command (lockstep sims step per command).
-    fresh: bool,
 }
 
-struct Running {
-    chunk: Vec<Vec<f32>>,
-    observation_ns: u64,
-    next: usize,
+/// Where the node is in simulated or wall-clock time.
+struct Clock {
+    /// A lockstep sim: a step is one command, taken when the sim has answered the last.
+    lockstep: bool,
+    period_ns: u64,
+    origin_ns: u64,
+    /// Lockstep: commands sent in this episode.
+    sent: u64,
+    /// Lockstep: the sim has stepped (or reset) since the last command.
+    sim_answered: bool,
+    /// Wall clock: the last step an action was sent for.
+    last_sent: Option<u64>,
+}
+
+impl Clock {
+    fn step(&self, now: u64) -> u64 {
+        match self.lockstep {
+            true => self.sent,
+            false => now.saturating_sub(self.origin_ns) / self.period_ns,
+        }
+    }
+
+    /// Whether an action is due now.
+    fn due(&self, now: u64) -> bool {
+        match self.lockstep {
+            true => self.sim_answered,
+            false => self.last_sent != Some(self.step(now)),
+        }
+    }
+
+    fn sent_at(&mut self, now: u64) {
+        self.last_sent = Some(self.step(now));
+        if self.lockstep {
+            self.sent += 1;
+            self.sim_answered = false;
+        }
+    }
+}
+
+/// How many steps ahead of a chunk's end to ask for the next, when an answer takes `took`.
+fn lead_steps(took: Duration, period_ns: u64, chunk: usize) -> usize {
+    let need = (took.as_nanos() as f64 * 1.5 / period_ns as f64).ceil() as usize + 1;
+    need.clamp(1, chunk.saturating_sub(1).max(1))
 }
 
 pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
@@ -110,7 +192,6 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             states: bus.subscriber(&topic::arm_state(&f.name))?,
             commands: bus.publisher(&topic::arm_command(&f.name))?,
             latest: None,
-            fresh: false,
         });
     }
     let joints: usize = arms.iter().map(|a| a.joints).sum();
@@ -124,6 +205,11 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     }
     let mut mode_in: Subscriber<ControlMode> = bus.subscriber(topic::CONTROL_MODE)?;
     let mut chunks_out: Publisher<ActionChunk> = bus.publisher(topic::POLICY_CHUNK)?;
+    // A sim's status says which episode the observations belong to.
+    let mut sim_status: Option<Subscriber<SimStatus>> = match setup.sim {
+        Some(_) => Some(bus.subscriber(topic::SIM_STATUS)?),
+        None => None,
+    };
     let tokenizer = match tokenizer_dir(setup) {
         Some(t) => {
             let tok = foresight_core::tokenizer::load(&t, &device)
@@ -143,51 +229,86 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION, imagined_len)?),
         false => None,
     };
+    // What then really happened, and how the imagination compares.
+    let mut real_out: Option<SlicePublisher<ImaginedHeader>> = match tokenizer.is_some() {
+        true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION_REAL, imagined_len)?),
+        false => None,
+    };
+    let mut score_out: Publisher<ImaginationScore> = bus.publisher(topic::POLICY_IMAGINATION_SCORE)?;
 
-    let (req_tx, req_rx) = mpsc::channel::<Request>();
-    let (ans_tx, ans_rx) = mpsc::channel::<anyhow::Result<Answer>>();
+    let (req_tx, req_rx) = mpsc::channel::<Job>();
+    let (ans_tx, ans_rx) = mpsc::channel::<anyhow::Result<Done>>();
     let worker = std::thread::Builder::new().name("inference".into()).spawn(move || {
-        for r in req_rx {
-            let started = Instant::now();
-            let answer = infer(&policy, tokenizer.as_ref(), &r).map(|(actions, imagined)| Answer {
-                actions,
-                imagined,
-                observation_ns: r.observation_ns,
-                imagine: r.imagine,
-                took: started.elapsed(),
-            });
-            if ans_tx.send(answer).is_err() {
+        for job in req_rx {
+            let done = match job {
+                Job::Infer(r) => {
+                    let started = Instant::now();
+                    infer(&policy, tokenizer.as_ref(), &r).map(|(actions, imagined)| {
+                        Done::Inferred(Answer {
+                            actions,
+                            imagined,
+                            observation_ns: r.observation_ns,
+                            step: r.step,
+                            watch_t: r.watch_t,
+                            generation: r.generation,
+                            imagine: r.imagine,
+                            execute: r.execute,
+                            took: started.elapsed(),
+                            observed: r.video_frame,
+                        })
+                    })
+                }
+                Job::Reconstruct { id, frames } => match tokenizer.as_ref() {
+                    Some(tok) => {
+                        reconstruct(tok, &frames, &policy.config).map(|frames| Done::Reconstructed { id, frames })
+                    }
+                    None => Ok(Done::Reconstructed { id, frames: Vec::new() }),
+                },
+            };
+            if ans_tx.send(done).is_err() {
                 break;
             }
         }
     })?;
+    let mut schedule = ActionSchedule::new(spec.execution());
     tracing::info!(
-        "policy {} ({}, chunk {}, {} camera(s) at {}×{}) on {:?}",
+        "policy {} ({}, chunk {}, {} camera(s) at {}×{}) on {:?}; {}",
         dir.display(),
         config.preset,
         config.chunk,
         config.cameras.len(),
         config.image_height,
         config.image_width,
-        device
+        device,
+        schedule.execution().describe()
     );
 
     let period_ns = (1e9 / setup.control_hz) as u64;
     let mut ticker = Ticker::new(setup.control_hz);
-    // A lockstep sim takes one step per command: one action per fresh state,
-    // not per wall-clock period (it idles, holding, while the policy thinks).
+    // A lockstep sim takes one step per command and waits while the policy thinks.
     let lockstep = setup.sim.as_ref().is_some_and(|s| !s.realtime);
+    let mut clock = Clock { lockstep, period_ns, origin_ns: now_ns(), sent: 0, sim_answered: false, last_sent: None };
     let wake = bus.wake_listener()?;
     let mut mode = Mode::Hold;
     let mut frames: Vec<Option<Vec<u8>>> = vec![None; cameras.len()];
-    let mut running: Option<Running> = None;
+    let mut frame_times: Vec<u64> = vec![0; cameras.len()];
     let mut in_flight = false;
     let mut latency_ms: Vec<f64> = Vec::new();
-    let mut last_imagine = Instant::now();
-    let mut prefetch = spec.prefetch_actions.unwrap_or(config.chunk / 2).max(1);
-    let mut ran_out = 0u64;
-    // Latest inference times: imagination must not make the next chunk late.
+    let (mut last_imagine, mut last_imagine_step) = (Instant::now(), None::<u64>);
+    let steps_per_imagination = (setup.control_hz / spec.imagine_hz.max(1e-9)).round().max(1.0) as u64;
+    let (mut episode, mut generation, mut episode_over) = (None::<u32>, 0u64, false);
+    // Noise comes from a seed: the episode's in a sim, so an evaluation replays exactly.
+    let mut rng = StdRng::seed_from_u64(now_ns());
+    let (mut ran_out, mut running) = (0u64, false);
+    // Latest inference times, for how early to ask for the next chunk.
     let (mut predict_took, mut imagine_took) = (Duration::ZERO, None::<Duration>);
+    // Imagined futures wait here for the real frames (on the sim's clock in
+    // lockstep, capture times otherwise); then the tokenizer reconstructs them.
+    let stride_ns = config.video.frame_stride as u64 * period_ns;
+    let mut watch = FutureWatch::new(config.video.predict_frames as u64 * period_ns + stride_ns);
+    let mut reconstructing: HashMap<u64, (Arrived, u64)> = HashMap::new();
+    let mut observation_of: HashMap<u64, u64> = HashMap::new();
+    let mut sim_step = 0u64;
 
     while !signals::stop_requested() {
         let now = if lockstep {
@@ -198,102 +319,177 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         };
         while let Some(m) = mode_in.try_recv()? {
             if m.mode != Mode::Policy && mode == Mode::Policy {
-                running = None;
+                schedule.clear();
             }
             mode = m.mode;
         }
-        for (cam, slot) in cameras.iter_mut().zip(frames.iter_mut()) {
+        // Read before the states: the sim publishes a step's states, then its status.
+        if let Some(sub) = sim_status.as_mut() {
+            while let Some(st) = sub.try_recv()? {
+                if st.episode == u32::MAX {
+                    continue;
+                }
+                if episode != Some(st.episode) {
+                    // A new episode: nothing of the last one is executed.
+                    episode = Some(st.episode);
+                    generation += 1;
+                    schedule.clear();
+                    let gave_up = watch.clear();
+                    if gave_up > 0 {
+                        tracing::debug!("{gave_up} imagination(s) of the last episode not scored");
+                    }
+                    (clock.sent, last_imagine_step, running) = (0, None, false);
+                    if lockstep {
+                        rng = StdRng::seed_from_u64(u64::from(st.seed));
+                    }
+                    tracing::debug!("episode {} (seed {}): policy starts afresh", st.episode, st.seed);
+                }
+                clock.sim_answered = true;
+                sim_step = u64::from(st.step);
+                // Its last step is taken: nothing more until the next episode.
+                episode_over = st.step as usize > EPISODE_STEPS;
+            }
+        }
+        for (i, (cam, slot)) in cameras.iter_mut().zip(frames.iter_mut()).enumerate() {
             if let Some(sample) = cam.latest()? {
                 let h = sample.header();
                 if h.format != PixelFormat::Rgb8 {
                     bail!("the policy needs RGB frames; a camera sends {:?}", h.format);
                 }
-                *slot = Some(to_policy_rgb(sample.bytes(), h, config.image_height, config.image_width));
+                let rgb = to_policy_rgb(sample.bytes(), h, config.image_height, config.image_width);
+                if i == video_index && real_out.is_some() {
+                    let t = if lockstep { sim_step * period_ns } else { h.header.timestamp_ns };
+                    for a in watch.frame(t, &rgb) {
+                        let frames = std::iter::once(a.observed.clone()).chain(a.real.iter().cloned()).collect();
+                        req_tx.send(Job::Reconstruct { id: a.id, frames }).context("the inference thread ended")?;
+                        let obs_ns = observation_of.remove(&a.id).unwrap_or(0);
+                        reconstructing.insert(a.id, (a, obs_ns));
+                    }
+                }
+                *slot = Some(rgb);
+                frame_times[i] = h.header.timestamp_ns;
             }
         }
         for a in &mut arms {
             if let Some(s) = a.states.latest()? {
                 a.latest = Some(s);
-                a.fresh = true;
             }
         }
-        while let Ok(answer) = ans_rx.try_recv() {
-            let answer = answer?;
+        while let Ok(done) = ans_rx.try_recv() {
+            let answer = match done? {
+                Done::Inferred(a) => a,
+                Done::Reconstructed { id, frames } => {
+                    if let (Some((a, obs_ns)), Some(out)) = (reconstructing.remove(&id), real_out.as_mut()) {
+                        let scores = HorizonScores::of(&a, (!frames.is_empty()).then_some(frames.as_slice()));
+                        let real: Vec<&[u8]> = a.real.iter().map(|f| f.as_slice()).collect();
+                        publish_frames(out, &real, obs_ns, stride_ns, config.image_height, config.image_width)?;
+                        score_out.publish(ImaginationScore::new(obs_ns, stride_ns, &(&scores).into()))?;
+                    }
+                    continue;
+                }
+            };
             in_flight = false;
-            if let (Some(out), Some(frames)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
-                let stride_ns = config.video.frame_stride as u64 * period_ns;
-                publish_imagined(
-                    out,
-                    frames,
-                    answer.observation_ns,
-                    stride_ns,
-                    config.image_height,
-                    config.image_width,
-                )?;
-            }
-            if answer.imagine {
-                tracing::debug!("imagined in {:.0} ms", answer.took.as_secs_f64() * 1e3);
-                imagine_took = Some(answer.took);
+            if answer.generation != generation {
+                tracing::debug!("dropped a chunk of the last episode");
                 continue;
             }
-            predict_took = answer.took;
-            let took_ms = answer.took.as_secs_f64() * 1e3;
-            latency_ms.push(took_ms);
-            if spec.prefetch_actions.is_none() {
-                // Start the next inference early enough for it to finish, with margin.
-                let need = (answer.took.as_nanos() as f64 * 1.5 / period_ns as f64).ceil() as usize + 1;
-                prefetch = need.clamp(1, config.chunk.saturating_sub(1).max(1));
+            if let (Some(out), Some(imagined)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
+                let refs: Vec<&[u8]> = imagined.iter().map(|f| f.as_slice()).collect();
+                publish_frames(out, &refs, answer.observation_ns, stride_ns, config.image_height, config.image_width)?;
+                if let Some(observed) = answer.observed.clone() {
+                    let (id, arrived) = watch.imagined(answer.watch_t, stride_ns, observed, imagined.clone());
+                    observation_of.insert(id, answer.observation_ns);
+                    for a in arrived {
+                        let frames = std::iter::once(a.observed.clone()).chain(a.real.iter().cloned()).collect();
+                        req_tx.send(Job::Reconstruct { id: a.id, frames }).context("the inference thread ended")?;
+                        let obs_ns = observation_of.remove(&a.id).unwrap_or(0);
+                        reconstructing.insert(a.id, (a, obs_ns));
+                    }
+                }
             }
-            publish_chunk(&mut chunks_out, &answer, period_ns)?;
-            if mode == Mode::Policy {
-                // Actions meant for the time spent inferring are already past.
-                let late = match lockstep {
-                    true => 0,
-                    false => (now_ns().saturating_sub(answer.observation_ns) / period_ns) as usize,
-                };
-                running = Some(Running { chunk: answer.actions, observation_ns: answer.observation_ns, next: late });
+            match answer.imagine {
+                true => imagine_took = Some(answer.took),
+                false => predict_took = answer.took,
+            }
+            latency_ms.push(answer.took.as_secs_f64() * 1e3);
+            let execute = answer.execute && mode == Mode::Policy;
+            publish_chunk(&mut chunks_out, &answer, period_ns, execute)?;
+            if execute {
+                schedule.push(answer.step, answer.actions);
             }
         }
-        let ready = frames.iter().all(|f| f.is_some()) && arms.iter().all(|a| a.latest.is_some());
-        let remaining = running.as_ref().map_or(0, |r| r.chunk.len().saturating_sub(r.next));
+
+        let step = clock.step(now);
+        let ready = frames.iter().all(|f| f.is_some())
+            && arms.iter().all(|a| a.latest.is_some())
+            && (sim_status.is_none() || episode.is_some())
+            && !episode_over
+            // In lockstep an observation is the sim's answer to the last command.
+            && (!lockstep || clock.sim_answered);
         if ready && !in_flight {
-            let want_chunk = mode == Mode::Policy && remaining <= prefetch;
-            // In policy mode only while the current chunk outlasts an imagination
-            // plus the next prediction (imagine is about 3× predict).
-            let imagine_cost = imagine_took.unwrap_or(predict_took * 3) + predict_took;
-            let fits =
-                mode != Mode::Policy || Duration::from_nanos(remaining as u64 * period_ns) > imagine_cost.mul_f64(1.5);
-            let want_imagination =
-                fits && spec.imagine_hz > 0.0 && last_imagine.elapsed().as_secs_f64() >= 1.0 / spec.imagine_hz;
-            if want_chunk || want_imagination {
+            let imagine_est = imagine_took.unwrap_or(predict_took * 3);
+            let imagination_due = spec.imagine_hz > 0.0
+                && match lockstep && mode == Mode::Policy {
+                    // Simulated time: every `steps_per_imagination` steps.
+                    true => last_imagine_step.is_none_or(|s| step >= s + steps_per_imagination),
+                    false => last_imagine.elapsed().as_secs_f64() >= 1.0 / spec.imagine_hz,
+                };
+            // In policy mode a chunk is imagined only when asked for early enough.
+            let lead = |took: Duration| match (lockstep, spec.prefetch_actions) {
+                (true, _) => 0,
+                (false, Some(n)) => n,
+                (false, None) => lead_steps(took, period_ns, config.chunk),
+            };
+            let imagine_fits = lockstep || lead(imagine_est) < config.chunk.saturating_sub(1);
+            let (execute, imagine) = match mode == Mode::Policy {
+                true => {
+                    let imagine = imagination_due && imagine_fits;
+                    let took = if imagine { imagine_est } else { predict_took };
+                    let execute = schedule.wants_chunk(step, lead(took));
+                    (execute, imagine && execute)
+                }
+                false => (false, imagination_due),
+            };
+            if execute || imagine {
                 let mut images = Vec::with_capacity(frames.len() * 3 * config.image_height * config.image_width);
                 for f in frames.iter().flatten() {
                     shifted_chw(f, config.image_height, config.image_width, 0, 0, &mut images);
                 }
                 let qpos: Vec<f32> = arms.iter().flat_map(|a| a.latest.expect("ready").positions().to_vec()).collect();
-                // On the wall clock (a sim stamps its own): the report's latency is observation → chunk.
-                let observation_ns = now_ns();
-                let imagine = !want_chunk;
                 if imagine {
-                    last_imagine = Instant::now();
+                    (last_imagine, last_imagine_step) = (Instant::now(), Some(step));
                 }
                 let video_frame = imagined_out.as_ref().and_then(|_| frames.get(video_index).cloned().flatten());
+                let action_noise = seeded::normal(&mut rng, config.chunk * config.action_dim, 0.0, 1.0);
+                let with_tokens = imagine || policy_needs_video(&config);
+                let token_noise =
+                    with_tokens.then(|| seeded::normal(&mut rng, config.video_tokens() * config.token_dim(), 0.0, 1.0));
+                let watch_t = if lockstep { sim_step * period_ns } else { frame_times[video_index] };
                 req_tx
-                    .send(Request { images, qpos, video_frame, observation_ns, imagine })
+                    .send(Job::Infer(Request {
+                        images,
+                        qpos,
+                        video_frame,
+                        action_noise,
+                        token_noise,
+                        // On the wall clock (a sim stamps its own): the report's latency is observation → chunk.
+                        observation_ns: now_ns(),
+                        step,
+                        watch_t,
+                        generation,
+                        imagine,
+                        execute,
+                    }))
                     .context("the inference thread ended")?;
                 in_flight = true;
             }
         }
-        if mode == Mode::Policy {
-            let step_now = !lockstep || arms.iter().all(|a| a.fresh);
-            if let (Some(r), true) = (running.as_mut(), step_now) {
-                if !lockstep {
-                    // The action for this tick: open loop, one per control period.
-                    let due = (now.saturating_sub(r.observation_ns) / period_ns) as usize;
-                    r.next = r.next.max(due.min(r.chunk.len()));
-                }
-                arms.iter_mut().for_each(|a| a.fresh = false);
-                if let Some(action) = r.chunk.get(r.next) {
+
+        // In lockstep a step waits for the chunk asked for at it (temporal ensembling).
+        let waiting = lockstep && schedule.wants_chunk(step, 0);
+        if mode == Mode::Policy && clock.due(now) && !waiting && !episode_over {
+            match schedule.action(step) {
+                Some(action) => {
                     let mut offset = 0;
                     for a in &mut arms {
                         let mut cmd = ArmCommand::position_target(&action[offset..offset + a.joints]);
@@ -301,26 +497,35 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                         a.commands.publish(cmd)?;
                         offset += a.joints;
                     }
-                    r.next += 1;
-                } else {
-                    // The arm nodes' watchdogs hold the followers until the next chunk.
-                    ran_out += 1;
-                    running = None;
+                    clock.sent_at(now);
+                    running = true;
                 }
+                // The arm nodes' watchdogs hold the followers until the next chunk
+                // (a lockstep sim simply waits for it).
+                None if running => {
+                    ran_out += 1;
+                    running = false;
+                }
+                None => {}
             }
         }
     }
     drop(req_tx);
     let _ = worker.join();
     latency_ms.sort_by(f64::total_cmp);
-    let pick = |q: f64| latency_ms.get(((latency_ms.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(0.0);
     tracing::info!(
-        "policy: {} chunks, inference p50 {:.0} ms, p90 {:.0} ms; ran out of actions {ran_out} time(s)",
+        "policy: {} chunks, inference p50 {:.0} ms, p90 {:.0} ms; ran out of actions {ran_out} time(s){}",
         latency_ms.len(),
-        pick(0.5),
-        pick(0.9)
+        stats::percentile(&latency_ms, 0.5),
+        stats::percentile(&latency_ms, 0.9),
+        if lockstep { " (lockstep: the sim waited)" } else { "" }
     );
     Ok(())
+}
+
+/// Full attention lets the actions see the video tokens: every chunk denoises both.
+fn policy_needs_video(c: &foresight_core::policy::PolicyConfig) -> bool {
+    c.attention == foresight_core::policy::AttentionMask::Full
 }
 
 /// Raw joint targets per action, and the imagined frames (RGB) when there are any.
@@ -335,10 +540,17 @@ fn infer(policy: &Policy, tokenizer: Option<&VideoTokenizer>, r: &Request) -> an
         images: Tensor::from_slice(&r.images, (1, c.cameras.len(), 3, c.image_height, c.image_width), dev)?,
         qpos: Tensor::from_slice(&r.qpos, (1, c.state_dim), dev)?,
     };
+    let noise = Noise {
+        actions: Some(Tensor::from_slice(&r.action_noise, (1, c.chunk, c.action_dim), dev)?),
+        tokens: match &r.token_noise {
+            Some(t) => Some(Tensor::from_slice(t, (1, c.video_tokens(), c.token_dim()), dev)?),
+            None => None,
+        },
+    };
     let p = if r.imagine || policy.chunk_needs_video() {
-        policy.imagine(&obs, &Noise::default())?
+        policy.imagine(&obs, &noise)?
     } else {
-        policy.predict(&obs, &Noise::default())?
+        policy.predict(&obs, &noise)?
     };
     let actions = p.actions.squeeze(0)?.to_vec2::<f32>()?;
     let imagined = match (tokenizer, &p.tokens, &r.video_frame) {
@@ -358,10 +570,25 @@ fn infer(policy: &Policy, tokenizer: Option<&VideoTokenizer>, r: &Request) -> an
     Ok((actions, imagined))
 }
 
-/// Imagined frames, one after another, `stride_ns` apart from the observation on.
-fn publish_imagined(
-    out: &mut SlicePublisher<ImaginedHeader>,
+/// The tokenizer's reconstruction of an observed frame and its real future
+/// (one clip of 1 + 4k frames), without the observed frame.
+fn reconstruct(
+    tok: &VideoTokenizer,
     frames: &[Vec<u8>],
+    c: &foresight_core::policy::PolicyConfig,
+) -> anyhow::Result<Vec<Vec<u8>>> {
+    let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+    let clip = frames_to_tensor(&refs, c.image_height, c.image_width, tok.device())?;
+    let decoded = tok.decode(&tok.encode(&clip)?, false)?.squeeze(0)?;
+    let n = decoded.dim(0)?;
+    Ok(tensor_to_frames(&decoded.narrow(0, 1, n - 1)?)?)
+}
+
+/// Frames `stride_ns` apart from the observation on (imagined, or the real
+/// ones at the same times), one after another.
+fn publish_frames(
+    out: &mut SlicePublisher<ImaginedHeader>,
+    frames: &[&[u8]],
     observation_ns: u64,
     stride_ns: u64,
     height: usize,
@@ -386,10 +613,16 @@ fn publish_imagined(
     Ok(())
 }
 
-fn publish_chunk(out: &mut Publisher<ActionChunk>, answer: &Answer, period_ns: u64) -> anyhow::Result<()> {
+fn publish_chunk(
+    out: &mut Publisher<ActionChunk>,
+    answer: &Answer,
+    period_ns: u64,
+    executing: bool,
+) -> anyhow::Result<()> {
     let mut chunk = ActionChunk {
         observation_ns: answer.observation_ns,
         period_ns,
+        executing: executing as u32,
         horizon: answer.actions.len().min(foresight_core::msg::MAX_HORIZON) as u32,
         action_dim: answer.actions.first().map_or(0, |a| a.len()) as u32,
         ..Default::default()

@@ -1,0 +1,170 @@
+//! `foresight eval`: a policy's success rate on a simulated task, measured
+//! so that the machine does not change it. The setup is run headless with
+//! the policy in charge from the first step, the sim in lockstep (no
+//! physics step without a fresh command, so inference time never passes in
+//! simulated time), a fresh policy state every episode, and seeds of its own,
+//! clear of the ones demonstrations are recorded with (`sim.seed`, 0 in the
+//! shipped setups). The derived setup is written beside the run's other
+//! files and is what every node reads.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use serde::Serialize;
+
+use crate::launcher::{self, RunArgs};
+
+/// First evaluation seed unless `--seed` says otherwise: far above the
+/// seeds of recorded demonstrations (0, 1, …).
+pub const EVAL_SEED: u32 = 100_000;
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// A simulated setup (with [sim]), e.g. assets/setups/sim-transfer-cube.toml.
+    #[arg(long)]
+    pub setup: PathBuf,
+    /// The policy checkpoint directory.
+    #[arg(long)]
+    pub policy: PathBuf,
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u32,
+    /// Seed of the first episode; episode i uses seed + i.
+    #[arg(long, default_value_t = EVAL_SEED)]
+    pub seed: u32,
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    #[arg(long)]
+    pub rrd: Option<PathBuf>,
+    /// Decode imagined codes with this tokenizer (default: `<policy>/tokenizer`, if there is one).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    /// ACT's temporal ensembling with this k (ACT: 0.01) instead of open-loop chunks.
+    #[arg(long, conflicts_with = "execute_actions")]
+    pub temporal_ensemble: Option<f64>,
+    /// Open loop: execute this many actions of each chunk (default: all of it).
+    #[arg(long)]
+    pub execute_actions: Option<usize>,
+    /// Imaginations per simulated second (0: none); default: the setup's `[policy]`, else 0.5.
+    #[arg(long)]
+    pub imagine_hz: Option<f64>,
+}
+
+/// The report's `eval` section: what was evaluated and how.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub policy: String,
+    pub setup: String,
+    pub episodes: u32,
+    pub first_seed: u32,
+    pub last_seed: u32,
+    /// "open loop, whole chunks", "temporal ensembling, k = 0.01", …
+    pub execution: String,
+    /// Simulated time waits for every command: the score does not depend on the CPU.
+    pub lockstep: bool,
+    pub imagine_hz: f64,
+}
+
+pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
+    if args.episodes == 0 {
+        anyhow::bail!("--episodes 0: nothing to evaluate");
+    }
+    let policy = std::path::absolute(&args.policy).with_context(|| format!("--policy {}", args.policy.display()))?;
+    foresight_core::policy::checkpoint::read_config(&policy).with_context(|| format!("policy {}", policy.display()))?;
+    let text = std::fs::read_to_string(&args.setup)
+        .with_context(|| format!("cannot read the setup file {}", args.setup.display()))?;
+    // Parsed once as a setup, so its mistakes are reported with file:line.
+    let original = foresight_core::setup::Setup::parse(&text, &args.setup)?;
+    if original.sim.is_none() {
+        anyhow::bail!("{}: eval needs a simulated setup ([sim]); this one has none", args.setup.display());
+    }
+    let name = format!("{}-eval", original.name());
+    let dir = foresight_core::bus::run_dir(&name);
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let derived = dir.join("setup.toml");
+    let table = eval_setup(&text, &args.setup, &name, &policy, args)?;
+    std::fs::write(&derived, toml::to_string(&table)?)
+        .with_context(|| format!("cannot write {}", derived.display()))?;
+    // The derived file must be a valid setup too (it is what the nodes read).
+    let setup = foresight_core::setup::Setup::load(&derived)?;
+    let spec = setup.policy.as_ref().expect("eval_setup sets [policy]");
+    let info = EvalReport {
+        policy: policy.display().to_string(),
+        setup: args.setup.display().to_string(),
+        episodes: args.episodes,
+        first_seed: args.seed,
+        last_seed: args.seed.wrapping_add(args.episodes - 1),
+        execution: spec.execution().describe(),
+        lockstep: true,
+        imagine_hz: spec.imagine_hz,
+    };
+    tracing::info!(
+        "evaluating {} on {}: {} episodes, seeds {}–{}, {}",
+        info.policy,
+        info.setup,
+        info.episodes,
+        info.first_seed,
+        info.last_seed,
+        info.execution
+    );
+    let run = RunArgs {
+        setup: derived,
+        headless: true,
+        duration: None,
+        report: args.report.clone(),
+        rrd: args.rrd.clone(),
+        episodes: Some(args.episodes),
+        record: None,
+        policy: None,
+        tokenizer: None,
+        control: None,
+        screenshot: None,
+    };
+    launcher::run_with(&run, Some(info))
+}
+
+/// The setup as evaluated: its [sim] in lockstep from `--seed`, no leaders
+/// or teleop pairs (the policy drives from the first step), its `[policy]`
+/// replaced, paths made absolute (the file moves), and a stall limit that
+/// a slow inference cannot trip (simulated time waits for it).
+fn eval_setup(text: &str, path: &Path, name: &str, policy: &Path, args: &EvalArgs) -> anyhow::Result<toml::Table> {
+    let mut t: toml::Table = toml::from_str(text).with_context(|| format!("{}", path.display()))?;
+    let base = std::path::absolute(path.parent().unwrap_or(Path::new(".")))?;
+    let old_policy = t.remove("policy").and_then(|p| p.as_table().cloned()).unwrap_or_default();
+    t.insert("name".into(), name.into());
+    t.remove("leader");
+    t.remove("teleop");
+    if let Some(dir) = t.get("calibration_dir").and_then(|d| d.as_str()) {
+        let dir = base.join(dir).display().to_string();
+        t.insert("calibration_dir".into(), dir.into());
+    }
+    let sim = t.get_mut("sim").and_then(|s| s.as_table_mut()).context("the setup has no [sim]")?;
+    sim.insert("realtime".into(), false.into());
+    sim.insert("seed".into(), i64::from(args.seed).into());
+    let checks = t.entry("checks").or_insert_with(|| toml::Table::new().into());
+    if let Some(c) = checks.as_table_mut() {
+        let stall = c.get("stall_ms").and_then(|v| v.as_integer()).unwrap_or(0).max(600_000);
+        c.insert("stall_ms".into(), stall.into());
+        c.remove("max_tracking_error");
+    }
+    let mut p = toml::Table::new();
+    p.insert("checkpoint".into(), policy.display().to_string().into());
+    p.insert("start".into(), true.into());
+    let imagine_hz = args.imagine_hz.or_else(|| old_policy.get("imagine_hz").and_then(|v| v.as_float()));
+    if let Some(hz) = imagine_hz {
+        p.insert("imagine_hz".into(), hz.into());
+    }
+    // The setup's own tokenizer belongs to its own policy: not carried over.
+    if let Some(tok) = &args.tokenizer {
+        p.insert("tokenizer".into(), std::path::absolute(tok)?.display().to_string().into());
+    }
+    if let Some(k) = args.temporal_ensemble {
+        p.insert("temporal_ensemble".into(), k.into());
+    }
+    if let Some(n) = args.execute_actions {
+        p.insert("execute_actions".into(), (n as i64).into());
+    }
+    t.insert("policy".into(), p.into());
+    Ok(t)
+}
