@@ -5,10 +5,12 @@ use std::time::{Duration, Instant};
 
 use foresight_core::bus::{topic, Bus, SliceSubscriber, StreamStats, Subscriber};
 use foresight_core::clock::{now_ns, seconds_since};
-use foresight_core::msg::{ActionChunk, ArmState, ControlMode, FrameHeader, ImaginedHeader, RecorderStatus};
+use foresight_core::msg::{
+    ActionChunk, ArmState, ControlMode, FrameHeader, ImaginationScore, ImaginedHeader, RecorderStatus,
+};
 use foresight_core::setup::Setup;
 
-use crate::model::{ArmView, CameraView, ChunkView, ImaginedFrames, Model, PolicyView, StreamStatus};
+use crate::model::{ArmView, CameraView, ChunkView, Compared, ImaginedFrames, Model, PolicyView, StreamStatus};
 
 struct ArmPorts {
     follower: Subscriber<ArmState>,
@@ -18,6 +20,24 @@ struct ArmPorts {
 struct PolicyPorts {
     chunks: Subscriber<ActionChunk>,
     imagined: SliceSubscriber<ImaginedHeader>,
+    real: SliceSubscriber<ImaginedHeader>,
+    scores: Subscriber<ImaginationScore>,
+    /// Recent imaginations, for pairing with their real futures.
+    recent: std::collections::VecDeque<ImaginedFrames>,
+}
+
+/// The frames of an imagined-frames sample, if it holds what its header says.
+fn strip_frames(h: &ImaginedHeader, bytes: &[u8], observation_s: f64, version: u64) -> Option<ImaginedFrames> {
+    let (w, hgt, n) = (h.width as usize, h.height as usize, h.frames as usize);
+    let size = w * hgt * 3;
+    (size > 0 && bytes.len() >= size * n).then(|| ImaginedFrames {
+        observation_s,
+        frame_period_s: h.frame_period_ns as f64 / 1e9,
+        width: w,
+        height: hgt,
+        frames: bytes[..size * n].chunks_exact(size).map(<[u8]>::to_vec).collect(),
+        version,
+    })
 }
 
 pub struct Feed {
@@ -65,11 +85,27 @@ impl Feed {
         }
         let policy = match &setup.policy {
             Some(_) => {
+                let names = setup.joint_names();
+                let mut offset = 0;
+                let mut arms = Vec::new();
+                for f in setup.followers() {
+                    let n = f.lower.len();
+                    let prefix = format!("{}_", f.name);
+                    let joints = names[offset..offset + n]
+                        .iter()
+                        .map(|j| j.strip_prefix(&prefix).unwrap_or(j).to_string())
+                        .collect();
+                    arms.push((f.name, joints));
+                    offset += n;
+                }
                 model.policy =
-                    Some(PolicyView { has_tokenizer: setup.policy_tokenizer().is_some(), ..Default::default() });
+                    Some(PolicyView { has_tokenizer: setup.policy_tokenizer().is_some(), arms, ..Default::default() });
                 Some(PolicyPorts {
                     chunks: bus.subscriber(topic::POLICY_CHUNK)?,
                     imagined: bus.slice_subscriber(topic::POLICY_IMAGINATION)?,
+                    real: bus.slice_subscriber(topic::POLICY_IMAGINATION_REAL)?,
+                    scores: bus.subscriber(topic::POLICY_IMAGINATION_SCORE)?,
+                    recent: Default::default(),
                 })
             }
             None => None,
@@ -137,23 +173,37 @@ impl Feed {
                     period_s: c.period_ns as f64 / 1e9,
                     actions: c.rows(),
                     latency_ms: c.header.publish_ns.saturating_sub(c.observation_ns) as f64 / 1e6,
+                    executing: c.executing != 0,
                 });
             }
-            if let Some(strip) = ports.imagined.latest()? {
+            while let Some(strip) = ports.imagined.try_recv()? {
                 let h = *strip.header();
-                let (w, hgt, n) = (h.width as usize, h.height as usize, h.frames as usize);
-                let size = w * hgt * 3;
-                let bytes = strip.bytes();
-                if size > 0 && bytes.len() >= size * n {
-                    let version = view.imagined.as_ref().map_or(0, |i| i.version) + 1;
-                    view.imagined = Some(ImaginedFrames {
-                        observation_s: t_s(h.observation_ns),
-                        frame_period_s: h.frame_period_ns as f64 / 1e9,
-                        width: w,
-                        height: hgt,
-                        frames: bytes[..size * n].chunks_exact(size).map(<[u8]>::to_vec).collect(),
-                        version,
-                    });
+                let version = view.imagined.as_ref().map_or(0, |i| i.version) + 1;
+                if let Some(frames) = strip_frames(&h, strip.bytes(), t_s(h.observation_ns), version) {
+                    if ports.recent.len() == 8 {
+                        ports.recent.pop_front();
+                    }
+                    ports.recent.push_back(frames.clone());
+                    view.imagined = Some(frames);
+                }
+            }
+            while let Some(strip) = ports.real.try_recv()? {
+                let h = *strip.header();
+                let at = t_s(h.observation_ns);
+                let version = view.compared.as_ref().map_or(0, |c| c.real.version) + 1;
+                let imagined = ports.recent.iter().find(|f| f.observation_s == at).cloned();
+                if let (Some(imagined), Some(real)) = (imagined, strip_frames(&h, strip.bytes(), at, version)) {
+                    let n = real.frames.len();
+                    let imagined = ImaginedFrames { version, ..imagined };
+                    view.compared =
+                        Some(Compared { imagined, real, imagined_db: vec![f64::NAN; n], floor_db: vec![f64::NAN; n] });
+                }
+            }
+            while let Some(score) = ports.scores.try_recv()? {
+                if let Some(c) = view.compared.as_mut().filter(|c| c.real.observation_s == t_s(score.observation_ns)) {
+                    let s = score.scores();
+                    c.imagined_db = s.imagined_db;
+                    c.floor_db = s.floor_db;
                 }
             }
         }

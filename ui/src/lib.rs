@@ -183,19 +183,47 @@ impl Workstation {
                 }
             });
         });
-        egui::Panel::right("status").default_size(300.0).show(ui, |ui| {
+        // With a policy, the imagination is what the window is for: it takes
+        // the centre; the cameras, the 3-D view and the (collapsed) arms share
+        // the left column.
+        let policy = self.model.policy.is_some();
+        egui::Panel::right("status").default_size(if policy { 230.0 } else { 300.0 }).show(ui, |ui| {
             egui::ScrollArea::vertical().id_salt("status scroll").show(ui, |ui| {
                 ui.heading("Status");
                 panels::status::show(ui, &self.model, &self.frames);
             });
         });
-        egui::Panel::left("arms").default_size(340.0).show(ui, |ui| {
+        egui::Panel::left("arms").default_size(if policy { 240.0 } else { 340.0 }).show(ui, |ui| {
             egui::ScrollArea::vertical().id_salt("arms scroll").show(ui, |ui| {
-                ui.heading("Arms");
-                panels::arms::show(ui, &self.model, &mut self.selected_joint);
+                if policy {
+                    ui.heading("Cameras");
+                    ui.allocate_ui(egui::vec2(ui.available_width(), 200.0), |ui| {
+                        panels::cameras::show(ui, &mut self.model, &mut self.textures);
+                    });
+                    ui.separator();
+                    ui.allocate_ui(egui::vec2(ui.available_width(), 220.0), |ui| {
+                        panels::scene::show(ui, &self.model, &mut self.orbit);
+                    });
+                    ui.separator();
+                }
+                egui::CollapsingHeader::new(egui::RichText::new("Arms").heading()).default_open(!policy).show(
+                    ui,
+                    |ui| {
+                        panels::arms::show(ui, &self.model, &mut self.selected_joint);
+                    },
+                );
             });
         });
-        egui::Panel::bottom("imagination").default_size(300.0).resizable(true).show(ui, |ui| {
+        if policy {
+            egui::CentralPanel::default().show(ui, |ui| {
+                egui::ScrollArea::vertical().id_salt("imagination scroll").show(ui, |ui| {
+                    ui.heading("Imagination");
+                    panels::imagination::show(ui, &self.model, &mut self.textures, &mut self.cursor);
+                });
+            });
+            return;
+        }
+        egui::Panel::bottom("imagination").default_size(120.0).resizable(true).show(ui, |ui| {
             ui.heading("Imagination");
             panels::imagination::show(ui, &self.model, &mut self.textures, &mut self.cursor);
         });

@@ -93,6 +93,8 @@ pub struct ChunkView {
     pub actions: Vec<Vec<f32>>,
     /// Observation → published, ms.
     pub latency_ms: f64,
+    /// The followers run it (policy mode); in teleop it is only imagined.
+    pub executing: bool,
 }
 
 impl ChunkView {
@@ -102,11 +104,22 @@ impl ChunkView {
 
     /// Steps already executed at `now_s` (the followers run the chunk open loop).
     pub fn executed_steps(&self, now_s: f64) -> usize {
-        if self.period_s <= 0.0 {
+        if self.period_s <= 0.0 || !self.executing {
             return 0;
         }
         (((now_s - self.observation_s) / self.period_s).floor().max(0.0) as usize).min(self.actions.len())
     }
+}
+
+/// An imagination and what then really happened, frame for frame, with
+/// each imagined frame's PSNR against the real one and the floor's (the
+/// observed frame held still); NaN until the scores arrive.
+#[derive(Debug, Clone)]
+pub struct Compared {
+    pub imagined: ImaginedFrames,
+    pub real: ImaginedFrames,
+    pub imagined_db: Vec<f64>,
+    pub floor_db: Vec<f64>,
 }
 
 /// Decoded imagined future frames, RGB8.
@@ -189,6 +202,11 @@ pub struct PolicyView {
     pub chunk: Option<ChunkView>,
     pub chunks: u64,
     pub imagined: Option<ImaginedFrames>,
+    /// The newest imagination whose future has happened, beside the real frames.
+    pub compared: Option<Compared>,
+    /// Per follower, in action order: its name and its joints' names (the
+    /// chunk is drawn one plot per arm).
+    pub arms: Vec<(String, Vec<String>)>,
     /// The policy decodes imagination (it has a tokenizer).
     pub has_tokenizer: bool,
 }
@@ -199,12 +217,20 @@ mod tests {
 
     #[test]
     fn executed_steps_follow_the_clock() {
-        let c = ChunkView { observation_s: 10.0, period_s: 0.02, actions: vec![vec![0.0]; 50], latency_ms: 0.0 };
+        let mut c = ChunkView {
+            observation_s: 10.0,
+            period_s: 0.02,
+            actions: vec![vec![0.0]; 50],
+            latency_ms: 0.0,
+            executing: true,
+        };
         assert_eq!(c.executed_steps(9.0), 0);
         assert_eq!(c.executed_steps(10.0), 0);
         assert_eq!(c.executed_steps(10.101), 5);
         assert_eq!(c.executed_steps(20.0), 50);
         assert!((c.horizon_s() - 1.0).abs() < 1e-12);
+        c.executing = false;
+        assert_eq!(c.executed_steps(20.0), 0, "an imagined-only chunk is never executed");
     }
 
     #[test]

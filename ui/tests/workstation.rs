@@ -10,7 +10,7 @@ use egui_kittest::kittest::{NodeT, Queryable};
 use egui_kittest::Harness;
 use foresight_core::kinematics::{default_base, PlacedArm, RobotModel};
 use foresight_core::msg::{recorder_state, Header, Mode, RecorderStatus};
-use foresight_ui::model::{ArmView, CameraView, ChunkView, ImaginedFrames, NodeStatus, PolicyView};
+use foresight_ui::model::{ArmView, CameraView, ChunkView, Compared, ImaginedFrames, NodeStatus, PolicyView};
 use foresight_ui::panels::scene::SceneResources;
 use foresight_ui::{Command, Model, Workstation};
 
@@ -101,7 +101,7 @@ fn busy_model() -> Model {
             arm(1.0).into_iter().chain(arm(-1.0)).collect()
         })
         .collect();
-    let chunk = ChunkView { observation_s: 4.6, period_s: 0.02, actions, latency_ms: 212.0 };
+    let chunk = ChunkView { observation_s: 4.6, period_s: 0.02, actions, latency_ms: 212.0, executing: true };
     let imagined = ImaginedFrames {
         observation_s: 4.6,
         frame_period_s: 0.08,
@@ -116,7 +116,27 @@ fn busy_model() -> Model {
         mode: Some((Mode::Policy, "run started".into())),
         cameras: vec![cam],
         arms,
-        policy: Some(PolicyView { chunk: Some(chunk), chunks: 7, imagined: Some(imagined), has_tokenizer: true }),
+        policy: Some(PolicyView {
+            chunk: Some(chunk),
+            chunks: 7,
+            compared: Some(Compared {
+                imagined: ImaginedFrames { observation_s: 4.2, version: 1, ..imagined.clone() },
+                real: ImaginedFrames {
+                    observation_s: 4.2,
+                    frames: (0..3).map(|i| test_frame(64, 48, i + 1)).collect(),
+                    version: 1,
+                    ..imagined.clone()
+                },
+                imagined_db: vec![24.5, 21.25, f64::NAN],
+                floor_db: vec![19.0, 16.5, 15.0],
+            }),
+            imagined: Some(imagined),
+            has_tokenizer: true,
+            arms: ["left", "right"]
+                .iter()
+                .map(|a| (a.to_string(), foresight_core::robots::vx300s::JOINT_NAMES.map(String::from).to_vec()))
+                .collect(),
+        }),
         recorder: Some(Some(recorder(recorder_state::RECORDING))),
         nodes: vec![
             NodeStatus {
@@ -258,6 +278,24 @@ fn hovering_an_imagined_frame_moves_the_shared_cursor() {
     h.get_by_label("imagined frame 1").hover();
     h.run();
     assert!((h.state().cursor().unwrap() - 0.16).abs() < 1e-9);
+}
+
+#[test]
+fn the_imagination_view_shows_an_imagination_above_what_then_happened() {
+    let (mut h, _rx) = harness(busy_model());
+    h.run();
+    for i in 0..3 {
+        h.get_by_label(&format!("compared/imagined frame {i}"));
+        h.get_by_label(&format!("compared/real frame {i}"));
+    }
+    h.get_by_label("+0.08 s: 24.5 dB (19.0)");
+    h.get_by_label("+0.24 s: … dB (15.0)");
+
+    let mut model = busy_model();
+    model.policy.as_mut().unwrap().compared = None;
+    let (mut h, _rx) = harness(model);
+    h.run();
+    h.get_by_label("waiting for an imagined future to happen...");
 }
 
 #[test]

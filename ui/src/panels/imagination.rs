@@ -1,14 +1,15 @@
-//! The imagination panel: the latest action chunk as per-dimension
-//! trajectories over its horizon, the part already executed shaded, and
-//! beside it the decoded imagined future frames. One time cursor links the
-//! two: hover a time in the plot and its frame lights up, hover a frame and
-//! the plot marks its time.
+//! The imagination panel: the latest action chunk as per-joint trajectories
+//! over its horizon, one plot per arm, the part already executed shaded;
+//! under them the decoded imagined future frames; under those the newest
+//! imagination whose future has happened, above the real frames, with
+//! their scores. One time cursor links plots and frames: hover a time in a
+//! plot and its frame lights up, hover a frame and the plots mark its time.
 
 use eframe::egui::{self, Color32, Stroke};
 use egui_plot::{Legend, Line, Plot, PlotPoints, Span, VLine};
 
 use super::{fit, missing, Textures};
-use crate::model::{ChunkView, ImaginedFrames, Model};
+use crate::model::{ChunkView, Compared, ImaginedFrames, Model};
 
 const CURSOR: Color32 = Color32::from_rgb(250, 220, 60);
 const EXECUTED: Color32 = Color32::from_rgba_premultiplied(90, 90, 90, 60);
@@ -24,45 +25,134 @@ pub fn show(ui: &mut egui::Ui, model: &Model, textures: &mut Textures, cursor: &
         return;
     };
     ui.label(format!(
-        "chunk {} · {} steps x {} dims · {:.0} ms from observation to chunk",
+        "chunk {} · {} steps x {} dims · {:.0} ms from observation to chunk · {}",
         policy.chunks,
         chunk.actions.len(),
         chunk.actions.first().map_or(0, Vec::len),
-        chunk.latency_ms
+        chunk.latency_ms,
+        if chunk.executing { "executing" } else { "imagined only (teleop: P hands the arms to the policy)" }
     ));
-    let strip_w = (ui.available_width() * 0.45).max(120.0);
-    let mut hovered_plot = None;
-    ui.horizontal_top(|ui| {
-        let plot_w = ui.available_width() - strip_w - ui.spacing().item_spacing.x;
-        ui.vertical(|ui| {
-            ui.set_width(plot_w);
-            hovered_plot = chunk_plot(ui, chunk, model.now_s, *cursor);
-        });
-        ui.vertical(|ui| {
-            ui.set_width(strip_w);
-            match &policy.imagined {
-                Some(frames) => {
-                    if let Some(t) = frame_strip(ui, frames, textures, *cursor) {
-                        *cursor = Some(t);
-                    }
-                }
-                None if policy.has_tokenizer => missing(ui, "waiting for the first imagined frames..."),
-                None => missing(ui, "no tokenizer: imagined frames need one (`--tokenizer DIR`)"),
+    // The trajectories over the full width, one plot per arm; the imagined
+    // frames under them, as large as the width allows.
+    let hovered_plot = arm_plots(ui, chunk, &policy.arms, model.now_s, *cursor);
+    match &policy.imagined {
+        Some(frames) => {
+            if let Some(t) = frame_strip(ui, frames, textures, *cursor) {
+                *cursor = Some(t);
             }
-        });
-    });
+        }
+        None if policy.has_tokenizer => missing(ui, "waiting for the first imagined frames..."),
+        None => missing(ui, "no tokenizer: imagined frames need one (`--tokenizer DIR`)"),
+    }
     if let Some(t) = hovered_plot {
         *cursor = Some(t);
     }
+    ui.separator();
+    match &policy.compared {
+        Some(c) => compared_rows(ui, c, textures),
+        None if policy.has_tokenizer => missing(ui, "waiting for an imagined future to happen..."),
+        None => {}
+    }
 }
 
-/// Draws the chunk; returns the hovered time, if any.
-fn chunk_plot(ui: &mut egui::Ui, chunk: &ChunkView, now_s: f64, cursor: Option<f64>) -> Option<f64> {
-    let executed = chunk.executed_steps(now_s) as f64 * chunk.period_s;
+/// An imagination above what then happened, with each frame's PSNR
+/// against reality and that of holding the observed frame still.
+fn compared_rows(ui: &mut egui::Ui, c: &Compared, textures: &mut Textures) {
+    ui.label(format!(
+        "imagined at {:.1} s (top) against what then happened (bottom): PSNR, and in brackets the observed frame held still",
+        c.real.observation_s
+    ));
+    let n = c.real.frames.len().min(c.imagined.frames.len());
+    if n == 0 {
+        return;
+    }
+    for (row, frames) in [("compared/imagined", &c.imagined), ("compared/real", &c.real)] {
+        for (i, rgb) in frames.frames.iter().enumerate().take(n) {
+            let key = format!("{row}/{i}");
+            if textures.version(&key) != Some(frames.version) && rgb.len() == frames.width * frames.height * 3 {
+                textures.upload(
+                    ui.ctx(),
+                    &key,
+                    frames.version,
+                    egui::ColorImage::from_rgb([frames.width, frames.height], rgb),
+                );
+            }
+        }
+    }
+    let spacing = ui.spacing().item_spacing.x;
+    let cell = egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, 95.0);
+    let size = fit(c.real.width, c.real.height, cell);
+    ui.horizontal(|ui| {
+        for i in 0..n {
+            ui.vertical(|ui| {
+                for row in ["compared/imagined", "compared/real"] {
+                    if let Some(tex) = textures.get(&format!("{row}/{i}")) {
+                        ui.add(egui::Image::new((tex.id(), size)).alt_text(format!("{row} frame {i}")));
+                    }
+                }
+                let db = |v: Option<&f64>| v.filter(|v| v.is_finite()).map_or("…".to_string(), |v| format!("{v:.1}"));
+                ui.label(
+                    egui::RichText::new(format!(
+                        "+{:.2} s: {} dB ({})",
+                        c.real.frame_time(i),
+                        db(c.imagined_db.get(i)),
+                        db(c.floor_db.get(i))
+                    ))
+                    .small(),
+                );
+            });
+        }
+    });
+}
+
+/// One plot per arm, side by side (14 lines in one plot read as none);
+/// returns the hovered time, if any.
+fn arm_plots(
+    ui: &mut egui::Ui,
+    chunk: &ChunkView,
+    arms: &[(String, Vec<String>)],
+    now_s: f64,
+    cursor: Option<f64>,
+) -> Option<f64> {
     let dims = chunk.actions.first().map_or(0, Vec::len);
-    let mut plot = Plot::new("action chunk").height(ui.available_height().clamp(120.0, 260.0));
-    // Two arms' worth of dimensions would hide the plot behind its legend.
-    if dims <= 8 {
+    let fits = arms.iter().map(|(_, j)| j.len()).sum::<usize>() == dims && !arms.is_empty();
+    let groups: Vec<(String, Vec<String>)> = match fits {
+        true => arms.to_vec(),
+        false => vec![("actions".into(), (0..dims).map(|j| format!("a{j}")).collect())],
+    };
+    let mut hovered = None;
+    let width =
+        (ui.available_width() - ui.spacing().item_spacing.x * (groups.len() as f32 - 1.0)) / groups.len() as f32;
+    ui.horizontal_top(|ui| {
+        let mut offset = 0;
+        for (name, joints) in &groups {
+            ui.vertical(|ui| {
+                ui.set_width(width);
+                ui.label(egui::RichText::new(name).strong());
+                let columns = offset..offset + joints.len();
+                if let Some(t) = chunk_plot(ui, chunk, name, joints, columns, now_s, cursor) {
+                    hovered = Some(t);
+                }
+            });
+            offset += joints.len();
+        }
+    });
+    hovered
+}
+
+/// Draws one arm's part of the chunk; returns the hovered time, if any.
+fn chunk_plot(
+    ui: &mut egui::Ui,
+    chunk: &ChunkView,
+    name: &str,
+    joints: &[String],
+    columns: std::ops::Range<usize>,
+    now_s: f64,
+    cursor: Option<f64>,
+) -> Option<f64> {
+    let executed = chunk.executed_steps(now_s) as f64 * chunk.period_s;
+    let mut plot = Plot::new(format!("action chunk {name}")).height(170.0);
+    if joints.len() <= 8 {
         plot = plot.legend(Legend::default());
     }
     let response = plot
@@ -77,10 +167,14 @@ fn chunk_plot(ui: &mut egui::Ui, chunk: &ChunkView, now_s: f64, cursor: Option<f
             if executed > 0.0 {
                 plot.span(Span::new("executed", 0.0..=executed).fill(EXECUTED));
             }
-            for j in 0..dims {
-                let pts: Vec<[f64; 2]> =
-                    chunk.actions.iter().enumerate().map(|(k, a)| [k as f64 * chunk.period_s, a[j] as f64]).collect();
-                plot.line(Line::new(format!("a{j}"), PlotPoints::from(pts)));
+            for (label, j) in joints.iter().zip(columns.clone()) {
+                let pts: Vec<[f64; 2]> = chunk
+                    .actions
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(k, a)| a.get(j).map(|v| [k as f64 * chunk.period_s, *v as f64]))
+                    .collect();
+                plot.line(Line::new(label.clone(), PlotPoints::from(pts)));
             }
             if let Some(t) = cursor {
                 plot.vline(VLine::new("cursor", t).color(CURSOR).width(2.0));
@@ -116,7 +210,7 @@ fn frame_strip(
     ui.label("imagined future frames");
     let highlighted = cursor.and_then(|t| frames.frame_at(t));
     let spacing = ui.spacing().item_spacing.x;
-    let cell = egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, 200.0);
+    let cell = egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, 140.0);
     let size = fit(frames.width, frames.height, cell);
     let mut hovered = None;
     ui.horizontal(|ui| {
