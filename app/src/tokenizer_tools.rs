@@ -48,6 +48,14 @@ pub struct TokenizerTrainArgs {
     /// The camera whose frames are learned (default: `top`, else the first).
     #[arg(long)]
     pub camera: Option<String>,
+    /// Extra loss weight on moving pixels (those unlike the training frames'
+    /// mean frame): each weighs 1 + W. Default 0 (off).
+    #[arg(long)]
+    pub moving_weight: Option<f64>,
+    /// Resize every frame to ROWSxCOLUMNS first, as the policy does: a
+    /// tokenizer for a policy's video tokens learns the scale it will see.
+    #[arg(long)]
+    pub frame_size: Option<String>,
     /// Episodes kept out of training for the PSNR report (the last ones).
     #[arg(long, default_value_t = 1)]
     pub held_out: usize,
@@ -81,6 +89,9 @@ pub enum TokenizerCommand {
         episodes: Option<String>,
         #[arg(long)]
         camera: Option<String>,
+        /// Resize frames to ROWSxCOLUMNS (default: the size the tokenizer was trained at).
+        #[arg(long)]
+        frame_size: Option<String>,
         /// Clips of 9 frames evaluated at most.
         #[arg(long, default_value_t = 16)]
         max_clips: usize,
@@ -125,6 +136,9 @@ struct HeldOut {
     dataset: String,
     camera: String,
     episodes: Vec<usize>,
+    /// `--frame-size` of the training, when frames were resized.
+    #[serde(default)]
+    frame_size: Option<(usize, usize)>,
 }
 
 const HELD_OUT: &str = "held_out.json";
@@ -132,8 +146,9 @@ const HELD_OUT: &str = "held_out.json";
 pub fn run(cmd: TokenizerCommand) -> anyhow::Result<()> {
     match cmd {
         TokenizerCommand::Train(args) => train(&args),
-        TokenizerCommand::Eval { checkpoint, dataset, episodes, camera, max_clips, json } => {
-            let report = eval(&checkpoint, &dataset, episodes.as_deref(), camera.as_deref(), max_clips)?;
+        TokenizerCommand::Eval { checkpoint, dataset, episodes, camera, frame_size, max_clips, json } => {
+            let size = frame_size.as_deref().map(parse_size).transpose().context("--frame-size")?;
+            let report = eval(&checkpoint, &dataset, episodes.as_deref(), camera.as_deref(), size, max_clips)?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
@@ -198,14 +213,28 @@ fn pick_camera(source: &dyn EpisodeSource, asked: Option<&str>, dataset: &Path) 
     }
 }
 
-fn load_frames(source: &dyn EpisodeSource, index: usize, camera: &str) -> anyhow::Result<EpisodeFrames> {
+/// One episode's frames of `camera`, resized to `size` (rows, columns) when given.
+fn load_frames(
+    source: &dyn EpisodeSource,
+    index: usize,
+    camera: &str,
+    size: Option<(usize, usize)>,
+) -> anyhow::Result<EpisodeFrames> {
     let ep = source.episode(index, true)?;
     let cam = ep
         .images
         .into_iter()
         .find(|c| c.camera == camera)
         .with_context(|| format!("episode {index} has no camera `{camera}`"))?;
-    Ok(EpisodeFrames { height: cam.height as usize, width: cam.width as usize, frames: cam.frames })
+    let (h, w) = (cam.height as usize, cam.width as usize);
+    Ok(match size {
+        Some((th, tw)) if (th, tw) != (h, w) => EpisodeFrames {
+            height: th,
+            width: tw,
+            frames: cam.frames.iter().map(|f| resize_rgb(f, h, w, th, tw)).collect(),
+        },
+        _ => EpisodeFrames { height: h, width: w, frames: cam.frames },
+    })
 }
 
 fn parse_size(text: &str) -> anyhow::Result<(usize, usize)> {
@@ -245,6 +274,12 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
     if let Some(lr) = args.lr {
         o.lr = lr;
     }
+    if let Some(w) = args.moving_weight {
+        if !(w >= 0.0) || !w.is_finite() {
+            bail!("--moving-weight {w}: a weight is 0 or more");
+        }
+        o.moving_weight = w;
+    }
     if let Some(f) = args.clip_frames {
         let c = &trainer.config;
         if c.latent_frames(f).is_none() {
@@ -254,11 +289,18 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         o.clip_frames = f;
     }
     let camera = pick_camera(source.as_ref(), args.camera.as_deref(), &args.dataset)?;
+    let frame_size = args.frame_size.as_deref().map(parse_size).transpose().context("--frame-size")?;
+    if let Some((h, w)) = frame_size {
+        let s = trainer.config.spatial_compression;
+        if h % s != 0 || w % s != 0 || h == 0 || w == 0 {
+            bail!("--frame-size {h}x{w}: rows and columns must be multiples of {s}");
+        }
+    }
     let held = if n > args.held_out { args.held_out } else { 0 };
     let mut train_eps = Vec::new();
     let mut held_eps = Vec::new();
     for i in 0..n {
-        let frames = load_frames(source.as_ref(), i, &camera)?;
+        let frames = load_frames(source.as_ref(), i, &camera, frame_size)?;
         if i >= n - held {
             held_eps.push(frames);
         } else {
@@ -304,7 +346,8 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
     }
     bar.finish();
     trainer.save(&args.out, last)?;
-    let held_out = HeldOut { dataset: args.dataset.display().to_string(), camera, episodes: (n - held..n).collect() };
+    let held_out =
+        HeldOut { dataset: args.dataset.display().to_string(), camera, episodes: (n - held..n).collect(), frame_size };
     foresight_core::weights::write_json(&held_out, &args.out.join(HELD_OUT))?;
     let eval_on = if held_eps.is_empty() { &train_eps } else { &held_eps };
     let report = evaluate(trainer.tokenizer(), eval_on, o.clip_frames, o.frame_stride, 16, &dev)?;
@@ -340,6 +383,7 @@ fn eval(
     dataset: &Path,
     episodes: Option<&str>,
     camera: Option<&str>,
+    frame_size: Option<(usize, usize)>,
     max_clips: usize,
 ) -> anyhow::Result<EvalReport> {
     let dev = device();
@@ -369,7 +413,8 @@ fn eval(
         if i >= source.episodes() {
             bail!("{}: no episode {i} (it has {})", dataset.display(), source.episodes());
         }
-        eps.push(load_frames(source.as_ref(), i, &camera)?);
+        let size = frame_size.or(held.as_ref().and_then(|h| h.frame_size));
+        eps.push(load_frames(source.as_ref(), i, &camera, size)?);
     }
     Ok(evaluate(&tok, &eps, 9, 5, max_clips, &dev)?)
 }
@@ -394,8 +439,7 @@ fn encode_dataset(tok: &VideoTokenizer, dataset: &Path, out: &Path, policy: &Pol
     let started = Instant::now();
     let mut total = 0;
     for index in 0..source.episodes() {
-        let ep = load_frames(source.as_ref(), index, &camera)?;
-        let frames: Vec<Vec<u8>> = ep.frames.iter().map(|f| resize_rgb(f, ep.height, ep.width, h, w)).collect();
+        let frames = load_frames(source.as_ref(), index, &camera, Some((h, w)))?.frames;
         let len = frames.len();
         let mut codes = Vec::with_capacity(len);
         let mut valid = Vec::with_capacity(len * latents);

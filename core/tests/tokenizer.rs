@@ -300,3 +300,44 @@ fn converter_tests_pass_and_its_output_loads() {
     let v = decoded.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(v.iter().all(|x| x.is_finite()));
 }
+
+#[test]
+fn moving_pixels_weigh_more_in_the_loss_when_asked() {
+    let dev = Device::Cpu;
+    // A still grey scene with a bright square sliding across it.
+    let still_with_square = |seed: usize| {
+        let (h, w) = (32, 48);
+        let frames = (0..30)
+            .map(|t| {
+                let mut f = vec![90u8; h * w * 3];
+                let (y0, x0) = (4 + seed * 8, (t + seed * 7) % 40);
+                for y in y0..y0 + 6 {
+                    for x in x0..x0 + 6 {
+                        f[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&[230, 40, 40]);
+                    }
+                }
+                f
+            })
+            .collect();
+        EpisodeFrames { height: h, width: w, frames }
+    };
+    let train: Vec<EpisodeFrames> = (0..2).map(still_with_square).collect();
+    let config = TokenizerConfig::preset("tiny").unwrap();
+    let options =
+        TrainOptions { batch_size: 2, clip_frames: 5, frame_stride: 2, crop: (32, 48), ..TrainOptions::default() };
+    let mut plain = TokenizerTrainer::new(config.clone(), options.clone(), &dev, 1).unwrap();
+    assert!(plain.sample_batch(&train, &dev).unwrap().weights.is_none(), "off by default");
+
+    let weighted = TrainOptions { moving_weight: 9.0, ..options };
+    let mut trainer = TokenizerTrainer::new(config, weighted, &dev, 1).unwrap();
+    let batch = trainer.sample_batch(&train, &dev).unwrap();
+    let w = batch.weights.as_ref().expect("weights");
+    assert_eq!(w.dims(), &[2, 5, 1, 32, 48]);
+    let v = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // The square's pixels differ from the mean frame; the still grey does not.
+    let heavy = v.iter().filter(|x| **x == 10.0).count();
+    assert!(v.iter().all(|x| *x == 1.0 || *x == 10.0));
+    assert!(heavy > 0 && heavy < v.len(), "{heavy} of {}", v.len());
+    let (loss, _) = trainer.train_step(&batch).unwrap();
+    assert!(loss.is_finite() && loss > 0.0);
+}

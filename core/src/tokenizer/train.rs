@@ -43,6 +43,12 @@ pub struct TrainOptions {
     pub crop: (usize, usize),
     /// Weight of the MSE term beside the L1 term.
     pub mse_weight: f64,
+    /// Extra loss weight on the moving pixels (those that differ from the
+    /// training frames' mean frame, as [`metrics`] counts them): a pixel
+    /// weighs `1 + moving_weight`. The scene is mostly still table; without
+    /// it the loss barely notices a decoder that drops the cube. 0: off.
+    #[serde(default)]
+    pub moving_weight: f64,
 }
 
 impl Default for TrainOptions {
@@ -57,6 +63,7 @@ impl Default for TrainOptions {
             frame_stride: 5,
             crop: (96, 128),
             mse_weight: 1.0,
+            moving_weight: 0.0,
         }
     }
 }
@@ -70,6 +77,15 @@ pub struct TokenizerTrainer {
     pub step: usize,
     seed: u64,
     rng: StdRng,
+    /// The training frames' mean frame (rows, columns, RGB8), for `moving_weight`.
+    reference: Option<(usize, usize, Vec<u8>)>,
+}
+
+/// Clips `[B, frames, 3, h, w]` in [-1, 1] and, when moving pixels are
+/// weighted, each pixel's loss weight `[B, frames, 1, h, w]`.
+pub struct TokenizerBatch {
+    pub clips: Tensor,
+    pub weights: Option<Tensor>,
 }
 
 const OPTIONS: &str = "train_options.json";
@@ -81,7 +97,17 @@ impl TokenizerTrainer {
         let params: Vec<(String, Var)> =
             varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         let opt = AdamW::new(params, options.lr, options.weight_decay)?;
-        Ok(Self { config, options, varmap, model, opt, step: 0, seed, rng: StdRng::seed_from_u64(seed) })
+        Ok(Self {
+            config,
+            options,
+            varmap,
+            model,
+            opt,
+            step: 0,
+            seed,
+            rng: StdRng::seed_from_u64(seed),
+            reference: None,
+        })
     }
 
     /// Starts from the weights of the checkpoint in `dir` (any tokenizer
@@ -142,15 +168,21 @@ impl TokenizerTrainer {
         self.varmap.all_vars().iter().map(|v| v.elem_count()).sum()
     }
 
-    /// A batch `[B, clip_frames, 3, h, w]` of random clips and crops.
-    pub fn sample_batch(&mut self, episodes: &[EpisodeFrames], device: &Device) -> Result<Tensor> {
-        let o = &self.options;
-        let span = (o.clip_frames - 1) * o.frame_stride + 1;
+    /// A batch of random clips and crops.
+    pub fn sample_batch(&mut self, episodes: &[EpisodeFrames], device: &Device) -> Result<TokenizerBatch> {
         let usable: Vec<&EpisodeFrames> = episodes.iter().filter(|e| !e.frames.is_empty()).collect();
         if usable.is_empty() {
             candle_core::bail!("no episode has frames");
         }
+        if self.options.moving_weight > 0.0 && self.reference.is_none() {
+            let (h, w) = (usable[0].height, usable[0].width);
+            let all = usable.iter().filter(|e| (e.height, e.width) == (h, w)).flat_map(|e| e.frames.iter());
+            self.reference = metrics::mean_frame(all.map(|f| f.as_slice())).map(|m| (h, w, m));
+        }
+        let o = &self.options;
+        let span = (o.clip_frames - 1) * o.frame_stride + 1;
         let mut clips = Vec::with_capacity(o.batch_size);
+        let mut weights = Vec::with_capacity(o.batch_size);
         for _ in 0..o.batch_size {
             let e = usable[self.rng.random_range(0..usable.len())];
             let (ch, cw) = crop_size(e, o.crop, self.config.spatial_compression);
@@ -162,18 +194,47 @@ impl TokenizerTrainer {
                 .collect();
             let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
             clips.push(frames_to_tensor(&refs, ch, cw, device)?);
+            if let Some((_, rw, mean)) = self.reference.as_ref().filter(|r| (r.0, r.1) == (e.height, e.width)) {
+                let mean = crop(mean, *rw, y, x, ch, cw);
+                let extra = o.moving_weight as f32;
+                let w: Vec<f32> = frames
+                    .iter()
+                    .flat_map(|f| f.chunks_exact(3).zip(mean.chunks_exact(3)))
+                    .map(|(p, m)| {
+                        let moving = p.iter().zip(m).any(|(a, b)| a.abs_diff(*b) > metrics::MOVING_THRESHOLD);
+                        1.0 + if moving { extra } else { 0.0 }
+                    })
+                    .collect();
+                weights.push(Tensor::from_vec(w, (1, o.clip_frames, 1, ch, cw), device)?);
+            }
         }
-        Tensor::cat(&clips, 0)
+        let clips = Tensor::cat(&clips, 0)?;
+        // Every clip weighted or none (a frame of another size has no reference).
+        let weights = match weights.len() == o.batch_size && o.moving_weight > 0.0 {
+            true => Some(Tensor::cat(&weights, 0)?),
+            false => None,
+        };
+        Ok(TokenizerBatch { clips, weights })
     }
 
     /// One optimiser step; returns (loss, PSNR of the batch in dB).
-    pub fn train_step(&mut self, batch: &Tensor) -> Result<(f32, f64)> {
+    pub fn train_step(&mut self, batch: &TokenizerBatch) -> Result<(f32, f64)> {
         let o = &self.options;
         self.opt.lr = learning_rate(o.lr, self.step, o.warmup_steps, o.steps);
-        let recon = self.model.reconstruct(batch, true)?;
-        let err = (&recon - batch)?;
-        let mse = err.sqr()?.mean_all()?;
-        let loss = (err.abs()?.mean_all()? + (&mse * o.mse_weight)?)?;
+        let recon = self.model.reconstruct(&batch.clips, true)?;
+        let err = (&recon - &batch.clips)?;
+        let sq = err.sqr()?;
+        let mse = sq.mean_all()?;
+        let loss = match &batch.weights {
+            // Weighted means, normalised by the mean weight: the loss keeps its scale.
+            Some(w) => {
+                let norm = w.mean_all()?;
+                let l1 = err.abs()?.broadcast_mul(w)?.mean_all()?.broadcast_div(&norm)?;
+                let l2 = sq.broadcast_mul(w)?.mean_all()?.broadcast_div(&norm)?;
+                (l1 + (l2 * o.mse_weight)?)?
+            }
+            None => (err.abs()?.mean_all()? + (&mse * o.mse_weight)?)?,
+        };
         let grads = loss.backward()?;
         self.opt.step(&grads)?;
         self.step += 1;
