@@ -275,7 +275,7 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         o.lr = lr;
     }
     if let Some(w) = args.moving_weight {
-        if !(w >= 0.0) || !w.is_finite() {
+        if w.is_nan() || w < 0.0 || !w.is_finite() {
             bail!("--moving-weight {w}: a weight is 0 or more");
         }
         o.moving_weight = w;

@@ -44,6 +44,21 @@ fn a_scripted_transfer_succeeds_through_teleop() {
         assert!(!entities.keys().any(|k| k.ends_with(&format!("arms/{arm}/q7"))), "{arm}: {entities:?}");
     }
     assert!(entities.keys().any(|k| k.ends_with("cameras/top")));
+    // The default setup's policy rides along in teleop: its chunks (not
+    // executed), their end-effector paths, the imagined frames, and once
+    // their future has happened the real ones and the scores.
+    let p = &r["policy"];
+    assert!(p["chunks"].as_u64().unwrap() >= 2 && p["executed_chunks"] == 0, "{p:#}");
+    assert!(p["imagined"].as_u64().unwrap() >= 2, "{p:#}");
+    let im = &r["imagination"];
+    assert!(im["scored"].as_u64().unwrap() >= 1, "{im:#}");
+    let h0 = &im["horizon"][0];
+    assert!(h0["count"].as_u64().unwrap() >= 1 && h0["imagined_db"].as_f64().unwrap() > 5.0, "{im:#}");
+    assert!(h0["ceiling_db"].as_f64().is_some() && h0["floor_db"].as_f64().unwrap() > 5.0, "{im:#}");
+    for e in ["policy/ee_path/left", "policy/ee_path/right", "policy/imagined_frame", "policy/real_frame"] {
+        assert!(entities.keys().any(|k| k.ends_with(e)), "{e}: {entities:?}");
+    }
+    assert!(entities.keys().any(|k| k.contains("policy/imagination_psnr/imagined")), "{entities:?}");
 }
 
 #[test]

@@ -229,12 +229,12 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION, imagined_len)?),
         false => None,
     };
+    let stride_ns = config.video.frame_stride as u64 * period_ns(setup);
     // What then really happened, and how the imagination compares.
-    let mut real_out: Option<SlicePublisher<ImaginedHeader>> = match tokenizer.is_some() {
-        true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION_REAL, imagined_len)?),
+    let mut reality = match tokenizer.is_some() {
+        true => Some(Reality::new(bus, imagined_len, &config, period_ns(setup))?),
         false => None,
     };
-    let mut score_out: Publisher<ImaginationScore> = bus.publisher(topic::POLICY_IMAGINATION_SCORE)?;
 
     let (req_tx, req_rx) = mpsc::channel::<Job>();
     let (ans_tx, ans_rx) = mpsc::channel::<anyhow::Result<Done>>();
@@ -283,7 +283,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         schedule.execution().describe()
     );
 
-    let period_ns = (1e9 / setup.control_hz) as u64;
+    let period_ns = period_ns(setup);
     let mut ticker = Ticker::new(setup.control_hz);
     // A lockstep sim takes one step per command and waits while the policy thinks.
     let lockstep = setup.sim.as_ref().is_some_and(|s| !s.realtime);
@@ -302,12 +302,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     let (mut ran_out, mut running) = (0u64, false);
     // Latest inference times, for how early to ask for the next chunk.
     let (mut predict_took, mut imagine_took) = (Duration::ZERO, None::<Duration>);
-    // Imagined futures wait here for the real frames (on the sim's clock in
-    // lockstep, capture times otherwise); then the tokenizer reconstructs them.
-    let stride_ns = config.video.frame_stride as u64 * period_ns;
-    let mut watch = FutureWatch::new(config.video.predict_frames as u64 * period_ns + stride_ns);
-    let mut reconstructing: HashMap<u64, (Arrived, u64)> = HashMap::new();
-    let mut observation_of: HashMap<u64, u64> = HashMap::new();
+    // The sim's step count: the clock imagined and real frames are matched on in lockstep.
     let mut sim_step = 0u64;
 
     while !signals::stop_requested() {
@@ -334,9 +329,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                     episode = Some(st.episode);
                     generation += 1;
                     schedule.clear();
-                    let gave_up = watch.clear();
-                    if gave_up > 0 {
-                        tracing::debug!("{gave_up} imagination(s) of the last episode not scored");
+                    if let Some(r) = reality.as_mut() {
+                        r.clear();
                     }
                     (clock.sent, last_imagine_step, running) = (0, None, false);
                     if lockstep {
@@ -357,14 +351,9 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                     bail!("the policy needs RGB frames; a camera sends {:?}", h.format);
                 }
                 let rgb = to_policy_rgb(sample.bytes(), h, config.image_height, config.image_width);
-                if i == video_index && real_out.is_some() {
+                if let (true, Some(r)) = (i == video_index, reality.as_mut()) {
                     let t = if lockstep { sim_step * period_ns } else { h.header.timestamp_ns };
-                    for a in watch.frame(t, &rgb) {
-                        let frames = std::iter::once(a.observed.clone()).chain(a.real.iter().cloned()).collect();
-                        req_tx.send(Job::Reconstruct { id: a.id, frames }).context("the inference thread ended")?;
-                        let obs_ns = observation_of.remove(&a.id).unwrap_or(0);
-                        reconstructing.insert(a.id, (a, obs_ns));
-                    }
+                    r.frame(t, &rgb, &req_tx)?;
                 }
                 *slot = Some(rgb);
                 frame_times[i] = h.header.timestamp_ns;
@@ -379,11 +368,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             let answer = match done? {
                 Done::Inferred(a) => a,
                 Done::Reconstructed { id, frames } => {
-                    if let (Some((a, obs_ns)), Some(out)) = (reconstructing.remove(&id), real_out.as_mut()) {
-                        let scores = HorizonScores::of(&a, (!frames.is_empty()).then_some(frames.as_slice()));
-                        let real: Vec<&[u8]> = a.real.iter().map(|f| f.as_slice()).collect();
-                        publish_frames(out, &real, obs_ns, stride_ns, config.image_height, config.image_width)?;
-                        score_out.publish(ImaginationScore::new(obs_ns, stride_ns, &(&scores).into()))?;
+                    if let Some(r) = reality.as_mut() {
+                        r.reconstructed(id, &frames)?;
                     }
                     continue;
                 }
@@ -396,15 +382,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             if let (Some(out), Some(imagined)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
                 let refs: Vec<&[u8]> = imagined.iter().map(|f| f.as_slice()).collect();
                 publish_frames(out, &refs, answer.observation_ns, stride_ns, config.image_height, config.image_width)?;
-                if let Some(observed) = answer.observed.clone() {
-                    let (id, arrived) = watch.imagined(answer.watch_t, stride_ns, observed, imagined.clone());
-                    observation_of.insert(id, answer.observation_ns);
-                    for a in arrived {
-                        let frames = std::iter::once(a.observed.clone()).chain(a.real.iter().cloned()).collect();
-                        req_tx.send(Job::Reconstruct { id: a.id, frames }).context("the inference thread ended")?;
-                        let obs_ns = observation_of.remove(&a.id).unwrap_or(0);
-                        reconstructing.insert(a.id, (a, obs_ns));
-                    }
+                if let (Some(r), Some(observed)) = (reality.as_mut(), answer.observed.clone()) {
+                    r.imagined(&answer, observed, imagined.clone(), &req_tx)?;
                 }
             }
             match answer.imagine {
@@ -526,6 +505,93 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
 /// Full attention lets the actions see the video tokens: every chunk denoises both.
 fn policy_needs_video(c: &foresight_core::policy::PolicyConfig) -> bool {
     c.attention == foresight_core::policy::AttentionMask::Full
+}
+
+fn period_ns(setup: &Setup) -> u64 {
+    (1e9 / setup.control_hz) as u64
+}
+
+/// Imagination against reality: imagined frames wait in a [`FutureWatch`]
+/// for the real ones (times on the sim's step clock in lockstep, capture
+/// times otherwise); the inference thread reconstructs the real future
+/// through the tokenizer, and the scores and real frames go out beside the
+/// imagination.
+struct Reality {
+    watch: FutureWatch,
+    /// Imaginations whose future has arrived, waiting for the reconstruction,
+    /// with their observation's wall time (their bus messages' key).
+    reconstructing: HashMap<u64, (Arrived, u64)>,
+    observation_ns: HashMap<u64, u64>,
+    real_out: SlicePublisher<ImaginedHeader>,
+    score_out: Publisher<ImaginationScore>,
+    stride_ns: u64,
+    size: (usize, usize),
+}
+
+impl Reality {
+    fn new(
+        bus: &Bus,
+        strip_len: usize,
+        c: &foresight_core::policy::PolicyConfig,
+        period_ns: u64,
+    ) -> anyhow::Result<Self> {
+        let stride_ns = c.video.frame_stride as u64 * period_ns;
+        Ok(Self {
+            watch: FutureWatch::new(c.video.predict_frames as u64 * period_ns + stride_ns),
+            reconstructing: HashMap::new(),
+            observation_ns: HashMap::new(),
+            real_out: bus.slice_publisher(topic::POLICY_IMAGINATION_REAL, strip_len)?,
+            score_out: bus.publisher(topic::POLICY_IMAGINATION_SCORE)?,
+            stride_ns,
+            size: (c.image_height, c.image_width),
+        })
+    }
+
+    /// A new episode: what is pending will not happen.
+    fn clear(&mut self) {
+        let gave_up = self.watch.clear();
+        if gave_up > 0 {
+            tracing::debug!("{gave_up} imagination(s) of the last episode not scored");
+        }
+        self.observation_ns.clear();
+    }
+
+    fn imagined(
+        &mut self,
+        answer: &Answer,
+        observed: Vec<u8>,
+        frames: Vec<Vec<u8>>,
+        jobs: &mpsc::Sender<Job>,
+    ) -> anyhow::Result<()> {
+        let (id, arrived) = self.watch.imagined(answer.watch_t, self.stride_ns, observed, frames);
+        self.observation_ns.insert(id, answer.observation_ns);
+        self.reconstruct(arrived, jobs)
+    }
+
+    fn frame(&mut self, t: u64, rgb: &[u8], jobs: &mpsc::Sender<Job>) -> anyhow::Result<()> {
+        let arrived = self.watch.frame(t, rgb);
+        self.reconstruct(arrived, jobs)
+    }
+
+    fn reconstruct(&mut self, arrived: Vec<Arrived>, jobs: &mpsc::Sender<Job>) -> anyhow::Result<()> {
+        for a in arrived {
+            let frames = std::iter::once(a.observed.clone()).chain(a.real.iter().cloned()).collect();
+            jobs.send(Job::Reconstruct { id: a.id, frames }).context("the inference thread ended")?;
+            let obs_ns = self.observation_ns.remove(&a.id).unwrap_or(0);
+            self.reconstructing.insert(a.id, (a, obs_ns));
+        }
+        Ok(())
+    }
+
+    /// The reconstruction came back (empty without one): score and publish.
+    fn reconstructed(&mut self, id: u64, frames: &[Vec<u8>]) -> anyhow::Result<()> {
+        let Some((a, obs_ns)) = self.reconstructing.remove(&id) else { return Ok(()) };
+        let scores = HorizonScores::of(&a, (!frames.is_empty()).then_some(frames));
+        let real: Vec<&[u8]> = a.real.iter().map(|f| f.as_slice()).collect();
+        publish_frames(&mut self.real_out, &real, obs_ns, self.stride_ns, self.size.0, self.size.1)?;
+        self.score_out.publish(ImaginationScore::new(obs_ns, self.stride_ns, &(&scores).into()))?;
+        Ok(())
+    }
 }
 
 /// Raw joint targets per action, and the imagined frames (RGB) when there are any.
