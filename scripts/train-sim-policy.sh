@@ -1,0 +1,112 @@
+#!/usr/bin/env bash
+# The recipe of the shipped simulated transfer-cube policy, end to end and
+# resumable (run it again after a stop: each stage continues where it was):
+#
+#   1. record   EPISODES scripted demonstrations with the recorder (LeRobotDataset v3)
+#   2. tokenizer  train the video tokenizer on all of them (whole frames)
+#   3. tokens   cache the video tokens at the policy's image size
+#   4. policy   train in rounds of EVAL_EVERY steps; after each round evaluate
+#               in the sim (lockstep, held-out seeds) and keep the best
+#
+# Everything goes under $WORK (default /var/cache/foresight/sim-policy), outside
+# the repository; progress is in $WORK/progress.tsv. Run it under `nice`:
+#
+#   nice scripts/train-sim-policy.sh              # the recipe
+#   ABLATION=1 nice scripts/train-sim-policy.sh   # the same without video prediction
+#   STAGES="record tokenizer" scripts/train-sim-policy.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+WORK=${WORK:-/var/cache/foresight/sim-policy}
+EPISODES=${EPISODES:-50}
+POLICY_CONFIG=${POLICY_CONFIG:-assets/policy/recipes/sim-cube.json}
+TOKENIZER_CONFIG=${TOKENIZER_CONFIG:-assets/tokenizer/recipes/sim-cube.json}
+TOKENIZER_STEPS=${TOKENIZER_STEPS:-2500}
+POLICY_STEPS=${POLICY_STEPS:-20000}
+EVAL_EVERY=${EVAL_EVERY:-2000}
+EVAL_EPISODES=${EVAL_EPISODES:-10}
+STAGES=${STAGES:-record tokenizer tokens policy}
+RUN=policy
+[ -n "${ABLATION:-}" ] && RUN=policy-no-video
+
+mkdir -p "$WORK"
+target_dir=$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')
+bin=${FORESIGHT_BIN:-$target_dir/release/foresight}
+if [ ! -x "$bin" ]; then
+  scripts/bootstrap.sh
+  cargo build --release -p foresight
+fi
+log() { printf '%s\t%s\n' "$(date -u +%FT%TZ)" "$*" | tee -a "$WORK/progress.tsv"; }
+want() { [[ " $STAGES " == *" $1 "* ]]; }
+
+# 1. Demonstrations: the scripted operator, seeds 0 … EPISODES-1, 240×320.
+data=$WORK/data
+if want record; then
+  have=$(python3 -c "import json; print(json.load(open('$data/meta/info.json'))['total_episodes'])" 2>/dev/null || echo 0)
+  if [ "$have" -lt "$EPISODES" ]; then
+    # A partial recording would repeat seeds when appended to: start again.
+    rm -rf "$data"
+    sed -e 's/^crf = .*/crf = 18/' -e 's/^name = "sim-transfer-cube-small"/name = "sim-policy-recording"/' \
+      assets/setups/sim-transfer-cube-small.toml >"$WORK/record-setup.toml"
+    log record "$EPISODES episodes"
+    "$bin" run --setup "$WORK/record-setup.toml" --headless --record "$data" --episodes "$EPISODES" \
+      --report "$WORK/record-report.json"
+  fi
+  "$bin" dataset verify "$data"
+  log record done "$("$bin" dataset info "$data" | awk "NR == 1")"
+fi
+
+# 2. The tokenizer, on every episode's whole frames at the policy's size.
+tok=$WORK/tokenizer
+size=$(python3 -c "import json; c=json.load(open('$POLICY_CONFIG')); print(f\"{c['image_height']}x{c['image_width']}\")")
+if want tokenizer; then
+  resume=()
+  [ -f "$tok/training.json" ] && resume=(--resume)
+  done_steps=$(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])" 2>/dev/null || echo 0)
+  if [ "$done_steps" -lt "$TOKENIZER_STEPS" ]; then
+    log tokenizer "from step $done_steps to $TOKENIZER_STEPS"
+    # Whole frames at the policy's size, clips of 9, moving pixels weighted 11×.
+    "$bin" tokenizer train --dataset "$data" --config "$TOKENIZER_CONFIG" --out "$tok" --steps "$TOKENIZER_STEPS" \
+      --frame-size "$size" --crop "$size" --batch-size 2 --lr 2e-3 --moving-weight 10 \
+      --held-out 1 --checkpoint-every 250 "${resume[@]}"
+  fi
+  "$bin" tokenizer eval --checkpoint "$tok" --dataset "$data" --json | tee "$WORK/tokenizer-eval.json"
+  log tokenizer done "$(cat "$WORK/tokenizer-eval.json")"
+fi
+
+# 3. The policy's video-token targets.
+tokens=$WORK/tokens
+if want tokens && [ -z "${ABLATION:-}" ] && [ ! -f "$tokens/.done" ]; then
+  log tokens encoding
+  "$bin" tokenizer encode --checkpoint "$tok" --dataset "$data" --policy "$POLICY_CONFIG" --out "$tokens"
+  touch "$tokens/.done"
+fi
+
+# 4. The policy, evaluated every EVAL_EVERY steps; the best checkpoint kept.
+ckpt=$WORK/$RUN
+best=$WORK/$RUN-best
+if want policy; then
+  token_args=(--tokens "$tokens")
+  [ -n "${ABLATION:-}" ] && token_args=()
+  while :; do
+    step=$(python3 -c "import json; print(json.load(open('$ckpt/training.json'))['step'])" 2>/dev/null || echo 0)
+    [ "$step" -ge "$POLICY_STEPS" ] && break
+    next=$((step + EVAL_EVERY))
+    [ "$next" -gt "$POLICY_STEPS" ] && next=$POLICY_STEPS
+    if [ "$step" -eq 0 ]; then
+      "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$next" "${token_args[@]}"
+    else
+      "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$next" "${token_args[@]}"
+    fi
+    [ -z "${ABLATION:-}" ] && ln -sfn "$tok" "$ckpt/tokenizer"
+    "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ckpt" --episodes "$EVAL_EPISODES" \
+      --imagine-hz 0 --report "$WORK/$RUN-eval-$next.json" >/dev/null 2>&1 || true
+    rate=$(python3 -c "import json; print(json.load(open('$WORK/$RUN-eval-$next.json'))['task']['success_rate'])" 2>/dev/null || echo 0)
+    best_rate=$(cat "$best/success_rate" 2>/dev/null || echo -1)
+    log "$RUN" "step $next success $rate (best $best_rate)"
+    if python3 -c "import sys; sys.exit(0 if float('$rate') > float('$best_rate') else 1)"; then
+      rm -rf "$best.tmp" && cp -rL "$ckpt" "$best.tmp" && echo "$rate" >"$best.tmp/success_rate"
+      rm -rf "$best" && mv "$best.tmp" "$best"
+    fi
+  done
+fi
