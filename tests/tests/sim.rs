@@ -133,6 +133,7 @@ fn recording_the_sim_makes_one_episode_per_demonstration_on_the_sim_clock() {
     let log = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{log}");
     assert!(log.contains("frames it missed per camera: top 0"), "{log}");
+    assert!(log.contains("sim steps recorded without their own frame: 0"), "{log}");
     let r = read_json(&report);
     assert_eq!(r["recording"]["episodes_saved"], 1, "{:#}", r["recording"]);
     let out =
@@ -147,6 +148,13 @@ fn recording_the_sim_makes_one_episode_per_demonstration_on_the_sim_clock() {
     assert_eq!(i["tasks"][0], "pick up the cube with the right arm and hand it to the left arm");
     let state = &i["features"];
     assert!(state.as_array().unwrap().iter().any(|f| f == "observation.images.top"), "{state}");
+    // Each row is its own step: the scripted trajectory moves every step, so
+    // no state or action repeats the row before (reading the bus in batches
+    // once gave a batch's rows the newest state and action).
+    let rows = foresight_data::v3::Dataset::open(&dir).unwrap().rows(0).unwrap();
+    let repeats = |v: &[f32]| v.chunks(14).zip(v.chunks(14).skip(1)).filter(|(a, b)| a == b).count();
+    assert_eq!(repeats(&rows.state), 0, "repeated states");
+    assert!(repeats(&rows.action) <= 2, "repeated actions: {}", repeats(&rows.action));
     // Joints named and the robot typed as ALOHA's own datasets are, for LeRobot's tools.
     let info = read_json(&dir.join("meta/info.json"));
     assert_eq!(info["robot_type"], "aloha");

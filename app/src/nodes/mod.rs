@@ -8,6 +8,7 @@ mod leader;
 pub mod policy;
 pub mod recorder;
 mod sim;
+mod sim_rows;
 
 use std::path::Path;
 

@@ -24,6 +24,8 @@ use foresight_data::v3::{CameraSpec, DatasetSpec, DatasetWriter, EpisodeRecorder
 use foresight_data::video::VideoSettings;
 use foresight_drivers::sim::EPISODE_STEPS;
 
+use super::sim_rows::{SimRow, SimRows};
+
 use crate::signals;
 
 pub const ENV_DIR: &str = "FORESIGHT_RECORD_DIR";
@@ -146,6 +148,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         Some(_) => Some(SimEpisodes::new(bus, setup.control_hz)?),
         None => None,
     };
+    // A simulated episode's rows, each step with its own states, frames and action.
+    let mut sim_rows = SimRows::new(arms.len(), cameras.len());
     // A simulated task names itself unless the setup says otherwise.
     let mut task = match &setup.sim {
         Some(s) if r.task == foresight_core::setup::RecorderSpec::default().task => s.task.description().to_string(),
@@ -209,7 +213,11 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         match &mut phase {
             Phase::Resetting { until } => {
                 wake.wait(Duration::from_millis(10));
-                drain(&mut cameras, &mut arms)?;
+                match sim.is_some() {
+                    // The next episode's first step must still be queued when it begins.
+                    true => feed(&mut sim_rows, &mut cameras, &mut arms)?,
+                    false => drain(&mut cameras, &mut arms)?,
+                }
                 let started = opts.episodes.map_or(0, |_| saved as usize + usize::from(saving.is_some()));
                 let enough = opts.episodes.is_some_and(|n| started >= n as usize) || target_reached;
                 if stop_after || enough {
@@ -218,6 +226,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                     Some(s) => s.next_episode_began()?,
                     None => Instant::now() >= *until,
                 } {
+                    sim_rows.reset();
                     let ep = writer.lock().expect("writer").begin(&task)?;
                     tracing::info!("recording episode {} ({task})", ep.index);
                     // Sim rows are stamped with the sim's clock, from 0.
@@ -233,10 +242,28 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                 let mut sim_over = false;
                 let rows = if let Some(s) = sim.as_mut() {
                     wake.wait(Duration::from_millis(5));
+                    // Statuses first: every message of their steps is queued by then.
                     let (steps, over) = s.steps()?;
                     sim_over = over;
-                    drain(&mut cameras, &mut arms)?;
-                    steps.into_iter().map(|t| (t, None)).collect()
+                    feed(&mut sim_rows, &mut cameras, &mut arms)?;
+                    let period = s.period_ns;
+                    let mut done: Vec<SimRow> = steps
+                        .iter()
+                        .filter_map(|st| {
+                            sim_rows.step(st.step as u64 * period, st.header.timestamp_ns, st.header.publish_ns)
+                        })
+                        .collect();
+                    if over {
+                        done.extend(sim_rows.finish());
+                    }
+                    for row in done {
+                        let images: Vec<&[u8]> = row.images.iter().map(|f| f.as_slice()).collect();
+                        if let Err(e) = ep.add_frame(row.t_ns, &row.state, &row.action, &images) {
+                            failed = Some(format!("{e:#}"));
+                            break;
+                        }
+                    }
+                    Vec::new()
                 } else if cameras.is_empty() {
                     ticker.wait();
                     drain(&mut cameras, &mut arms)?;
@@ -356,8 +383,12 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     let drops: Vec<String> =
         spec.cameras.iter().zip(&cameras).map(|(c, s)| format!("{} {}", c.name, s.frames.stats().drops())).collect();
     tracing::info!(
-        "recorder stopped: {saved} episodes saved in this run; frames it missed per camera: {}",
-        drops.join(", ")
+        "recorder stopped: {saved} episodes saved in this run; frames it missed per camera: {}{}",
+        drops.join(", "),
+        match sim.is_some() {
+            true => format!("; sim steps recorded without their own frame: {}", sim_rows.missed_frames),
+            false => String::new(),
+        }
     );
     Ok(())
 }
@@ -438,6 +469,25 @@ fn images(cameras: &[Camera]) -> Option<Vec<&[u8]>> {
     cameras.iter().map(|c| c.latest.as_deref()).collect()
 }
 
+/// Everything queued for the sim's rows.
+fn feed(rows: &mut SimRows, cameras: &mut [Camera], arms: &mut [Arm]) -> anyhow::Result<()> {
+    for (i, a) in arms.iter_mut().enumerate() {
+        while let Some(s) = a.states.try_recv()? {
+            a.state = Some(s.positions().to_vec());
+            rows.state(i, s);
+        }
+        while let Some(c) = a.commands.try_recv()? {
+            rows.command(i, c);
+        }
+    }
+    for (i, c) in cameras.iter_mut().enumerate() {
+        while let Some(f) = c.frames.try_recv()? {
+            rows.frame(i, f.header().header.timestamp_ns, f.bytes().to_vec());
+        }
+    }
+    Ok(())
+}
+
 /// A simulated setup's episodes: one recorded episode per sim episode, one
 /// row per sim step, stamped with the sim's clock (steps × period), so the
 /// data is right however fast or slow the sim runs.
@@ -485,9 +535,9 @@ impl SimEpisodes {
         Ok(false)
     }
 
-    /// Sim times of the steps taken since the last call, and whether the
+    /// The statuses of the steps taken since the last call, and whether the
     /// episode is over (all its steps, or the sim moved on).
-    fn steps(&mut self) -> anyhow::Result<(Vec<u64>, bool)> {
+    fn steps(&mut self) -> anyhow::Result<(Vec<SimStatus>, bool)> {
         let mut out = Vec::new();
         while let Some(s) = self.next()? {
             if Some(s.episode) != self.current {
@@ -496,7 +546,7 @@ impl SimEpisodes {
                 return Ok((out, true));
             }
             if s.step > self.last_step {
-                out.push(s.step as u64 * self.period_ns);
+                out.push(s);
                 self.last_step = s.step;
             }
             if s.step as usize > EPISODE_STEPS {

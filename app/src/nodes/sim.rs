@@ -200,6 +200,8 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
                 result?;
             }
         }
+        // The step's stamp, as on its states and frame: the recorder pairs them on it.
+        status.header.timestamp_ns = stamp;
         status_out.publish(status)?;
     }
     tracing::info!("sim `{}` stopped", spec.name.get_ref());
