@@ -70,6 +70,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     if args.episodes == 0 {
         anyhow::bail!("--episodes 0: nothing to evaluate");
     }
+    if args.execute_actions == Some(0) {
+        anyhow::bail!("--execute-actions 0: each chunk must run at least one action (absent: the whole chunk)");
+    }
+    if let Some(k) = args.temporal_ensemble.filter(|k| k.is_nan() || *k < 0.0 || k.is_infinite()) {
+        anyhow::bail!("--temporal-ensemble {k}: the weights' exponent is 0 or more (ACT uses 0.01)");
+    }
     let policy = std::path::absolute(&args.policy).with_context(|| format!("--policy {}", args.policy.display()))?;
     foresight_core::policy::checkpoint::read_config(&policy).with_context(|| format!("policy {}", policy.display()))?;
     let text = std::fs::read_to_string(&args.setup)

@@ -86,3 +86,22 @@ fn shared_memory_too_small() {
     assert!(setup.processes().is_empty(), "nothing half-started: {:?}", setup.processes());
     assert!(setup.shm_files().is_empty());
 }
+
+#[test]
+fn eval_needs_a_sim_and_a_policy_and_an_execution_that_makes_sense() {
+    let eval = |args: &[&str]| {
+        let out = Command::new(bin()).arg("eval").args(args).output().unwrap();
+        (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let policy = root().join("assets/policy/sim-tiny");
+    let standin = root().join("assets/setups/standin.toml");
+    let (code, log) = eval(&["--setup", standin.to_str().unwrap(), "--policy", policy.to_str().unwrap()]);
+    assert_one_line_error(code, &log, "eval needs a simulated setup ([sim]); this one has none");
+    let sim = root().join("assets/setups/sim-transfer-cube.toml");
+    let (code, log) = eval(&["--setup", sim.to_str().unwrap(), "--policy", "/nonexistent/ckpt"]);
+    assert_eq!(code, Some(2), "{log}");
+    assert!(log.contains("/nonexistent/ckpt") && log.contains("config.json"), "names the checkpoint: {log}");
+    let (code, log) =
+        eval(&["--setup", sim.to_str().unwrap(), "--policy", policy.to_str().unwrap(), "--execute-actions", "0"]);
+    assert_one_line_error(code, &log, "--execute-actions 0: each chunk must run at least one action");
+}
