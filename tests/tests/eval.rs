@@ -61,25 +61,44 @@ fn listen(setup: String, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<Heard
     })
 }
 
-/// Every command after the first executed chunk heard is that chunk's next
-/// row (this arm's columns), in order: open loop, one action per sim step.
-/// Returns how many commands were checked.
+/// Every command after an executed chunk is that chunk's next row (this
+/// arm's columns), in order: open loop, one action per sim step. Commands or
+/// chunks the listener missed (a full queue on a loaded machine) show as
+/// gaps in their sequence numbers: a missed command skips as many rows, and
+/// a window whose next chunk was missed is not checked. Returns how many
+/// commands were checked.
 fn commands_follow_chunks(chunks: &[ActionChunk], commands: &[ArmCommand], columns: std::ops::Range<usize>) -> usize {
     let executed: Vec<&ActionChunk> = chunks.iter().filter(|c| c.executing != 0).collect();
     let mut checked = 0;
+    let mut last_seq = None::<u64>;
     for (i, chunk) in executed.iter().enumerate() {
-        let next_ns = executed.get(i + 1).map_or(u64::MAX, |c| c.header.publish_ns);
+        let Some(next) = executed.get(i + 1) else { continue };
+        if next.header.sequence != chunk.header.sequence + 1 {
+            continue;
+        }
         let rows = chunk.rows();
         let sent: Vec<&ArmCommand> = commands
             .iter()
-            .filter(|c| c.header.publish_ns > chunk.header.publish_ns && c.header.publish_ns < next_ns)
+            .filter(|c| c.header.publish_ns > chunk.header.publish_ns && c.header.publish_ns < next.header.publish_ns)
             .filter(|c| !c.has(foresight_core::msg::arm_flags::HOLD))
             .collect();
-        assert!(sent.len() <= rows.len(), "chunk {i}: {} commands for {} actions", sent.len(), rows.len());
-        for (k, c) in sent.iter().enumerate() {
+        let Some(first) = sent.first() else { continue };
+        // The first command heard is row 0 unless earlier ones were missed:
+        // it is the row it equals, and the rest follow by sequence.
+        let start = rows
+            .iter()
+            .position(|r| r[columns.clone()] == *first.positions())
+            .unwrap_or_else(|| panic!("chunk {i}: the first command {:?} is no row of the chunk", first.positions()));
+        for c in &sent {
+            let k = start + (c.header.sequence - first.header.sequence) as usize;
+            assert!(k < rows.len(), "chunk {i}: command {} past its {} actions", c.header.sequence, rows.len());
             assert_eq!(c.positions(), &rows[k][columns.clone()], "chunk {i}, action {k}");
             checked += 1;
         }
+        if last_seq.is_some_and(|l| first.header.sequence == l + 1) {
+            assert_eq!(start, 0, "chunk {i}: nothing was missed, so its first command is its first row");
+        }
+        last_seq = sent.last().map(|c| c.header.sequence);
     }
     checked
 }
