@@ -52,31 +52,31 @@ impl RrdLog {
     /// in one strip at the observation's time under `policy/imagined`, and
     /// each frame at the time it imagines under `policy/imagined_frame`.
     pub fn imagined(&self, h: &foresight_core::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
-        let (w, ht, n) = (h.width as usize, h.height as usize, h.frames as usize);
-        if rgb.len() < n * w * ht * 3 || n == 0 {
-            anyhow::bail!("an imagined-frames sample has {} bytes for {n} frames of {w}×{ht}", rgb.len());
-        }
-        let frames: Vec<&[u8]> = rgb.chunks(w * ht * 3).take(n).collect();
-        self.strip("policy/imagined", h.observation_ns, w, ht, &frames)?;
-        for (i, frame) in frames.iter().enumerate() {
-            self.at(h.observation_ns + (i as u64 + 1) * h.frame_period_ns);
-            self.rec.log("policy/imagined_frame", &rerun::Image::from_rgb24(frame.to_vec(), [w as u32, ht as u32]))?;
-        }
-        Ok(())
+        self.future_frames(h, rgb, "policy/imagined", "policy/imagined_frame")
     }
 
-    /// The real frames at an imagination's times: a strip beside the imagined
-    /// one, and each frame at its own time beside `policy/imagined_frame`.
+    /// The real frames at an imagination's times, the same way beside it:
+    /// `policy/real_future` and `policy/real_frame`.
     pub fn real_future(&self, h: &foresight_core::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
+        self.future_frames(h, rgb, "policy/real_future", "policy/real_frame")
+    }
+
+    fn future_frames(
+        &self,
+        h: &foresight_core::msg::ImaginedHeader,
+        rgb: &[u8],
+        strip: &str,
+        each: &str,
+    ) -> anyhow::Result<()> {
         let (w, ht, n) = (h.width as usize, h.height as usize, h.frames as usize);
         if rgb.len() < n * w * ht * 3 || n == 0 {
-            anyhow::bail!("a real-future sample has {} bytes for {n} frames of {w}×{ht}", rgb.len());
+            anyhow::bail!("a `{strip}` sample has {} bytes for {n} frames of {w}×{ht}", rgb.len());
         }
         let frames: Vec<&[u8]> = rgb.chunks(w * ht * 3).take(n).collect();
-        self.strip("policy/real_future", h.observation_ns, w, ht, &frames)?;
+        self.strip(strip, h.observation_ns, w, ht, &frames)?;
         for (i, frame) in frames.iter().enumerate() {
             self.at(h.observation_ns + (i as u64 + 1) * h.frame_period_ns);
-            self.rec.log("policy/real_frame", &rerun::Image::from_rgb24(frame.to_vec(), [w as u32, ht as u32]))?;
+            self.rec.log(each, &rerun::Image::from_rgb24(frame.to_vec(), [w as u32, ht as u32]))?;
         }
         Ok(())
     }
@@ -95,14 +95,15 @@ impl RrdLog {
             if let Some(c) = s.ceiling_db.get(i) {
                 self.scalar("policy/imagination_psnr/ceiling", t, *c)?;
             }
-            if let Some(m) = s.imagined_moving_db[i] {
-                self.scalar("policy/imagination_psnr_moving/imagined", t, m)?;
-            }
-            if let Some(m) = s.floor_moving_db[i] {
-                self.scalar("policy/imagination_psnr_moving/floor", t, m)?;
-            }
-            if let Some(Some(m)) = s.ceiling_moving_db.get(i) {
-                self.scalar("policy/imagination_psnr_moving/ceiling", t, *m)?;
+            let moving = [
+                ("imagined", s.imagined_moving_db.get(i)),
+                ("floor", s.floor_moving_db.get(i)),
+                ("ceiling", s.ceiling_moving_db.get(i)),
+            ];
+            for (name, v) in moving {
+                if let Some(Some(v)) = v {
+                    self.scalar(&format!("policy/imagination_psnr_moving/{name}"), t, *v)?;
+                }
             }
         }
         Ok(())

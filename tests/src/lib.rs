@@ -157,6 +157,21 @@ pub fn wait_output(child: Child, timeout: Duration) -> Output {
     }
 }
 
+/// The `mode …` events of a run's report, in order.
+pub fn mode_events(report: &serde_json::Value) -> Vec<String> {
+    report["events"]
+        .as_array()
+        .map(|events| {
+            events
+                .iter()
+                .filter_map(|e| e["what"].as_str())
+                .filter(|w| w.starts_with("mode "))
+                .map(str::to_string)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
 pub fn read_json(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).unwrap()

@@ -21,6 +21,19 @@ fn tiny_policy() -> PathBuf {
     root().join("assets/policy/sim-tiny")
 }
 
+/// `foresight eval` of the shipped tiny policy on `setup`, not waited for.
+fn spawn_eval(setup: &TestSetup, args: &[&str], report: &std::path::Path) -> std::process::Child {
+    Command::new(bin())
+        .args(["eval", "--setup", setup.path.to_str().unwrap(), "--policy", tiny_policy().to_str().unwrap()])
+        .args(args)
+        .arg("--report")
+        .arg(report)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
 /// Chunks and the two followers' commands as published, with their publish times.
 #[derive(Default)]
 struct Heard {
@@ -110,14 +123,8 @@ fn eval_plays_fresh_episodes_on_its_own_seeds_and_the_followers_get_the_chunks()
     let report = setup.file("eval.json");
     let stop = Arc::new(AtomicBool::new(false));
     let listener = listen(format!("{}-eval", setup.name), stop.clone());
-    let child = Command::new(bin())
-        .args(["eval", "--setup", setup.path.to_str().unwrap(), "--policy", tiny_policy().to_str().unwrap()])
-        .args(["--episodes", "2", "--imagine-hz", "0", "--report", report.to_str().unwrap()])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = wait_output(child, Duration::from_secs(300));
+    let out =
+        wait_output(spawn_eval(&setup, &["--episodes", "2", "--imagine-hz", "0"], &report), Duration::from_secs(300));
     stop.store(true, Ordering::SeqCst);
     let heard = listener.join().unwrap();
     let log = String::from_utf8_lossy(&out.stderr);
@@ -140,14 +147,12 @@ fn eval_plays_fresh_episodes_on_its_own_seeds_and_the_followers_get_the_chunks()
     // The chunk has 20 actions: 21 chunks per 401-step episode, executed open loop.
     let p = &r["policy"];
     assert!(p["executed_chunks"].as_u64().unwrap() >= 42, "{p:#}");
-    let modes: Vec<&str> = r["events"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|e| e["what"].as_str())
-        .filter(|w| w.starts_with("mode "))
-        .collect();
-    assert_eq!(modes, ["mode policy", "mode hold"], "the policy drives from the first step: {:#}", r["events"]);
+    assert_eq!(
+        mode_events(&r),
+        ["mode policy", "mode hold"],
+        "the policy drives from the first step: {:#}",
+        r["events"]
+    );
 
     // What the followers were told is the chunks' rows, in order, joint for joint.
     let left = commands_follow_chunks(&heard.chunks, &heard.left, 0..7);
@@ -158,14 +163,7 @@ fn eval_plays_fresh_episodes_on_its_own_seeds_and_the_followers_get_the_chunks()
 /// One evaluated episode: its report.
 fn eval_once(setup: &TestSetup, report: &str) -> serde_json::Value {
     let report = setup.file(report);
-    let child = Command::new(bin())
-        .args(["eval", "--setup", setup.path.to_str().unwrap(), "--policy", tiny_policy().to_str().unwrap()])
-        .args(["--episodes", "1", "--seed", "7", "--report", report.to_str().unwrap()])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = wait_output(child, Duration::from_secs(300));
+    let out = wait_output(spawn_eval(setup, &["--episodes", "1", "--seed", "7"], &report), Duration::from_secs(300));
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     read_json(&report)
 }

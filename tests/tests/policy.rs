@@ -108,14 +108,7 @@ fn a_trained_policy_predicts_resumes_and_drives_the_followers() {
     assert!(chunks >= 3, "{:#}", r["policy"]);
     let p50 = r["policy"]["inference_ms"]["p50"].as_f64().unwrap();
     assert!(p50 > 0.0 && p50 < 2000.0, "{:#}", r["policy"]);
-    let modes: Vec<&str> = r["events"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter_map(|e| e["what"].as_str())
-        .filter(|w| w.starts_with("mode "))
-        .collect();
-    assert_eq!(modes, ["mode policy", "mode estop", "mode policy", "mode hold"], "{:#}", r["events"]);
+    assert_eq!(mode_events(&r), ["mode policy", "mode estop", "mode policy", "mode hold"], "{:#}", r["events"]);
     let acks = r["events"].as_array().unwrap().iter().filter(|e| e["what"] == "follower e-stopped").count();
     assert_eq!(acks, 2, "both followers acknowledge the e-stop: {:#}", r["events"]);
 }
