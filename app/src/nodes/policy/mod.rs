@@ -9,7 +9,6 @@
 //! policy mode; in teleop they are only shown. A sim's new episode starts
 //! the policy afresh.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -19,15 +18,13 @@ use candle_core::{Device, Tensor};
 use foresight_core::bus::{topic, Bus, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
 use foresight_core::clock::{now_ns, Ticker};
 use foresight_core::msg::{
-    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginationScore, ImaginedHeader, Mode, PixelFormat,
-    SimStatus,
+    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat, SimStatus,
 };
-use foresight_core::policy::imagination::{Arrived, FutureWatch, HorizonScores};
 use foresight_core::policy::train::{resize_rgb, shifted_chw};
 use foresight_core::policy::{ActionSchedule, Noise, Observation, Policy};
 use foresight_core::setup::{PolicySpec, Setup};
 use foresight_core::tokenizer::imagine::{check_compatible, current_codes, imagined_frames};
-use foresight_core::tokenizer::patching::{frames_to_tensor, tensor_to_frames};
+use foresight_core::tokenizer::patching::tensor_to_frames;
 use foresight_core::tokenizer::VideoTokenizer;
 use foresight_core::{seeded, stats};
 use foresight_drivers::sim::EPISODE_STEPS;
@@ -35,6 +32,9 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::signals;
+
+mod reality;
+use reality::{publish_frames, reconstruct, Reality};
 
 /// Overrides the setup's `[policy] checkpoint` (set by `foresight run --policy DIR`).
 pub const ENV_CHECKPOINT: &str = "FORESIGHT_POLICY_CHECKPOINT";
@@ -229,10 +229,11 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION, imagined_len)?),
         false => None,
     };
-    let stride_ns = config.video.frame_stride as u64 * period_ns(setup);
+    let period_ns = (1e9 / setup.control_hz) as u64;
+    let stride_ns = config.video.frame_stride as u64 * period_ns;
     // What then really happened, and how the imagination compares.
     let mut reality = match tokenizer.is_some() {
-        true => Some(Reality::new(bus, imagined_len, &config, period_ns(setup))?),
+        true => Some(Reality::new(bus, imagined_len, &config, period_ns, stride_ns)?),
         false => None,
     };
 
@@ -283,7 +284,6 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         schedule.execution().describe()
     );
 
-    let period_ns = period_ns(setup);
     let mut ticker = Ticker::new(setup.control_hz);
     // A lockstep sim takes one step per command and waits while the policy thinks.
     let lockstep = setup.sim.as_ref().is_some_and(|s| !s.realtime);
@@ -365,7 +365,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             }
         }
         while let Ok(done) = ans_rx.try_recv() {
-            let answer = match done? {
+            let mut answer = match done? {
                 Done::Inferred(a) => a,
                 Done::Reconstructed { id, frames } => {
                     if let Some(r) = reality.as_mut() {
@@ -382,8 +382,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
             if let (Some(out), Some(imagined)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
                 let refs: Vec<&[u8]> = imagined.iter().map(|f| f.as_slice()).collect();
                 publish_frames(out, &refs, answer.observation_ns, stride_ns, config.image_height, config.image_width)?;
-                if let (Some(r), Some(observed)) = (reality.as_mut(), answer.observed.clone()) {
-                    r.imagined(&answer, observed, imagined.clone(), &req_tx)?;
+                if let (Some(r), Some(observed)) = (reality.as_mut(), answer.observed.take()) {
+                    r.imagined(answer.watch_t, answer.observation_ns, observed, imagined.clone(), &req_tx)?;
                 }
             }
             match answer.imagine {
@@ -438,9 +438,13 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                 if imagine {
                     (last_imagine, last_imagine_step) = (Instant::now(), Some(step));
                 }
-                let video_frame = imagined_out.as_ref().and_then(|_| frames.get(video_index).cloned().flatten());
                 let action_noise = seeded::normal(&mut rng, config.chunk * config.action_dim, 0.0, 1.0);
                 let with_tokens = imagine || policy_needs_video(&config);
+                // The frame the decoded future starts from, when there is one.
+                let video_frame = match (imagined_out.is_some(), with_tokens) {
+                    (true, true) => frames.get(video_index).cloned().flatten(),
+                    _ => None,
+                };
                 let token_noise =
                     with_tokens.then(|| seeded::normal(&mut rng, config.video_tokens() * config.token_dim(), 0.0, 1.0));
                 let watch_t = if lockstep { sim_step * period_ns } else { frame_times[video_index] };
@@ -507,93 +511,6 @@ fn policy_needs_video(c: &foresight_core::policy::PolicyConfig) -> bool {
     c.attention == foresight_core::policy::AttentionMask::Full
 }
 
-fn period_ns(setup: &Setup) -> u64 {
-    (1e9 / setup.control_hz) as u64
-}
-
-/// Imagination against reality: imagined frames wait in a [`FutureWatch`]
-/// for the real ones (times on the sim's step clock in lockstep, capture
-/// times otherwise); the inference thread reconstructs the real future
-/// through the tokenizer, and the scores and real frames go out beside the
-/// imagination.
-struct Reality {
-    watch: FutureWatch,
-    /// Imaginations whose future has arrived, waiting for the reconstruction,
-    /// with their observation's wall time (their bus messages' key).
-    reconstructing: HashMap<u64, (Arrived, u64)>,
-    observation_ns: HashMap<u64, u64>,
-    real_out: SlicePublisher<ImaginedHeader>,
-    score_out: Publisher<ImaginationScore>,
-    stride_ns: u64,
-    size: (usize, usize),
-}
-
-impl Reality {
-    fn new(
-        bus: &Bus,
-        strip_len: usize,
-        c: &foresight_core::policy::PolicyConfig,
-        period_ns: u64,
-    ) -> anyhow::Result<Self> {
-        let stride_ns = c.video.frame_stride as u64 * period_ns;
-        Ok(Self {
-            watch: FutureWatch::new(c.video.predict_frames as u64 * period_ns + stride_ns),
-            reconstructing: HashMap::new(),
-            observation_ns: HashMap::new(),
-            real_out: bus.slice_publisher(topic::POLICY_IMAGINATION_REAL, strip_len)?,
-            score_out: bus.publisher(topic::POLICY_IMAGINATION_SCORE)?,
-            stride_ns,
-            size: (c.image_height, c.image_width),
-        })
-    }
-
-    /// A new episode: what is pending will not happen.
-    fn clear(&mut self) {
-        let gave_up = self.watch.clear();
-        if gave_up > 0 {
-            tracing::debug!("{gave_up} imagination(s) of the last episode not scored");
-        }
-        self.observation_ns.clear();
-    }
-
-    fn imagined(
-        &mut self,
-        answer: &Answer,
-        observed: Vec<u8>,
-        frames: Vec<Vec<u8>>,
-        jobs: &mpsc::Sender<Job>,
-    ) -> anyhow::Result<()> {
-        let (id, arrived) = self.watch.imagined(answer.watch_t, self.stride_ns, observed, frames);
-        self.observation_ns.insert(id, answer.observation_ns);
-        self.reconstruct(arrived, jobs)
-    }
-
-    fn frame(&mut self, t: u64, rgb: &[u8], jobs: &mpsc::Sender<Job>) -> anyhow::Result<()> {
-        let arrived = self.watch.frame(t, rgb);
-        self.reconstruct(arrived, jobs)
-    }
-
-    fn reconstruct(&mut self, arrived: Vec<Arrived>, jobs: &mpsc::Sender<Job>) -> anyhow::Result<()> {
-        for a in arrived {
-            let frames = std::iter::once(a.observed.clone()).chain(a.real.iter().cloned()).collect();
-            jobs.send(Job::Reconstruct { id: a.id, frames }).context("the inference thread ended")?;
-            let obs_ns = self.observation_ns.remove(&a.id).unwrap_or(0);
-            self.reconstructing.insert(a.id, (a, obs_ns));
-        }
-        Ok(())
-    }
-
-    /// The reconstruction came back (empty without one): score and publish.
-    fn reconstructed(&mut self, id: u64, frames: &[Vec<u8>]) -> anyhow::Result<()> {
-        let Some((a, obs_ns)) = self.reconstructing.remove(&id) else { return Ok(()) };
-        let scores = HorizonScores::of(&a, (!frames.is_empty()).then_some(frames));
-        let real: Vec<&[u8]> = a.real.iter().map(|f| f.as_slice()).collect();
-        publish_frames(&mut self.real_out, &real, obs_ns, self.stride_ns, self.size.0, self.size.1)?;
-        self.score_out.publish(ImaginationScore::new(obs_ns, self.stride_ns, &(&scores).into()))?;
-        Ok(())
-    }
-}
-
 /// Raw joint targets per action, and the imagined frames (RGB) when there are any.
 type Inferred = (Vec<Vec<f32>>, Option<Vec<Vec<u8>>>);
 
@@ -634,49 +551,6 @@ fn infer(policy: &Policy, tokenizer: Option<&VideoTokenizer>, r: &Request) -> an
         _ => None,
     };
     Ok((actions, imagined))
-}
-
-/// The tokenizer's reconstruction of an observed frame and its real future
-/// (one clip of 1 + 4k frames), without the observed frame.
-fn reconstruct(
-    tok: &VideoTokenizer,
-    frames: &[Vec<u8>],
-    c: &foresight_core::policy::PolicyConfig,
-) -> anyhow::Result<Vec<Vec<u8>>> {
-    let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-    let clip = frames_to_tensor(&refs, c.image_height, c.image_width, tok.device())?;
-    let decoded = tok.decode(&tok.encode(&clip)?, false)?.squeeze(0)?;
-    let n = decoded.dim(0)?;
-    Ok(tensor_to_frames(&decoded.narrow(0, 1, n - 1)?)?)
-}
-
-/// Frames `stride_ns` apart from the observation on (imagined, or the real
-/// ones at the same times), one after another.
-fn publish_frames(
-    out: &mut SlicePublisher<ImaginedHeader>,
-    frames: &[&[u8]],
-    observation_ns: u64,
-    stride_ns: u64,
-    height: usize,
-    width: usize,
-) -> anyhow::Result<()> {
-    let mut header = ImaginedHeader {
-        observation_ns,
-        frame_period_ns: stride_ns,
-        frames: frames.len() as u32,
-        width: width as u32,
-        height: height as u32,
-        format: PixelFormat::Rgb8,
-        ..Default::default()
-    };
-    header.header.timestamp_ns = observation_ns;
-    let len: usize = frames.iter().map(|f| f.len()).sum();
-    out.publish_with(header, len, |bytes| {
-        for (dst, f) in bytes.chunks_mut(height * width * 3).zip(frames) {
-            dst.copy_from_slice(f);
-        }
-    })?;
-    Ok(())
 }
 
 fn publish_chunk(
