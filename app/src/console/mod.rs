@@ -20,9 +20,12 @@ use crate::launcher::{Shared, SupervisorEvent};
 use crate::operator::{Control, OperatorInputs};
 use crate::report::{Event, StreamReport, TrackingReport};
 use crate::rrd::RrdLog;
-use foresight_core::policy::imagination::{ImaginationReport, ImaginationTally};
+use foresight_core::policy::imagination::ImaginationReport;
+pub use policy::PolicyReport;
+use policy::PolicyWatch;
 
 mod followers;
+mod policy;
 pub mod recording;
 mod summary;
 
@@ -46,45 +49,6 @@ pub struct ConsoleSummary {
     pub imagination: Option<ImaginationReport>,
     pub events: Vec<Event>,
     pub failures: Vec<String>,
-}
-
-/// The policy's chunks as the console hears them.
-struct PolicyWatch {
-    chunks: Subscriber<foresight_core::msg::ActionChunk>,
-    /// Observation → chunk published, per chunk.
-    latency_ms: Vec<f64>,
-    /// Chunks the followers ran (the rest were imagined in teleop or hold).
-    executed: usize,
-    /// FNV-1a of the executed chunks' actions, in order: two evaluations
-    /// with the same seed must agree on it.
-    digest: u64,
-    /// The run was in policy mode at some point.
-    entered: bool,
-    /// Decoded imagined future frames (when the policy has a tokenizer).
-    imagined: SliceSubscriber<foresight_core::msg::ImaginedHeader>,
-    imagined_count: usize,
-    /// The real frames at the imagined times, and how the imagination scored.
-    real: SliceSubscriber<foresight_core::msg::ImaginedHeader>,
-    scores: Subscriber<foresight_core::msg::ImaginationScore>,
-    tally: Option<ImaginationTally>,
-    /// Per follower: name, joints and, when it can be drawn, its chain, for
-    /// the chunk's end-effector paths in the `.rrd`.
-    arms: Vec<(String, usize, Option<foresight_core::kinematics::PlacedArm>)>,
-}
-
-/// The run report's `policy` section.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct PolicyReport {
-    pub chunks: usize,
-    /// Of those, the ones the followers executed (policy mode).
-    pub executed_chunks: usize,
-    /// A hash of the executed actions (hex): the same seed gives the same one.
-    pub executed_digest: String,
-    /// Observation taken → action chunk published (inference and queueing), ms.
-    pub inference_ms: foresight_core::stats::LatencySummary,
-    pub inference_p90_ms: f64,
-    /// Imagined-frame strips received (0 without a tokenizer).
-    pub imagined: usize,
 }
 
 struct Follower {
@@ -268,24 +232,7 @@ impl Console {
         };
         let mode_out = bus.publisher(topic::CONTROL_MODE)?;
         let policy = match &setup.policy {
-            Some(_) => Some(PolicyWatch {
-                chunks: bus.subscriber(topic::POLICY_CHUNK)?,
-                latency_ms: Vec::new(),
-                executed: 0,
-                digest: FNV_OFFSET,
-                entered: false,
-                imagined: bus.slice_subscriber(topic::POLICY_IMAGINATION)?,
-                imagined_count: 0,
-                real: bus.slice_subscriber(topic::POLICY_IMAGINATION_REAL)?,
-                scores: bus.subscriber(topic::POLICY_IMAGINATION_SCORE)?,
-                tally: None,
-                arms: setup
-                    .followers()
-                    .into_iter()
-                    .zip(foresight_core::kinematics::placed_followers(&setup))
-                    .map(|(f, placed)| (f.name, f.lower.len(), placed))
-                    .collect(),
-            }),
+            Some(_) => Some(PolicyWatch::new(&bus, &setup)?),
             None => None,
         };
         let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
@@ -486,35 +433,7 @@ impl Console {
             }
         }
         if let Some(p) = &mut self.policy {
-            while let Some(c) = p.chunks.try_recv()? {
-                p.latency_ms.push(c.header.publish_ns.saturating_sub(c.observation_ns) as f64 / 1e6);
-                if c.executing != 0 {
-                    p.executed += 1;
-                    p.digest = c.rows().iter().flatten().fold(p.digest, |h, v| fnv1a(h, &v.to_bits().to_le_bytes()));
-                }
-                if let Some(rrd) = &self.rrd {
-                    log_tool_paths(rrd, &p.arms, &c)?;
-                }
-            }
-            while let Some(strip) = p.imagined.try_recv()? {
-                p.imagined_count += 1;
-                if let Some(rrd) = &self.rrd {
-                    rrd.imagined(strip.header(), strip.bytes())?;
-                }
-            }
-            while let Some(strip) = p.real.try_recv()? {
-                if let Some(rrd) = &self.rrd {
-                    rrd.real_future(strip.header(), strip.bytes())?;
-                }
-            }
-            while let Some(score) = p.scores.try_recv()? {
-                let scores = score.scores();
-                let period_s = score.frame_period_ns as f64 / 1e9;
-                p.tally.get_or_insert_with(|| ImaginationTally::new(period_s)).add(&scores);
-                if let Some(rrd) = &self.rrd {
-                    rrd.imagination_scores(score.observation_ns, score.frame_period_ns, &scores)?;
-                }
-            }
+            p.poll(self.rrd.as_ref())?;
         }
         for i in 0..self.followers.len() {
             while let Some(s) = self.followers[i].states.try_recv()? {
@@ -586,37 +505,6 @@ impl Console {
         }
         Ok(())
     }
-}
-
-const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
-
-fn fnv1a(mut h: u64, bytes: &[u8]) -> u64 {
-    for b in bytes {
-        h = (h ^ u64::from(*b)).wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
-}
-
-/// The chunk's end-effector path of every drawable follower, as a 3-D line
-/// at the chunk's observation time (the window draws the same paths).
-fn log_tool_paths(
-    rrd: &RrdLog,
-    arms: &[(String, usize, Option<foresight_core::kinematics::PlacedArm>)],
-    c: &foresight_core::msg::ActionChunk,
-) -> anyhow::Result<()> {
-    let actions = c.rows();
-    let mut offset = 0;
-    for (name, joints, placed) in arms {
-        if let Some(arm) = placed {
-            let path = arm.tool_path(&actions, offset, *joints);
-            if path.len() > 1 {
-                let points: Vec<[f32; 3]> = path.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
-                rrd.path3d(&format!("policy/ee_path/{name}"), c.observation_ns, &points)?;
-            }
-        }
-        offset += joints;
-    }
-    Ok(())
 }
 
 impl Drop for Console {

@@ -4,7 +4,6 @@ use std::collections::BTreeMap;
 
 use foresight_core::bus::StreamStats;
 use foresight_core::clock::now_ns;
-use foresight_core::stats::percentile;
 
 use super::{Console, ConsoleSummary};
 use crate::report::StreamReport;
@@ -89,33 +88,13 @@ impl Console {
         let task = self.episodes.as_ref().map(|e| e.report());
         let recording = self.recording.as_ref().map(|r| r.report());
         let entered_policy = self.policy.as_ref().is_some_and(|p| p.entered);
-        let policy = self.policy.as_mut().map(|p| {
-            p.latency_ms.sort_by(f64::total_cmp);
-            let l = &p.latency_ms;
-            super::PolicyReport {
-                chunks: l.len(),
-                executed_chunks: p.executed,
-                executed_digest: format!("{:016x}", p.digest),
-                inference_ms: foresight_core::stats::LatencySummary {
-                    p50: percentile(l, 0.5),
-                    p99: percentile(l, 0.99),
-                    max: l.last().copied().unwrap_or(0.0),
-                },
-                inference_p90_ms: percentile(l, 0.9),
-                imagined: p.imagined_count,
-            }
-        });
+        let policy = self.policy.as_mut().map(|p| p.report());
         if let Some(p) = &policy {
             if entered_policy && p.chunks == 0 {
                 failures.push("the run was in policy mode but the policy published no action chunk".into());
             }
         }
-        // Imaginations whose future never came (the run or the episode ended first).
-        let imagination = self.policy.as_ref().and_then(|p| {
-            let mut r = p.tally.as_ref()?.report();
-            r.unfinished = (p.imagined_count as u64).saturating_sub(r.scored);
-            Some(r)
-        });
+        let imagination = self.policy.as_ref().and_then(|p| p.imagination());
         Ok(ConsoleSummary {
             task,
             policy,
