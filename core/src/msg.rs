@@ -454,32 +454,28 @@ pub struct ImaginationScore {
 
 impl ImaginationScore {
     pub fn new(observation_ns: u64, frame_period_ns: u64, s: &crate::policy::imagination::ImaginationScores) -> Self {
-        let n = s.frames().min(MAX_IMAGINED);
-        let fill = |v: &mut [f32; MAX_IMAGINED], src: &mut dyn Iterator<Item = Option<f64>>| {
-            for (slot, x) in v.iter_mut().zip(src) {
-                *slot = x.map_or(f32::NAN, |x| x as f32);
+        // Unmeasured slots (past `frames`, no reconstruction, nothing moving) are NaN.
+        fn slots(values: impl Iterator<Item = Option<f64>>) -> [f32; MAX_IMAGINED] {
+            let mut out = [f32::NAN; MAX_IMAGINED];
+            for (slot, v) in out.iter_mut().zip(values) {
+                *slot = v.map_or(f32::NAN, |v| v as f32);
             }
-        };
-        let mut m = Self {
-            header: Header::default(),
+            out
+        }
+        let whole = |v: &[f64]| slots(v.iter().map(|x| Some(*x)));
+        let moving = |v: &[Option<f64>]| slots(v.iter().copied());
+        Self {
+            header: Header { timestamp_ns: observation_ns, ..Default::default() },
             observation_ns,
             frame_period_ns,
-            frames: n as u32,
-            imagined_db: [f32::NAN; MAX_IMAGINED],
-            ceiling_db: [f32::NAN; MAX_IMAGINED],
-            floor_db: [f32::NAN; MAX_IMAGINED],
-            imagined_moving_db: [f32::NAN; MAX_IMAGINED],
-            ceiling_moving_db: [f32::NAN; MAX_IMAGINED],
-            floor_moving_db: [f32::NAN; MAX_IMAGINED],
-        };
-        m.header.timestamp_ns = observation_ns;
-        fill(&mut m.imagined_db, &mut s.imagined_db.iter().map(|v| Some(*v)));
-        fill(&mut m.ceiling_db, &mut s.ceiling_db.iter().map(|v| Some(*v)));
-        fill(&mut m.floor_db, &mut s.floor_db.iter().map(|v| Some(*v)));
-        fill(&mut m.imagined_moving_db, &mut s.imagined_moving_db.iter().copied());
-        fill(&mut m.ceiling_moving_db, &mut s.ceiling_moving_db.iter().copied());
-        fill(&mut m.floor_moving_db, &mut s.floor_moving_db.iter().copied());
-        m
+            frames: s.frames().min(MAX_IMAGINED) as u32,
+            imagined_db: whole(&s.imagined_db),
+            ceiling_db: whole(&s.ceiling_db),
+            floor_db: whole(&s.floor_db),
+            imagined_moving_db: moving(&s.imagined_moving_db),
+            ceiling_moving_db: moving(&s.ceiling_moving_db),
+            floor_moving_db: moving(&s.floor_moving_db),
+        }
     }
 
     /// Back to per-frame values (NaN → None; an all-NaN ceiling → empty).
