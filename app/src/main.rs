@@ -205,6 +205,9 @@ fn main() -> ExitCode {
     keep_tensor_buffers();
     let cli = Cli::parse();
     init_logging();
+    if matches!(cli.command, Command::Dataset { .. } | Command::Tokenizer { .. }) {
+        signals::default_sigpipe();
+    }
     let result = match cli.command {
         Command::Run(args) => launcher::run(&args),
         Command::Eval(args) => eval::run(&args),

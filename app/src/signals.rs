@@ -43,6 +43,15 @@ pub fn ignore_estop() {
     unsafe { libc::signal(libc::SIGUSR1, libc::SIG_IGN) };
 }
 
+/// Commands that print a report and exit die quietly when their reader goes
+/// away (`foresight dataset info | head -1`), as Unix tools do, instead of
+/// panicking in `println!`. Rust starts with SIGPIPE ignored; the workstation's
+/// processes keep it so, since a dead peer must not kill a node.
+pub fn default_sigpipe() {
+    // SAFETY: setting a signal's disposition to SIG_DFL.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+}
+
 /// True once per SIGUSR1 received.
 pub fn take_estop() -> bool {
     ESTOP.swap(false, Ordering::SeqCst)

@@ -152,12 +152,16 @@ fn chunk_plot(
 ) -> Option<f64> {
     let executed = chunk.executed_steps(now_s) as f64 * chunk.period_s;
     let mut plot = Plot::new(format!("action chunk {name}")).height(170.0);
+    // The legend sits in room of its own right of the chunk's end, so that it
+    // never hides the end of the trajectories.
+    let mut right = chunk.horizon_s();
     if joints.len() <= 8 {
-        plot = plot.legend(Legend::default());
+        plot = plot.legend(Legend::default().position(egui_plot::Corner::RightTop));
+        right *= 1.45;
     }
     let response = plot
         .include_x(0.0)
-        .include_x(chunk.horizon_s())
+        .include_x(right)
         .show_background(false)
         .allow_drag(false)
         .allow_zoom(false)
