@@ -79,6 +79,7 @@ pub fn run(cmd: &DatasetCommand) -> Result<bool> {
                         "seconds": e.length as f64 / ds.fps() as f64,
                         "off_period_frames": e.off_period_frames,
                         "max_period_error_ms": e.max_period_error_s * 1e3,
+                        "sim_seed": e.sim_seed,
                     })
                 })
                 .collect();
@@ -115,8 +116,9 @@ pub fn run(cmd: &DatasetCommand) -> Result<bool> {
                 println!("  cameras: {}", ds.video_keys().join(", "));
                 println!("  tasks:   {}", ds.tasks().join(" | "));
                 for e in &episodes {
+                    let seed = e["sim_seed"].as_i64().map(|s| format!("  sim seed {s}")).unwrap_or_default();
                     println!(
-                        "  episode {:>4}: {:>6} frames {:>7.2} s  off-period {:>3}  max period error {:.1} ms",
+                        "  episode {:>4}: {:>6} frames {:>7.2} s  off-period {:>3}  max period error {:.1} ms{seed}",
                         e["index"],
                         e["frames"],
                         e["seconds"].as_f64().unwrap_or(0.0),

@@ -64,6 +64,49 @@ pub struct EvalReport {
     /// Simulated time waits for every command: the score does not depend on the CPU.
     pub lockstep: bool,
     pub imagine_hz: f64,
+    /// The sim seeds of the checkpoint's demonstrations (its
+    /// `training_data.json`), none of which is evaluated; None: it does not say.
+    pub training_seeds: Option<SeedSpan>,
+}
+
+/// A set of seeds in brief: how many, lowest, highest.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedSpan {
+    pub count: usize,
+    pub min: u32,
+    pub max: u32,
+}
+
+/// The evaluation seeds `first..first + n` that the checkpoint trained on;
+/// an error names them, so a score is never taken on scenes the policy saw.
+fn check_seeds_unseen(policy: &Path, first: u32, n: u32) -> anyhow::Result<Option<SeedSpan>> {
+    let data = foresight_core::policy::checkpoint::read_training_data(policy)?;
+    let Some(data) = data else {
+        tracing::warn!(
+            "{}: no training_data.json, so the demonstrations' seeds are unknown; evaluating from seed {first} regardless",
+            policy.display()
+        );
+        return Ok(None);
+    };
+    let eval = u64::from(first)..u64::from(first) + u64::from(n);
+    let mut seen: Vec<u32> = data.sim_seeds.iter().copied().filter(|s| eval.contains(&u64::from(*s))).collect();
+    seen.sort_unstable();
+    seen.dedup();
+    if !seen.is_empty() {
+        let shown: Vec<String> = seen.iter().take(8).map(|s| s.to_string()).collect();
+        anyhow::bail!(
+            "{}: seeds {}{} of this evaluation were in its training data ({}); pick --seed above {}",
+            policy.display(),
+            shown.join(", "),
+            if seen.len() > 8 { ", …" } else { "" },
+            data.dataset,
+            data.sim_seeds.iter().max().expect("not empty")
+        );
+    }
+    Ok(match (data.sim_seeds.iter().min(), data.sim_seeds.iter().max()) {
+        (Some(&min), Some(&max)) => Some(SeedSpan { count: data.sim_seeds.len(), min, max }),
+        _ => None,
+    })
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
@@ -78,6 +121,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     }
     let policy = std::path::absolute(&args.policy).with_context(|| format!("--policy {}", args.policy.display()))?;
     foresight_core::policy::checkpoint::read_config(&policy).with_context(|| format!("policy {}", policy.display()))?;
+    let training_seeds = check_seeds_unseen(&policy, args.seed, args.episodes)?;
     let text = std::fs::read_to_string(&args.setup)
         .with_context(|| format!("cannot read the setup file {}", args.setup.display()))?;
     // Parsed once as a setup, so its mistakes are reported with file:line.
@@ -104,6 +148,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         execution: spec.execution().describe(),
         lockstep: true,
         imagine_hz: spec.imagine_hz,
+        training_seeds,
     };
     tracing::info!(
         "evaluating {} on {}: {} episodes, seeds {}–{}, {}",

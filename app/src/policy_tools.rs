@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use candle_core::{DType, Tensor};
 use clap::{Args, Subcommand};
+use foresight_core::policy::checkpoint::{self, TrainingData};
 use foresight_core::policy::train::{resize_rgb, EpisodeTokens, Trainer, TrainingEpisode};
 use foresight_core::policy::{Noise, NormStats, Observation, Policy, PolicyConfig};
 use foresight_data::EpisodeSource;
@@ -158,8 +159,8 @@ fn load_episodes(
     config: &mut PolicyConfig,
     tokens: Option<&Path>,
     dataset: &Path,
-) -> anyhow::Result<Vec<TrainingEpisode>> {
-    let mut out = Vec::new();
+) -> anyhow::Result<(Vec<TrainingEpisode>, TrainingData)> {
+    let (mut out, mut seeds) = (Vec::new(), Vec::new());
     for index in 0..source.episodes() {
         let ep = source.episode(index, true)?;
         if ep.is_empty() {
@@ -201,12 +202,14 @@ fn load_episodes(
             Some(dir) => Some(read_token_cache(dir, ep.index, ep.len(), config)?),
             None => None,
         };
+        seeds.extend(ep.sim_seed);
         out.push(TrainingEpisode { states: ep.states, actions: ep.actions, images, tokens });
     }
     if out.is_empty() {
         bail!("{}: no episodes with frames", dataset.display());
     }
-    Ok(out)
+    let data = TrainingData { dataset: dataset.display().to_string(), episodes: out.len(), sim_seeds: seeds };
+    Ok((out, data))
 }
 
 /// `episode_NNNNNN.safetensors`: `codes` (frames × video tokens × token dim)
@@ -252,7 +255,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let dev = device();
     let source = open_dataset(&args.dataset)?;
     foresight_data::video::preload()?;
-    let (trainer, episodes) = if args.resume {
+    let (trainer, episodes, data) = if args.resume {
         let mut trainer = Trainer::resume(&args.out, &dev)?;
         if let Some(n) = args.steps {
             trainer.config.train.steps = n;
@@ -263,11 +266,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         }
         let mut config = trainer.config.clone();
         let tokens = if uses_tokens { args.tokens.as_deref() } else { None };
-        let episodes = load_episodes(source.as_ref(), &mut config, tokens, &args.dataset)?;
+        let (episodes, data) = load_episodes(source.as_ref(), &mut config, tokens, &args.dataset)?;
         if (config.state_dim, config.action_dim) != (trainer.config.state_dim, trainer.config.action_dim) {
             bail!("{}: the dataset's state/action sizes differ from the checkpoint's", args.dataset.display());
         }
-        (trainer, episodes)
+        (trainer, episodes, data)
     } else {
         let mut config = read_config(args)?;
         if args.tokens.is_none() && config.train.token_loss_weight > 0.0 {
@@ -276,9 +279,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         }
         let tokens = if config.train.token_loss_weight > 0.0 { args.tokens.as_deref() } else { None };
         // The dataset may change the state/action sizes: load first, build after.
-        let episodes = load_episodes(source.as_ref(), &mut config, tokens, &args.dataset)?;
-        (new_trainer(config, &episodes, &dev, args.seed)?, episodes)
+        let (episodes, data) = load_episodes(source.as_ref(), &mut config, tokens, &args.dataset)?;
+        (new_trainer(config, &episodes, &dev, args.seed)?, episodes, data)
     };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    checkpoint::write_json(&data, &args.out.join(checkpoint::TRAINING_DATA))?;
     run_training(trainer, &episodes, args)
 }
 

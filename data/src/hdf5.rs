@@ -119,6 +119,7 @@ impl EpisodeSource for ActEpisodes {
                 states: q.chunks(info.state_dim).map(|c| c.to_vec()).collect(),
                 actions: a.chunks(info.action_dim).map(|c| c.to_vec()).collect(),
                 images,
+                sim_seed: None,
             })
         })
     }

@@ -40,6 +40,8 @@ pub struct Episode {
     pub actions: Vec<Vec<f32>>,
     /// Camera name → RGB frames (height × width × 3), when asked for.
     pub images: Vec<CameraFrames>,
+    /// The seed the sim reset the scene to, for a simulated episode.
+    pub sim_seed: Option<u32>,
 }
 
 #[derive(Debug, Clone, PartialEq)]

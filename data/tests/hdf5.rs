@@ -23,6 +23,7 @@ fn episode(k: usize, n: usize) -> Episode {
                 .map(|i| (0..w * h).flat_map(|p| [((p % w) * 8) as u8, (i * 3) as u8, 100]).collect())
                 .collect(),
         }],
+        sim_seed: None,
     }
 }
 

@@ -67,7 +67,16 @@ fn round_trip_keeps_states_actions_and_measured_timestamps() {
     let root = scratch("round-trip");
     let mut w = DatasetWriter::open(&root, spec(), VideoSettings::default()).unwrap();
     let s0 = record(&mut w, "pick the cube", 30, 0.0);
-    let s1 = record(&mut w, "pick the cube", 25, 100.0);
+    let s1 = {
+        let mut ep = w.begin("pick the cube").unwrap();
+        ep.set_sim_seed(41);
+        for (k, t) in times(25).into_iter().enumerate() {
+            let s = [k as f32 * 0.1 + 100.0, -1.5, 2.25];
+            let a = [k as f32 * 0.1 + 100.0 + 0.01, -1.5, 2.0];
+            ep.add_frame(t, &s, &a, &[&image(k, 0), &image(k, 1)]).unwrap();
+        }
+        w.commit(ep.finish().unwrap()).unwrap()
+    };
     assert_eq!((s0.frames, s1.frames, s1.index), (30, 25, 1));
     assert_eq!(s0.off_period_frames, 1, "the one late frame: {s0:?}");
     assert!(s0.max_period_error_s > 0.014, "{s0:?}");
@@ -76,6 +85,7 @@ fn round_trip_keeps_states_actions_and_measured_timestamps() {
     assert_eq!((ds.len(), ds.total_frames(), ds.tasks()), (2, 55, &["pick the cube".to_string()][..]));
     let e = ds.episode(1, true).unwrap();
     assert_eq!(e.states[3], vec![100.3, -1.5, 2.25]);
+    assert_eq!((ds.episode(0, false).unwrap().sim_seed, e.sim_seed), (None, Some(41)), "sim seeds");
     assert_eq!(e.actions[24], vec![100.0 + 24.0 * 0.1 + 0.01, -1.5, 2.0]);
     let measured: Vec<f64> = {
         let t = times(25);

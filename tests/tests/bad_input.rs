@@ -104,4 +104,16 @@ fn eval_needs_a_sim_and_a_policy_and_an_execution_that_makes_sense() {
     let (code, log) =
         eval(&["--setup", sim.to_str().unwrap(), "--policy", policy.to_str().unwrap(), "--execute-actions", "0"]);
     assert_one_line_error(code, &log, "--execute-actions 0: each chunk must run at least one action");
+
+    // A policy is never scored on the scenes it was trained on.
+    let seen = scratch("eval-seen-seeds");
+    std::fs::create_dir_all(&seen).unwrap();
+    for f in ["config.json", "model.safetensors", "stats.json"] {
+        std::fs::copy(policy.join(f), seen.join(f)).unwrap();
+    }
+    let data = r#"{"dataset": "demos", "episodes": 3, "sim_seeds": [0, 7, 100003]}"#;
+    std::fs::write(seen.join("training_data.json"), data).unwrap();
+    let (code, log) = eval(&["--setup", sim.to_str().unwrap(), "--policy", seen.to_str().unwrap(), "--episodes", "5"]);
+    assert_one_line_error(code, &log, "seeds 100003 of this evaluation were in its training data (demos)");
+    assert!(log.contains("pick --seed above 100003"), "{log}");
 }

@@ -147,6 +147,7 @@ fn act_hdf5_episodes_train_and_bad_cameras_are_named() {
                 height: 48,
                 frames: (0..n).map(|i| vec![(i * 20) as u8; 64 * 48 * 3]).collect(),
             }],
+            sim_seed: None,
         };
         foresight_data::hdf5::write_act_episode(&dir.join(format!("act/episode_{k}.hdf5")), &e).unwrap();
     }

@@ -166,6 +166,7 @@ fn act_hdf5_episodes_convert_from_the_command_line() {
                 height: 24,
                 frames: vec![vec![90u8; 32 * 24 * 3]; n],
             }],
+            sim_seed: None,
         };
         foresight_data::hdf5::write_act_episode(&dir.join(format!("act/episode_{k}.hdf5")), &e).unwrap();
     }

@@ -144,6 +144,9 @@ fn recording_the_sim_makes_one_episode_per_demonstration_on_the_sim_clock() {
     // The scripted demonstration's 401 steps, each exactly one 20 ms period of sim time.
     assert_eq!(e["frames"], 401, "{e:#}");
     assert_eq!(e["off_period_frames"], 0, "{e:#}");
+    // The scene's seed travels with the episode, so eval can refuse a policy's own demonstrations.
+    assert_eq!(e["sim_seed"], r["task"]["results"][0]["seed"], "{e:#}");
+    assert!(e["sim_seed"].is_u64(), "{e:#}");
     assert!(e["max_period_error_ms"].as_f64().unwrap() < 0.01, "{e:#}");
     assert_eq!(i["tasks"][0], "pick up the cube with the right arm and hand it to the left arm");
     let state = &i["features"];

@@ -245,6 +245,9 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                     // Statuses first: every message of their steps is queued by then.
                     let (steps, over) = s.steps()?;
                     sim_over = over;
+                    if let Some(st) = steps.first() {
+                        ep.set_sim_seed(st.seed);
+                    }
                     feed(&mut sim_rows, &mut cameras, &mut arms)?;
                     let period = s.period_ns;
                     let mut done: Vec<SimRow> = steps

@@ -20,6 +20,26 @@ pub const CONFIG: &str = "config.json";
 pub const STATS: &str = "stats.json";
 pub const TRAINING: &str = "training.json";
 pub const OPTIMIZER: &str = "optimizer.safetensors";
+pub const TRAINING_DATA: &str = "training_data.json";
+
+/// What a checkpoint was trained on, so that an evaluation can refuse to
+/// score it on scenes it has seen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingData {
+    pub dataset: String,
+    pub episodes: usize,
+    /// The sim's scene seed of every simulated episode, in order.
+    pub sim_seeds: Vec<u32>,
+}
+
+/// `training_data.json`, or None for checkpoints that do not say.
+pub fn read_training_data(dir: &Path) -> Result<Option<TrainingData>, CheckpointError> {
+    let path = dir.join(TRAINING_DATA);
+    if !path.exists() {
+        return Ok(None);
+    }
+    read_json(&path).map(Some)
+}
 
 /// Progress saved with a checkpoint written during training.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

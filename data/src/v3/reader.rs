@@ -193,6 +193,7 @@ impl EpisodeSource for Dataset {
             states: split(&rows.state, rows.state_dim),
             actions: split(&rows.action, rows.action_dim),
             images,
+            sim_seed: e.sim_seed.and_then(|s| u32::try_from(s).ok()),
         })
     }
 }

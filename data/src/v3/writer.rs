@@ -141,6 +141,7 @@ impl DatasetWriter {
             samples: vec![Vec::new(); self.spec.cameras.len()],
             off_period: 0,
             max_period_error_s: 0.0,
+            sim_seed: None,
         })
     }
 
@@ -229,6 +230,7 @@ impl DatasetWriter {
             meta_file: file as i64,
             off_period_frames: ep.off_period as i64,
             max_period_error_s: ep.max_period_error_s,
+            sim_seed: ep.sim_seed.map(i64::from),
         };
         let staged_meta = ep.staging.join("episode.parquet");
         parquet_io::write_episode_meta(&staged_meta, &meta)?;
@@ -380,9 +382,15 @@ pub struct EpisodeRecorder {
     samples: Vec<Vec<Vec<u8>>>,
     off_period: usize,
     max_period_error_s: f64,
+    sim_seed: Option<u32>,
 }
 
 impl EpisodeRecorder {
+    /// Names the seed a simulated episode's scene was reset to.
+    pub fn set_sim_seed(&mut self, seed: u32) {
+        self.sim_seed = Some(seed);
+    }
+
     /// One row: the state and action measured at `t_ns` (monotonic clock)
     /// and every camera's frame for it, in the dataset's camera order.
     pub fn add_frame(&mut self, t_ns: u64, state: &[f32], action: &[f32], images: &[&[u8]]) -> Result<(), DataError> {
@@ -484,6 +492,7 @@ impl EpisodeRecorder {
             samples: self.samples,
             off_period: self.off_period,
             max_period_error_s: self.max_period_error_s,
+            sim_seed: self.sim_seed,
             finished_at,
         })
     }
@@ -499,5 +508,6 @@ pub struct FinishedEpisode {
     samples: Vec<Vec<Vec<u8>>>,
     off_period: usize,
     max_period_error_s: f64,
+    sim_seed: Option<u32>,
     finished_at: Instant,
 }
