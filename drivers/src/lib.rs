@@ -11,6 +11,7 @@ pub mod camera;
 pub mod can;
 pub mod safety;
 pub mod scripted;
+pub mod servo;
 pub mod sim;
 
 pub use arm::{Arm, ArmReading, StandinArm};
