@@ -7,6 +7,8 @@
 #   3. tokens   cache the video tokens at the policy's image size
 #   4. policy   train in rounds of EVAL_EVERY steps; after each round evaluate
 #               in the sim (lockstep, held-out seeds) and keep the best
+#   5. ship     score the best on SHIP_EPISODES held-out seeds and copy it,
+#               with its tokenizer, into assets/ (not in the default STAGES)
 #
 # Everything goes under $WORK (default /var/cache/foresight/sim-policy), outside
 # the repository; progress is in $WORK/progress.tsv. Run it under `nice`:
@@ -14,6 +16,7 @@
 #   nice scripts/train-sim-policy.sh              # the recipe
 #   ABLATION=1 nice scripts/train-sim-policy.sh   # the same without video prediction
 #   STAGES="record tokenizer" scripts/train-sim-policy.sh
+#   STAGES=ship scripts/train-sim-policy.sh       # then commit assets/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -25,6 +28,7 @@ TOKENIZER_STEPS=${TOKENIZER_STEPS:-2500}
 POLICY_STEPS=${POLICY_STEPS:-20000}
 EVAL_EVERY=${EVAL_EVERY:-2000}
 EVAL_EPISODES=${EVAL_EPISODES:-10}
+SHIP_EPISODES=${SHIP_EPISODES:-50}
 STAGES=${STAGES:-record tokenizer tokens policy}
 RUN=policy
 [ -n "${ABLATION:-}" ] && RUN=policy-no-video
@@ -93,10 +97,12 @@ if want policy; then
     [ "$step" -ge "$POLICY_STEPS" ] && break
     next=$((step + EVAL_EVERY))
     [ "$next" -gt "$POLICY_STEPS" ] && next=$POLICY_STEPS
+    # One learning-rate schedule over all POLICY_STEPS; each round stops at the next evaluation.
     if [ "$step" -eq 0 ]; then
-      "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$next" "${token_args[@]}"
+      "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" \
+        "${token_args[@]}"
     else
-      "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$next" "${token_args[@]}"
+      "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
     fi
     [ -z "${ABLATION:-}" ] && ln -sfn "$tok" "$ckpt/tokenizer"
     "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ckpt" --episodes "$EVAL_EPISODES" \
@@ -109,4 +115,29 @@ if want policy; then
       rm -rf "$best" && mv "$best.tmp" "$best"
     fi
   done
+fi
+
+# 5. Ship: the best checkpoint scored on fresh seeds (after the ones rounds
+#    chose it on), with its tokenizer, into assets/. The ablation is scored
+#    the same way but not shipped.
+if want ship; then
+  seed=200000
+  ablation_best=$WORK/policy-no-video-best
+  if [ -d "$ablation_best" ]; then
+    "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ablation_best" --episodes "$SHIP_EPISODES" \
+      --seed "$seed" --imagine-hz 0 --report "$WORK/policy-no-video-ship-eval.json" >/dev/null
+    log ship "no video prediction: $(python3 -c "import json; print(json.load(open('$WORK/policy-no-video-ship-eval.json'))['task']['success_rate'])")"
+  fi
+  [ -n "${ABLATION:-}" ] && exit 0
+  dest=assets/policy/sim-cube
+  tdest=assets/tokenizer/sim-cube
+  rm -rf "$dest" "$tdest"
+  mkdir -p "$dest" "$tdest"
+  cp "$best"/{config.json,model.safetensors,stats.json,training.json,training_data.json} "$dest/"
+  cp "$tok"/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tdest/"
+  cp "$WORK/tokenizer-eval.json" "$tdest/eval.json"
+  ln -sfn ../../tokenizer/sim-cube "$dest/tokenizer"
+  "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$dest" --episodes "$SHIP_EPISODES" \
+    --seed "$seed" --report "$dest/eval.json" >/dev/null
+  log ship "$dest: $(python3 -c "import json; print(json.load(open('$dest/eval.json'))['task']['success_rate'])")"
 fi

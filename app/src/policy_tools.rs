@@ -28,9 +28,14 @@ pub struct TrainArgs {
     /// Checkpoint directory (written every `train.checkpoint_every` steps and at the end).
     #[arg(long)]
     pub out: PathBuf,
-    /// Total optimiser steps (default: the configuration's).
+    /// Total optimiser steps, which the learning-rate schedule spans
+    /// (default: the configuration's).
     #[arg(long)]
     pub steps: Option<usize>,
+    /// Stop (with a checkpoint) at this step, before --steps: training in
+    /// rounds (evaluate, then `--resume`) keeps one schedule over all of them.
+    #[arg(long)]
+    pub until: Option<usize>,
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
@@ -308,10 +313,11 @@ fn new_trainer(
 
 fn run_training(mut trainer: Trainer, episodes: &[TrainingEpisode], args: &TrainArgs) -> anyhow::Result<()> {
     let total = trainer.config.train.steps;
+    let stop = args.until.map_or(total, |u| u.min(total));
     let every = trainer.config.train.checkpoint_every.max(1);
     let frames: usize = episodes.iter().map(|e| e.len()).sum();
     tracing::info!(
-        "training {} ({:.1} M parameters) on {} episodes / {frames} frames: steps {}→{total}, batch {}, into {}",
+        "training {} ({:.1} M parameters) on {} episodes / {frames} frames: steps {}→{stop} of {total}, batch {}, into {}",
         trainer.config.preset,
         trainer.parameter_count() as f64 / 1e6,
         episodes.len(),
@@ -323,7 +329,7 @@ fn run_training(mut trainer: Trainer, episodes: &[TrainingEpisode], args: &Train
     let started = Instant::now();
     let first = trainer.step;
     let mut last = None;
-    while trainer.step < total {
+    while trainer.step < stop {
         let batch = trainer.sample_batch(episodes)?;
         let r = trainer.train_step(&batch)?;
         let rate = (r.step - first) as f64 / started.elapsed().as_secs_f64();
@@ -337,7 +343,7 @@ fn run_training(mut trainer: Trainer, episodes: &[TrainingEpisode], args: &Train
             eprintln!("step {}/{total}: {msg}", r.step);
         }
         last = Some(r.loss as f64);
-        if r.step % every == 0 || r.step == total {
+        if r.step % every == 0 || r.step == stop {
             trainer.save(&args.out, last)?;
         }
     }

@@ -324,6 +324,11 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
         o.crop.0,
         o.crop.1
     );
+    // Written first: a checkpoint saved mid-run (and then stopped) can be evaluated as well.
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let held_out =
+        HeldOut { dataset: args.dataset.display().to_string(), camera, episodes: (n - held..n).collect(), frame_size };
+    foresight_core::weights::write_json(&held_out, &args.out.join(HELD_OUT))?;
     let bar = crate::policy_tools::training_bar(o.steps, trainer.step);
     let started = Instant::now();
     let first = trainer.step;
@@ -346,9 +351,6 @@ fn train(args: &TokenizerTrainArgs) -> anyhow::Result<()> {
     }
     bar.finish();
     trainer.save(&args.out, last)?;
-    let held_out =
-        HeldOut { dataset: args.dataset.display().to_string(), camera, episodes: (n - held..n).collect(), frame_size };
-    foresight_core::weights::write_json(&held_out, &args.out.join(HELD_OUT))?;
     let eval_on = if held_eps.is_empty() { &train_eps } else { &held_eps };
     let report = evaluate(trainer.tokenizer(), eval_on, o.clip_frames, o.frame_stride, 16, &dev)?;
     tok_checkpoint::write_eval(&args.out, &report)?;

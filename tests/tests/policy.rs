@@ -46,14 +46,29 @@ fn a_trained_policy_predicts_resumes_and_drives_the_followers() {
     let (chunk, dim) = (config["chunk"].as_u64().unwrap() as usize, config["action_dim"].as_u64().unwrap() as usize);
     assert_eq!(dim, 14, "the dataset's action size");
 
-    // Resume continues the step count.
-    let out = Command::new(bin())
-        .args(["train", "--dataset", setup.file("dataset").to_str().unwrap(), "--resume", "--steps", "14"])
-        .args(["--out", ckpt.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", stderr(&out));
+    // Resume continues the step count; --until stops a round early, with
+    // the schedule still spanning --steps.
+    let resume = |extra: &[&str]| {
+        let out = Command::new(bin())
+            .args(["train", "--dataset", setup.file("dataset").to_str().unwrap(), "--resume"])
+            .args(["--out", ckpt.to_str().unwrap()])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", stderr(&out));
+        stderr(&out)
+    };
+    let log = resume(&["--steps", "30", "--until", "14"]);
+    assert!(log.contains("steps 12→14 of 30"), "{log}");
     assert_eq!(read_json(&ckpt.join("training.json"))["step"], 14);
+    assert_eq!(read_json(&ckpt.join("config.json"))["train"]["steps"], 30);
+    // The checkpoint says what it learned from (a stand-in recording: no sim seeds).
+    let data = read_json(&ckpt.join("training_data.json"));
+    assert_eq!(
+        (data["episodes"].as_u64(), data["sim_seeds"].as_array().map(|s| s.len())),
+        (Some(1), Some(0)),
+        "{data}"
+    );
 
     // predict with given noise is deterministic; imagine adds the tokens.
     let dev = Device::Cpu;
