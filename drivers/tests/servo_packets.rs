@@ -178,6 +178,8 @@ fn corrupted_replies_name_the_motor_and_the_checksum() {
     // An instruction where a reply belongs.
     let write = dynamixel::write(4, dynamixel::table::TORQUE_ENABLE, 1);
     assert_eq!(dynamixel::decode_status(&write), Err(PacketError::NotStatus { id: 4, instruction: 0x03 }));
-    // A length that cannot hold an instruction, an error byte and the CRC.
-    assert_eq!(dynamixel::decode_status(&dynamixel::ping(4)), Err(PacketError::Length { id: 4, length: 3 }));
+    assert_eq!(dynamixel::decode_status(&dynamixel::ping(4)), Err(PacketError::NotStatus { id: 4, instruction: 0x01 }));
+    // A length that cannot hold an instruction and the CRC.
+    let short = [0xFF, 0xFF, 0xFD, 0x00, 0x04, 0x02, 0x00, 0x55, 0x00];
+    assert_eq!(dynamixel::decode_status(&short), Err(PacketError::Length { id: 4, length: 2 }));
 }

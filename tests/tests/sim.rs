@@ -18,10 +18,46 @@ fn without_policy(t: String) -> String {
     }
 }
 
+/// The default setup in teleop: the scripted operator drives.
+fn teleop(t: String) -> String {
+    small_camera(t).replace("start = true", "start = false")
+}
+
+/// The default run as `scripts/run.sh` starts it, one episode long: the
+/// shipped policy drives both followers from the first step, and the report
+/// and the `.rrd` carry what the window shows of it.
+#[test]
+fn the_default_run_is_the_shipped_policy_driving() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-default", |t| t);
+    let (report, rrd) = (setup.file("r.json"), setup.file("r.rrd"));
+    let child = setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap(), "--rrd", rrd.to_str().unwrap()]);
+    let out = wait_output(child, Duration::from_secs(300));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{log}");
+    let r = read_json(&report);
+    assert_eq!(mode_events(&r).first().map(String::as_str), Some("mode policy"), "{:#}", r["events"]);
+    assert_eq!(r["task"]["results"][0]["steps"], 401, "{:#}", r["task"]);
+    // Whole chunks, executed open loop over the episode's 400 commanded steps.
+    let p = &r["policy"];
+    let chunk = read_json(&root().join("assets/policy/sim-cube/config.json"))["chunk"].as_u64().unwrap();
+    assert!(p["executed_chunks"].as_u64().unwrap() >= 400 / chunk, "{p:#}");
+    assert!(p["imagined"].as_u64().unwrap() >= 2, "{p:#}");
+    let im = &r["imagination"];
+    assert!(im["scored"].as_u64().unwrap() >= 1, "{im:#}");
+    let h0 = &im["horizon"][0];
+    assert!(h0["imagined_db"].as_f64().unwrap() > 10.0 && h0["floor_db"].as_f64().unwrap() > 10.0, "{im:#}");
+    let entities = rrd_entities(&rrd);
+    for e in ["policy/ee_path/left", "policy/ee_path/right", "policy/imagined_frame", "policy/real_frame"] {
+        assert!(entities.keys().any(|k| k.ends_with(e)), "{e}: {entities:?}");
+    }
+    assert!(entities.keys().any(|k| k.contains("policy/imagination_psnr/imagined")), "{entities:?}");
+}
+
 #[test]
 fn a_scripted_transfer_succeeds_through_teleop() {
     let _serial = serial();
-    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-cube", small_camera);
+    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-cube", teleop);
     let (report, rrd) = (setup.file("r.json"), setup.file("r.rrd"));
     let child = setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap(), "--rrd", rrd.to_str().unwrap()]);
     let out = wait_output(child, Duration::from_secs(240));
@@ -80,7 +116,7 @@ fn a_scripted_insertion_succeeds_through_teleop() {
 #[test]
 fn a_missing_python_package_says_how_to_install_it() {
     let _serial = serial();
-    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-nopy", small_camera);
+    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-nopy", teleop);
     let report = setup.file("r.json");
     let child = setup
         .spawn_env(&["--episodes", "1", "--report", report.to_str().unwrap()], &[("FORESIGHT_VENV", "/nonexistent")]);
@@ -117,7 +153,7 @@ fn realtime_paces_the_sim_to_the_wall_clock() {
 #[test]
 fn recording_the_sim_makes_one_episode_per_demonstration_on_the_sim_clock() {
     let _serial = serial();
-    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-record", small_camera);
+    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-record", teleop);
     let (dir, report) = (setup.file("dataset"), setup.file("r.json"));
     let args = [
         "--record",

@@ -230,17 +230,32 @@ pub fn hardware_errors(bits: u8) -> Vec<&'static str> {
         .collect()
 }
 
-/// Reads one status packet from the front of `buf`, skipping noise before
-/// its header. `Ok(None)`: not all of it has arrived yet. On success returns
-/// the status and how many bytes of `buf` it used.
-pub fn decode_status(buf: &[u8]) -> Result<Option<(Status, usize)>, PacketError> {
-    let Some(start) = buf.windows(4).position(|w| w == HEADER) else { return Ok(None) };
+/// Where the next packet's header starts in `buf`, if one has.
+pub fn header_at(buf: &[u8]) -> Option<usize> {
+    buf.windows(4).position(|w| w == HEADER)
+}
+
+/// Any packet, unstuffed: the instruction (0x55 for a status) and its
+/// params (for a status, the error byte first).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Packet {
+    pub id: u8,
+    pub instruction: u8,
+    pub params: Vec<u8>,
+}
+
+/// Reads one packet from the front of `buf`, skipping noise before its
+/// header. `Ok(None)`: not all of it has arrived yet. On success returns the
+/// packet and how many bytes of `buf` it used; after an error, drop the
+/// bytes up to one past [`header_at`] and read on.
+pub fn decode(buf: &[u8]) -> Result<Option<(Packet, usize)>, PacketError> {
+    let Some(start) = header_at(buf) else { return Ok(None) };
     let rest = &buf[start..];
     if rest.len() < 7 {
         return Ok(None);
     }
     let length = u16::from_le_bytes([rest[5], rest[6]]) as usize;
-    if length < 4 {
+    if length < 3 {
         return Err(PacketError::Length { id: rest[4], length });
     }
     let total = 7 + length;
@@ -253,10 +268,27 @@ pub fn decode_status(buf: &[u8]) -> Result<Option<(Status, usize)>, PacketError>
         return Err(PacketError::Checksum { id: packet[4], want, got });
     }
     let body = unstuff(&packet[7..total - 2]);
-    if body.len() < 2 || body[0] != inst::STATUS {
-        return Err(PacketError::NotStatus { id: packet[4], instruction: body.first().copied().unwrap_or(0) });
+    Ok(Some((Packet { id: packet[4], instruction: body[0], params: body[1..].to_vec() }, start + total)))
+}
+
+/// [`decode`] for a motor's reply.
+pub fn decode_status(buf: &[u8]) -> Result<Option<(Status, usize)>, PacketError> {
+    let Some((p, used)) = decode(buf)? else { return Ok(None) };
+    if p.instruction != inst::STATUS {
+        return Err(PacketError::NotStatus { id: p.id, instruction: p.instruction });
     }
-    Ok(Some((Status { id: packet[4], error: body[1], params: body[2..].to_vec() }, start + total)))
+    let Some((&error, params)) = p.params.split_first() else {
+        return Err(PacketError::Length { id: p.id, length: 3 });
+    };
+    Ok(Some((Status { id: p.id, error, params: params.to_vec() }, used)))
+}
+
+/// A motor's reply, as the simulated chain sends it.
+pub fn status(id: u8, error: u8, params: &[u8]) -> Vec<u8> {
+    let mut p = Vec::with_capacity(params.len() + 1);
+    p.push(error);
+    p.extend_from_slice(params);
+    encode(id, inst::STATUS, &p)
 }
 
 /// Removes the `FD` stuffed after each `FF FF FD`.

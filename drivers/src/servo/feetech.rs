@@ -150,15 +150,19 @@ pub fn errors(bits: u8) -> Vec<&'static str> {
         .collect()
 }
 
-/// Reads one status packet from the front of `buf` (noise before its header
-/// skipped). `Ok(None)`: not all of it has arrived yet.
+/// Where the next packet's header starts in `buf`: `FF FF` then an id that
+/// is not `FF` (a third `FF` is more preamble).
+pub fn header_at(buf: &[u8]) -> Option<usize> {
+    (0..buf.len().saturating_sub(2)).find(|&i| buf[i] == 0xFF && buf[i + 1] == 0xFF && buf[i + 2] != 0xFF)
+}
+
+/// Reads one packet from the front of `buf` (noise before its header
+/// skipped): an instruction packet and a status packet are framed alike,
+/// the byte after the length being the instruction or the error.
+/// `Ok(None)`: not all of it has arrived yet. After an error, drop the bytes
+/// up to one past [`header_at`] and read on.
 pub fn decode_status(buf: &[u8]) -> Result<Option<(Status, usize)>, PacketError> {
-    // FF FF then an id that is not FF (a third FF is more preamble).
-    let Some(start) =
-        (0..buf.len().saturating_sub(2)).find(|&i| buf[i] == 0xFF && buf[i + 1] == 0xFF && buf[i + 2] != 0xFF)
-    else {
-        return Ok(None);
-    };
+    let Some(start) = header_at(buf) else { return Ok(None) };
     let rest = &buf[start..];
     if rest.len() < 4 {
         return Ok(None);
@@ -177,4 +181,9 @@ pub fn decode_status(buf: &[u8]) -> Result<Option<(Status, usize)>, PacketError>
         return Err(PacketError::Checksum { id: packet[2], want: want.into(), got: got.into() });
     }
     Ok(Some((Status { id: packet[2], error: packet[4], params: packet[5..total - 1].to_vec() }, start + total)))
+}
+
+/// A motor's reply, as the simulated chain sends it.
+pub fn status(id: u8, error: u8, params: &[u8]) -> Vec<u8> {
+    encode(id, error, params)
 }

@@ -5,8 +5,13 @@
 //! byte for byte against packets the vendors' SDKs make
 //! (`drivers/tests/servo_packets.rs`).
 
+pub mod bus;
 pub mod dynamixel;
 pub mod feetech;
+pub mod sim;
+
+pub use bus::{BusError, Protocol, ServoBus, ServoCounters};
+pub use sim::{SimMotor, SimulatedChain};
 
 /// A status packet that cannot be read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
