@@ -105,6 +105,15 @@ enum BenchCommand {
         #[arg(long, default_value_t = 2000)]
         steps: u32,
     },
+    /// One arm's sync read + sync write over a simulated serial servo chain
+    /// (Dynamixel 2.0, 7 motors; Feetech, 6), beside what the bytes take at
+    /// 1 and 3 Mbps.
+    Servo {
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value_t = 2000)]
+        round_trips: usize,
+    },
     /// The bimanual leader→follower loop over virtual CAN buses with
     /// simulated Pipers (200 Hz): period jitter, latency, bus load.
     Control {
@@ -231,6 +240,9 @@ fn main() -> ExitCode {
                 bench::bus::run(&opts).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Sim { json, steps } => bench::sim::run(json, steps).map(|()| ExitCode::SUCCESS),
+            BenchCommand::Servo { json, round_trips } => {
+                bench::servo::run(json, round_trips).map(|()| ExitCode::SUCCESS)
+            }
             BenchCommand::Record { json, seconds, cameras, preset } => {
                 bench::record::run(json, seconds, cameras, &preset).map(|()| ExitCode::SUCCESS)
             }

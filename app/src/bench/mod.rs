@@ -5,5 +5,6 @@ pub mod bus;
 pub mod control;
 pub mod policy;
 pub mod record;
+pub mod servo;
 pub mod sim;
 pub mod tokenizer;
