@@ -80,7 +80,9 @@ fn open(setup: &Setup, name: &str) -> Result<Target> {
             ArmDriver::Damiao => {
                 Source::LimpMotors(Box::new(DamiaoArm::connect_limp(&settings, can::damiao_joints(spec)?, raw)?))
             }
-            ArmDriver::Standin => unreachable!("stand-ins have no CAN"),
+            ArmDriver::Standin | ArmDriver::Dynamixel | ArmDriver::Feetech => {
+                bail!("arm `{name}`: `foresight calibrate` knows CAN arms only; a {:?} arm has none", spec.driver)
+            }
         };
         let describe = format!("arm `{name}` ({:?} on {settings})", spec.driver);
         return Ok(Target { id, limits, source, _devices: devices, describe });

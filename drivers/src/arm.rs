@@ -24,9 +24,17 @@ pub trait Arm {
         None
     }
     /// Traffic counters of the arm's bus, for arms on one.
-    fn bus_counters(&self) -> Option<crate::can::CounterSnapshot> {
+    fn bus_counters(&self) -> Option<ArmBusCounters> {
         None
     }
+}
+
+/// Traffic counters of an arm's bus, of whichever kind it is.
+#[derive(Debug, Clone, serde::Serialize)]
+#[serde(untagged)]
+pub enum ArmBusCounters {
+    Can(crate::can::CounterSnapshot),
+    Servo(crate::servo::ServoCounters),
 }
 
 /// A joint-space arm that tracks its target with a first-order lag of time

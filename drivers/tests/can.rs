@@ -9,6 +9,13 @@ use foresight_drivers::can::sim::{LeaderMotion, PiperRole, SimDamiao, SimMotor, 
 use foresight_drivers::can::{CanBus, CanFrame, CanSettings, DamiaoArm, DamiaoJoint, PiperArm, PiperLeader};
 use foresight_drivers::{Arm, JointLimits};
 
+fn can_counters(arm: &dyn Arm) -> foresight_drivers::can::CounterSnapshot {
+    match arm.bus_counters() {
+        Some(foresight_drivers::arm::ArmBusCounters::Can(c)) => c,
+        other => panic!("not CAN counters: {other:?}"),
+    }
+}
+
 /// One test at a time: each runs several Python threads against real-time
 /// budgets, and two at once on a 2-core machine measure each other.
 fn serial() -> std::sync::MutexGuard<'static, ()> {
@@ -59,7 +66,7 @@ fn piper_follower_reaches_its_target() {
         assert!((q[j] - target[j]).abs() < 2e-3, "joint {j}: {} vs {}", q[j], target[j]);
     }
     assert_eq!(arm.fault(), None);
-    let c = arm.bus_counters().unwrap();
+    let c = can_counters(&arm);
     // Feedback at 200 Hz (11 frames a tick); our commands as fast as the loop ran.
     assert!(c.frames_in > 1000 && c.frames_out > 100, "{c:?}");
     assert_eq!((c.unknown_ids, c.malformed, c.send_failures), (0, 0, 0));
@@ -105,7 +112,7 @@ fn malformed_and_foreign_frames_are_counted_not_fatal() {
     injector.send_error_frame().unwrap();
     std::thread::sleep(Duration::from_millis(50));
     arm.read(foresight_core::clock::now_ns());
-    let c = arm.bus_counters().unwrap();
+    let c = can_counters(&arm);
     assert_eq!(c.unknown_ids, 2, "0x123 and an extended 0x151: {c:?}");
     assert_eq!(c.malformed, 2, "two short joint frames: {c:?}");
     assert_eq!(c.error_frames, 1);
@@ -141,7 +148,7 @@ fn a_dead_adapter_is_a_fault_and_sends_fail_cleanly() {
     drive(&mut arm, &HOME, 0.1);
     let fault = arm.fault().expect("a fault");
     assert!(fault.contains("bus error") || fault.contains("no feedback"), "{fault}");
-    assert!(arm.bus_counters().unwrap().send_failures >= 1);
+    assert!(can_counters(&arm).send_failures >= 1);
 }
 
 #[test]

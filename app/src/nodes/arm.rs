@@ -14,7 +14,7 @@ use foresight_core::setup::{ArmDriver, ArmSpec, Setup};
 use foresight_drivers::can::{DamiaoArm, PiperArm};
 use foresight_drivers::{Arm, JointLimits, SafetyGate, StandinArm};
 
-use super::can;
+use super::{can, servo};
 use crate::signals;
 
 fn open_arm(setup: &Setup, spec: &ArmSpec) -> anyhow::Result<Box<dyn Arm>> {
@@ -36,6 +36,7 @@ fn open_arm(setup: &Setup, spec: &ArmSpec) -> anyhow::Result<Box<dyn Arm>> {
             let cal = can::calibration(setup, can::arm_id(spec), &spec.lower, &spec.upper)?;
             Box::new(DamiaoArm::connect(&bus, can::damiao_joints(spec)?, cal)?)
         }
+        ArmDriver::Dynamixel | ArmDriver::Feetech => unreachable!("opened by servo::open_arm"),
     })
 }
 
@@ -43,7 +44,13 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &ArmSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
     // Simulated devices first: the driver expects an answer on connect.
     let _devices = can::simulate_arm(spec)?;
-    let mut arm = open_arm(setup, spec)?;
+    let (_chain, mut arm) = match spec.driver {
+        ArmDriver::Dynamixel | ArmDriver::Feetech => {
+            let (chain, arm) = servo::open_arm(setup, spec)?;
+            (chain, Box::new(arm) as Box<dyn Arm>)
+        }
+        _ => (None, open_arm(setup, spec)?),
+    };
     let mut ticker = Ticker::new(setup.control_hz);
     let watchdog_ns = spec.watchdog_periods as u64 * ticker.period_ns();
     let mut gate = SafetyGate::new(arm.limits().clone(), spec.max_step, watchdog_ns);

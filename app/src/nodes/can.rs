@@ -72,7 +72,7 @@ pub fn simulate_arm(spec: &ArmSpec) -> anyhow::Result<Option<SimDevice>> {
                 .collect();
             SimDamiao::spawn(&settings(can), motors)?
         }
-        ArmDriver::Standin => return Ok(None),
+        ArmDriver::Standin | ArmDriver::Dynamixel | ArmDriver::Feetech => return Ok(None),
     };
     tracing::info!("simulated {:?} devices on {}", spec.driver, settings(can));
     if let Some([start, length]) = can.simulate_dropout_s {

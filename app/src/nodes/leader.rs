@@ -23,6 +23,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> {
         LeaderDriver::Waves => run_waves(bus, setup, spec),
         LeaderDriver::Scripted => run_scripted(bus, setup, spec),
         LeaderDriver::Piper => run_piper(bus, setup, spec),
+        LeaderDriver::Dynamixel | LeaderDriver::Feetech => super::servo::run_leader(bus, setup, spec),
     }
 }
 

@@ -2,7 +2,7 @@
 
 use toml::Spanned;
 
-use super::{line_col, ArmDriver, ArmSpec, CanSpec, LeaderDriver, Setup, SetupError};
+use super::{line_col, ArmDriver, ArmSpec, CanSpec, LeaderDriver, ServoBusSpec, ServoMotorSpec, Setup, SetupError};
 use crate::msg::MAX_JOINTS;
 
 fn valid_name(s: &str) -> bool {
@@ -64,6 +64,10 @@ impl Setup {
                 LeaderDriver::Piper => {
                     self.check_limits(text, &l.name, &l.lower, &l.upper)?;
                     self.check_can(text, &l.name, l.can.as_ref(), "a Piper leader")?;
+                }
+                LeaderDriver::Dynamixel | LeaderDriver::Feetech => {
+                    self.check_limits(text, &l.name, &l.lower, &l.upper)?;
+                    self.check_servos(text, &l.name, l.servo.as_ref(), &l.servos, l.lower.len())?;
                 }
                 LeaderDriver::Scripted => {
                     if l.arms.len() != 2 {
@@ -228,6 +232,9 @@ impl Setup {
                     return Err(self.error_at(text, &a.name, msg));
                 }
             }
+            ArmDriver::Dynamixel | ArmDriver::Feetech => {
+                self.check_servos(text, &a.name, a.servo.as_ref(), &a.servos, a.lower.len())?;
+            }
             ArmDriver::Damiao => {
                 self.check_can(text, &a.name, a.can.as_ref(), "a Damiao arm")?;
                 if a.motors.len() != a.lower.len() {
@@ -250,6 +257,43 @@ impl Setup {
                         return Err(self.error_at(text, &a.name, msg));
                     }
                 }
+            }
+        }
+        Ok(())
+    }
+
+    /// A servo arm's bus and motors: one motor per joint, ids unique.
+    fn check_servos(
+        &self,
+        text: &str,
+        name: &Spanned<String>,
+        servo: Option<&ServoBusSpec>,
+        servos: &[ServoMotorSpec],
+        joints: usize,
+    ) -> Result<(), SetupError> {
+        let n = name.get_ref();
+        let Some(bus) = servo else {
+            let msg =
+                format!("`{n}`: a servo arm needs `servo = {{ port = \"/dev/ttyUSB0\" }}` (or `simulate = true`)");
+            return Err(self.error_at(text, name, msg));
+        };
+        if bus.port.is_empty() && !bus.simulate {
+            let msg = format!("`{n}`: `servo.port` is empty; name the serial port or set `servo.simulate = true`");
+            return Err(self.error_at(text, name, msg));
+        }
+        if !(bus.reply_timeout_ms > 0.0) || bus.baud == 0 {
+            let msg = format!("`{n}`: `servo.baud` and `servo.reply_timeout_ms` must be positive");
+            return Err(self.error_at(text, name, msg));
+        }
+        if servos.len() != joints {
+            let msg =
+                format!("`{n}`: {} servos for {joints} joints (one motor per joint, in joint order)", servos.len());
+            return Err(self.error_at(text, name, msg));
+        }
+        for (k, m) in servos.iter().enumerate() {
+            if servos[..k].iter().any(|o| o.id == m.id) || m.id >= 0xFD {
+                let msg = format!("`{n}`: servo id {} is used twice or reserved (ids are 0–252, one per motor)", m.id);
+                return Err(self.error_at(text, name, msg));
             }
         }
         Ok(())

@@ -298,7 +298,7 @@ impl Setup {
                 robot: match a.driver {
                     ArmDriver::Standin => Some("vx300s"),
                     ArmDriver::Piper => Some("piper"),
-                    ArmDriver::Damiao => None,
+                    ArmDriver::Damiao | ArmDriver::Dynamixel | ArmDriver::Feetech => None,
                 },
             })
             .collect();
@@ -355,11 +355,13 @@ impl Setup {
         let mut v = Vec::new();
         for l in &self.leader {
             match l.driver {
-                LeaderDriver::Waves | LeaderDriver::Piper => v.push(LeaderArm {
-                    name: l.name.get_ref().clone(),
-                    node: l.name.get_ref().clone(),
-                    joints: l.lower.len(),
-                }),
+                LeaderDriver::Waves | LeaderDriver::Piper | LeaderDriver::Dynamixel | LeaderDriver::Feetech => {
+                    v.push(LeaderArm {
+                        name: l.name.get_ref().clone(),
+                        node: l.name.get_ref().clone(),
+                        joints: l.lower.len(),
+                    })
+                }
                 LeaderDriver::Scripted => v.extend(l.arms.iter().map(|a| LeaderArm {
                     name: a.get_ref().clone(),
                     node: l.name.get_ref().clone(),

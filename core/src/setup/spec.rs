@@ -29,6 +29,55 @@ pub enum ArmDriver {
     Piper,
     /// Damiao motors in MIT mode over CAN (OpenArm-style), one per joint.
     Damiao,
+    /// Dynamixel X-series servos on Protocol 2.0 (ALOHA's ViperX, Koch), one per joint.
+    Dynamixel,
+    /// Feetech STS servos (SO-100/SO-101), one per joint.
+    Feetech,
+}
+
+/// A serial servo bus: one port, every motor of one arm on it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServoBusSpec {
+    /// `/dev/ttyUSB0`, `/dev/serial/by-id/…`; ignored with `simulate`.
+    #[serde(default)]
+    pub port: String,
+    #[serde(default = "default_servo_baud")]
+    pub baud: u32,
+    /// A simulated chain of the listed motors behind a pseudo-terminal, in
+    /// the node's process: the driver speaks the real protocol to it.
+    #[serde(default)]
+    pub simulate: bool,
+    /// Fixed part of a reply's deadline beyond its bytes' time on the wire, ms.
+    #[serde(default = "default_reply_timeout_ms")]
+    pub reply_timeout_ms: f64,
+    /// A simulated motor (`simulate_dropout_id`, else the last) stops
+    /// answering for `[start_s, length_s]` after the node starts: rehearses
+    /// an unplugged cable.
+    #[serde(default)]
+    pub simulate_dropout_s: Option<[f64; 2]>,
+    #[serde(default)]
+    pub simulate_dropout_id: Option<u8>,
+}
+
+fn default_servo_baud() -> u32 {
+    1_000_000
+}
+fn default_reply_timeout_ms() -> f64 {
+    10.0
+}
+
+/// One servo of an arm, in joint order.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServoMotorSpec {
+    pub id: u8,
+    /// `XM430-W350`, `XM540-W270`, `XL330-M288`, `XL430-W250`, `STS3215`, …
+    pub model: String,
+    /// Dynamixel: current-based position mode with this current limit
+    /// (raw units), as ALOHA's follower grippers use.
+    #[serde(default)]
+    pub current_limit: Option<u16>,
 }
 
 /// Which CAN bus a device is on (python-can's names).
@@ -96,6 +145,12 @@ pub struct ArmSpec {
     /// Damiao arms: the motors, in joint order.
     #[serde(default)]
     pub motors: Vec<DamiaoMotorSpec>,
+    /// Servo arms (`dynamixel`, `feetech`): the bus.
+    #[serde(default)]
+    pub servo: Option<ServoBusSpec>,
+    /// Servo arms: the motors, in joint order.
+    #[serde(default)]
+    pub servos: Vec<ServoMotorSpec>,
     /// Start position; the middle of the limits when absent.
     #[serde(default)]
     pub initial: Option<Vec<f32>>,
@@ -134,6 +189,10 @@ pub enum LeaderDriver {
     Scripted,
     /// An AgileX Piper set to teaching input, over CAN.
     Piper,
+    /// Dynamixel servos with torque off, moved by hand (ALOHA's WidowX, Koch, GELLO).
+    Dynamixel,
+    /// Feetech servos with torque off (SO-100/SO-101 leader).
+    Feetech,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -153,9 +212,16 @@ pub struct LeaderSpec {
     /// simulated arm as an operator would.
     #[serde(default)]
     pub can: Option<CanSpec>,
-    /// `piper`: the arm's id for its calibration; the name when absent.
+    /// `piper`, `dynamixel`, `feetech`: the arm's id for its calibration; the name when absent.
     #[serde(default)]
     pub id: Option<String>,
+    /// `dynamixel`, `feetech`: the bus; with `simulate`, the waves below
+    /// move the simulated motors as an operator would.
+    #[serde(default)]
+    pub servo: Option<ServoBusSpec>,
+    /// `dynamixel`, `feetech`: the motors, in joint order.
+    #[serde(default)]
+    pub servos: Vec<ServoMotorSpec>,
     /// Period of the waves, s.
     #[serde(default = "default_wave_period")]
     pub period_s: f32,

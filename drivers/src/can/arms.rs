@@ -13,7 +13,7 @@ use foresight_core::clock::now_ns;
 
 use super::damiao::{self, MotorModel};
 use super::piper::{self, GripperFeedback, Message};
-use super::{BusCounters, CanBus, CanError, CanEvent, CanFrame, CanSettings, CounterSnapshot, DecodeError};
+use super::{BusCounters, CanBus, CanError, CanEvent, CanFrame, CanSettings, DecodeError};
 use crate::arm::{Arm, ArmReading};
 use crate::calibration::Calibration;
 use crate::safety::JointLimits;
@@ -253,8 +253,8 @@ impl Arm for PiperArm {
         self.fault.clone()
     }
 
-    fn bus_counters(&self) -> Option<CounterSnapshot> {
-        Some(self.bus.counters().snapshot())
+    fn bus_counters(&self) -> Option<crate::arm::ArmBusCounters> {
+        Some(crate::arm::ArmBusCounters::Can(self.bus.counters().snapshot()))
     }
 }
 
@@ -445,7 +445,7 @@ impl Arm for DamiaoArm {
         self.fault.clone()
     }
 
-    fn bus_counters(&self) -> Option<CounterSnapshot> {
-        Some(self.bus.counters().snapshot())
+    fn bus_counters(&self) -> Option<crate::arm::ArmBusCounters> {
+        Some(crate::arm::ArmBusCounters::Can(self.bus.counters().snapshot()))
     }
 }

@@ -75,6 +75,8 @@ pub const MODELS: &[Model] = &[
     Model { name: "XL330-M077", number: 1190, current_control: true },
     Model { name: "XL330-M288", number: 1200, current_control: true },
     Model { name: "XL430-W250", number: 1060, current_control: false },
+    Model { name: "XC430-W150", number: 1070, current_control: false },
+    Model { name: "XC430-W240", number: 1080, current_control: false },
     Model { name: "XM430-W210", number: 1030, current_control: true },
     Model { name: "XM430-W350", number: 1020, current_control: true },
     Model { name: "XM540-W150", number: 1130, current_control: true },

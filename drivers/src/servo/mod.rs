@@ -5,11 +5,13 @@
 //! byte for byte against packets the vendors' SDKs make
 //! (`drivers/tests/servo_packets.rs`).
 
+pub mod arm;
 pub mod bus;
 pub mod dynamixel;
 pub mod feetech;
 pub mod sim;
 
+pub use arm::{ServoArm, ServoJoint};
 pub use bus::{BusError, Protocol, ServoBus, ServoCounters};
 pub use sim::{SimMotor, SimulatedChain};
 

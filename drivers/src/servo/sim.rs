@@ -139,6 +139,11 @@ impl SimulatedChain {
     pub fn with<R>(&self, f: impl FnOnce(&mut ChainControl) -> R) -> R {
         f(&mut self.control.lock().unwrap())
     }
+
+    /// The chain's state, for a thread that stages faults over time.
+    pub fn shared(&self) -> Arc<Mutex<ChainControl>> {
+        self.control.clone()
+    }
 }
 
 impl Drop for SimulatedChain {

@@ -1,0 +1,90 @@
+//! End-to-end over serial servos: ALOHA's Dynamixel pairs and an SO-101's
+//! Feetech pair, each arm a simulated servo chain behind a pseudo-terminal
+//! (`servo-sim-*.toml`), through the real binary: teleop at 50 Hz, clean
+//! buses, and a motor that stops answering.
+
+use std::time::Duration;
+
+use foresight_e2e::*;
+
+fn stderr(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn bus_line<'a>(log: &'a str, who: &str) -> &'a str {
+    log.lines().find(|l| l.contains(&format!("{who} bus:"))).unwrap_or_else(|| panic!("no `{who} bus:` line in\n{log}"))
+}
+
+fn teleop_run(asset: &str, test: &str, pairs: &[&str], arms: &[&str]) {
+    let _serial = serial();
+    let setup = TestSetup::from_asset(asset, test, |t| t);
+    let report = setup.file("r.json");
+    let out =
+        wait_output(setup.spawn(&["--duration", "6", "--report", report.to_str().unwrap()]), Duration::from_secs(60));
+    let log = stderr(&out);
+    assert!(out.status.success(), "exit {:?}\n{log}", out.status);
+    let r = read_json(&report);
+    assert_eq!(r["ok"], true, "{r:#}");
+    for arm in arms {
+        let s = &r["streams"][format!("foresight/{}/arm/{arm}/state", setup.name)];
+        let hz = s["rate_hz"].as_f64().unwrap();
+        assert!((40.0..55.0).contains(&hz), "{arm} at {hz} Hz: {s:#}");
+    }
+    for pair in pairs {
+        let t = &r["teleop"][*pair];
+        assert!(t["samples"].as_u64().unwrap() > 150, "{pair}: {t:#}");
+        let max = t["max_error_rad"].as_f64().unwrap();
+        assert!(max < 0.15, "{pair} tracked within {max} rad: {t:#}");
+        assert_eq!(t["fault_states"], 0, "{pair}: {t:#}");
+    }
+    for who in arms {
+        let kind = if who.starts_with("leader") { "leader" } else { "arm" };
+        let line = bus_line(&log, &format!("{kind} `{who}`"));
+        assert!(line.contains("\"timeouts\":0") && line.contains("\"checksum_errors\":0"), "{line}");
+    }
+}
+
+#[test]
+fn two_dynamixel_pairs_follow_their_leaders() {
+    teleop_run(
+        "servo-sim-aloha.toml",
+        "servo-aloha",
+        &["leader-left->left", "leader-right->right"],
+        &["left", "right", "leader-left", "leader-right"],
+    );
+}
+
+#[test]
+fn an_so101_feetech_pair_follows_its_leader() {
+    teleop_run("servo-sim-so101.toml", "servo-so101", &["leader->follower"], &["follower", "leader"]);
+}
+
+#[test]
+fn a_follower_motor_that_stops_answering_is_named_and_the_arm_holds_until_it_answers() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("servo-sim-aloha.toml", "servo-dropout", |t| {
+        // The left follower's wrist_rotate (id 8) goes silent 2 s in, for 1 s.
+        t.replacen(
+            "servo = { port = \"\", baud = 1000000, simulate = true }",
+            "servo = { port = \"\", baud = 1000000, simulate = true, simulate_dropout_s = [2.0, 1.0], simulate_dropout_id = 8 }",
+            1,
+        )
+    });
+    let report = setup.file("r.json");
+    let out =
+        wait_output(setup.spawn(&["--duration", "6", "--report", report.to_str().unwrap()]), Duration::from_secs(60));
+    let log = stderr(&out);
+    let fault =
+        log.lines().find(|l| l.contains("arm `left` fault:")).unwrap_or_else(|| panic!("no fault line:\n{log}"));
+    assert!(fault.contains("motor 8 did not answer") && fault.contains("/dev/pts/"), "{fault}");
+    assert!(log.contains("arm `left` fault cleared"), "{log}");
+    let r = read_json(&report);
+    // Nothing else stops: the right pair never noticed, the left one held and came back.
+    assert_eq!(r["teleop"]["leader-right->right"]["fault_states"], 0, "{:#}", r["teleop"]);
+    let left = &r["teleop"]["leader-left->left"];
+    assert!(left["fault_states"].as_u64().unwrap() >= 10, "about 50 states in the second of silence: {left:#}");
+    for n in ["left", "right", "leader-left", "leader-right"] {
+        assert_eq!(r["nodes"][n]["restarts"], 0, "{n}: {:#}", r["nodes"]);
+    }
+    assert!(bus_line(&log, "arm `left`").contains("\"timeouts\":"), "{log}");
+}
