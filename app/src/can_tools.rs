@@ -233,6 +233,15 @@ pub fn encode(protocol: Protocol, model: MotorModel, message: &str, fields: &[St
                     bail!("end-pose: pair must be 1, 2 or 3");
                 }
             }
+            if let piper::Message::JointMit(j) = &msg {
+                if !(1..=6).contains(&j.joint) {
+                    bail!("joint-mit: joint must be 1–6");
+                }
+                let bad = j.out_of_range();
+                if !bad.is_empty() {
+                    bail!("joint-mit: {} (the vendor's SDK would wrap it into other bits)", bad.join("; "));
+                }
+            }
             Ok(vec![piper::encode(&msg)])
         }
         Protocol::Damiao => {

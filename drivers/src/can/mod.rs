@@ -25,6 +25,8 @@ pub enum DecodeError {
     ErrorFrame { class: u32 },
     #[error("{id:#05x}: a remote frame")]
     Remote { id: u32 },
+    #[error("{id:#05x}: checksum {got:#x}, the frame's bytes give {expected:#x}")]
+    Checksum { id: u32, expected: u8, got: u8 },
 }
 
 impl DecodeError {

@@ -1,5 +1,7 @@
 //! The Piper's one-byte enumerations, by name. Unknown values are kept (as
-//! `Other(n)`) so a newer firmware's frame still decodes.
+//! `Other(n)`) so a newer firmware's frame still decodes; but a value to
+//! send (deserialized, as `can encode` reads its fields) must be one the
+//! protocol defines.
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
@@ -63,10 +65,19 @@ macro_rules! code_enum {
                 #[derive(Deserialize)]
                 #[serde(untagged)]
                 enum Raw { Text(String), Number(u8) }
-                match Raw::deserialize(d)? {
-                    Raw::Text(t) => Self::parse(&t).map_err(serde::de::Error::custom),
-                    Raw::Number(n) => Ok(Self::from_u8(n)),
+                let v = match Raw::deserialize(d)? {
+                    Raw::Text(t) => Self::parse(&t).map_err(serde::de::Error::custom)?,
+                    Raw::Number(n) => Self::from_u8(n),
+                };
+                if let Self::Other(n) = v {
+                    let valid = [$(format!("{} ({:#04x})", $text, $value)),+];
+                    return Err(serde::de::Error::custom(format!(
+                        "{n:#04x} is not a {} the protocol defines; one of {}",
+                        stringify!($name),
+                        valid.join(", ")
+                    )));
                 }
+                Ok(v)
             }
         }
     };

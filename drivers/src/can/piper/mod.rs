@@ -5,12 +5,14 @@
 //! big-endian. Joints travel in 0.001°, the gripper stroke in 0.001 mm.
 
 mod codes;
+mod mit;
 
 use std::f64::consts::PI;
 
 use serde::{Deserialize, Serialize};
 
 pub use codes::{ArmStatus, CtrlMode, EmergencyStop, GripperCode, LinkageRole, MitMode, MoveMode};
+pub use mit::JointMit;
 
 use super::{CanFrame, DecodeError};
 
@@ -206,6 +208,7 @@ pub enum Message {
     GripperControl(GripperControl),
     LinkageConfig(LinkageConfig),
     MotorEnable(MotorEnable),
+    JointMit(JointMit),
 }
 
 /// rad → the wire's 0.001°.
@@ -256,7 +259,8 @@ pub fn decode(frame: &CanFrame) -> Result<Message, DecodeError> {
         || ids::JOINT_CTRL.contains(&id)
         || id == ids::GRIPPER_CTRL
         || id == ids::LINKAGE_CONFIG
-        || id == ids::MOTOR_ENABLE;
+        || id == ids::MOTOR_ENABLE
+        || (mit::FIRST_ID..mit::FIRST_ID + 6).contains(&id);
     if frame.extended || !known {
         return Err(DecodeError::UnknownId { id });
     }
@@ -334,6 +338,7 @@ pub fn decode(frame: &CanFrame) -> Result<Message, DecodeError> {
         id if ids::JOINT_CTRL.contains(&id) => {
             Message::JointControl(pair(pair_index(&ids::JOINT_CTRL, id).expect("checked")))
         }
+        id if (mit::FIRST_ID..mit::FIRST_ID + 6).contains(&id) => Message::JointMit(JointMit::from_bytes(id, d)?),
         id => Message::HighSpeed(HighSpeed {
             motor: (id - ids::HIGH_SPEED_FIRST + 1) as u8,
             speed_rad_s: i16_at(d, 0) as f64 / 1e3,
@@ -440,6 +445,10 @@ pub fn encode(message: &Message) -> CanFrame {
         Message::MotorEnable(m) => {
             d[..2].copy_from_slice(&[m.motor, if m.enable { 0x02 } else { 0x01 }]);
             ids::MOTOR_ENABLE
+        }
+        Message::JointMit(m) => {
+            d = m.to_bytes();
+            m.id()
         }
     };
     CanFrame::new(id, &d)
