@@ -16,7 +16,7 @@ use clap::{Subcommand, ValueEnum};
 use foresight_core::clock::now_ns;
 use foresight_core::setup::{ArmDriver, LeaderDriver, Setup};
 use foresight_drivers::can::damiao::{self, Control, MitCommand, MotorModel};
-use foresight_drivers::can::{piper, CanBus, CanEvent, CanFrame, DecodeError};
+use foresight_drivers::can::{damiao_registers, piper, CanBus, CanEvent, CanFrame, DecodeError};
 use serde_json::{json, Map, Value};
 
 use crate::{nodes, signals};
@@ -138,6 +138,16 @@ pub fn decode(protocol: Protocol, model: MotorModel, frame: &CanFrame) -> Result
                 m.insert("slave_id".into(), json!(frame.id));
                 return Ok(m);
             }
+            if frame.id == damiao_registers::MANAGEMENT_ID {
+                return damiao_registers::decode(frame).map(object);
+            }
+            if let Some(r) = damiao_registers::register_reply(frame) {
+                let mut m = object(r);
+                m.insert("message".into(), json!("register-reply"));
+                m.insert("master_id".into(), json!(frame.id));
+                m.insert("name".into(), json!(damiao_registers::register_name(r.register)));
+                return Ok(m);
+            }
             // The usual wiring: replies on master ids 0x10 above the slave ids.
             if frame.id >= 0x10 {
                 let mut m = object(damiao::decode_reply(model, frame)?);
@@ -201,6 +211,43 @@ fn number(m: &Map<String, Value>, key: &str, message: &str) -> Result<f64> {
     }
 }
 
+/// A 0x7FF management frame, for the messages that are one.
+fn damiao_management(message: &str, slave_id: u64, m: &Map<String, Value>) -> Result<Option<CanFrame>> {
+    use damiao_registers::{Management, RegisterValue};
+    let slave_id = u16::try_from(slave_id).with_context(|| format!("{message}: slave_id {slave_id} is over 0xFFFF"))?;
+    let register = || -> Result<u8> {
+        let v = m.get("register").with_context(|| format!("{message}: needs register=N or a name (PMAX, …)"))?;
+        let rid = match v {
+            Value::String(name) => damiao_registers::register_by_name(name),
+            v => v.as_u64().and_then(|n| u8::try_from(n).ok()),
+        };
+        rid.filter(|r| damiao_registers::register_name(*r).is_some()).with_context(|| {
+            let names: Vec<&str> = damiao_registers::REGISTERS.iter().map(|(_, n)| *n).collect();
+            format!("{message}: register {v} is not one the motor has ({})", names.join(", "))
+        })
+    };
+    let management = match message {
+        "read-register" => Management::ReadRegister { slave_id, register: register()? },
+        "write-register" => {
+            let register = register()?;
+            let v = m.get("value").and_then(Value::as_f64).with_context(|| format!("{message}: needs value=X"))?;
+            let value = if damiao_registers::holds_integer(register) {
+                if v.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&v) {
+                    bail!("{message}: register {register} holds an unsigned integer, not {v}");
+                }
+                RegisterValue::Integer(v as u32)
+            } else {
+                RegisterValue::Float(v as f32)
+            };
+            Management::WriteRegister { slave_id, register, value }
+        }
+        "store" => Management::Store { slave_id },
+        "refresh" => Management::Refresh { slave_id },
+        _ => return Ok(None),
+    };
+    Ok(Some(damiao_registers::encode(&management)))
+}
+
 pub fn encode(protocol: Protocol, model: MotorModel, message: &str, fields: &[String]) -> Result<Vec<CanFrame>> {
     let m = fields_object(message, fields)?;
     match protocol {
@@ -247,13 +294,18 @@ pub fn encode(protocol: Protocol, model: MotorModel, message: &str, fields: &[St
         Protocol::Damiao => {
             let id =
                 m.get("slave_id").and_then(Value::as_u64).with_context(|| format!("{message}: needs slave_id=N"))?;
+            if let Some(frame) = damiao_management(message, id, &m)? {
+                return Ok(vec![frame]);
+            }
             let control = match message {
                 "enable" => Some(Control::Enable),
                 "disable" => Some(Control::Disable),
                 "set-zero" => Some(Control::SetZero),
                 "clear-error" => Some(Control::ClearError),
                 "mit" => None,
-                other => bail!("unknown Damiao message `{other}` (mit, enable, disable, set-zero, clear-error)"),
+                other => bail!(
+                    "unknown Damiao message `{other}` (mit, enable, disable, set-zero, clear-error, read-register, write-register, store, refresh)"
+                ),
             };
             if let Some(c) = control {
                 return Ok(vec![damiao::control_frame(id as u32, c)]);

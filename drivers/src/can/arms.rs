@@ -34,7 +34,9 @@ fn note_bad(bus: &CanBus, frame: &CanFrame, err: &DecodeError) {
     let c = bus.counters();
     let counter = match err {
         DecodeError::UnknownId { .. } => &c.unknown_ids,
-        DecodeError::WrongLength { .. } | DecodeError::Checksum { .. } => &c.malformed,
+        DecodeError::WrongLength { .. } | DecodeError::Checksum { .. } | DecodeError::UnknownCode { .. } => {
+            &c.malformed
+        }
         DecodeError::ErrorFrame { .. } => &c.error_frames,
         DecodeError::Remote { .. } => &c.unknown_ids,
     };

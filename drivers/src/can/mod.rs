@@ -5,6 +5,7 @@
 mod arms;
 mod bus;
 pub mod damiao;
+pub mod damiao_registers;
 mod frame;
 pub mod piper;
 pub mod sim;
@@ -27,6 +28,8 @@ pub enum DecodeError {
     Remote { id: u32 },
     #[error("{id:#05x}: checksum {got:#x}, the frame's bytes give {expected:#x}")]
     Checksum { id: u32, expected: u8, got: u8 },
+    #[error("{id:#05x}: command {code:#04x} is not one of this protocol")]
+    UnknownCode { id: u32, code: u8 },
 }
 
 impl DecodeError {
