@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use foresight_drivers::calibration::Calibration;
-use foresight_drivers::can::damiao::MotorModel;
+use foresight_drivers::can::damiao::{MitRanges, MotorModel};
 use foresight_drivers::can::sim::{LeaderMotion, PiperRole, SimDamiao, SimMotor, SimPiper};
 use foresight_drivers::can::{CanBus, CanFrame, CanSettings, DamiaoArm, DamiaoJoint, PiperArm, PiperLeader};
 use foresight_drivers::{Arm, JointLimits};
@@ -173,7 +173,13 @@ fn damiao_arm_tracks_in_mit_mode_and_reports_a_silent_motor() {
     let settings = virtual_bus("damiao");
     let models = [MotorModel::DM8009, MotorModel::DM4340, MotorModel::DM4310];
     let sims: Vec<SimMotor> = (0..3)
-        .map(|j| SimMotor { slave_id: j + 1, master_id: j + 0x11, model: models[j as usize], initial: 0.0 })
+        .map(|j| SimMotor {
+            slave_id: j + 1,
+            master_id: j + 0x11,
+            model: models[j as usize],
+            initial: 0.0,
+            ranges: None,
+        })
         .collect();
     let device = SimDamiao::spawn(&settings, sims.clone()).unwrap();
     let joints = sims
@@ -193,6 +199,30 @@ fn damiao_arm_tracks_in_mit_mode_and_reports_a_silent_motor() {
     device.set_silent(true);
     drive(&mut arm, &[0.5, -0.3, 1.0], 0.2);
     assert!(arm.fault().unwrap().contains("has not answered"), "{:?}", arm.fault());
+}
+
+#[test]
+fn damiao_arm_reads_each_motors_ranges_and_uses_them_over_the_table() {
+    let _serial = serial();
+    let settings = virtual_bus("damiao-ranges");
+    // A DM4340 whose firmware holds ±10 rad/s (the vendor's table says 8) and a
+    // DM4310 as its table says.
+    let firmware = MitRanges { p_max: 12.5, v_max: 10.0, t_max: 28.0 };
+    let sims = vec![
+        SimMotor { slave_id: 1, master_id: 0x11, model: MotorModel::DM4340, initial: 0.0, ranges: Some(firmware) },
+        SimMotor { slave_id: 2, master_id: 0x12, model: MotorModel::DM4310, initial: 0.0, ranges: None },
+    ];
+    let _device = SimDamiao::spawn(&settings, sims.clone()).unwrap();
+    let joints = sims
+        .iter()
+        .map(|m| DamiaoJoint { slave_id: m.slave_id, master_id: m.master_id, model: m.model, kp: 30.0, kd: 1.0 })
+        .collect();
+    let limits = JointLimits::new(vec![-2.0; 2], vec![2.0; 2]).unwrap();
+    let mut arm = DamiaoArm::connect(&settings, joints, Calibration::identity("dm", &limits)).unwrap();
+    assert_eq!(arm.mit_ranges(), &[firmware, MotorModel::DM4310.ranges()]);
+    // Packed over the motor's own ranges, the targets are where the joints go.
+    let q = drive(&mut arm, &[0.7, -0.4], 1.5);
+    assert!((q[0] - 0.7).abs() < 0.01 && (q[1] + 0.4).abs() < 0.01, "{q:?}");
 }
 
 mod timing {

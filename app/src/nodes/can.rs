@@ -68,7 +68,13 @@ pub fn simulate_arm(spec: &ArmSpec) -> anyhow::Result<Option<SimDevice>> {
             let motors = damiao_joints(spec)?
                 .iter()
                 .zip(&initial)
-                .map(|(j, &q)| SimMotor { slave_id: j.slave_id, master_id: j.master_id, model: j.model, initial: q })
+                .map(|(j, &q)| SimMotor {
+                    slave_id: j.slave_id,
+                    master_id: j.master_id,
+                    model: j.model,
+                    initial: q,
+                    ranges: None,
+                })
                 .collect();
             SimDamiao::spawn(&settings(can), motors)?
         }

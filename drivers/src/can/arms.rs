@@ -12,6 +12,7 @@ use std::time::Duration;
 use foresight_core::clock::now_ns;
 
 use super::damiao::{self, MotorModel};
+use super::damiao_registers;
 use super::piper::{self, GripperFeedback, Message};
 use super::{BusCounters, CanBus, CanError, CanEvent, CanFrame, CanSettings, DecodeError};
 use crate::arm::{Arm, ArmReading};
@@ -344,11 +345,81 @@ pub struct DamiaoArm {
     motor_fault: Vec<Option<damiao::MotorState>>,
     fault: Option<String>,
     clamped: AtomicU64,
+    /// Each motor's MIT ranges, as it reported them (else its model's table).
+    ranges: Vec<damiao::MitRanges>,
+}
+
+/// How long connecting waits for the motors' answers to register reads.
+const REGISTER_WAIT: Duration = Duration::from_millis(300);
+
+/// Each motor's MIT ranges from its PMAX/VMAX/TMAX registers: the model
+/// tables in circulation disagree (DM4340: 8 rad/s in the vendor's, 10 in
+/// others), and a command packed over the wrong range moves the joint to
+/// the wrong place. A motor that does not answer keeps its model's table.
+fn read_mit_ranges(bus: &CanBus, joints: &[DamiaoJoint]) -> Result<Vec<damiao::MitRanges>, CanError> {
+    use damiao_registers::{rid, Management};
+    for j in joints {
+        for register in [rid::PMAX, rid::VMAX, rid::TMAX] {
+            let slave_id = j.slave_id as u16;
+            bus.send(&damiao_registers::encode(&Management::ReadRegister { slave_id, register }))?;
+        }
+    }
+    let mut got: Vec<[Option<f32>; 3]> = vec![[None; 3]; joints.len()];
+    let deadline = now_ns() + REGISTER_WAIT.as_nanos() as u64;
+    while got.iter().any(|g| g.iter().any(Option::is_none)) {
+        let left = deadline.saturating_sub(now_ns());
+        if left == 0 {
+            break;
+        }
+        let Some(CanEvent::Frame { frame, .. }) = bus.recv_timeout(Duration::from_nanos(left)) else { continue };
+        let Some(r) = damiao_registers::register_reply(&frame) else { continue };
+        let Some(j) = joints.iter().position(|j| j.master_id == frame.id && j.slave_id == u32::from(r.slave_id)) else {
+            continue;
+        };
+        let k = match r.register {
+            rid::PMAX => 0,
+            rid::VMAX => 1,
+            rid::TMAX => 2,
+            _ => continue,
+        };
+        got[j][k] = Some(r.value.as_f64() as f32);
+    }
+    Ok(joints
+        .iter()
+        .zip(&got)
+        .map(|(j, g)| {
+            let table = j.model.ranges();
+            let [Some(p_max), Some(v_max), Some(t_max)] = *g else {
+                tracing::info!(
+                    "motor {:#04x}: no answer to register reads; using the {} table (±{} rad, ±{} rad/s, ±{} N·m)",
+                    j.slave_id,
+                    j.model.name(),
+                    table.p_max,
+                    table.v_max,
+                    table.t_max
+                );
+                return table;
+            };
+            let motor = damiao::MitRanges { p_max, v_max, t_max };
+            if motor != table {
+                tracing::warn!(
+                    "motor {:#04x}: its registers say ±{p_max} rad, ±{v_max} rad/s, ±{t_max} N·m; the {} table says ±{} rad, ±{} rad/s, ±{} N·m; using the motor's",
+                    j.slave_id,
+                    j.model.name(),
+                    table.p_max,
+                    table.v_max,
+                    table.t_max
+                );
+            }
+            motor
+        })
+        .collect())
 }
 
 impl DamiaoArm {
     pub fn connect(settings: &CanSettings, joints: Vec<DamiaoJoint>, cal: Calibration) -> Result<Self, CanError> {
         let bus = CanBus::open(settings)?;
+        let ranges = read_mit_ranges(&bus, &joints)?;
         for j in &joints {
             bus.send(&damiao::control_frame(j.slave_id, damiao::Control::Enable))?;
         }
@@ -366,6 +437,7 @@ impl DamiaoArm {
             motor_fault: vec![None; n],
             fault: None,
             clamped: AtomicU64::new(0),
+            ranges,
         })
     }
 
@@ -374,6 +446,11 @@ impl DamiaoArm {
     pub fn connect_limp(settings: &CanSettings, joints: Vec<DamiaoJoint>, cal: Calibration) -> Result<Self, CanError> {
         let limp = joints.into_iter().map(|j| DamiaoJoint { kp: 0.0, kd: 0.0, ..j }).collect();
         Self::connect(settings, limp, cal)
+    }
+
+    /// Each motor's MIT ranges in use (reported by the motor, else its model's table).
+    pub fn mit_ranges(&self) -> &[damiao::MitRanges] {
+        &self.ranges
     }
 
     /// Commands that the motors' ranges had to clamp.
@@ -392,10 +469,10 @@ impl Arm for DamiaoArm {
         let mut frames = Vec::with_capacity(self.joints.len());
         for (j, joint) in self.joints.iter().enumerate() {
             let cmd = damiao::MitCommand { q: raw[j], dq: 0.0, kp: joint.kp, kd: joint.kd, tau: 0.0 };
-            if cmd.out_of_range(joint.model) {
+            if cmd.out_of_range_in(self.ranges[j]) {
                 BusCounters::bump(&self.clamped);
             }
-            frames.push(damiao::encode_mit(joint.slave_id, joint.model, &cmd));
+            frames.push(damiao::encode_mit_in(joint.slave_id, self.ranges[j], &cmd));
         }
         if let Err(e) = self.bus.send_all(&frames) {
             log_sparse(&self.bus.counters().send_failures, || e.to_string());
@@ -404,7 +481,7 @@ impl Arm for DamiaoArm {
     }
 
     fn read(&mut self, now_ns: u64) -> ArmReading {
-        let Self { bus, joints, q, dq, tau, seen_ns, motor_fault, .. } = self;
+        let Self { bus, joints, q, dq, tau, seen_ns, motor_fault, ranges, .. } = self;
         let error = drain(bus, |frame, at| {
             let Some(j) = joints.iter().position(|m| m.master_id == frame.id) else {
                 if DecodeError::check_data_frame(frame).is_ok() {
@@ -412,7 +489,7 @@ impl Arm for DamiaoArm {
                 }
                 return;
             };
-            match damiao::decode_reply(joints[j].model, frame) {
+            match damiao::decode_reply_in(ranges[j], frame) {
                 Ok(r) => {
                     (q[j], dq[j], tau[j], seen_ns[j]) = (r.q, r.dq, r.tau, at);
                     motor_fault[j] = r.state.is_fault().then_some(r.state);

@@ -113,7 +113,11 @@ impl MitCommand {
     /// True when any field lies outside what the model can carry (it is
     /// saturated on the wire).
     pub fn out_of_range(&self, model: MotorModel) -> bool {
-        let r = model.ranges();
+        self.out_of_range_in(model.ranges())
+    }
+
+    /// [`Self::out_of_range`] for the ranges a motor reported.
+    pub fn out_of_range_in(&self, r: MitRanges) -> bool {
         let outside = |x: f32, lo: f32, hi: f32| x.is_nan() || x < lo || x > hi;
         outside(self.q, -r.p_max, r.p_max)
             || outside(self.dq, -r.v_max, r.v_max)
@@ -125,7 +129,11 @@ impl MitCommand {
 
 /// Packs q (16 bits), dq, kp, kd, τ (12 bits each) big-endian into 8 bytes.
 pub fn encode_mit(slave_id: u32, model: MotorModel, cmd: &MitCommand) -> CanFrame {
-    let r = model.ranges();
+    encode_mit_in(slave_id, model.ranges(), cmd)
+}
+
+/// [`encode_mit`] over the ranges a motor reported (its PMAX/VMAX/TMAX registers).
+pub fn encode_mit_in(slave_id: u32, r: MitRanges, cmd: &MitCommand) -> CanFrame {
     let q = float_to_uint(cmd.q, -r.p_max, r.p_max, 16);
     let dq = float_to_uint(cmd.dq, -r.v_max, r.v_max, 12);
     let kp = float_to_uint(cmd.kp, 0.0, KP_MAX, 12);
@@ -146,8 +154,11 @@ pub fn encode_mit(slave_id: u32, model: MotorModel, cmd: &MitCommand) -> CanFram
 
 /// Unpacks a MIT command (what a simulated motor and `can decode` read).
 pub fn decode_mit(model: MotorModel, frame: &CanFrame) -> Result<MitCommand, DecodeError> {
+    decode_mit_in(model.ranges(), frame)
+}
+
+pub fn decode_mit_in(r: MitRanges, frame: &CanFrame) -> Result<MitCommand, DecodeError> {
     let d = check_len(frame, 8)?;
-    let r = model.ranges();
     let q = u16::from_be_bytes([d[0], d[1]]);
     let dq = ((d[2] as u16) << 4) | (d[3] as u16 >> 4);
     let kp = (((d[3] & 0xF) as u16) << 8) | d[4] as u16;
@@ -266,8 +277,11 @@ pub struct Reply {
 }
 
 pub fn decode_reply(model: MotorModel, frame: &CanFrame) -> Result<Reply, DecodeError> {
+    decode_reply_in(model.ranges(), frame)
+}
+
+pub fn decode_reply_in(r: MitRanges, frame: &CanFrame) -> Result<Reply, DecodeError> {
     let d = check_len(frame, 8)?;
-    let r = model.ranges();
     let q = u16::from_be_bytes([d[1], d[2]]);
     let dq = ((d[3] as u16) << 4) | (d[4] as u16 >> 4);
     let tau = (((d[4] & 0xF) as u16) << 8) | d[5] as u16;
@@ -284,7 +298,10 @@ pub fn decode_reply(model: MotorModel, frame: &CanFrame) -> Result<Reply, Decode
 
 /// What a (simulated) motor sends back.
 pub fn encode_reply(master_id: u32, model: MotorModel, reply: &Reply) -> CanFrame {
-    let r = model.ranges();
+    encode_reply_in(master_id, model.ranges(), reply)
+}
+
+pub fn encode_reply_in(master_id: u32, r: MitRanges, reply: &Reply) -> CanFrame {
     let q = float_to_uint(reply.q, -r.p_max, r.p_max, 16);
     let dq = float_to_uint(reply.dq, -r.v_max, r.v_max, 12);
     let tau = float_to_uint(reply.tau, -r.t_max, r.t_max, 12);

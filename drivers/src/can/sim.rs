@@ -20,6 +20,7 @@ use std::time::Duration;
 use foresight_core::clock::{now_ns, Ticker};
 
 use super::damiao::{self, Control, MotorModel, MotorState, Reply};
+use super::damiao_registers;
 use super::piper::{self, ArmStatus, CtrlMode, EmergencyStop, GripperFeedback, LinkageRole, Message};
 use super::{CanBus, CanError, CanEvent, CanFrame, CanSettings};
 
@@ -280,6 +281,9 @@ pub struct SimMotor {
     pub master_id: u32,
     pub model: MotorModel,
     pub initial: f32,
+    /// The MIT ranges its firmware holds (PMAX/VMAX/TMAX registers); None:
+    /// the model's table. A motor set up otherwise rehearses a table that is wrong.
+    pub ranges: Option<damiao::MitRanges>,
 }
 
 pub struct SimDamiao;
@@ -308,6 +312,14 @@ impl SimDamiao {
                 }
                 for e in events.drain(..) {
                     let CanEvent::Frame { frame, .. } = e else { continue };
+                    if frame.id == damiao_registers::MANAGEMENT_ID {
+                        let Ok(m) = damiao_registers::decode(&frame) else { continue };
+                        let reply = joints.iter_mut().find_map(|j| j.on_management(&m));
+                        if let Some(reply) = reply.filter(|_| !faults.silent.load(Ordering::SeqCst)) {
+                            let _ = bus.send(&reply);
+                        }
+                        continue;
+                    }
                     let Some(m) = joints.iter_mut().find(|m| m.spec.slave_id == frame.id) else { continue };
                     if let Some(reply) = m.on_frame(&frame) {
                         if !faults.silent.load(Ordering::SeqCst) {
@@ -354,7 +366,7 @@ impl SimJoint {
             Some(Control::SetZero) => self.zero = self.q,
             Some(Control::ClearError) => {}
             None => {
-                let cmd = damiao::decode_mit(self.spec.model, frame).ok()?;
+                let cmd = damiao::decode_mit_in(self.ranges(), frame).ok()?;
                 if self.enabled {
                     self.cmd = cmd;
                 }
@@ -369,6 +381,38 @@ impl SimJoint {
             t_mos: 35,
             t_rotor: 32,
         };
-        Some(damiao::encode_reply(self.spec.master_id, self.spec.model, &reply))
+        Some(damiao::encode_reply_in(self.spec.master_id, self.ranges(), &reply))
+    }
+
+    fn ranges(&self) -> damiao::MitRanges {
+        self.spec.ranges.unwrap_or_else(|| self.spec.model.ranges())
+    }
+
+    /// A 0x7FF frame for this motor: register reads answered (the MIT
+    /// ranges as the firmware holds them, other registers 0), writes echoed.
+    fn on_management(&mut self, m: &damiao_registers::Management) -> Option<CanFrame> {
+        use damiao_registers::{rid, Management, RegisterReply, RegisterValue};
+        let (slave_id, register, written, value) = match *m {
+            Management::ReadRegister { slave_id, register } => {
+                let r = self.ranges();
+                let value = match register {
+                    rid::PMAX => RegisterValue::Float(r.p_max),
+                    rid::VMAX => RegisterValue::Float(r.v_max),
+                    rid::TMAX => RegisterValue::Float(r.t_max),
+                    rid::MST_ID => RegisterValue::Integer(self.spec.master_id),
+                    rid::ESC_ID => RegisterValue::Integer(self.spec.slave_id),
+                    r if damiao_registers::holds_integer(r) => RegisterValue::Integer(0),
+                    _ => RegisterValue::Float(0.0),
+                };
+                (slave_id, register, false, value)
+            }
+            Management::WriteRegister { slave_id, register, value } => (slave_id, register, true, value),
+            Management::Store { .. } | Management::Refresh { .. } => return None,
+        };
+        if u32::from(slave_id) != self.spec.slave_id {
+            return None;
+        }
+        let reply = RegisterReply { slave_id, written, register, value };
+        Some(damiao_registers::encode_register_reply(self.spec.master_id, &reply))
     }
 }
