@@ -107,11 +107,18 @@ if want policy; then
     [ -z "${ABLATION:-}" ] && ln -sfn "$tok" "$ckpt/tokenizer"
     "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ckpt" --episodes "$EVAL_EPISODES" \
       --imagine-hz 0 --report "$WORK/$RUN-eval-$next.json" >/dev/null 2>&1 || true
-    rate=$(python3 -c "import json; print(json.load(open('$WORK/$RUN-eval-$next.json'))['task']['success_rate'])" 2>/dev/null || echo 0)
-    best_rate=$(cat "$best/success_rate" 2>/dev/null || echo -1)
-    log "$RUN" "step $next success $rate (best $best_rate)"
-    if python3 -c "import sys; sys.exit(0 if float('$rate') > float('$best_rate') else 1)"; then
-      rm -rf "$best.tmp" && cp -rL "$ckpt" "$best.tmp" && echo "$rate" >"$best.tmp/success_rate"
+    # The score: success rate, then the mean highest reward (how far episodes
+    # got: 1 touched, 2 lifted, 3 both grippers, 4 transferred), so that early
+    # rounds without a success still rank.
+    score=$(python3 -c "
+import json
+t = json.load(open('$WORK/$RUN-eval-$next.json'))['task']
+r = [e['max_reward'] for e in t['results']]
+print(f\"{t['success_rate']:.3f} {sum(r) / len(r):.3f}\")" 2>/dev/null || echo "0 0")
+    best_score=$(cat "$best/score" 2>/dev/null || echo "-1 -1")
+    log "$RUN" "step $next success, mean max reward: $score (best $best_score)"
+    if python3 -c "import sys; sys.exit(0 if tuple(map(float, '$score'.split())) > tuple(map(float, '$best_score'.split())) else 1)"; then
+      rm -rf "$best.tmp" && cp -rL "$ckpt" "$best.tmp" && echo "$score" >"$best.tmp/score"
       rm -rf "$best" && mv "$best.tmp" "$best"
     fi
   done
