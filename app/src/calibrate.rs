@@ -31,6 +31,7 @@ enum Source {
     /// MIT-mode motors answer only commands: poll with limp ones.
     LimpMotors(Box<dyn Arm>),
     Leader(Box<PiperLeader>),
+    Servos(Box<crate::nodes::servo::LimpServos>),
 }
 
 impl Source {
@@ -47,6 +48,7 @@ impl Source {
                 Ok(if arm.fault().is_some() { None } else { Some(r.position) })
             }
             Source::Leader(l) => Ok(l.next(Duration::from_millis(20)).map_err(anyhow::Error::msg)?.map(|r| r.position)),
+            Source::Servos(s) => Ok(s.read()),
         }
     }
 }
@@ -60,6 +62,10 @@ struct Target {
 }
 
 fn open(setup: &Setup, name: &str) -> Result<Target> {
+    if let Some(s) = crate::nodes::servo::open_for_calibration(setup, name)? {
+        let (id, limits, describe) = (s.id.clone(), s.limits.clone(), s.describe.clone());
+        return Ok(Target { id, limits, source: Source::Servos(Box::new(s)), _devices: None, describe });
+    }
     if let Some(spec) = setup.arm(name) {
         let can_spec =
             spec.can.as_ref().with_context(|| format!("arm `{name}` is not a CAN arm; nothing to calibrate"))?;
@@ -80,9 +86,7 @@ fn open(setup: &Setup, name: &str) -> Result<Target> {
             ArmDriver::Damiao => {
                 Source::LimpMotors(Box::new(DamiaoArm::connect_limp(&settings, can::damiao_joints(spec)?, raw)?))
             }
-            ArmDriver::Standin | ArmDriver::Dynamixel | ArmDriver::Feetech => {
-                bail!("arm `{name}`: `foresight calibrate` knows CAN arms only; a {:?} arm has none", spec.driver)
-            }
+            ArmDriver::Standin | ArmDriver::Dynamixel | ArmDriver::Feetech => unreachable!("not CAN arms"),
         };
         let describe = format!("arm `{name}` ({:?} on {settings})", spec.driver);
         return Ok(Target { id, limits, source, _devices: devices, describe });
@@ -91,6 +95,7 @@ fn open(setup: &Setup, name: &str) -> Result<Target> {
         if spec.driver != LeaderDriver::Piper {
             bail!("leader `{name}` is scripted; nothing to calibrate");
         }
+        // (Servo leaders were opened above.)
         let devices = can::simulate_leader(spec)?;
         let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
         let id = can::leader_id(spec).to_string();

@@ -3,6 +3,8 @@
 //! (`servo-sim-*.toml`), through the real binary: teleop at 50 Hz, clean
 //! buses, and a motor that stops answering.
 
+use std::io::Write;
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use foresight_e2e::*;
@@ -87,4 +89,46 @@ fn a_follower_motor_that_stops_answering_is_named_and_the_arm_holds_until_it_ans
         assert_eq!(r["nodes"][n]["restarts"], 0, "{n}: {:#}", r["nodes"]);
     }
     assert!(bus_line(&log, "arm `left`").contains("\"timeouts\":"), "{log}");
+}
+
+#[test]
+fn calibrate_walks_a_servo_leader_through_and_the_run_uses_it() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("servo-sim-so101.toml", "servo-calibrate", |t| t);
+    let dir = setup.file("calibration");
+    let mut child = Command::new(bin())
+        .args(["calibrate", "--setup", setup.path.to_str().unwrap(), "--arm", "leader"])
+        .env("FORESIGHT_CALIBRATION_DIR", &dir)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    // Zero, directions, then one full 5 s period of the simulated operator's waves.
+    for wait in [1.0, 0.4, 5.3] {
+        std::thread::sleep(Duration::from_secs_f64(wait));
+        stdin.write_all(b"\n").unwrap();
+    }
+    let out = wait_output(child, Duration::from_secs(30));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{text}\n{}", stderr(&out));
+    assert!(text.contains("Feetech servos on /dev/pts/"), "{text}");
+    let path = dir.join("leader.toml");
+    assert!(text.contains(&format!("Saved {}", path.display())), "{text}");
+    let cal: toml::Value = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let floats = |k: &str| -> Vec<f64> { cal[k].as_array().unwrap().iter().map(|v| v.as_float().unwrap()).collect() };
+    let (lower, upper) = (floats("lower"), floats("upper"));
+    assert_eq!(lower.len(), 6);
+    // The waves swing shoulder_pan over ±0.3 of its ±1.9 rad half-range: about 1.1 rad.
+    let span = upper[0] - lower[0];
+    assert!((0.9..1.3).contains(&span), "shoulder_pan range {span} rad: {text}");
+
+    let report = setup.file("r.json");
+    let child = setup.spawn_env(
+        &["--duration", "2", "--report", report.to_str().unwrap()],
+        &[("FORESIGHT_CALIBRATION_DIR", dir.to_str().unwrap())],
+    );
+    let out = wait_output(child, Duration::from_secs(60));
+    assert!(stderr(&out).contains(&format!("calibration {}", path.display())), "{}", stderr(&out));
 }

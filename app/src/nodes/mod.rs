@@ -7,7 +7,7 @@ pub mod can;
 mod leader;
 pub mod policy;
 pub mod recorder;
-mod servo;
+pub mod servo;
 mod sim;
 mod sim_rows;
 

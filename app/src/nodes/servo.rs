@@ -89,6 +89,62 @@ pub fn open_arm(setup: &Setup, spec: &ArmSpec) -> anyhow::Result<(Option<Simulat
     Ok((o.chain, o.arm))
 }
 
+/// A servo arm or leader opened limp (torque off) with no calibration, for
+/// `foresight calibrate`; a simulated leader's motors move in its waves, as
+/// an operator's hands would. `None`: `name` is not a servo arm.
+pub fn open_for_calibration(setup: &Setup, name: &str) -> anyhow::Result<Option<LimpServos>> {
+    let (protocol, id, servo, servos, lower, upper, waves) = if let Some(a) = setup.arm(name) {
+        if !matches!(a.driver, ArmDriver::Dynamixel | ArmDriver::Feetech) {
+            return Ok(None);
+        }
+        let p = if a.driver == ArmDriver::Dynamixel { Protocol::Dynamixel } else { Protocol::Feetech };
+        (p, can::arm_id(a).to_string(), a.servo.as_ref(), &a.servos, &a.lower, &a.upper, None)
+    } else if let Some(l) = setup.leader.iter().find(|l| l.name.get_ref() == name) {
+        if !matches!(l.driver, LeaderDriver::Dynamixel | LeaderDriver::Feetech) {
+            return Ok(None);
+        }
+        let p = if l.driver == LeaderDriver::Dynamixel { Protocol::Dynamixel } else { Protocol::Feetech };
+        let waves = (l.period_s, l.amplitude);
+        (p, can::leader_id(l).to_string(), l.servo.as_ref(), &l.servos, &l.lower, &l.upper, Some(waves))
+    } else {
+        return Ok(None);
+    };
+    let limits = JointLimits::new(lower.clone(), upper.clone()).map_err(anyhow::Error::msg)?;
+    let servo = servo.expect("checked by the setup");
+    let raw = Calibration::identity(&id, &limits);
+    let operator = waves.map(|(period, amplitude)| Waves::new(limits.clone(), period, amplitude));
+    let initial = operator.as_ref().map_or_else(|| limits.middle(), |w| w.position(0.0));
+    let Opened { chain, arm } = open(&format!("`{name}`"), protocol, servo, servos, raw, &initial, false)?;
+    let describe = format!("`{name}` ({} {protocol:?} servos on {})", servos.len(), arm.bus().path());
+    Ok(Some(LimpServos { id, describe, limits, arm, chain, operator, start: now_ns() }))
+}
+
+/// Servos with torque off, read for calibration.
+pub struct LimpServos {
+    /// The arm id its calibration is stored under.
+    pub id: String,
+    pub describe: String,
+    pub limits: JointLimits,
+    arm: ServoArm,
+    chain: Option<SimulatedChain>,
+    operator: Option<Waves>,
+    start: u64,
+}
+
+impl LimpServos {
+    /// The raw joint positions (identity calibration), or None on a bus fault.
+    pub fn read(&mut self) -> Option<Vec<f32>> {
+        let now = now_ns();
+        if let (Some(chain), Some(w)) = (&self.chain, &self.operator) {
+            let q = w.position((now - self.start) as f64 / 1e9);
+            chain.with(|c| c.motors.iter_mut().zip(&q).for_each(|(m, &q)| m.position = ticks(q)));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+        let r = self.arm.read(now);
+        self.arm.fault().is_none().then_some(r.position)
+    }
+}
+
 /// A leader of servos with torque off: read every control period and
 /// published. While the bus fails nothing is published, and the followers'
 /// watchdogs hold them. A simulated leader's motors move in waves, as an
