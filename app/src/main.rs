@@ -3,6 +3,7 @@
 
 mod bench;
 mod calibrate;
+mod calibrate_import;
 mod can_tools;
 mod console;
 mod dataset_tools;
@@ -50,6 +51,10 @@ enum Command {
         setup: PathBuf,
         #[arg(long)]
         arm: String,
+        /// Take a calibration made with LeRobot (SO-100/SO-101, Koch) instead
+        /// of walking through one.
+        #[arg(long)]
+        import_lerobot: Option<PathBuf>,
     },
     /// Datasets: info, verify.
     Dataset {
@@ -221,7 +226,10 @@ fn main() -> ExitCode {
         Command::Run(args) => launcher::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Node { kind, setup, name } => nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS),
-        Command::Calibrate { setup, arm } => calibrate::run(&setup, &arm).map(|()| ExitCode::SUCCESS),
+        Command::Calibrate { setup, arm, import_lerobot } => match import_lerobot {
+            Some(file) => calibrate_import::run(&setup, &arm, &file).map(|()| ExitCode::SUCCESS),
+            None => calibrate::run(&setup, &arm).map(|()| ExitCode::SUCCESS),
+        },
         Command::Dataset { which } => {
             dataset_tools::run(&which).map(|ok| if ok { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }

@@ -132,3 +132,48 @@ fn calibrate_walks_a_servo_leader_through_and_the_run_uses_it() {
     let out = wait_output(child, Duration::from_secs(60));
     assert!(stderr(&out).contains(&format!("calibration {}", path.display())), "{}", stderr(&out));
 }
+
+#[test]
+fn a_lerobot_calibration_imports_by_motor_id() {
+    let setup = TestSetup::from_asset("servo-sim-so101.toml", "servo-import", |t| t);
+    let dir = setup.file("calibration");
+    let json = setup.file("so101_leader.json");
+    // As LeRobot writes it: per motor name, id, drive mode, homing offset, range in ticks.
+    let names = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"];
+    let motors: Vec<String> = names
+        .iter()
+        .enumerate()
+        .map(|(k, n)| {
+            let (lo, hi) = (1000 + 10 * k, 3000 + 20 * k);
+            format!(
+                r#""{n}": {{"id": {}, "drive_mode": {}, "homing_offset": -12, "range_min": {lo}, "range_max": {hi}}}"#,
+                k + 1,
+                k % 2
+            )
+        })
+        .collect();
+    std::fs::write(&json, format!("{{{}}}", motors.join(", "))).unwrap();
+    let import = |file: &std::path::Path| {
+        Command::new(bin())
+            .args(["calibrate", "--setup", setup.path.to_str().unwrap(), "--arm", "leader", "--import-lerobot"])
+            .arg(file)
+            .env("FORESIGHT_CALIBRATION_DIR", &dir)
+            .output()
+            .unwrap()
+    };
+    let out = import(&json);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let cal: toml::Value = toml::from_str(&std::fs::read_to_string(dir.join("leader.toml")).unwrap()).unwrap();
+    let floats = |k: &str| -> Vec<f64> { cal[k].as_array().unwrap().iter().map(|v| v.as_float().unwrap()).collect() };
+    let tick = std::f64::consts::TAU / 4096.0;
+    // shoulder_pan: zero at the middle of 1000…3000 ticks (48 below the motor's centre), ±1000 ticks.
+    assert!((floats("zero_offset")[0] + 48.0 * tick).abs() < 1e-6, "{cal}");
+    assert!((floats("upper")[0] - 1000.0 * tick).abs() < 1e-5 && (floats("lower")[0] + 1000.0 * tick).abs() < 1e-5);
+    assert_eq!(floats("direction"), vec![1.0, -1.0, 1.0, -1.0, 1.0, -1.0]);
+    // A file without the arm's motor 6 names what it has.
+    std::fs::write(&json, format!("{{{}}}", motors[..5].join(", "))).unwrap();
+    let out = import(&json);
+    assert_eq!(out.status.code(), Some(2));
+    let log = stderr(&out);
+    assert!(log.contains("no motor with id 6 (joint 5 of `leader`)") && log.contains("shoulder_pan (1)"), "{log}");
+}
