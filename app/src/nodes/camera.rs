@@ -1,19 +1,31 @@
-//! The camera node: one frame per period, written straight into a loaned
+//! The camera node: one frame per period, written into a loaned
 //! shared-memory slice (no copy on the way to any subscriber).
+//!
+//! A test pattern renders straight into the slice at the setup's rate. A
+//! video source paces a file by its frames' presentation times (looping on
+//! with the times carried on) and publishes a live source's frames as they
+//! arrive; each frame's capture time is when it was due (a file) or read (live).
+
+use std::time::Duration;
 
 use foresight_core::bus::{topic, Bus};
 use foresight_core::clock::{now_ns, Ticker};
 use foresight_core::msg::{FrameHeader, PixelFormat};
-use foresight_core::setup::{CameraDriver, CameraSpec};
-use foresight_drivers::camera::TestPattern;
+use foresight_core::setup::{CameraDriver, CameraSpec, Setup};
+use foresight_drivers::camera::{TestPattern, VideoInput, VideoSource};
 
 use crate::signals;
 
-pub fn run(bus: &Bus, spec: &CameraSpec) -> anyhow::Result<()> {
+pub fn run(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
+    match spec.driver {
+        CameraDriver::TestPattern => run_pattern(bus, spec),
+        CameraDriver::Video => run_video(bus, setup, spec),
+    }
+}
+
+fn run_pattern(bus: &Bus, spec: &CameraSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
-    let pattern = match spec.driver {
-        CameraDriver::TestPattern => TestPattern::new(spec.width, spec.height),
-    };
+    let pattern = TestPattern::new(spec.width, spec.height);
     let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), pattern.len())?;
     let mut ticker = Ticker::new(spec.fps);
     tracing::info!("camera `{name}` up: {}×{} at {} fps", spec.width, spec.height, spec.fps);
@@ -24,6 +36,83 @@ pub fn run(bus: &Bus, spec: &CameraSpec) -> anyhow::Result<()> {
         header.header.timestamp_ns = now_ns();
         out.publish_with(header, pattern.len(), |buf| pattern.render(index, buf))?;
         index += 1;
+    }
+    Ok(())
+}
+
+fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
+    let name = spec.name.get_ref();
+    let input = VideoInput {
+        source: setup.camera_source(spec).expect("checked by the setup"),
+        input_format: spec.input_format.clone(),
+        options: spec.input_options.clone(),
+        looped: spec.looped,
+    };
+    // A file is paced by its own times; a device or a stream delivers in real time.
+    let live = input.input_format.is_some() || input.source.contains("://");
+    let mut source = VideoSource::open(name, &input, spec.width, spec.height)?;
+    let len = source.frame_len();
+    let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), len)?;
+    tracing::info!(
+        "camera `{name}` up: {} ({}, {}×{} at {:.2} fps) as {}×{}{}",
+        input.source,
+        source.codec,
+        source.native_size.0,
+        source.native_size.1,
+        source.rate_hz,
+        spec.width,
+        spec.height,
+        if live {
+            ", live"
+        } else if input.looped {
+            ", looped"
+        } else {
+            ""
+        }
+    );
+    if !live && source.rate_hz > 0.0 && (source.rate_hz - spec.fps).abs() > 0.01 * spec.fps {
+        tracing::warn!(
+            "camera `{name}`: {} runs at {:.2} fps, the setup says {}: a recording counts off-period frames; set fps = {:.2}",
+            input.source,
+            source.rate_hz,
+            spec.fps,
+            source.rate_hz
+        );
+    }
+    // Without times of its own, a file plays at the setup's rate.
+    let fallback_period = 1.0 / if source.rate_hz > 0.0 { source.rate_hz } else { spec.fps };
+    let mut frame = vec![0u8; len];
+    let (start_ns, mut first_pts, mut carried_s, mut last_pts, mut frames) = (now_ns(), None, 0.0f64, 0.0f64, 0u64);
+    while !signals::stop_requested() {
+        let Some(f) = source.next_into(&mut frame)? else {
+            tracing::info!("camera `{name}`: {} ended after {frames} frames", input.source);
+            while !signals::stop_requested() {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            break;
+        };
+        let pts = f.pts_s.unwrap_or(frames as f64 * fallback_period);
+        if f.restarted {
+            // The loop goes on where the last pass ended, one period later.
+            carried_s += last_pts - first_pts.unwrap_or(0.0) + fallback_period;
+            first_pts = Some(pts);
+        }
+        let first = *first_pts.get_or_insert(pts);
+        last_pts = pts;
+        let stamp = if live {
+            now_ns()
+        } else {
+            let due = start_ns + ((carried_s + pts - first).max(0.0) * 1e9) as u64;
+            let now = now_ns();
+            if due > now {
+                std::thread::sleep(Duration::from_nanos(due - now));
+            }
+            due
+        };
+        let mut header = FrameHeader::new(spec.width, spec.height, PixelFormat::Rgb8);
+        header.header.timestamp_ns = stamp;
+        out.publish_with(header, len, |buf| buf.copy_from_slice(&frame))?;
+        frames += 1;
     }
     Ok(())
 }

@@ -54,7 +54,7 @@ pub fn run(kind: &str, setup_path: &Path, name: &str) -> anyhow::Result<()> {
             let spec = setup
                 .camera(name)
                 .with_context(|| format!("{}: no [[camera]] named `{name}`", setup.path.display()))?;
-            camera::run(&bus, spec)
+            camera::run(&bus, &setup, spec)
         }
     }
 }

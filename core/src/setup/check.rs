@@ -2,7 +2,9 @@
 
 use toml::Spanned;
 
-use super::{line_col, ArmDriver, ArmSpec, CanSpec, LeaderDriver, ServoBusSpec, ServoMotorSpec, Setup, SetupError};
+use super::{
+    line_col, ArmDriver, ArmSpec, CameraDriver, CanSpec, LeaderDriver, ServoBusSpec, ServoMotorSpec, Setup, SetupError,
+};
 use crate::msg::MAX_JOINTS;
 
 fn valid_name(s: &str) -> bool {
@@ -89,6 +91,23 @@ impl Setup {
             if c.width == 0 || c.height == 0 || c.width > 8192 || c.height > 8192 || !(c.fps > 0.0) {
                 let msg = format!("camera `{}`: width and height must be 1–8192 and fps positive", c.name.get_ref());
                 return Err(self.error_at(text, &c.name, msg));
+            }
+            if c.driver == CameraDriver::Video {
+                let n = c.name.get_ref();
+                let Some(source) = &c.source else {
+                    let msg = format!(
+                        "camera `{n}`: a video camera needs `source` (a file, a URL, or a device with `input_format`)"
+                    );
+                    return Err(self.error_at(text, &c.name, msg));
+                };
+                // A file (no URL scheme, no input format) must be there before anything starts.
+                if c.input_format.is_none() && !source.contains("://") {
+                    let path = self.camera_source(c).expect("a source");
+                    if !std::path::Path::new(&path).is_file() {
+                        let msg = format!("camera `{n}`: source `{source}` is not a file ({path}; relative paths start at the setup file)");
+                        return Err(self.error_at(text, &c.name, msg));
+                    }
+                }
             }
         }
         if let Some(sim) = &self.sim {

@@ -180,9 +180,6 @@ impl Setup {
         }
     }
 
-    /// Where calibration files are read and written:
-    /// `$FORESIGHT_CALIBRATION_DIR`, else the setup's `calibration_dir`
-    /// (relative to the setup file), else `~/.config/foresight/calibration`.
     /// The policy checkpoint directory, resolved against this file.
     pub fn policy_checkpoint(&self) -> Option<PathBuf> {
         let p = self.policy.as_ref()?;
@@ -198,6 +195,19 @@ impl Setup {
         }
     }
 
+    /// A `video` camera's source: a file resolved against this file; a URL
+    /// or a device (with `input_format`) as written.
+    pub fn camera_source(&self, c: &CameraSpec) -> Option<String> {
+        let source = c.source.as_ref()?;
+        if c.input_format.is_some() || source.contains("://") {
+            return Some(source.clone());
+        }
+        Some(self.path.parent().unwrap_or(Path::new(".")).join(source).display().to_string())
+    }
+
+    /// Where calibration files are read and written:
+    /// `$FORESIGHT_CALIBRATION_DIR`, else the setup's `calibration_dir`
+    /// (relative to the setup file), else `~/.config/foresight/calibration`.
     pub fn calibration_dir(&self) -> PathBuf {
         if let Some(dir) = std::env::var_os("FORESIGHT_CALIBRATION_DIR") {
             return PathBuf::from(dir);

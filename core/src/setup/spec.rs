@@ -246,6 +246,9 @@ fn default_amplitude() -> f32 {
 pub enum CameraDriver {
     /// Moving colour bars with the frame number drawn in.
     TestPattern,
+    /// Any FFmpeg input through PyAV: a file (looped, at its own rate), a
+    /// stream URL, or a capture device with `input_format`.
+    Video,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -259,6 +262,18 @@ pub struct CameraSpec {
     pub height: u32,
     #[serde(default = "default_fps")]
     pub fps: f64,
+    /// `video`: a file (relative to the setup file), a URL, or a device.
+    #[serde(default)]
+    pub source: Option<String>,
+    /// `video`: FFmpeg's input format (`v4l2`, `lavfi`, …); absent: guessed.
+    #[serde(default)]
+    pub input_format: Option<String>,
+    /// `video`: FFmpeg input options (`video_size = "640x480"`, `framerate = "30"`, …).
+    #[serde(default)]
+    pub input_options: std::collections::BTreeMap<String, String>,
+    /// `video`: start a file over at its end (else the camera stops there).
+    #[serde(default = "default_true")]
+    pub looped: bool,
     #[serde(default)]
     pub restart: Restart,
     #[serde(default = "default_max_restarts")]
@@ -273,6 +288,9 @@ fn default_height() -> u32 {
 }
 fn default_fps() -> f64 {
     30.0
+}
+fn default_true() -> bool {
+    true
 }
 
 #[derive(Debug, Clone, Deserialize)]

@@ -1,7 +1,10 @@
-//! Cameras. For now: a test pattern that moves and carries its frame number,
-//! so a viewer (or a test) can see that frames flow, in order, without loss.
+//! Cameras: a test pattern that moves and carries its frame number, so a
+//! viewer (or a test) can see that frames flow, in order, without loss; and
+//! any FFmpeg input (a file, a stream, a capture device) through PyAV.
 
 mod font;
 pub mod test_pattern;
+pub mod video;
 
 pub use test_pattern::TestPattern;
+pub use video::{CameraError, VideoFrame, VideoInput, VideoSource};

@@ -1,0 +1,102 @@
+//! The `video` camera end to end: a clip made here plays as a live camera
+//! at its own rate, loops, and records into a dataset whose video matches
+//! it within the codecs' error; a missing source is one clear line.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use foresight_data::EpisodeSource;
+use foresight_e2e::*;
+
+const FRAMES: usize = 40;
+
+/// A 2 s, 20 fps, 160×120 clip; frame i has red = 6·i, so each frame is told apart.
+fn make_clip(path: &Path) {
+    let script = format!(
+        r#"
+import av, numpy as np
+c = av.open("{}", "w"); s = c.add_stream("libx264", rate=20); s.width = 160; s.height = 120; s.pix_fmt = "yuv420p"
+s.options = {{"crf": "10"}}
+for i in range({FRAMES}):
+    img = np.zeros((120, 160, 3), np.uint8); img[:, :, 0] = 6 * i; img[:, :80, 1] = 200
+    for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")): c.mux(p)
+for p in s.encode(): c.mux(p)
+c.close()
+"#,
+        path.display()
+    );
+    let out = Command::new(root().join(".venv/bin/python")).args(["-c", &script]).output().unwrap();
+    assert!(out.status.success(), "making the clip: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+fn video_setup(test: &str, clip: &str, extra: &str) -> TestSetup {
+    TestSetup::from_asset("standin.toml", test, |t| {
+        let t = t.replacen(
+            "driver = \"test-pattern\"\nwidth = 640\nheight = 480\nfps = 30",
+            &format!("driver = \"video\"\nsource = \"{clip}\"\nwidth = 160\nheight = 120\nfps = 20"),
+            1,
+        );
+        format!("{t}\n{extra}\n")
+    })
+}
+
+fn mean_abs(a: &[u8], b: &[u8]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64
+}
+
+#[test]
+fn a_video_file_plays_as_a_camera_at_its_own_rate_and_records_faithfully() {
+    let _serial = serial();
+    let setup = video_setup("camera-video", "clip.mp4", "[recorder]\nepisode_s = 3.0\nreset_s = 0.2");
+    let clip = setup.file("clip.mp4");
+    make_clip(&clip);
+    let (report, dir) = (setup.file("r.json"), setup.file("dataset"));
+    let args = [
+        "--record",
+        dir.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--duration",
+        "30",
+        "--report",
+        report.to_str().unwrap(),
+    ];
+    let out = wait_output(setup.spawn(&args), Duration::from_secs(90));
+    let log = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{log}");
+    assert!(log.contains("(h264, 160×120 at 20.00 fps) as 160×120, looped"), "{log}");
+    let r = read_json(&report);
+    let s = &r["streams"][format!("foresight/{}/camera/top/frame", setup.name)];
+    let hz = s["rate_hz"].as_f64().unwrap();
+    assert!((18.0..21.0).contains(&hz), "the clip's 20 fps, past its 2 s end (looped): {hz} Hz: {s:#}");
+    assert_eq!(s["drops"], 0, "{s:#}");
+
+    // The recorded episode is the clip, frame for frame, from wherever it joined.
+    let clip_frames = foresight_data::video::decode(&clip, 0.0, 1e9).unwrap().0;
+    assert_eq!(clip_frames.len(), FRAMES);
+    let ep = foresight_data::v3::Dataset::open(&dir).unwrap().episode(0, true).unwrap();
+    let recorded = &ep.images[0].frames;
+    assert!(recorded.len() >= 55, "3 s at 20 fps: {} frames", recorded.len());
+    let best =
+        |f: &[u8]| (0..FRAMES).map(|k| (k, mean_abs(f, &clip_frames[k]))).min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+    let (start, _) = best(&recorded[0]);
+    for (i, f) in recorded.iter().enumerate() {
+        let want = (start + i) % FRAMES;
+        let (got, err) = best(f);
+        assert_eq!(got, want, "recorded frame {i} is clip frame {got}, expected {want} (mean abs error {err:.1})");
+        assert!(err < 6.0, "recorded frame {i}: mean abs error {err:.1} against the clip");
+    }
+}
+
+#[test]
+fn a_missing_video_source_is_one_line_before_anything_starts() {
+    let setup = video_setup("camera-missing", "nowhere.mp4", "");
+    let out = wait_output(setup.spawn(&["--duration", "2"]), Duration::from_secs(30));
+    assert_eq!(out.status.code(), Some(2));
+    let log = String::from_utf8_lossy(&out.stderr).into_owned();
+    let last = log.lines().last().unwrap_or("");
+    assert!(last.starts_with("error: ") && last.contains("camera `top`: source `nowhere.mp4` is not a file"), "{log}");
+    assert!(last.contains("setup.toml:8:"), "names the camera's line: {log}");
+    assert!(setup.processes().is_empty(), "nothing started: {:?}", setup.processes());
+}
