@@ -203,3 +203,23 @@ pub fn rrd_entities(path: &Path) -> std::collections::BTreeMap<String, usize> {
     }
     entities
 }
+
+/// `foresight calibrate` of `arm`, with Enter pressed after each of `waits`
+/// (seconds; one per step), its calibration files in `dir`.
+pub fn calibrate(setup: &TestSetup, arm: &str, dir: &Path, waits: &[f64]) -> Output {
+    use std::io::Write;
+    let mut child = Command::new(bin())
+        .args(["calibrate", "--setup", setup.path.to_str().unwrap(), "--arm", arm])
+        .env("FORESIGHT_CALIBRATION_DIR", dir)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    for wait in waits {
+        std::thread::sleep(Duration::from_secs_f64(*wait));
+        stdin.write_all(b"\n").unwrap();
+    }
+    wait_output(child, Duration::from_secs(30))
+}

@@ -2,7 +2,6 @@
 //! simulated arms (`can-virtual-piper.toml`), the e-stop paths, calibration
 //! and the CAN tools, through the real binary.
 
-use std::io::Write;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -136,21 +135,8 @@ fn calibrate_walks_through_and_the_leader_node_uses_it() {
     let _serial = serial();
     let setup = can_setup("can-calibrate");
     let dir = setup.file("calibration");
-    let mut child = Command::new(bin())
-        .args(["calibrate", "--setup", setup.path.to_str().unwrap(), "--arm", "leader-left"])
-        .env("FORESIGHT_CALIBRATION_DIR", &dir)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stdin = child.stdin.take().unwrap();
     // Zero, directions, then one full 6 s period of the simulated operator.
-    for wait in [1.0, 0.3, 6.3] {
-        std::thread::sleep(Duration::from_secs_f64(wait));
-        stdin.write_all(b"\n").unwrap();
-    }
-    let out = wait_output(child, Duration::from_secs(30));
+    let out = calibrate(&setup, "leader-left", &dir, &[1.0, 0.3, 6.3]);
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{text}\n{}", stderr(&out));
     let path = dir.join("sim-piper-leader-left.toml");

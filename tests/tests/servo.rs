@@ -3,8 +3,7 @@
 //! (`servo-sim-*.toml`), through the real binary: teleop at 50 Hz, clean
 //! buses, and a motor that stops answering.
 
-use std::io::Write;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use foresight_e2e::*;
@@ -96,21 +95,8 @@ fn calibrate_walks_a_servo_leader_through_and_the_run_uses_it() {
     let _serial = serial();
     let setup = TestSetup::from_asset("servo-sim-so101.toml", "servo-calibrate", |t| t);
     let dir = setup.file("calibration");
-    let mut child = Command::new(bin())
-        .args(["calibrate", "--setup", setup.path.to_str().unwrap(), "--arm", "leader"])
-        .env("FORESIGHT_CALIBRATION_DIR", &dir)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stdin = child.stdin.take().unwrap();
     // Zero, directions, then one full 5 s period of the simulated operator's waves.
-    for wait in [1.0, 0.4, 5.3] {
-        std::thread::sleep(Duration::from_secs_f64(wait));
-        stdin.write_all(b"\n").unwrap();
-    }
-    let out = wait_output(child, Duration::from_secs(30));
+    let out = calibrate(&setup, "leader", &dir, &[1.0, 0.4, 5.3]);
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{text}\n{}", stderr(&out));
     assert!(text.contains("Feetech servos on /dev/pts/"), "{text}");

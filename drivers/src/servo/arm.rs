@@ -166,7 +166,7 @@ impl ServoArm {
         let b = block(protocol);
         let replies = self.bus.sync_read(b.start, &self.ids)?;
         for (k, r) in replies.iter().enumerate() {
-            let field = |(at, size, sign): (usize, usize, u32)| signed(protocol, &r.data[at..at + size], sign);
+            let field = |(at, size, sign): (usize, usize, u32)| protocol.signed(&r.data[at..at + size], sign);
             self.last.position[k] = self.ticks_to_q(k, field(b.position) as f64);
             // Ticks/s (Dynamixel: 0.229 rpm units) and the driver's effort unit, as the motor reports them.
             self.last.velocity[k] = field(b.velocity) as f32;
@@ -190,21 +190,6 @@ impl ServoArm {
     }
 }
 
-/// A little-endian field as a signed value: two's complement (Dynamixel) or
-/// sign-magnitude with `sign_bit` (Feetech).
-fn signed(protocol: Protocol, bytes: &[u8], sign_bit: u32) -> i64 {
-    let mut b = [0u8; 8];
-    b[..bytes.len()].copy_from_slice(bytes);
-    let raw = i64::from_le_bytes(b);
-    match protocol {
-        Protocol::Dynamixel => {
-            let shift = 64 - 8 * bytes.len() as u32;
-            (raw << shift) >> shift
-        }
-        Protocol::Feetech => i64::from(feetech::from_sign_magnitude(raw as u16, sign_bit)),
-    }
-}
-
 pub fn model_number(protocol: Protocol, model: &str) -> Option<u16> {
     match protocol {
         Protocol::Dynamixel => dynamixel::model_named(model).map(|m| m.number),
@@ -220,16 +205,7 @@ impl Arm for ServoArm {
     fn command(&mut self, target: &[f32]) {
         let protocol = self.bus.protocol();
         let goals: Vec<(u8, i64)> = (0..self.joints.len().min(target.len()))
-            .map(|k| {
-                let ticks = self.raw_to_ticks(k, target[k]);
-                let raw = match protocol {
-                    Protocol::Dynamixel => ticks,
-                    Protocol::Feetech => {
-                        i64::from(feetech::to_sign_magnitude(ticks.clamp(-32767, 32767) as i32, 15).unwrap_or(0))
-                    }
-                };
-                (self.ids[k], raw)
-            })
+            .map(|k| (self.ids[k], protocol.position_raw(self.raw_to_ticks(k, target[k]))))
             .collect();
         let field: Field = match protocol {
             Protocol::Dynamixel => dynamixel::table::GOAL_POSITION,

@@ -24,6 +24,35 @@ pub enum Protocol {
 /// A control-table field: address and size in bytes.
 pub type Field = (u16, u8);
 
+impl Protocol {
+    /// A little-endian field's bytes as a signed value: two's complement
+    /// (Dynamixel) or sign-magnitude with `sign_bit` (Feetech).
+    pub fn signed(self, bytes: &[u8], sign_bit: u32) -> i64 {
+        let mut b = [0u8; 8];
+        b[..bytes.len()].copy_from_slice(bytes);
+        let raw = i64::from_le_bytes(b);
+        match self {
+            Protocol::Dynamixel => {
+                let shift = 64 - 8 * bytes.len() as u32;
+                (raw << shift) >> shift
+            }
+            Protocol::Feetech => i64::from(feetech::from_sign_magnitude(raw as u16, sign_bit)),
+        }
+    }
+
+    /// The raw value a signed position goes out as: itself (Dynamixel), or
+    /// sign-magnitude with bit 15, clamped to what 15 bits hold (Feetech).
+    pub fn position_raw(self, ticks: i64) -> i64 {
+        match self {
+            Protocol::Dynamixel => ticks,
+            Protocol::Feetech => {
+                let clamped = ticks.clamp(-32767, 32767) as i32;
+                i64::from(feetech::to_sign_magnitude(clamped, feetech::table::SIGN_BIT_POSITION).expect("clamped"))
+            }
+        }
+    }
+}
+
 /// Traffic on one bus since it opened.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct ServoCounters {

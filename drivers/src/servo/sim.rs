@@ -155,26 +155,12 @@ impl Drop for SimulatedChain {
     }
 }
 
-/// Dynamixel: two's complement; Feetech: sign-magnitude with bit 15.
 fn encode_position(protocol: Protocol, ticks: i64, size: usize) -> Vec<u8> {
-    let raw = match protocol {
-        Protocol::Dynamixel => ticks,
-        Protocol::Feetech => i64::from(feetech::to_sign_magnitude(ticks.clamp(-32767, 32767) as i32, 15).unwrap_or(0)),
-    };
-    raw.to_le_bytes()[..size].to_vec()
+    protocol.position_raw(ticks).to_le_bytes()[..size].to_vec()
 }
 
 fn decode_position(protocol: Protocol, bytes: &[u8]) -> i64 {
-    let mut b = [0u8; 8];
-    b[..bytes.len()].copy_from_slice(bytes);
-    let raw = i64::from_le_bytes(b);
-    match protocol {
-        Protocol::Dynamixel => {
-            let shift = 64 - 8 * bytes.len() as u32;
-            (raw << shift) >> shift
-        }
-        Protocol::Feetech => i64::from(feetech::from_sign_magnitude(raw as u16, 15)),
-    }
+    protocol.signed(bytes, feetech::table::SIGN_BIT_POSITION)
 }
 
 fn serve(protocol: Protocol, mut master: std::fs::File, control: &Mutex<ChainControl>, stop: &AtomicBool) {
