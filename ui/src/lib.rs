@@ -89,6 +89,8 @@ pub struct Workstation {
     stopping_since: Option<Instant>,
     /// Where the frame timer goes when eframe ends the app.
     leftover: Option<Arc<std::sync::Mutex<window::Leftover>>>,
+    /// Seconds into the run of the first frame drawn with imagined frames.
+    first_imagined_s: Option<f64>,
 }
 
 impl Workstation {
@@ -110,6 +112,7 @@ impl Workstation {
             screenshot_asked: false,
             stopping_since: None,
             leftover: None,
+            first_imagined_s: None,
         }
     }
 
@@ -278,6 +281,9 @@ impl eframe::App for Workstation {
 
     fn logic(&mut self, ctx: &egui::Context, _frame: &mut eframe::Frame) {
         self.poll();
+        if self.first_imagined_s.is_none() && self.model.policy.as_ref().is_some_and(|p| p.imagined.is_some()) {
+            self.first_imagined_s = Some(self.model.now_s);
+        }
         if self.handle_end(ctx) {
             ctx.send_viewport_cmd(egui::ViewportCommand::Close);
         }
@@ -293,6 +299,7 @@ impl eframe::App for Workstation {
             *out.lock().expect("leftover") = window::Leftover {
                 frame_ms: std::mem::take(&mut self.frames.all_ms),
                 camera_frames: self.model.cameras.iter().map(|c| (c.name.clone(), c.frames)).collect(),
+                first_imagined_s: self.first_imagined_s,
             };
         }
     }

@@ -31,6 +31,8 @@ pub struct WindowSummary {
     /// Frames each camera panel received (and uploaded to its texture).
     pub camera_frames: BTreeMap<String, u64>,
     pub screenshot: Option<String>,
+    /// Seconds from the run's start to the first frame showing imagined frames.
+    pub first_imagined_s: Option<f64>,
 }
 
 /// What the app leaves behind when eframe ends it (see `Workstation::on_exit`).
@@ -38,6 +40,7 @@ pub struct WindowSummary {
 pub(crate) struct Leftover {
     pub frame_ms: Vec<f64>,
     pub camera_frames: BTreeMap<String, u64>,
+    pub first_imagined_s: Option<f64>,
 }
 
 /// Runs the window until it is closed or the run ends (any thread).
@@ -79,7 +82,8 @@ pub fn run_window(opts: WindowOptions) -> anyhow::Result<WindowSummary> {
         }),
     )
     .map_err(|e| anyhow::anyhow!("cannot open the window: {e} (use --headless to run without one)"))?;
-    let Leftover { frame_ms: mut ms, camera_frames } = std::mem::take(&mut *out.lock().expect("leftover"));
+    let Leftover { frame_ms: mut ms, camera_frames, first_imagined_s } =
+        std::mem::take(&mut *out.lock().expect("leftover"));
     let frames = ms.len();
     ms.sort_by(f64::total_cmp);
     let screenshot = opts.screenshot.filter(|p| p.exists()).map(|p| p.display().to_string());
@@ -89,6 +93,7 @@ pub fn run_window(opts: WindowOptions) -> anyhow::Result<WindowSummary> {
         frame_ms_p99: foresight_core::stats::percentile(&ms, 0.99),
         camera_frames,
         screenshot,
+        first_imagined_s,
     })
 }
 
