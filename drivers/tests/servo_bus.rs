@@ -126,3 +126,23 @@ fn a_silent_motor_a_corrupt_burst_and_a_hardware_error_are_named() {
     assert_eq!(dynamixel::hardware_errors(bits), vec!["overload"]);
     assert!(bus.counters().error_statuses >= 2);
 }
+
+#[test]
+fn opening_a_follower_holds_it_where_it_is_whatever_its_goal_register_held() {
+    use foresight_drivers::calibration::Calibration;
+    use foresight_drivers::servo::{ServoArm, ServoJoint};
+    use foresight_drivers::{Arm, JointLimits};
+    let mut motors: Vec<SimMotor> = (1..=3).map(|id| SimMotor::new(id, XM430, 2048.0)).collect();
+    // A goal left from another session, 1000 ticks (88°) away.
+    let far = (3048i32).to_le_bytes();
+    motors.iter_mut().for_each(|m| m.set_field(dynamixel::table::GOAL_POSITION.0 as usize, &far));
+    let chain = SimulatedChain::start(Protocol::Dynamixel, motors).unwrap();
+    let mut bus = ServoBus::open(chain.path(), 1_000_000, Protocol::Dynamixel).unwrap();
+    bus.reply_timeout = UNDER_LOAD;
+    let joints = (1..=3).map(|id| ServoJoint { id, model: "XM430-W350".into(), current_limit: None }).collect();
+    let limits = JointLimits::new(vec![-3.0; 3], vec![3.0; 3]).unwrap();
+    let mut arm = ServoArm::open(bus, joints, Calibration::identity("x", &limits), true).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let q = arm.read(0).position;
+    assert!(q.iter().all(|v| v.abs() < 0.01), "the arm stayed at its centre: {q:?}");
+}

@@ -139,8 +139,28 @@ impl ServoArm {
                 };
                 self.bus.write(j.id, t::OPERATING_MODE, i64::from(mode))?;
             }
-            if follower {
-                self.bus.write(j.id, torque, 1)?;
+        }
+        if follower {
+            // The goal register may hold anything (the last session's goal):
+            // hold where the arm is before the torque comes on, so it does not jump.
+            let present: Field = match protocol {
+                Protocol::Dynamixel => dynamixel::table::PRESENT_POSITION,
+                Protocol::Feetech => (feetech::table::PRESENT_POSITION.0.into(), 2),
+            };
+            let goal: Field = match protocol {
+                Protocol::Dynamixel => dynamixel::table::GOAL_POSITION,
+                Protocol::Feetech => (feetech::table::GOAL_POSITION.0.into(), 2),
+            };
+            let sign = feetech::table::SIGN_BIT_POSITION;
+            let here: Vec<(u8, i64)> = self
+                .bus
+                .sync_read(present, &self.ids)?
+                .iter()
+                .map(|r| (r.id, protocol.position_raw(protocol.signed(&r.data, sign))))
+                .collect();
+            self.bus.sync_write(goal, &here)?;
+            for &id in &self.ids {
+                self.bus.write(id, torque, 1)?;
             }
         }
         Ok(())

@@ -113,11 +113,11 @@ impl SimulatedChain {
         let path = std::fs::read_link(format!("/proc/self/fd/{}", pty.slave.as_raw_fd()))?;
         let layout = layout(protocol);
         let mut motors = motors;
+        // The goal register starts as a motor's does after a session: at
+        // whatever a test put there (0 unless told), not where the motor is.
         for m in &mut motors {
             let model = m.model_number.to_le_bytes();
             m.set(layout.model, &model);
-            let goal = encode_position(protocol, m.position.round() as i64, layout.goal.1);
-            m.set(layout.goal.0, &goal);
         }
         let control = Arc::new(Mutex::new(ChainControl { motors, corrupt_replies: 0 }));
         let stop = Arc::new(AtomicBool::new(false));
