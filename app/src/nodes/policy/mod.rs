@@ -65,6 +65,12 @@ struct Request {
     /// N(0, 1) draws for the actions and, when imagining, the video tokens.
     action_noise: Vec<f32>,
     token_noise: Option<Vec<f32>>,
+    ticket: Ticket,
+}
+
+/// What a request is, carried unchanged into its answer.
+#[derive(Debug, Clone, Copy)]
+struct Ticket {
     observation_ns: u64,
     /// The step the observation was taken at (see [`ActionSchedule`]).
     step: u64,
@@ -97,12 +103,7 @@ struct Answer {
     actions: Vec<Vec<f32>>,
     /// Decoded imagined future frames (RGB at the policy's size).
     imagined: Option<Vec<Vec<u8>>>,
-    observation_ns: u64,
-    step: u64,
-    watch_t: u64,
-    generation: u64,
-    imagine: bool,
-    execute: bool,
+    ticket: Ticket,
     took: Duration,
     /// The frame the imagination started from.
     observed: Option<Vec<u8>>,
@@ -248,12 +249,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                         Done::Inferred(Answer {
                             actions,
                             imagined,
-                            observation_ns: r.observation_ns,
-                            step: r.step,
-                            watch_t: r.watch_t,
-                            generation: r.generation,
-                            imagine: r.imagine,
-                            execute: r.execute,
+                            ticket: r.ticket,
                             took: started.elapsed(),
                             observed: r.video_frame,
                         })
@@ -375,26 +371,27 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                 }
             };
             in_flight = false;
-            if answer.generation != generation {
+            let t = answer.ticket;
+            if t.generation != generation {
                 tracing::debug!("dropped a chunk of the last episode");
                 continue;
             }
             if let (Some(out), Some(imagined)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
                 let refs: Vec<&[u8]> = imagined.iter().map(|f| f.as_slice()).collect();
-                publish_frames(out, &refs, answer.observation_ns, stride_ns, config.image_height, config.image_width)?;
+                publish_frames(out, &refs, t.observation_ns, stride_ns, config.image_height, config.image_width)?;
                 if let (Some(r), Some(observed)) = (reality.as_mut(), answer.observed.take()) {
-                    r.imagined(answer.watch_t, answer.observation_ns, observed, imagined.clone(), &req_tx)?;
+                    r.imagined(t.watch_t, t.observation_ns, observed, imagined.clone(), &req_tx)?;
                 }
             }
-            match answer.imagine {
+            match t.imagine {
                 true => imagine_took = Some(answer.took),
                 false => predict_took = answer.took,
             }
             latency_ms.push(answer.took.as_secs_f64() * 1e3);
-            let execute = answer.execute && mode == Mode::Policy;
+            let execute = t.execute && mode == Mode::Policy;
             publish_chunk(&mut chunks_out, &answer, period_ns, execute)?;
             if execute {
-                schedule.push(answer.step, answer.actions);
+                schedule.push(t.step, answer.actions);
             }
         }
 
@@ -455,13 +452,15 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                         video_frame,
                         action_noise,
                         token_noise,
-                        // On the wall clock (a sim stamps its own): the report's latency is observation → chunk.
-                        observation_ns: now_ns(),
-                        step,
-                        watch_t,
-                        generation,
-                        imagine,
-                        execute,
+                        ticket: Ticket {
+                            // On the wall clock (a sim stamps its own): the report's latency is observation → chunk.
+                            observation_ns: now_ns(),
+                            step,
+                            watch_t,
+                            generation,
+                            imagine,
+                            execute,
+                        },
                     }))
                     .context("the inference thread ended")?;
                 in_flight = true;
@@ -530,7 +529,7 @@ fn infer(policy: &Policy, tokenizer: Option<&VideoTokenizer>, r: &Request) -> an
             None => None,
         },
     };
-    let p = if r.imagine || policy.chunk_needs_video() {
+    let p = if r.ticket.imagine || policy.chunk_needs_video() {
         policy.imagine(&obs, &noise)?
     } else {
         policy.predict(&obs, &noise)?
@@ -560,14 +559,14 @@ fn publish_chunk(
     executing: bool,
 ) -> anyhow::Result<()> {
     let mut chunk = ActionChunk {
-        observation_ns: answer.observation_ns,
+        observation_ns: answer.ticket.observation_ns,
         period_ns,
         executing: executing as u32,
         horizon: answer.actions.len().min(foresight_core::msg::MAX_HORIZON) as u32,
         action_dim: answer.actions.first().map_or(0, |a| a.len()) as u32,
         ..Default::default()
     };
-    chunk.header.timestamp_ns = answer.observation_ns;
+    chunk.header.timestamp_ns = answer.ticket.observation_ns;
     for (row, action) in chunk.actions.iter_mut().zip(&answer.actions) {
         for (slot, v) in row.iter_mut().zip(action) {
             *slot = *v;
