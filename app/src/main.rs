@@ -219,7 +219,8 @@ fn main() -> ExitCode {
     keep_tensor_buffers();
     let cli = Cli::parse();
     init_logging();
-    if matches!(cli.command, Command::Dataset { .. } | Command::Tokenizer { .. }) {
+    // Everything but the workstation's own process tree prints and exits.
+    if !matches!(cli.command, Command::Run(_) | Command::Eval(_) | Command::Node { .. }) {
         signals::default_sigpipe();
     }
     let result = match cli.command {
