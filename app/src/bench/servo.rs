@@ -35,15 +35,12 @@ struct ProtocolResult {
 }
 
 fn bench(protocol: Protocol, round_trips: usize) -> Result<ProtocolResult> {
-    let (motors, model, present, goal): (u8, u16, (u16, u8), (u16, u8)) = match protocol {
-        Protocol::Dynamixel => (7, 1020, dynamixel::table::PRESENT_POSITION, dynamixel::table::GOAL_POSITION),
-        Protocol::Feetech => (
-            6,
-            feetech::STS3215_MODEL_NUMBER,
-            (feetech::table::PRESENT_POSITION.0.into(), 2),
-            (feetech::table::GOAL_POSITION.0.into(), 2),
-        ),
+    // One arm: ALOHA's 7 XM430-class joints, or an SO-101's 6 STS3215s.
+    let (motors, model) = match protocol {
+        Protocol::Dynamixel => (7, dynamixel::model_named("XM430-W350").expect("known").number),
+        Protocol::Feetech => (6, feetech::STS3215_MODEL_NUMBER),
     };
+    let (present, goal) = (protocol.present_position(), protocol.goal_position());
     let ids: Vec<u8> = (1..=motors).collect();
     let chain = SimulatedChain::start(protocol, ids.iter().map(|&id| SimMotor::new(id, model, 2048.0)).collect())
         .context("starting the simulated chain")?;

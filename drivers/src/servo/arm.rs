@@ -120,10 +120,7 @@ impl ServoArm {
 
     fn configure(&mut self, follower: bool) -> Result<(), BusError> {
         let protocol = self.bus.protocol();
-        let torque: Field = match protocol {
-            Protocol::Dynamixel => dynamixel::table::TORQUE_ENABLE,
-            Protocol::Feetech => (feetech::table::TORQUE_ENABLE.0.into(), 1),
-        };
+        let torque = protocol.torque_enable();
         for j in self.joints.clone() {
             // Modes are EEPROM: written with torque off.
             self.bus.write(j.id, torque, 0)?;
@@ -143,22 +140,14 @@ impl ServoArm {
         if follower {
             // The goal register may hold anything (the last session's goal):
             // hold where the arm is before the torque comes on, so it does not jump.
-            let present: Field = match protocol {
-                Protocol::Dynamixel => dynamixel::table::PRESENT_POSITION,
-                Protocol::Feetech => (feetech::table::PRESENT_POSITION.0.into(), 2),
-            };
-            let goal: Field = match protocol {
-                Protocol::Dynamixel => dynamixel::table::GOAL_POSITION,
-                Protocol::Feetech => (feetech::table::GOAL_POSITION.0.into(), 2),
-            };
             let sign = feetech::table::SIGN_BIT_POSITION;
             let here: Vec<(u8, i64)> = self
                 .bus
-                .sync_read(present, &self.ids)?
+                .sync_read(protocol.present_position(), &self.ids)?
                 .iter()
                 .map(|r| (r.id, protocol.position_raw(protocol.signed(&r.data, sign))))
                 .collect();
-            self.bus.sync_write(goal, &here)?;
+            self.bus.sync_write(protocol.goal_position(), &here)?;
             for &id in &self.ids {
                 self.bus.write(id, torque, 1)?;
             }
@@ -227,11 +216,7 @@ impl Arm for ServoArm {
         let goals: Vec<(u8, i64)> = (0..self.joints.len().min(target.len()))
             .map(|k| (self.ids[k], protocol.position_raw(self.raw_to_ticks(k, target[k]))))
             .collect();
-        let field: Field = match protocol {
-            Protocol::Dynamixel => dynamixel::table::GOAL_POSITION,
-            Protocol::Feetech => (feetech::table::GOAL_POSITION.0.into(), 2),
-        };
-        if let Err(e) = self.bus.sync_write(field, &goals) {
+        if let Err(e) = self.bus.sync_write(protocol.goal_position(), &goals) {
             self.fault = Some(e.to_string());
         }
     }

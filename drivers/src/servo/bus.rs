@@ -25,6 +25,35 @@ pub enum Protocol {
 pub type Field = (u16, u8);
 
 impl Protocol {
+    /// The fields every arm uses, in the protocol's own table.
+    pub fn torque_enable(self) -> Field {
+        match self {
+            Protocol::Dynamixel => dynamixel::table::TORQUE_ENABLE,
+            Protocol::Feetech => (feetech::table::TORQUE_ENABLE.0.into(), 1),
+        }
+    }
+
+    pub fn goal_position(self) -> Field {
+        match self {
+            Protocol::Dynamixel => dynamixel::table::GOAL_POSITION,
+            Protocol::Feetech => (feetech::table::GOAL_POSITION.0.into(), 2),
+        }
+    }
+
+    pub fn present_position(self) -> Field {
+        match self {
+            Protocol::Dynamixel => dynamixel::table::PRESENT_POSITION,
+            Protocol::Feetech => (feetech::table::PRESENT_POSITION.0.into(), 2),
+        }
+    }
+
+    pub fn model_number(self) -> Field {
+        match self {
+            Protocol::Dynamixel => dynamixel::table::MODEL_NUMBER,
+            Protocol::Feetech => (feetech::table::MODEL_NUMBER.0.into(), 2),
+        }
+    }
+
     /// A little-endian field's bytes as a signed value: two's complement
     /// (Dynamixel) or sign-magnitude with `sign_bit` (Feetech).
     pub fn signed(self, bytes: &[u8], sign_bit: u32) -> i64 {
@@ -148,7 +177,7 @@ impl ServoBus {
             }
             Protocol::Feetech => {
                 self.transact(&feetech::ping(id), &[id], 0)?;
-                let r = self.read(id, (feetech::table::MODEL_NUMBER.0.into(), 2))?;
+                let r = self.read(id, Protocol::Feetech.model_number())?;
                 Ok(u16::from_le_bytes([r[0], r[1]]))
             }
         }

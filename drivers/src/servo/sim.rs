@@ -67,21 +67,12 @@ struct Layout {
 }
 
 fn layout(protocol: Protocol) -> Layout {
-    use dynamixel::table as d;
-    use feetech::table as f;
-    match protocol {
-        Protocol::Dynamixel => Layout {
-            torque: d::TORQUE_ENABLE.0 as usize,
-            goal: (d::GOAL_POSITION.0 as usize, 4),
-            present: (d::PRESENT_POSITION.0 as usize, 4),
-            model: d::MODEL_NUMBER.0 as usize,
-        },
-        Protocol::Feetech => Layout {
-            torque: f::TORQUE_ENABLE.0 as usize,
-            goal: (f::GOAL_POSITION.0 as usize, 2),
-            present: (f::PRESENT_POSITION.0 as usize, 2),
-            model: f::MODEL_NUMBER.0 as usize,
-        },
+    let at = |(address, size): (u16, u8)| (address as usize, size as usize);
+    Layout {
+        torque: at(protocol.torque_enable()).0,
+        goal: at(protocol.goal_position()),
+        present: at(protocol.present_position()),
+        model: at(protocol.model_number()).0,
     }
 }
 
