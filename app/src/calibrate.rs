@@ -11,12 +11,12 @@ use std::sync::mpsc::{self, Receiver};
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
-use foresight_core::clock::now_ns;
-use foresight_core::setup::{ArmDriver, LeaderDriver, Setup};
 use foresight_drivers::calibration::Calibration;
 use foresight_drivers::can::sim::SimDevice;
 use foresight_drivers::can::{piper, DamiaoArm, PiperArm, PiperLeader};
 use foresight_drivers::{Arm, JointLimits};
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::setup::{ArmDriver, LeaderDriver, Setup};
 
 use crate::nodes::can;
 
@@ -70,7 +70,7 @@ fn open(setup: &Setup, name: &str) -> Result<Target> {
         let can_spec =
             spec.can.as_ref().with_context(|| format!("arm `{name}` is not a CAN arm; nothing to calibrate"))?;
         let devices = can::simulate_arm(spec)?;
-        let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+        let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone())?;
         let id = can::arm_id(spec).to_string();
         let raw = Calibration::identity(&id, &limits);
         let settings = can::settings(can_spec);
@@ -97,7 +97,7 @@ fn open(setup: &Setup, name: &str) -> Result<Target> {
         }
         // (Servo leaders were opened above.)
         let devices = can::simulate_leader(spec)?;
-        let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+        let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone())?;
         let id = can::leader_id(spec).to_string();
         let settings = can::settings(spec.can.as_ref().expect("checked by the setup"));
         let leader = PiperLeader::connect(&settings, Calibration::identity(&id, &limits))?;
@@ -214,7 +214,7 @@ pub fn run(setup_path: &Path, name: &str) -> Result<()> {
             );
         }
     }
-    let path = cal.save(&dir).map_err(anyhow::Error::msg)?;
+    let path = cal.save(&dir)?;
     println!("\nSaved {}", path.display());
     Ok(())
 }

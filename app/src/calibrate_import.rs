@@ -12,8 +12,8 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use foresight_core::setup::Setup;
 use foresight_drivers::calibration::Calibration;
+use foresight_runtime::setup::Setup;
 use serde::Deserialize;
 
 use crate::nodes::can;
@@ -71,7 +71,7 @@ pub fn run(setup_path: &Path, name: &str, file: &Path) -> Result<()> {
         cal.upper.push(half as f32);
         println!("  joint {k} ← `{motor}` (id {}): zero {mid} ticks, ±{half:.3} rad", m.id);
     }
-    let path = cal.save(&setup.calibration_dir()).map_err(anyhow::Error::msg)?;
+    let path = cal.save(&setup.calibration_dir())?;
     println!("Saved {}", path.display());
     Ok(())
 }

@@ -13,10 +13,10 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use clap::{Subcommand, ValueEnum};
-use foresight_core::clock::now_ns;
-use foresight_core::setup::{ArmDriver, LeaderDriver, Setup};
 use foresight_drivers::can::damiao::{self, Control, MitCommand, MotorModel};
 use foresight_drivers::can::{damiao_registers, piper, CanBus, CanEvent, CanFrame, DecodeError};
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::setup::{ArmDriver, LeaderDriver, Setup};
 use serde_json::{json, Map, Value};
 
 use crate::{nodes, signals};
@@ -73,7 +73,7 @@ pub enum CanCommand {
 pub fn run(cmd: &CanCommand) -> Result<()> {
     match cmd {
         CanCommand::Decode { protocol, model, json, frames } => {
-            let model = MotorModel::parse(model).map_err(anyhow::Error::msg)?;
+            let model = MotorModel::parse(model)?;
             let print = |line: &str| -> Result<()> {
                 let Some(frame) = frame_of_line(line)? else { return Ok(()) };
                 println!("{}", render(&frame, &decode(*protocol, model, &frame), *json));
@@ -89,7 +89,7 @@ pub fn run(cmd: &CanCommand) -> Result<()> {
             Ok(())
         }
         CanCommand::Encode { protocol, model, message, fields } => {
-            let model = MotorModel::parse(model).map_err(anyhow::Error::msg)?;
+            let model = MotorModel::parse(model)?;
             for frame in encode(*protocol, model, message, fields)? {
                 println!("{frame}");
             }
@@ -107,13 +107,13 @@ pub fn frame_of_line(line: &str) -> Result<Option<CanFrame>> {
         return Ok(None);
     }
     if let Some(token) = line.split_whitespace().find(|t| t.contains('#')) {
-        return CanFrame::parse(token).map(Some).map_err(anyhow::Error::msg);
+        return Ok(Some(CanFrame::parse(token)?));
     }
     let words: Vec<&str> = line.split_whitespace().collect();
     if let Some(k) = words.iter().position(|w| w.starts_with('[') && w.ends_with(']')) {
         if k >= 1 {
             let hex: String = words[k + 1..].concat();
-            return CanFrame::parse(&format!("{}#{hex}", words[k - 1])).map(Some).map_err(anyhow::Error::msg);
+            return Ok(Some(CanFrame::parse(&format!("{}#{hex}", words[k - 1]))?));
         }
     }
     bail!("`{line}`: not a frame (expected ID#HEX, e.g. 2A5#0001ADB0FFFEA070)")

@@ -1,11 +1,11 @@
 //! Episodes of a simulated task: the console announces each one (index and
 //! seed) to the sim, watches the sim's status, and counts successes.
 
-use foresight_core::bus::{topic, Bus, Publisher, Subscriber};
-use foresight_core::clock::now_ns;
-use foresight_core::msg::{Episode, SimStatus};
-use foresight_core::setup::SimSpec;
 use foresight_drivers::sim::EPISODE_STEPS;
+use foresight_runtime::bus::{topic, Bus, Publisher, Subscriber};
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::msg::{Episode, SimStatus};
+use foresight_runtime::setup::SimSpec;
 use serde::Serialize;
 
 /// One played episode.

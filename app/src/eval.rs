@@ -12,9 +12,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use serde::Serialize;
 
 use crate::launcher::{self, RunArgs};
+use crate::report::{EvalReport, SeedSpan};
 
 /// First evaluation seed unless `--seed` says otherwise: far above the
 /// seeds of recorded demonstrations (0, 1, …).
@@ -49,32 +49,6 @@ pub struct EvalArgs {
     /// Imaginations per simulated second (0: none); default: the setup's `[policy]`, else 0.5.
     #[arg(long)]
     pub imagine_hz: Option<f64>,
-}
-
-/// The report's `eval` section: what was evaluated and how.
-#[derive(Debug, Clone, Serialize)]
-pub struct EvalReport {
-    pub policy: String,
-    pub setup: String,
-    pub episodes: u32,
-    pub first_seed: u32,
-    pub last_seed: u32,
-    /// "open loop, whole chunks", "temporal ensembling, k = 0.01", …
-    pub execution: String,
-    /// Simulated time waits for every command: the score does not depend on the CPU.
-    pub lockstep: bool,
-    pub imagine_hz: f64,
-    /// The sim seeds of the checkpoint's demonstrations (its
-    /// `training_data.json`), none of which is evaluated; None: it does not say.
-    pub training_seeds: Option<SeedSpan>,
-}
-
-/// A set of seeds in brief: how many, lowest, highest.
-#[derive(Debug, Clone, Serialize)]
-pub struct SeedSpan {
-    pub count: usize,
-    pub min: u32,
-    pub max: u32,
 }
 
 /// The evaluation seeds `first..first + n` that the checkpoint trained on;
@@ -125,19 +99,19 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let text = std::fs::read_to_string(&args.setup)
         .with_context(|| format!("cannot read the setup file {}", args.setup.display()))?;
     // Parsed once as a setup, so its mistakes are reported with file:line.
-    let original = foresight_core::setup::Setup::parse(&text, &args.setup)?;
+    let original = foresight_runtime::setup::Setup::parse(&text, &args.setup)?;
     if original.sim.is_none() {
         anyhow::bail!("{}: eval needs a simulated setup ([sim]); this one has none", args.setup.display());
     }
     let name = format!("{}-eval", original.name());
-    let dir = foresight_core::bus::run_dir(&name);
+    let dir = foresight_runtime::bus::run_dir(&name);
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let derived = dir.join("setup.toml");
     let table = eval_setup(&text, &args.setup, &name, &policy, args)?;
     std::fs::write(&derived, toml::to_string(&table)?)
         .with_context(|| format!("cannot write {}", derived.display()))?;
     // The derived file must be a valid setup too (it is what the nodes read).
-    let setup = foresight_core::setup::Setup::load(&derived)?;
+    let setup = foresight_runtime::setup::Setup::load(&derived)?;
     let spec = setup.policy.as_ref().expect("eval_setup sets [policy]");
     let info = EvalReport {
         policy: policy.display().to_string(),

@@ -16,6 +16,7 @@ mod operator;
 mod policy_tools;
 mod report;
 mod rrd;
+mod shared;
 mod signals;
 mod tokenizer_tools;
 
@@ -36,14 +37,7 @@ enum Command {
     /// Start every node of a setup and supervise them.
     Run(launcher::RunArgs),
     /// Run one node process (started by `foresight run`).
-    Node {
-        /// arm | leader | camera
-        kind: String,
-        #[arg(long)]
-        setup: PathBuf,
-        #[arg(long)]
-        name: String,
-    },
+    Node(nodes::NodeArgs),
     /// Walk through an arm's calibration (zero, directions, range) and save
     /// it under the arm's id.
     Calibrate {
@@ -220,13 +214,13 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logging();
     // Everything but the workstation's own process tree prints and exits.
-    if !matches!(cli.command, Command::Run(_) | Command::Eval(_) | Command::Node { .. }) {
+    if !matches!(cli.command, Command::Run(_) | Command::Eval(_) | Command::Node(_)) {
         signals::default_sigpipe();
     }
     let result = match cli.command {
         Command::Run(args) => launcher::run(&args),
         Command::Eval(args) => eval::run(&args),
-        Command::Node { kind, setup, name } => nodes::run(&kind, &setup, &name).map(|()| ExitCode::SUCCESS),
+        Command::Node(args) => nodes::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Calibrate { setup, arm, import_lerobot } => match import_lerobot {
             Some(file) => calibrate_import::run(&setup, &arm, &file).map(|()| ExitCode::SUCCESS),
             None => calibrate::run(&setup, &arm).map(|()| ExitCode::SUCCESS),

@@ -18,7 +18,7 @@ use anyhow::{bail, Context};
 
 use crate::signals;
 
-pub use foresight_core::operator::Command;
+pub use foresight_runtime::operator::Command;
 
 /// A command and where it came from (for the event log).
 #[derive(Debug, Clone, PartialEq)]
@@ -142,7 +142,7 @@ impl OperatorInputs {
             out.push(Request { command: Command::EStop, source: format!("file {}", self.estop_file.display()) });
         }
         self.file_latched = present;
-        let t = foresight_core::clock::seconds_since(self.start_ns, now_ns);
+        let t = foresight_runtime::clock::seconds_since(self.start_ns, now_ns);
         while self.script.first().is_some_and(|(at, _)| *at <= t) {
             let (at, command) = self.script.remove(0);
             out.push(Request { command, source: format!("control script at {at} s") });

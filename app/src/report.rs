@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use foresight_core::stats::LatencySummary;
+use foresight_runtime::stats::LatencySummary;
 use serde::Serialize;
 
 #[derive(Debug, Serialize)]
@@ -20,20 +20,20 @@ pub struct Report {
     pub teleop: BTreeMap<String, TrackingReport>,
     /// `foresight eval`: the policy, the seeds and how chunks were executed.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub eval: Option<crate::eval::EvalReport>,
+    pub eval: Option<EvalReport>,
     /// Simulated task episodes, when the setup has a [sim].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub task: Option<crate::episodes::TaskReport>,
     /// The policy's action chunks and their inference latency.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub policy: Option<crate::console::PolicyReport>,
+    pub policy: Option<PolicyReport>,
     /// The policy's imagined futures against what then happened, per horizon
     /// frame (with a tokenizer, once a future has been seen).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub imagination: Option<foresight_core::policy::imagination::ImaginationReport>,
     /// `--record`: where, how many episodes, how the recorder ended.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub recording: Option<crate::console::recording::RecordingReport>,
+    pub recording: Option<RecordingReport>,
     /// The window's frame timer, when the run had a window.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub window: Option<foresight_ui::WindowSummary>,
@@ -89,4 +89,59 @@ pub struct Event {
     /// The node it concerns; empty for run-wide events.
     pub node: String,
     pub detail: String,
+}
+
+/// The report's `eval` section: what was evaluated and how.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub policy: String,
+    pub setup: String,
+    pub episodes: u32,
+    pub first_seed: u32,
+    pub last_seed: u32,
+    /// "open loop, whole chunks", "temporal ensembling, k = 0.01", …
+    pub execution: String,
+    /// Simulated time waits for every command: the score does not depend on the CPU.
+    pub lockstep: bool,
+    pub imagine_hz: f64,
+    /// The sim seeds of the checkpoint's demonstrations (its
+    /// `training_data.json`), none of which is evaluated; None: it does not say.
+    pub training_seeds: Option<SeedSpan>,
+}
+
+/// A set of seeds in brief: how many, lowest, highest.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedSpan {
+    pub count: usize,
+    pub min: u32,
+    pub max: u32,
+}
+
+/// The run report's `policy` section.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PolicyReport {
+    pub chunks: usize,
+    /// Of those, the ones the followers executed (policy mode).
+    pub executed_chunks: usize,
+    /// A hash of the executed actions (hex): the same seed gives the same one.
+    pub executed_digest: String,
+    /// Observation taken → action chunk published (inference and queueing), ms.
+    pub inference_ms: LatencySummary,
+    pub inference_p90_ms: f64,
+    /// Imagined-frame strips received (0 without a tokenizer).
+    pub imagined: usize,
+}
+
+/// The run report's `recording` section.
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordingReport {
+    pub dir: String,
+    /// Episodes saved in this run.
+    pub episodes_saved: u32,
+    /// Seconds from the last episode's stop to its files being in place.
+    pub last_save_s: f32,
+    /// Episodes that were recording when the recorder died (each restarted
+    /// recorder goes on with the next).
+    pub episodes_lost: u32,
+    pub state: &'static str,
 }

@@ -24,7 +24,7 @@ impl RrdLog {
     }
 
     fn at(&self, t_ns: u64) {
-        self.rec.set_duration_secs("time", foresight_core::clock::seconds_since(self.start_ns, t_ns));
+        self.rec.set_duration_secs("time", foresight_runtime::clock::seconds_since(self.start_ns, t_ns));
     }
 
     /// Joint positions of an arm (leader or follower) under `arms/<name>/q<j>`.
@@ -51,19 +51,19 @@ impl RrdLog {
     /// The policy's imagined future frames (RGB, back to back), side by side
     /// in one strip at the observation's time under `policy/imagined`, and
     /// each frame at the time it imagines under `policy/imagined_frame`.
-    pub fn imagined(&self, h: &foresight_core::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
+    pub fn imagined(&self, h: &foresight_runtime::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
         self.future_frames(h, rgb, "policy/imagined", "policy/imagined_frame")
     }
 
     /// The real frames at an imagination's times, the same way beside it:
     /// `policy/real_future` and `policy/real_frame`.
-    pub fn real_future(&self, h: &foresight_core::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
+    pub fn real_future(&self, h: &foresight_runtime::msg::ImaginedHeader, rgb: &[u8]) -> anyhow::Result<()> {
         self.future_frames(h, rgb, "policy/real_future", "policy/real_frame")
     }
 
     fn future_frames(
         &self,
-        h: &foresight_core::msg::ImaginedHeader,
+        h: &foresight_runtime::msg::ImaginedHeader,
         rgb: &[u8],
         strip: &str,
         each: &str,
@@ -86,7 +86,7 @@ impl RrdLog {
         &self,
         observation_ns: u64,
         period_ns: u64,
-        s: &foresight_core::policy::imagination::ImaginationScores,
+        s: &foresight_runtime::msg::ImaginationScores,
     ) -> anyhow::Result<()> {
         for i in 0..s.frames() {
             let t = observation_ns + (i as u64 + 1) * period_ns;

@@ -3,6 +3,8 @@
 
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
+use nix::sys::signal::{self, SaFlags, SigAction, SigHandler, SigSet, Signal};
+
 static STOP: AtomicBool = AtomicBool::new(false);
 static SIGNAL: AtomicI32 = AtomicI32::new(0);
 static ESTOP: AtomicBool = AtomicBool::new(false);
@@ -16,31 +18,31 @@ extern "C" fn on_signal(sig: libc::c_int) {
     STOP.store(true, Ordering::SeqCst);
 }
 
-fn handle(sig: libc::c_int, handler: extern "C" fn(libc::c_int)) {
+fn handle(sig: Signal, handler: extern "C" fn(libc::c_int)) {
+    let action = SigAction::new(SigHandler::Handler(handler), SaFlags::empty(), SigSet::empty());
     // SAFETY: the handlers only store to atomics, which is async-signal-safe.
-    unsafe {
-        let mut action: libc::sigaction = std::mem::zeroed();
-        action.sa_sigaction = handler as *const () as usize;
-        libc::sigemptyset(&mut action.sa_mask);
-        libc::sigaction(sig, &action, std::ptr::null_mut());
-    }
+    unsafe { signal::sigaction(sig, &action) }.expect("a valid signal and handler");
+}
+
+fn set_disposition(sig: Signal, handler: SigHandler) {
+    // SAFETY: SIG_IGN and SIG_DFL run no code of ours.
+    unsafe { signal::signal(sig, handler) }.expect("a valid signal");
 }
 
 pub fn install() {
-    handle(libc::SIGINT, on_signal);
-    handle(libc::SIGTERM, on_signal);
+    handle(Signal::SIGINT, on_signal);
+    handle(Signal::SIGTERM, on_signal);
 }
 
 /// SIGUSR1 asks the launcher for an e-stop.
 pub fn install_estop() {
-    handle(libc::SIGUSR1, on_estop);
+    handle(Signal::SIGUSR1, on_estop);
 }
 
 /// Nodes leave e-stop requests to the launcher: `pkill -USR1 foresight`
 /// must not kill them (SIGUSR1's default action).
 pub fn ignore_estop() {
-    // SAFETY: setting a signal's disposition to SIG_IGN.
-    unsafe { libc::signal(libc::SIGUSR1, libc::SIG_IGN) };
+    set_disposition(Signal::SIGUSR1, SigHandler::SigIgn);
 }
 
 /// Commands that print a report and exit die quietly when their reader goes
@@ -48,8 +50,7 @@ pub fn ignore_estop() {
 /// panicking in `println!`. Rust starts with SIGPIPE ignored; the workstation's
 /// processes keep it so, since a dead peer must not kill a node.
 pub fn default_sigpipe() {
-    // SAFETY: setting a signal's disposition to SIG_DFL.
-    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    set_disposition(Signal::SIGPIPE, SigHandler::SigDfl);
 }
 
 /// True once per SIGUSR1 received.

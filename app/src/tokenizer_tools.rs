@@ -528,7 +528,7 @@ fn decode_clip(tok: &VideoTokenizer, codes_path: &Path, out: &Path, fps: u32) ->
             tok.fsq.dim()
         );
     }
-    let frames = tok.decode(&tok.fsq.snap(&codes, 1)?.unsqueeze(0)?, false)?.squeeze(0)?;
+    let frames = tok.decode(&tok.fsq.snap(&codes, 1)?.unsqueeze(0)?)?.squeeze(0)?;
     let (n, _, h, w) = frames.dims4()?;
     foresight_data::video::preload()?;
     let mut enc = foresight_data::video::VideoEncoder::create(

@@ -19,6 +19,20 @@ pub enum CheckpointError {
     Tensors { path: PathBuf, problems: Vec<String> },
 }
 
+/// A field of a configuration or statistics file that is wrong, and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("field `{field}`: {why}")]
+pub struct FieldError {
+    pub field: String,
+    pub why: String,
+}
+
+impl FieldError {
+    pub fn new(field: &str, why: impl Into<String>) -> Self {
+        Self { field: field.to_string(), why: why.into() }
+    }
+}
+
 impl CheckpointError {
     pub fn file(path: &Path, message: impl std::fmt::Display) -> Self {
         CheckpointError::File { path: path.to_path_buf(), message: message.to_string() }

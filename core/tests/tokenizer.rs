@@ -52,7 +52,7 @@ fn nine_frames_at_480x640_become_three_latents_and_384_tokens() {
     let tokens = patchify(&future, 5).unwrap();
     assert_eq!(tokens.dims(), &[384, 150]);
     assert_eq!(max_diff(&unpatchify(&tokens, 6, 5, (12, 16)).unwrap(), &future), 0.0);
-    let decoded = tok.decode(&codes, false).unwrap();
+    let decoded = tok.decode(&codes).unwrap();
     assert_eq!(decoded.dims(), frames.dims());
 }
 
@@ -61,7 +61,7 @@ fn latents_only_see_their_own_and_earlier_frames() {
     let (tok, _) = random_tokenizer("tiny", 2);
     let dev = Device::Cpu;
     let frames = Tensor::rand(-1f32, 1f32, (1, 9, 3, 32, 48), &dev).unwrap();
-    let base = tok.encode_latents(&frames, false).unwrap();
+    let base = tok.encode_latents(&frames).unwrap();
     // Frame j feeds latent 0 when j = 0, latent 1 for j in 1..=4, latent 2 for j in 5..=8.
     for j in [0usize, 1, 4, 5, 8] {
         let mut parts = Vec::new();
@@ -69,7 +69,7 @@ fn latents_only_see_their_own_and_earlier_frames() {
             let f = frames.narrow(1, i, 1).unwrap();
             parts.push(if i == j { (f + 0.5).unwrap() } else { f });
         }
-        let changed = tok.encode_latents(&Tensor::cat(&parts, 1).unwrap(), false).unwrap();
+        let changed = tok.encode_latents(&Tensor::cat(&parts, 1).unwrap()).unwrap();
         let first_seeing = if j == 0 { 0 } else { 1 + (j - 1) / 4 };
         for k in 0..3 {
             let d = max_diff(&base.narrow(1, k, 1).unwrap(), &changed.narrow(1, k, 1).unwrap());
@@ -84,8 +84,8 @@ fn latents_only_see_their_own_and_earlier_frames() {
     let codes = tok.encode(&frames).unwrap();
     let shifted =
         Tensor::cat(&[codes.narrow(1, 0, 2).unwrap(), (codes.narrow(1, 2, 1).unwrap() * -1.0).unwrap()], 1).unwrap();
-    let a = tok.decode(&codes, false).unwrap();
-    let b = tok.decode(&shifted, false).unwrap();
+    let a = tok.decode(&codes).unwrap();
+    let b = tok.decode(&shifted).unwrap();
     assert_eq!(max_diff(&a.narrow(1, 0, 5).unwrap(), &b.narrow(1, 0, 5).unwrap()), 0.0);
     assert!(max_diff(&a.narrow(1, 5, 4).unwrap(), &b.narrow(1, 5, 4).unwrap()) > 0.0);
 }
@@ -296,7 +296,7 @@ fn converter_tests_pass_and_its_output_loads() {
     assert_eq!(tok.config.channels, 8);
     assert!(tok.config.level_has_attention(0));
     let frames = Tensor::rand(-1f32, 1f32, (1, 5, 3, 32, 32), &Device::Cpu).unwrap();
-    let decoded = tok.decode(&tok.encode(&frames).unwrap(), false).unwrap();
+    let decoded = tok.decode(&tok.encode(&frames).unwrap()).unwrap();
     let v = decoded.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(v.iter().all(|x| x.is_finite()));
 }

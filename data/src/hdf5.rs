@@ -9,7 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyModule};
 
 use crate::{CameraFrames, DataError, Episode, EpisodeSource};
-use foresight_core::python;
+use foresight_runtime::python;
 
 const BRIDGE: &std::ffi::CStr = pyo3::ffi::c_str!(include_str!("../python/foresight_hdf5.py"));
 

@@ -9,7 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyModule};
 
 use crate::DataError;
-use foresight_core::python;
+use foresight_runtime::python;
 
 const BRIDGE: &std::ffi::CStr = pyo3::ffi::c_str!(include_str!("../python/foresight_video.py"));
 

@@ -53,7 +53,7 @@ impl Calibration {
         raw.iter().enumerate().map(|(j, r)| self.direction[j] * r).collect()
     }
 
-    fn validate(&self, joints: usize) -> Result<(), String> {
+    fn validate(&self, joints: usize) -> Result<(), Invalid> {
         for (field, v) in [
             ("zero_offset", &self.zero_offset),
             ("direction", &self.direction),
@@ -61,16 +61,16 @@ impl Calibration {
             ("upper", &self.upper),
         ] {
             if v.len() != joints {
-                return Err(format!("`{field}` has {} entries; the arm has {joints} joints", v.len()));
+                return Err(Invalid::Entries { field, entries: v.len(), joints });
             }
-            if let Some(j) = v.iter().position(|x| !x.is_finite()) {
-                return Err(format!("`{field}` joint {j} is not a finite number"));
+            if let Some(joint) = v.iter().position(|x| !x.is_finite()) {
+                return Err(Invalid::NotFinite { field, joint });
             }
         }
-        if let Some(j) = self.direction.iter().position(|d| *d != 1.0 && *d != -1.0) {
-            return Err(format!("`direction` joint {j} is {}; it must be 1 or -1", self.direction[j]));
+        if let Some(joint) = self.direction.iter().position(|d| *d != 1.0 && *d != -1.0) {
+            return Err(Invalid::Direction { joint, value: self.direction[joint] });
         }
-        JointLimits::new(self.lower.clone(), self.upper.clone()).map(|_| ())
+        JointLimits::new(self.lower.clone(), self.upper.clone()).map(|_| ()).map_err(Invalid::Limits)
     }
 
     /// The file of `arm_id` in `dir`.
@@ -81,32 +81,63 @@ impl Calibration {
     }
 
     /// Loads `arm_id`'s calibration from `dir`; `None` when it has none yet.
-    pub fn load(dir: &Path, arm_id: &str, joints: usize) -> Result<Option<Self>, String> {
+    pub fn load(dir: &Path, arm_id: &str, joints: usize) -> Result<Option<Self>, CalibrationError> {
         let path = Self::path(dir, arm_id);
+        let file = |why: Invalid| CalibrationError::Invalid { path: path.clone(), why };
         let text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(format!("{}: {e}", path.display())),
+            Err(e) => return Err(CalibrationError::Io { path, source: e }),
         };
-        let cal: Self = toml::from_str(&text).map_err(|e| format!("{}: {}", path.display(), e.message()))?;
+        let cal: Self = toml::from_str(&text).map_err(|e| file(Invalid::Toml(e.message().to_string())))?;
         if cal.arm_id != arm_id {
-            return Err(format!("{}: is for arm `{}`, not `{arm_id}`", path.display(), cal.arm_id));
+            return Err(file(Invalid::OtherArm { found: cal.arm_id, wanted: arm_id.to_string() }));
         }
-        cal.validate(joints).map_err(|e| format!("{}: {e}", path.display()))?;
+        cal.validate(joints).map_err(file)?;
         Ok(Some(cal))
     }
 
     /// Writes atomically (temp file + rename): a crash never leaves half a file.
-    pub fn save(&self, dir: &Path) -> Result<PathBuf, String> {
-        self.validate(self.zero_offset.len())?;
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    pub fn save(&self, dir: &Path) -> Result<PathBuf, CalibrationError> {
         let path = Self::path(dir, &self.arm_id);
+        self.validate(self.zero_offset.len()).map_err(|why| CalibrationError::Invalid { path: path.clone(), why })?;
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| CalibrationError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
         let tmp = path.with_extension("toml.tmp");
-        let text = toml::to_string(self).map_err(|e| e.to_string())?;
-        std::fs::write(&tmp, text).map_err(|e| format!("{}: {e}", tmp.display()))?;
-        std::fs::rename(&tmp, &path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let text = toml::to_string(self).expect("a calibration is plain numbers and a name");
+        std::fs::write(&tmp, text).map_err(io(&tmp))?;
+        std::fs::rename(&tmp, &path).map_err(io(&path))?;
         Ok(path)
     }
+}
+
+/// A calibration file that cannot be read, written or used, by path.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationError {
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{}: {why}", path.display())]
+    Invalid { path: PathBuf, why: Invalid },
+}
+
+/// What is wrong inside a calibration.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Invalid {
+    #[error("{0}")]
+    Toml(String),
+    #[error("is for arm `{found}`, not `{wanted}`")]
+    OtherArm { found: String, wanted: String },
+    #[error("`{field}` has {entries} entries; the arm has {joints} joints")]
+    Entries { field: &'static str, entries: usize, joints: usize },
+    #[error("`{field}` joint {joint} is not a finite number")]
+    NotFinite { field: &'static str, joint: usize },
+    #[error("`direction` joint {joint} is {value}; it must be 1 or -1")]
+    Direction { joint: usize, value: f32 },
+    #[error(transparent)]
+    Limits(#[from] crate::safety::LimitsError),
 }
 
 #[cfg(test)]
@@ -141,14 +172,15 @@ mod tests {
         assert!(path.ends_with("piper-0042.toml"));
         assert_eq!(Calibration::load(&dir, "piper-0042", 2).unwrap(), Some(c));
         assert_eq!(Calibration::load(&dir, "another", 2).unwrap(), None);
-        let err = Calibration::load(&dir, "piper-0042", 7).unwrap_err();
+        let err = Calibration::load(&dir, "piper-0042", 7).unwrap_err().to_string();
         assert!(err.contains("piper-0042.toml") && err.contains("7 joints"), "{err}");
         std::fs::write(
             &path,
             "arm_id = \"piper-0042\"\nzero_offset = [0, 0]\ndirection = [1, 2]\nlower = [-1, -1]\nupper = [1, 1]\n",
         )
         .unwrap();
-        assert!(Calibration::load(&dir, "piper-0042", 2).unwrap_err().contains("1 or -1"));
+        let err = Calibration::load(&dir, "piper-0042", 2).unwrap_err();
+        assert!(matches!(&err, CalibrationError::Invalid { why: Invalid::Direction { joint: 1, .. }, .. }), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

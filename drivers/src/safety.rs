@@ -2,7 +2,17 @@
 //! joint limits, a maximum step per command, a watchdog that holds the arm
 //! when commands stop, and a latched e-stop.
 
-use foresight_core::msg::{arm_flags, ArmCommand, Mode};
+use foresight_runtime::msg::{arm_flags, ArmCommand, Mode};
+
+/// Limits that cannot be: lists of different lengths, or a joint whose
+/// lower limit is not below its upper one.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LimitsError {
+    #[error("limits need as many lower as upper entries (got {lower} and {upper})")]
+    Lengths { lower: usize, upper: usize },
+    #[error("joint {joint}: lower {lower} is not below upper {upper}")]
+    Order { joint: usize, lower: f32, upper: f32 },
+}
 
 /// Per-joint position limits, rad.
 #[derive(Debug, Clone, PartialEq)]
@@ -12,16 +22,12 @@ pub struct JointLimits {
 }
 
 impl JointLimits {
-    pub fn new(lower: Vec<f32>, upper: Vec<f32>) -> Result<Self, String> {
+    pub fn new(lower: Vec<f32>, upper: Vec<f32>) -> Result<Self, LimitsError> {
         if lower.len() != upper.len() || lower.is_empty() {
-            return Err(format!(
-                "limits need as many lower as upper entries (got {} and {})",
-                lower.len(),
-                upper.len()
-            ));
+            return Err(LimitsError::Lengths { lower: lower.len(), upper: upper.len() });
         }
         if let Some(j) = (0..lower.len()).find(|&j| !(lower[j] < upper[j])) {
-            return Err(format!("joint {j}: lower {} is not below upper {}", lower[j], upper[j]));
+            return Err(LimitsError::Order { joint: j, lower: lower[j], upper: upper[j] });
         }
         Ok(Self { lower, upper })
     }

@@ -49,7 +49,7 @@ fn drive(arm: &mut dyn Arm, target: &[f32], secs: f64) -> Vec<f32> {
     while t0.elapsed().as_secs_f64() < secs {
         arm.command(target);
         std::thread::sleep(Duration::from_millis(5));
-        q = arm.read(foresight_core::clock::now_ns()).position;
+        q = arm.read(foresight_runtime::clock::now_ns()).position;
     }
     q
 }
@@ -58,7 +58,7 @@ fn drive(arm: &mut dyn Arm, target: &[f32], secs: f64) -> Vec<f32> {
 fn piper_follower_reaches_its_target() {
     let _serial = serial();
     let (_sim, mut arm, _) = follower("reach");
-    let start = arm.read(foresight_core::clock::now_ns()).position;
+    let start = arm.read(foresight_runtime::clock::now_ns()).position;
     assert!((start[1] - 0.5).abs() < 1e-3, "reports its initial pose: {start:?}");
     let target = [0.3, 1.0, -1.0, 0.2, -0.2, 0.5, 0.05];
     let q = drive(&mut arm, &target, 1.0);
@@ -89,7 +89,7 @@ fn leader_drives_follower_through_the_protocol() {
         let Some(r) = leader.next(wait).unwrap() else { panic!("the leader went quiet after {readings} readings") };
         readings += 1;
         arm.command(&r.position);
-        let q = arm.read(foresight_core::clock::now_ns()).position;
+        let q = arm.read(foresight_runtime::clock::now_ns()).position;
         if t0.elapsed() > Duration::from_secs(1) {
             let err = (0..7).map(|j| (q[j] - r.position[j]).abs()).fold(0.0, f32::max);
             worst = worst.max(err);
@@ -111,7 +111,7 @@ fn malformed_and_foreign_frames_are_counted_not_fatal() {
     }
     injector.send_error_frame().unwrap();
     std::thread::sleep(Duration::from_millis(50));
-    arm.read(foresight_core::clock::now_ns());
+    arm.read(foresight_runtime::clock::now_ns());
     let c = can_counters(&arm);
     assert_eq!(c.unknown_ids, 2, "0x123 and an extended 0x151: {c:?}");
     assert_eq!(c.malformed, 2, "two short joint frames: {c:?}");
@@ -161,7 +161,7 @@ fn calibration_offsets_and_directions_apply_both_ways() {
     cal.direction[0] = -1.0;
     let mut arm = PiperArm::connect(&settings, cal).unwrap();
     arm.wait_for_feedback(Duration::from_secs(2)).unwrap();
-    let q = arm.read(foresight_core::clock::now_ns()).position;
+    let q = arm.read(foresight_runtime::clock::now_ns()).position;
     assert!(q[1].abs() < 1e-3, "raw 0.5 at offset 0.5 reads as 0: {q:?}");
     let q = drive(&mut arm, &[0.2, 0.1, -0.5, 0.0, 0.3, 0.0, 0.02], 0.6);
     assert!((q[0] - 0.2).abs() < 3e-3 && (q[1] - 0.1).abs() < 3e-3, "{q:?}");
@@ -255,7 +255,7 @@ mod timing {
         let (s, e) = (stop.clone(), estop.clone());
         let worker = std::thread::spawn(move || pair.run(&s, &e));
         std::thread::sleep(Duration::from_secs(1));
-        let acted = foresight_core::clock::now_ns();
+        let acted = foresight_runtime::clock::now_ns();
         act(&operator, &estop);
         std::thread::sleep(Duration::from_millis(300));
         stop.store(true, Ordering::SeqCst);

@@ -94,12 +94,15 @@ impl TestSetup {
 
     /// The pid of one node's process.
     pub fn node_pid(&self, name: &str) -> Option<i32> {
-        let needle = format!("--name {name}");
-        self.processes().into_iter().find(|(_, c)| c.contains(" node ") && c.ends_with(&needle)).map(|(p, _)| p)
+        let named = |c: &str| {
+            let words: Vec<&str> = c.split(' ').collect();
+            words.windows(2).any(|w| w == ["--name", name])
+        };
+        self.processes().into_iter().find(|(_, c)| c.contains(" node ") && named(c)).map(|(p, _)| p)
     }
 
     pub fn shm_files(&self) -> Vec<String> {
-        foresight_core::bus::shm_files(&self.name)
+        foresight_runtime::bus::shm_files(&self.name)
     }
 }
 

@@ -37,7 +37,7 @@ fn an_unknown_node_kind() {
         Command::new(bin()).args(["node", "lidar", "--setup"]).arg(&setup.path).args(["--name", "x"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("unknown node kind `lidar`; known kinds: arm, leader, camera"), "{err}");
+    assert!(err.contains("'lidar'") && err.contains("possible values: arm, leader, camera"), "{err}");
 }
 
 #[test]
@@ -72,7 +72,7 @@ fn shared_memory_too_small() {
         assert_eq!(unsafe { libc::statvfs(c.as_ptr(), &mut st) }, 0);
         st.f_bavail as u64 * st.f_frsize as u64
     };
-    let per_camera = foresight_core::bus::Qos::FRAMES.publisher_bytes(8192 * 8192 * 3);
+    let per_camera = foresight_runtime::bus::Qos::FRAMES.publisher_bytes(8192 * 8192 * 3);
     let n = free / per_camera + 1;
     let setup = TestSetup::from_asset("standin.toml", "shm", |mut t| {
         for i in 0..n {

@@ -63,7 +63,7 @@ fn an_estop_file_stops_every_follower_within_a_period_and_blocks_resume() {
     let setup = can_setup("can-estop-file");
     let (report, control) = (setup.file("r.json"), setup.file("control.txt"));
     std::fs::write(&control, "5 teleop\n").unwrap();
-    let estop = foresight_core::bus::run_dir(&setup.name).join("estop");
+    let estop = foresight_runtime::bus::run_dir(&setup.name).join("estop");
     let _ = std::fs::remove_file(&estop);
     let (k, v) = calibration_env(&setup);
     let args = ["--duration", "7", "--report", report.to_str().unwrap(), "--control", control.to_str().unwrap()];

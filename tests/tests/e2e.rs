@@ -70,7 +70,7 @@ fn a_killed_node_is_restarted_while_the_followers_hold() {
     assert!(eventually(Duration::from_secs(10), || setup.node_pid("leader-left").is_some()));
     std::thread::sleep(Duration::from_secs(4));
     let pid = setup.node_pid("leader-left").unwrap();
-    let killed_ns = foresight_core::clock::now_ns();
+    let killed_ns = foresight_runtime::clock::now_ns();
     // SAFETY: plain kill(2) of the leader node.
     unsafe { libc::kill(pid, libc::SIGKILL) };
     let out = wait_output(child, Duration::from_secs(60));
@@ -206,5 +206,42 @@ fn a_node_that_may_not_restart_fails_the_run() {
     let failure = r["failures"][0].as_str().unwrap();
     assert_eq!(failure, "node `leader-right` killed by SIGKILL (restart = \"never\")");
     assert_eq!(r["nodes"]["leader-right"]["restarts"], 0);
+    assert_clean(&setup);
+}
+
+#[test]
+fn restarts_are_a_rate_not_a_lifetime_budget() {
+    let _serial = serial();
+    // One restart per 3 s: kills 3.5 s apart are all survived; two within
+    // 3 s end the run, and the failure says why.
+    let setup = TestSetup::from_asset("standin.toml", "restart-rate", |t| {
+        t.replace("period_s = 5.0\n", "period_s = 5.0\nmax_restarts = 1\nrestart_window_s = 3.0\n")
+    });
+    let report = setup.file("r.json");
+    let child = setup.spawn(&["--duration", "30", "--report", report.to_str().unwrap()]);
+    let kill = || {
+        assert!(eventually(Duration::from_secs(10), || setup.node_pid("leader-right").is_some()));
+        // SAFETY: plain kill(2) of the test's own node.
+        unsafe { libc::kill(setup.node_pid("leader-right").unwrap(), libc::SIGKILL) };
+    };
+    std::thread::sleep(Duration::from_secs(2));
+    for _ in 0..3 {
+        kill();
+        std::thread::sleep(Duration::from_millis(3500));
+    }
+    // The fourth comes 1.5 s after the third restart: over the rate.
+    kill();
+    std::thread::sleep(Duration::from_millis(1500));
+    kill();
+    let out = wait_output(child, Duration::from_secs(30));
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    let r = read_json(&report);
+    assert_eq!(r["nodes"]["leader-right"]["restarts"], 4, "{:#}", r["nodes"]["leader-right"]);
+    let failure = r["failures"][0].as_str().unwrap();
+    assert!(
+        failure.starts_with("node `leader-right` killed by SIGKILL after 1 restarts within 3 s")
+            && failure.contains("4 in the run"),
+        "{failure}"
+    );
     assert_clean(&setup);
 }

@@ -9,9 +9,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use foresight_core::bus::{topic, Bus};
-use foresight_core::msg::{ActionChunk, ArmCommand};
 use foresight_e2e::*;
+use foresight_runtime::bus::{topic, Bus};
+use foresight_runtime::msg::{ActionChunk, ArmCommand};
 
 fn small_camera(t: String) -> String {
     t.replace("width = 640, height = 480", "width = 160, height = 120")
@@ -93,7 +93,7 @@ fn commands_follow_chunks(chunks: &[ActionChunk], commands: &[ArmCommand], colum
         let sent: Vec<&ArmCommand> = commands
             .iter()
             .filter(|c| c.header.publish_ns > chunk.header.publish_ns && c.header.publish_ns < next.header.publish_ns)
-            .filter(|c| !c.has(foresight_core::msg::arm_flags::HOLD))
+            .filter(|c| !c.has(foresight_runtime::msg::arm_flags::HOLD))
             .collect();
         let Some(first) = sent.first() else { continue };
         // The first command heard is row 0 unless earlier ones were missed:

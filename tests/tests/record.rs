@@ -124,30 +124,67 @@ fn next_rerecord_and_stop_come_from_the_control_script() {
 }
 
 #[test]
-fn a_sigkilled_recorder_loses_at_most_the_episode_in_progress() {
+fn a_sigkilled_recorder_comes_back_and_loses_at_most_the_episode_in_progress() {
     let _serial = serial();
     for (seed, kill_at_ms) in [(1u32, 1900u64), (2, 2650), (3, 3400)] {
         let setup = recording_setup(&format!("record-kill-{seed}"), "episode_s = 1.0\nreset_s = 0.2");
         let (dir, report) = (setup.file("dataset"), setup.file("r.json"));
-        let args = ["--duration", "30", "--record", dir.to_str().unwrap(), "--report", report.to_str().unwrap()];
+        let args = ["--duration", "8", "--record", dir.to_str().unwrap(), "--report", report.to_str().unwrap()];
         let child = setup.spawn(&args);
         std::thread::sleep(Duration::from_millis(kill_at_ms));
         let pid = setup.node_pid("recorder").expect("the recorder runs");
         // SAFETY: plain kill(2) of the test's own node process.
         unsafe { libc::kill(pid, libc::SIGKILL) };
         let out = wait_output(child, Duration::from_secs(60));
-        assert!(!out.status.success(), "losing the recorder fails the run");
         let r = read_json(&report);
-        let saved = r["events"].as_array().unwrap().iter().filter(|e| e["what"] == "episode saved").count();
+        assert!(out.status.success(), "seed {seed}: {}\n{:#}", stderr(&out), r["failures"]);
+        assert_eq!(r["nodes"]["recorder"]["restarts"], 1, "seed {seed}: {:#}", r["nodes"]["recorder"]);
+        let events = r["events"].as_array().unwrap();
+        let count = |what: &str| events.iter().filter(|e| e["what"] == what).count();
+        let (saved, lost) = (count("episode saved"), count("episode lost"));
+        assert!(lost <= 1 && r["recording"]["episodes_lost"] == lost, "seed {seed}: {:#}", r["recording"]);
+        // The restarted recorder went on: episodes after the kill were saved.
+        let t = |e: &serde_json::Value| e["t_s"].as_f64().unwrap();
+        let killed_at = t(events.iter().find(|e| e["what"] == "node down").expect("the kill was seen"));
+        let after = events.iter().filter(|e| e["what"] == "episode saved" && t(e) > killed_at + 1.0).count();
+        assert!(after >= 1, "seed {seed}: nothing saved after the restart: {events:#?}");
+        // What the report counts is on disk, and the dataset is whole without repair.
+        let on_disk = info(&dir)["episodes"].as_u64().unwrap();
+        assert_eq!(r["recording"]["episodes_saved"], on_disk, "seed {seed}");
+        assert!(on_disk as usize >= saved, "seed {seed}: {on_disk} on disk, {saved} saved events");
+        assert!(dataset(&["verify", dir.to_str().unwrap()]).status.success(), "seed {seed}");
+    }
+}
 
-        // Whatever the moment, the dataset opens with every saved episode.
-        let before = info(&dir)["episodes"].as_u64().unwrap() as usize;
-        assert!(before >= saved && before <= saved + 1, "seed {seed}: {before} episodes, {saved} saved events");
-        let out = dataset(&["verify", dir.to_str().unwrap(), "--repair", "--json"]);
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        assert_eq!(v["ok"], true, "seed {seed}: {v:#}");
-        assert_eq!(v["episodes"].as_u64().unwrap() as usize, before, "seed {seed}: repair keeps committed episodes");
-        assert!(dataset(&["verify", dir.to_str().unwrap()]).status.success(), "seed {seed}: clean after repair");
+#[test]
+fn stop_recording_during_the_reset_ends_the_recording() {
+    let _serial = serial();
+    // Episode 0 ends at 3 s (`next`); the 3 s reset ends at about 6 s, where
+    // `stop-recording` lands just before, at or just after it.
+    for (k, stop_at) in ["5.8", "6.0", "6.2"].into_iter().enumerate() {
+        let setup = recording_setup(&format!("record-stop-{k}"), "episode_s = 20.0\nreset_s = 3.0");
+        let (dir, report, control) = (setup.file("dataset"), setup.file("r.json"), setup.file("control.txt"));
+        std::fs::write(&control, format!("3 next\n{stop_at} stop-recording\n")).unwrap();
+        let args = [
+            &["--duration", "12", "--record", dir.to_str().unwrap(), "--episodes", "2"][..],
+            &["--report", report.to_str().unwrap(), "--control", control.to_str().unwrap()],
+        ]
+        .concat();
+        let out = wait_output(setup.spawn(&args), Duration::from_secs(60));
+        let r = read_json(&report);
+        assert!(out.status.success(), "stop at {stop_at}: {}\n{:#}", stderr(&out), r["failures"]);
+        let on_disk = info(&dir)["episodes"].as_u64().unwrap();
+        assert_eq!(r["recording"]["episodes_saved"], on_disk, "stop at {stop_at}: {:#}", r["recording"]);
+        // Episode 0 is saved. Episode 1 is never begun (stop during the
+        // reset), discarded if it had no frame yet, or, begun just before
+        // the stop, saved short: never an empty episode, never a failure.
+        let i = info(&dir);
+        assert!((1..=2).contains(&on_disk), "stop at {stop_at}: {:#}", r["events"]);
+        if on_disk == 2 {
+            let second = i["per_episode"][1]["seconds"].as_f64().unwrap();
+            assert!(second > 0.0 && second < 1.0, "stop at {stop_at}: episode 1 is {second} s");
+        }
+        assert!(dataset(&["verify", dir.to_str().unwrap()]).status.success(), "stop at {stop_at}");
     }
 }
 

@@ -3,12 +3,12 @@
 
 use std::time::{Duration, Instant};
 
-use foresight_core::bus::{topic, Bus, SliceSubscriber, StreamStats, Subscriber};
-use foresight_core::clock::{now_ns, seconds_since};
-use foresight_core::msg::{
+use foresight_runtime::bus::{topic, Bus, SliceSubscriber, StreamStats, Subscriber};
+use foresight_runtime::clock::{now_ns, seconds_since};
+use foresight_runtime::msg::{
     ActionChunk, ArmState, ControlMode, FrameHeader, ImaginationScore, ImaginedHeader, RecorderStatus,
 };
-use foresight_core::setup::Setup;
+use foresight_runtime::setup::Setup;
 
 use crate::model::{ArmView, CameraView, ChunkView, Compared, ImaginedFrames, Model, PolicyView, StreamStatus};
 
@@ -63,7 +63,7 @@ impl Feed {
             model.cameras.push(CameraView::new(&c.name));
         }
         let mut arms = Vec::new();
-        let placed = foresight_core::kinematics::placed_followers(setup);
+        let placed = foresight_runtime::kinematics::placed_followers(setup);
         for (f, kinematics) in setup.followers().into_iter().zip(placed) {
             let leader =
                 setup.teleop.iter().find(|p| p.follower.get_ref() == &f.name).map(|p| p.leader.get_ref().clone());

@@ -20,7 +20,7 @@ use std::time::Instant;
 
 use eframe::egui;
 
-pub use foresight_core::operator::Command;
+pub use foresight_runtime::operator::Command;
 pub use model::{Model, NodeStatus, RunView};
 pub use window::{run_window, WindowOptions, WindowSummary};
 
@@ -52,7 +52,7 @@ impl FrameTimer {
     pub fn percentiles_ms(&self) -> (f64, f64) {
         let mut v: Vec<f64> = self.recent_ms.iter().copied().collect();
         v.sort_by(f64::total_cmp);
-        (foresight_core::stats::percentile(&v, 0.5), foresight_core::stats::percentile(&v, 0.99))
+        (foresight_runtime::stats::percentile(&v, 0.5), foresight_runtime::stats::percentile(&v, 0.99))
     }
 
     pub fn fps(&self) -> f64 {

@@ -4,7 +4,7 @@
 use std::collections::{BTreeMap, VecDeque};
 
 use eframe::egui;
-use foresight_core::msg::{Mode, RecorderStatus};
+use foresight_runtime::msg::{Mode, RecorderStatus};
 
 /// Seconds of joint history the arm plots keep.
 pub const HISTORY_S: f64 = 10.0;
@@ -46,7 +46,7 @@ impl CameraView {
 #[derive(Debug, Clone, Default)]
 pub struct JointTrace {
     pub samples: VecDeque<(f64, Vec<f32>)>,
-    /// [`foresight_core::msg::arm_flags`] of the latest state.
+    /// [`foresight_runtime::msg::arm_flags`] of the latest state.
     pub flags: u32,
 }
 
@@ -74,7 +74,7 @@ impl JointTrace {
 pub struct ArmView {
     pub name: String,
     /// `None`: no robot description, not drawn in 3-D.
-    pub kinematics: Option<foresight_core::kinematics::PlacedArm>,
+    pub kinematics: Option<foresight_runtime::kinematics::PlacedArm>,
     pub leader_name: Option<String>,
     pub lower: Vec<f32>,
     pub upper: Vec<f32>,

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::Context;
 use eframe::egui;
-use foresight_core::setup::Setup;
+use foresight_runtime::setup::Setup;
 
 use crate::{feed::Feed, Command, RunView, Workstation};
 
@@ -89,8 +89,8 @@ pub fn run_window(opts: WindowOptions) -> anyhow::Result<WindowSummary> {
     let screenshot = opts.screenshot.filter(|p| p.exists()).map(|p| p.display().to_string());
     Ok(WindowSummary {
         frames,
-        frame_ms_p50: foresight_core::stats::percentile(&ms, 0.5),
-        frame_ms_p99: foresight_core::stats::percentile(&ms, 0.99),
+        frame_ms_p50: foresight_runtime::stats::percentile(&ms, 0.5),
+        frame_ms_p99: foresight_runtime::stats::percentile(&ms, 0.99),
         camera_frames,
         screenshot,
         first_imagined_s,

@@ -8,8 +8,8 @@ use std::sync::mpsc::{self, Receiver};
 use eframe::egui;
 use egui_kittest::kittest::{NodeT, Queryable};
 use egui_kittest::Harness;
-use foresight_core::kinematics::{default_base, PlacedArm, RobotModel};
-use foresight_core::msg::{recorder_state, Header, Mode, RecorderStatus};
+use foresight_runtime::kinematics::{default_base, PlacedArm, RobotModel};
+use foresight_runtime::msg::{recorder_state, Header, Mode, RecorderStatus};
 use foresight_ui::model::{ArmView, CameraView, ChunkView, Compared, ImaginedFrames, NodeStatus, PolicyView};
 use foresight_ui::panels::scene::SceneResources;
 use foresight_ui::{Command, Model, Workstation};
@@ -78,8 +78,8 @@ fn busy_model() -> Model {
             name: name.to_string(),
             kinematics: Some(PlacedArm { robot: vx300s.clone(), base: default_base(i, 2) }),
             leader_name: Some(format!("leader-{name}")),
-            lower: foresight_core::robots::vx300s::LOWER.to_vec(),
-            upper: foresight_core::robots::vx300s::UPPER.to_vec(),
+            lower: foresight_runtime::robots::vx300s::LOWER.to_vec(),
+            upper: foresight_runtime::robots::vx300s::UPPER.to_vec(),
             ..Default::default()
         };
         for k in 0..250 {
@@ -134,7 +134,7 @@ fn busy_model() -> Model {
             has_tokenizer: true,
             arms: ["left", "right"]
                 .iter()
-                .map(|a| (a.to_string(), foresight_core::robots::vx300s::JOINT_NAMES.map(String::from).to_vec()))
+                .map(|a| (a.to_string(), foresight_runtime::robots::vx300s::JOINT_NAMES.map(String::from).to_vec()))
                 .collect(),
         }),
         recorder: Some(Some(recorder(recorder_state::RECORDING))),

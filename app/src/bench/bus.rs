@@ -18,10 +18,10 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{bail, ensure, Context, Result};
-use foresight_core::bus::{self, Bus};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::stats::LatencySamples;
-use foresight_core::{FrameHeader, PixelFormat};
+use foresight_runtime::bus::{self, Bus};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::stats::LatencySamples;
+use foresight_runtime::{FrameHeader, PixelFormat};
 
 /// Messages sent before the measured ones and left out of the numbers, so
 /// first-touch costs (page faults, mapping the publisher's memory) do not

@@ -13,12 +13,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Result;
-use foresight_core::stats::{percentile, LatencySummary};
 use foresight_drivers::calibration::Calibration;
 use foresight_drivers::can::sim::{LeaderMotion, PiperRole, SimPiper};
 use foresight_drivers::can::teleop::{PairLoop, PairStats};
 use foresight_drivers::can::{CanSettings, PiperArm, PiperLeader};
 use foresight_drivers::SafetyGate;
+use foresight_runtime::stats::{percentile, LatencySummary};
 use serde::Serialize;
 
 #[derive(Debug, Serialize)]

@@ -125,7 +125,7 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         "preset": c.preset,
         "device": format!("{dev:?}"),
         "threads": candle_core::utils::get_num_threads(),
-        "matmul": foresight_core::blas::backend(),
+        "matmul": foresight_core::kernels::blas::backend(),
         "encode_ms": encode,
         "predict_ms": predict,
         "imagine_ms": imagine,

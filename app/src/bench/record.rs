@@ -10,10 +10,10 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use foresight_core::clock::{now_ns, Ticker};
 use foresight_data::v3::{self, CameraSpec, DatasetSpec, DatasetWriter};
 use foresight_data::video::VideoSettings;
 use foresight_drivers::camera::TestPattern;
+use foresight_runtime::clock::{now_ns, Ticker};
 use serde::Serialize;
 
 #[derive(Debug, Serialize)]

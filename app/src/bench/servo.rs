@@ -64,13 +64,13 @@ fn bench(protocol: Protocol, round_trips: usize) -> Result<ProtocolResult> {
             Wire { baud, round_trip_us: us, max_loop_hz: 1e6 / us }
         })
         .collect();
-    let p99 = foresight_core::stats::percentile(&times, 0.99);
+    let p99 = foresight_runtime::stats::percentile(&times, 0.99);
     Ok(ProtocolResult {
         protocol,
         motors: ids.len(),
         round_trips,
         bytes_per_round_trip: bytes,
-        p50_us: foresight_core::stats::percentile(&times, 0.5),
+        p50_us: foresight_runtime::stats::percentile(&times, 0.5),
         p99_us: p99,
         max_us: *times.last().unwrap_or(&0.0),
         max_loop_hz_at_p99: 1e6 / p99,

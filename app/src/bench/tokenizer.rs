@@ -49,7 +49,7 @@ pub fn run(o: &TokenizerBenchOptions) -> anyhow::Result<()> {
         let frames = Tensor::rand(-1f32, 1f32, (1, 9, 3, h, w), &dev)?;
         let codes = tok.encode(&frames)?;
         let encode = time_ms(o.runs, || tok.encode(&frames).map(drop).map_err(Into::into))?;
-        let decode = time_ms(o.runs, || tok.decode(&codes, false).map(drop).map_err(Into::into))?;
+        let decode = time_ms(o.runs, || tok.decode(&codes).map(drop).map_err(Into::into))?;
         sizes.insert(format!("{h}x{w}"), json!({ "encode_ms": encode, "decode_ms": decode, "latent": codes.dims() }));
     }
     if !o.json {

@@ -1,8 +1,8 @@
 //! The console's side of each follower: operator requests (e-stop, hold,
 //! teleop) and the checks on every state a follower publishes.
 
-use foresight_core::clock::now_ns;
-use foresight_core::msg::{arm_flags, ArmCommand, ArmState, Mode};
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::msg::{arm_flags, ArmCommand, ArmState, Mode};
 
 use super::Console;
 use crate::operator::{Command, Request};
@@ -31,7 +31,7 @@ impl Console {
                 }
             }
             Command::Next | Command::Rerecord | Command::Discard | Command::StopRecording | Command::Task(_) => {
-                use foresight_core::msg::{recorder_command as rc, RecorderControl};
+                use foresight_runtime::msg::{recorder_command as rc, RecorderControl};
                 let code = match &request.command {
                     Command::Next => RecorderControl::new(rc::NEXT),
                     Command::Rerecord => RecorderControl::new(rc::RERECORD),

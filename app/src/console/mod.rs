@@ -9,24 +9,26 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use foresight_core::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber, WakeListener};
-use foresight_core::clock::now_ns;
-use foresight_core::msg::{ArmCommand, ArmState, ControlMode, FrameHeader, Mode};
-use foresight_core::setup::{GripperMap, Setup};
 use foresight_drivers::JointLimits;
+use foresight_runtime::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber, WakeListener};
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::msg::{ArmCommand, ArmState, ControlMode, FrameHeader, Mode};
+use foresight_runtime::setup::{GripperMap, Setup};
 
 use crate::episodes::{Episodes, TaskReport};
-use crate::launcher::{Shared, SupervisorEvent};
 use crate::operator::{Control, OperatorInputs};
-use crate::report::{Event, StreamReport, TrackingReport};
+use crate::report::{Event, PolicyReport, RecordingReport, StreamReport, TrackingReport};
 use crate::rrd::RrdLog;
+use crate::shared::{Shared, SupervisorEvent};
 use foresight_core::policy::imagination::ImaginationReport;
-pub use policy::PolicyReport;
 use policy::PolicyWatch;
 
 mod followers;
 mod policy;
 pub mod recording;
+
+/// The recorder node's name.
+const RECORDER: &str = "recorder";
 mod summary;
 
 pub struct ConsoleOptions {
@@ -45,7 +47,7 @@ pub struct ConsoleSummary {
     pub policy: Option<PolicyReport>,
     pub streams: BTreeMap<String, StreamReport>,
     pub teleop: BTreeMap<String, TrackingReport>,
-    pub recording: Option<recording::RecordingReport>,
+    pub recording: Option<RecordingReport>,
     pub imagination: Option<ImaginationReport>,
     pub events: Vec<Event>,
     pub failures: Vec<String>,
@@ -164,7 +166,7 @@ impl Console {
                 Some(a) => {
                     crate::nodes::can::calibration(&setup, crate::nodes::can::arm_id(a), &a.lower, &a.upper)?.limits()
                 }
-                None => JointLimits::new(f.lower, f.upper).map_err(anyhow::Error::msg)?,
+                None => JointLimits::new(f.lower, f.upper)?,
             };
             followers.push(Follower {
                 limits,
@@ -238,7 +240,7 @@ impl Console {
         let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
         let wake = bus.wake_listener()?;
         let control = std::mem::replace(&mut opts.control, Control::None);
-        let operator = OperatorInputs::new(&foresight_core::bus::run_dir(setup.name()), control, opts.start_ns)
+        let operator = OperatorInputs::new(&foresight_runtime::bus::run_dir(setup.name()), control, opts.start_ns)
             .with_window(opts.window.take());
         tracing::info!("e-stop: SIGUSR1 to pid {}, or create {}", std::process::id(), operator.estop_file().display());
         let mut console = Console {
@@ -280,7 +282,7 @@ impl Console {
 
 impl Console {
     fn t_s(&self, t_ns: u64) -> f64 {
-        foresight_core::clock::seconds_since(self.opts.start_ns, t_ns)
+        foresight_runtime::clock::seconds_since(self.opts.start_ns, t_ns)
     }
 
     fn event(&mut self, t_ns: u64, what: &str, node: &str, detail: &str) {
@@ -343,8 +345,16 @@ impl Console {
             SupervisorEvent::Down { node, at_ns, exit } => {
                 self.event(at_ns, "node down", &node, &exit);
                 self.downtime.entry(node.clone()).or_default().push((at_ns, u64::MAX));
-                self.down.insert(node.clone());
                 self.restarted.remove(&node);
+                if let (RECORDER, Some(rec)) = (node.as_str(), self.recording.as_mut()) {
+                    // The arms do not need the recorder: they go on; only
+                    // the episode it was recording is lost.
+                    if let Some(episode) = rec.recorder_down() {
+                        self.event(at_ns, "episode lost", &node, &format!("episode {episode} was recording"));
+                    }
+                    return Ok(());
+                }
+                self.down.insert(node.clone());
                 self.resume_at_ns = None;
                 // A policy does not resume by itself after a crash: an operator says so.
                 if matches!(self.mode, Mode::Teleop | Mode::Policy) {
@@ -370,12 +380,12 @@ impl Console {
             return Ok(());
         }
         self.restarted.remove(node);
-        self.down.remove(node);
+        let was_holding = self.down.remove(node);
         if let Some(last) = self.downtime.get_mut(node).and_then(|v| v.last_mut()) {
             last.1 = at_ns;
         }
         self.event(at_ns, "node back", node, "");
-        if self.down.is_empty() {
+        if was_holding && self.down.is_empty() {
             self.resume_at_ns = Some(at_ns + (self.setup.hold_after_restart_s * 1e9) as u64);
         }
         Ok(())
@@ -452,6 +462,9 @@ impl Console {
     fn poll_recording(&mut self) -> anyhow::Result<()> {
         let Some(rec) = self.recording.as_mut() else { return Ok(()) };
         let news = rec.poll()?;
+        if let Some(at_ns) = news.heard_ns {
+            self.heard_from(RECORDER, at_ns)?;
+        }
         // One event per episode, even when several were saved between polls.
         for n in news.saved {
             let detail = format!("{n} saved; {:.3} s from stop to saved", news.last_save_s);

@@ -3,29 +3,15 @@
 //! `.rrd`), its imagined futures and, once they have happened, the real
 //! frames and the scores, for the report and the `.rrd`.
 
-use foresight_core::bus::{topic, Bus, SliceSubscriber, Subscriber};
-use foresight_core::kinematics::PlacedArm;
-use foresight_core::msg::{ActionChunk, ImaginationScore, ImaginedHeader};
 use foresight_core::policy::imagination::{ImaginationReport, ImaginationTally};
-use foresight_core::setup::Setup;
-use foresight_core::stats::{percentile, LatencySummary};
+use foresight_runtime::bus::{topic, Bus, SliceSubscriber, Subscriber};
+use foresight_runtime::kinematics::PlacedArm;
+use foresight_runtime::msg::{ActionChunk, ImaginationScore, ImaginedHeader};
+use foresight_runtime::setup::Setup;
+use foresight_runtime::stats::{percentile, LatencySummary};
 
+use crate::report::PolicyReport;
 use crate::rrd::RrdLog;
-
-/// The run report's `policy` section.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct PolicyReport {
-    pub chunks: usize,
-    /// Of those, the ones the followers executed (policy mode).
-    pub executed_chunks: usize,
-    /// A hash of the executed actions (hex): the same seed gives the same one.
-    pub executed_digest: String,
-    /// Observation taken → action chunk published (inference and queueing), ms.
-    pub inference_ms: LatencySummary,
-    pub inference_p90_ms: f64,
-    /// Imagined-frame strips received (0 without a tokenizer).
-    pub imagined: usize,
-}
 
 pub struct PolicyWatch {
     chunks: Subscriber<ActionChunk>,
@@ -75,7 +61,7 @@ impl PolicyWatch {
             arms: setup
                 .followers()
                 .into_iter()
-                .zip(foresight_core::kinematics::placed_followers(setup))
+                .zip(foresight_runtime::kinematics::placed_followers(setup))
                 .map(|(f, placed)| (f.name, f.lower.len(), placed))
                 .collect(),
         })

@@ -2,8 +2,8 @@
 
 use std::collections::BTreeMap;
 
-use foresight_core::bus::StreamStats;
-use foresight_core::clock::now_ns;
+use foresight_runtime::bus::StreamStats;
+use foresight_runtime::clock::now_ns;
 
 use super::{Console, ConsoleSummary};
 use crate::report::StreamReport;

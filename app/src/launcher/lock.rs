@@ -4,16 +4,16 @@
 //!
 //! A new launcher takes `nodes.lock` exclusively (waiting a little) before it
 //! removes stale shared memory, so it never deletes what a live node uses.
-//! The kernel drops a lock when its process dies, even by SIGKILL.
+//! The kernel drops a lock when its process dies, even by SIGKILL. The locks
+//! are std's (`File::try_lock`, `flock(2)` on Linux).
 
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, Write};
-use std::os::fd::AsRawFd;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use foresight_core::bus::run_dir;
+use foresight_runtime::bus::run_dir;
 
 fn open(setup: &str, file: &str) -> anyhow::Result<(File, PathBuf)> {
     let dir = run_dir(setup);
@@ -29,15 +29,24 @@ fn open(setup: &str, file: &str) -> anyhow::Result<(File, PathBuf)> {
     Ok((f, path))
 }
 
-fn try_flock(f: &File, op: libc::c_int) -> bool {
-    // SAFETY: valid open descriptor.
-    unsafe { libc::flock(f.as_raw_fd(), op | libc::LOCK_NB) == 0 }
+#[derive(Clone, Copy)]
+enum Lock {
+    Exclusive,
+    Shared,
 }
 
-fn flock_within(f: &File, op: libc::c_int, timeout: Duration) -> bool {
+/// Whether the lock was taken now; an error other than "held elsewhere" counts as not taken.
+fn try_lock(f: &File, lock: Lock) -> bool {
+    match lock {
+        Lock::Exclusive => f.try_lock().is_ok(),
+        Lock::Shared => f.try_lock_shared().is_ok(),
+    }
+}
+
+fn lock_within(f: &File, lock: Lock, timeout: Duration) -> bool {
     let start = Instant::now();
     loop {
-        if try_flock(f, op) {
+        if try_lock(f, lock) {
             return true;
         }
         if start.elapsed() > timeout {
@@ -55,7 +64,7 @@ pub struct RunLock {
 impl RunLock {
     pub fn acquire(setup: &str) -> anyhow::Result<RunLock> {
         let (mut run, path) = open(setup, "run.lock")?;
-        if !try_flock(&run, libc::LOCK_EX) {
+        if !try_lock(&run, Lock::Exclusive) {
             let mut pid = String::new();
             let _ = run.read_to_string(&mut pid);
             bail!(
@@ -67,7 +76,7 @@ impl RunLock {
         run.rewind()?;
         write!(run, "{}", std::process::id()).with_context(|| format!("cannot write {}", path.display()))?;
         let (nodes, nodes_path) = open(setup, "nodes.lock")?;
-        if !flock_within(&nodes, libc::LOCK_EX, Duration::from_secs(5)) {
+        if !lock_within(&nodes, Lock::Exclusive, Duration::from_secs(5)) {
             bail!(
                 "processes of an earlier run of setup `{setup}` are still alive and hold {}; stop them (`fuser -k {}`)",
                 nodes_path.display(),
@@ -88,7 +97,7 @@ pub struct NodeLock {
 impl NodeLock {
     pub fn acquire(setup: &str) -> anyhow::Result<NodeLock> {
         let (nodes, path) = open(setup, "nodes.lock")?;
-        if !flock_within(&nodes, libc::LOCK_SH, Duration::from_secs(5)) {
+        if !lock_within(&nodes, Lock::Shared, Duration::from_secs(5)) {
             bail!("cannot share {}: a launcher is cleaning up setup `{setup}`", path.display());
         }
         Ok(NodeLock { _nodes: nodes })

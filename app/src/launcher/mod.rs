@@ -5,23 +5,21 @@
 pub mod lock;
 mod supervisor;
 
-use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
-use foresight_core::bus::{self, Qos};
-use foresight_core::clock::now_ns;
-use foresight_core::msg::FrameHeader;
-use foresight_core::setup::Setup;
-use foresight_ui::NodeStatus;
+use foresight_runtime::bus::{self, Qos};
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::msg::FrameHeader;
+use foresight_runtime::setup::Setup;
 
 use crate::console::{self, ConsoleOptions};
 use crate::report::Report;
+use crate::shared::Shared;
 use crate::signals;
 use supervisor::{Outcome, Supervisor};
 
@@ -66,75 +64,11 @@ pub struct RunArgs {
     pub screenshot: Option<PathBuf>,
 }
 
-/// What the supervisor tells the console.
-#[derive(Debug, Clone)]
-pub enum SupervisorEvent {
-    Down { node: String, at_ns: u64, exit: String },
-    Restarted { node: String, at_ns: u64 },
-}
-
-/// State shared by the supervisor (main thread), the console thread and the window.
-#[derive(Default)]
-pub struct Shared {
-    stopping: AtomicBool,
-    finished: AtomicBool,
-    window_closed: AtomicBool,
-    events: Mutex<VecDeque<SupervisorEvent>>,
-    nodes: Mutex<BTreeMap<String, NodeStatus>>,
-}
-
-impl foresight_ui::RunView for Shared {
-    fn nodes(&self) -> Vec<NodeStatus> {
-        self.nodes.lock().expect("nodes lock").values().cloned().collect()
-    }
-
-    fn stopping(&self) -> bool {
-        Shared::stopping(self)
-    }
-}
-
-impl Shared {
-    pub fn stopping(&self) -> bool {
-        self.stopping.load(Ordering::SeqCst)
-    }
-
-    /// The console has done what the run was for (all episodes played).
-    pub fn finish(&self) {
-        self.finished.store(true, Ordering::SeqCst);
-    }
-
-    pub fn finished(&self) -> bool {
-        self.finished.load(Ordering::SeqCst)
-    }
-
-    pub fn push(&self, ev: SupervisorEvent) {
-        self.events.lock().expect("events lock").push_back(ev);
-    }
-
-    pub fn take_events(&self) -> Vec<SupervisorEvent> {
-        self.events.lock().expect("events lock").drain(..).collect()
-    }
-
-    /// What the window shows of a node.
-    pub fn set_node(&self, status: NodeStatus) {
-        self.nodes.lock().expect("nodes lock").insert(status.name.clone(), status);
-    }
-
-    /// The operator closed the window: the run ends.
-    pub fn close_window(&self) {
-        self.window_closed.store(true, Ordering::SeqCst);
-    }
-
-    pub fn window_closed(&self) -> bool {
-        self.window_closed.load(Ordering::SeqCst)
-    }
-}
-
 /// Everything that can be checked before any process starts.
 fn preflight(setup: &Setup) -> anyhow::Result<()> {
     let mut total = 0u64;
     for c in &setup.camera {
-        let bytes = FrameHeader::new(c.width, c.height, foresight_core::PixelFormat::Rgb8).payload_len();
+        let bytes = FrameHeader::new(c.width, c.height, foresight_runtime::PixelFormat::Rgb8).payload_len();
         total += Qos::FRAMES.publisher_bytes(bytes);
     }
     bus::check_shm_room(&format!("setup `{}` ({} cameras)", setup.name(), setup.camera.len()), total)?;
@@ -147,7 +81,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// A run whose report also says what was evaluated (`foresight eval`).
-pub fn run_with(args: &RunArgs, eval: Option<crate::eval::EvalReport>) -> anyhow::Result<ExitCode> {
+pub fn run_with(args: &RunArgs, eval: Option<crate::report::EvalReport>) -> anyhow::Result<ExitCode> {
     let mut setup = Setup::load(&args.setup)?;
     let control = crate::operator::Control::from_arg(args.control.as_deref())?;
     if args.episodes.is_some() && setup.sim.is_none() && args.record.is_none() {
@@ -159,11 +93,11 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::eval::EvalReport>) -> anyhow
     if let Some(dir) = &args.record {
         let dir = std::path::absolute(dir).with_context(|| format!("--record {}", dir.display()))?;
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        setup.record = Some(foresight_core::setup::RecordOptions { dir, episodes: args.episodes });
+        setup.record = Some(foresight_runtime::setup::RecordOptions { dir, episodes: args.episodes });
     }
     if let Some(dir) = &args.policy {
         let dir = std::path::absolute(dir).with_context(|| format!("--policy {}", dir.display()))?;
-        let spec = setup.policy.get_or_insert_with(|| foresight_core::setup::PolicySpec::new(dir.clone()));
+        let spec = setup.policy.get_or_insert_with(|| foresight_runtime::setup::PolicySpec::new(dir.clone()));
         spec.checkpoint = dir;
         spec.start = true;
         if let Some(t) = &args.tokenizer {
@@ -224,7 +158,7 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::eval::EvalReport>) -> anyhow
     // Order matters: the console puts the followers on hold (the window
     // saves its screenshot and closes), then nodes stop, then the console
     // reports what it saw until the end.
-    shared.stopping.store(true, Ordering::SeqCst);
+    shared.stop();
     let window = window.map(|w| match w.join() {
         Ok(r) => r,
         Err(_) => Err(anyhow::anyhow!("the window thread panicked")),
@@ -271,7 +205,15 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::eval::EvalReport>) -> anyhow
         eval,
         task: summary.task,
         policy: summary.policy,
-        recording: summary.recording,
+        recording: summary.recording.map(|mut r| {
+            // What is on disk, which includes the episode the recorder
+            // saves while it stops (after the console has reported).
+            if let Some(rec) = &setup.record {
+                let now = foresight_data::v3::committed_episodes(&rec.dir);
+                r.episodes_saved = now.saturating_sub(sup.record_base()) as u32;
+            }
+            r
+        }),
         imagination: summary.imagination,
         window,
         events: summary.events,

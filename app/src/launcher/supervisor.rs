@@ -10,14 +10,18 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use foresight_core::bus;
-use foresight_core::clock::now_ns;
-use foresight_core::setup::{NodeKind, NodeSpec, Restart, Setup};
+use foresight_runtime::bus;
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::restarts::RestartBudget;
+use foresight_runtime::setup::{NodeKind, NodeSpec, Restart, Setup};
+use nix::errno::Errno;
+use nix::sys::signal::{self as nix_signal, Signal};
+use nix::unistd::{getppid, Pid};
 
 use foresight_ui::NodeStatus;
 
-use super::{Shared, SupervisorEvent};
 use crate::report::NodeReport;
+use crate::shared::{Shared, SupervisorEvent};
 use crate::signals;
 
 const POLL: Duration = Duration::from_millis(10);
@@ -60,14 +64,9 @@ impl Outcome {
 }
 
 fn signal_name(sig: i32) -> String {
-    match sig {
-        libc::SIGINT => "SIGINT".into(),
-        libc::SIGTERM => "SIGTERM".into(),
-        libc::SIGKILL => "SIGKILL".into(),
-        libc::SIGSEGV => "SIGSEGV".into(),
-        libc::SIGABRT => "SIGABRT".into(),
-        libc::SIGBUS => "SIGBUS".into(),
-        s => format!("signal {s}"),
+    match Signal::try_from(sig) {
+        Ok(s) => s.as_str().to_string(),
+        Err(_) => format!("signal {sig}"),
     }
 }
 
@@ -84,7 +83,7 @@ struct Node {
     spec: NodeSpec,
     child: Option<Child>,
     started: Instant,
-    restarts: u32,
+    restarts: RestartBudget,
     exit: String,
     history: Vec<String>,
     log_tail: Arc<Mutex<VecDeque<String>>>,
@@ -98,7 +97,7 @@ impl Node {
             name: self.spec.name.clone(),
             kind: self.spec.kind.as_str().to_string(),
             running,
-            restarts: self.restarts,
+            restarts: self.restarts.total(),
             exit: self.history.last().cloned(),
             last_lines,
         }
@@ -111,7 +110,9 @@ pub struct Supervisor {
     setup_name: String,
     shared: Arc<Shared>,
     nodes: Vec<Node>,
-    record: Option<foresight_core::setup::RecordOptions>,
+    record: Option<foresight_runtime::setup::RecordOptions>,
+    /// The episodes the dataset held before the run (`--record`).
+    record_base: u64,
     policy_checkpoint: Option<PathBuf>,
     policy_tokenizer: Option<PathBuf>,
 }
@@ -123,10 +124,10 @@ impl Supervisor {
             .nodes()
             .into_iter()
             .map(|spec| Node {
+                restarts: RestartBudget::new(spec.max_restarts, spec.restart_window_s),
                 spec,
                 child: None,
                 started: Instant::now(),
-                restarts: 0,
                 exit: "not started".into(),
                 history: Vec::new(),
                 log_tail: Arc::new(Mutex::new(VecDeque::new())),
@@ -140,9 +141,15 @@ impl Supervisor {
             shared,
             nodes,
             record: setup.record.clone(),
+            record_base: setup.record.as_ref().map_or(0, |r| foresight_data::v3::committed_episodes(&r.dir)),
             policy_checkpoint: setup.policy_checkpoint(),
             policy_tokenizer: setup.policy_tokenizer(),
         })
+    }
+
+    /// The episodes the dataset held before the run (0 without `--record`).
+    pub fn record_base(&self) -> u64 {
+        self.record_base
     }
 
     pub fn start_all(&mut self) -> anyhow::Result<()> {
@@ -153,7 +160,7 @@ impl Supervisor {
     }
 
     fn spawn(&mut self, i: usize) -> anyhow::Result<()> {
-        let parent = std::process::id() as libc::pid_t;
+        let parent = Pid::this();
         let node = &mut self.nodes[i];
         let mut cmd = Command::new(&self.exe);
         cmd.arg("node")
@@ -166,28 +173,28 @@ impl Supervisor {
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
         if let (NodeKind::Recorder, Some(r)) = (node.spec.kind, &self.record) {
-            cmd.env(crate::nodes::recorder::ENV_DIR, &r.dir);
-            match r.episodes {
-                Some(n) => cmd.env(crate::nodes::recorder::ENV_EPISODES, n.to_string()),
-                None => cmd.env_remove(crate::nodes::recorder::ENV_EPISODES),
-            };
+            cmd.arg("--record-dir").arg(&r.dir).arg("--record-base").arg(self.record_base.to_string());
+            if let Some(n) = r.episodes {
+                cmd.arg("--record-episodes").arg(n.to_string());
+            }
         }
         if let (NodeKind::Policy, Some(dir)) = (node.spec.kind, &self.policy_checkpoint) {
-            cmd.env(crate::nodes::policy::ENV_CHECKPOINT, dir);
+            cmd.arg("--checkpoint").arg(dir);
         }
         if let (NodeKind::Policy, Some(dir)) = (node.spec.kind, &self.policy_tokenizer) {
-            cmd.env(crate::nodes::policy::ENV_TOKENIZER, dir);
+            cmd.arg("--tokenizer").arg(dir);
         }
-        // SAFETY: only async-signal-safe calls between fork and exec.
+        // Own process group: a terminal's Ctrl-C reaches only the launcher,
+        // which then stops the nodes in order.
+        cmd.process_group(0);
+        // SAFETY: only async-signal-safe calls between fork and exec (no allocation).
         unsafe {
             cmd.pre_exec(move || {
-                // Own process group: a terminal's Ctrl-C reaches only the
-                // launcher, which then stops the nodes in order.
-                libc::setpgid(0, 0);
                 // If the launcher dies (even by SIGKILL), the node is told to stop.
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                if libc::getppid() != parent {
-                    libc::_exit(1);
+                nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
+                // It died before that took effect: do not start an orphan.
+                if getppid() != parent {
+                    return Err(Errno::ESRCH.into());
                 }
                 Ok(())
             });
@@ -216,7 +223,7 @@ impl Supervisor {
         loop {
             std::thread::sleep(POLL);
             if signals::stop_requested() {
-                return Outcome::Signal(signals::received().unwrap_or(libc::SIGTERM));
+                return Outcome::Signal(signals::received().unwrap_or(Signal::SIGTERM as i32));
             }
             if duration.is_some_and(|d| start.elapsed() >= d) {
                 return Outcome::Duration;
@@ -267,14 +274,21 @@ impl Supervisor {
                     node.spec.kind.as_str()
                 )));
             }
-            let may_restart = node.spec.restart == Restart::OnFailure && node.restarts < node.spec.max_restarts;
-            if !may_restart || status.success() {
+            let may_restart =
+                !status.success() && node.spec.restart == Restart::OnFailure && node.restarts.try_take(at_ns);
+            if !may_restart {
                 let why = if status.success() {
                     "ended on its own".to_string()
                 } else if node.spec.restart == Restart::Never {
                     format!("{exit} (restart = \"never\")")
                 } else {
-                    format!("{exit} after {} restarts (max_restarts = {})", node.restarts, node.spec.max_restarts)
+                    format!(
+                        "{exit} after {} restarts within {} s (max_restarts = {} per restart_window_s; {} in the run)",
+                        node.restarts.in_window(),
+                        node.spec.restart_window_s,
+                        node.spec.max_restarts,
+                        node.restarts.total()
+                    )
                 };
                 return Some(Outcome::NodeLost(format!("node `{name}` {why}")));
             }
@@ -282,14 +296,16 @@ impl Supervisor {
             if let Err(e) = bus::cleanup_dead_nodes(&self.setup_name) {
                 tracing::warn!("{e}");
             }
-            self.nodes[i].restarts += 1;
             if let Err(e) = self.spawn(i) {
                 return Some(Outcome::NodeLost(format!("{e:#}")));
             }
+            let n = &self.nodes[i];
             tracing::info!(
-                "node `{name}` restarted ({} of {})",
-                self.nodes[i].restarts,
-                self.nodes[i].spec.max_restarts
+                "node `{name}` restarted ({} of {} within {} s, {} in the run)",
+                n.restarts.in_window(),
+                n.spec.max_restarts,
+                n.spec.restart_window_s,
+                n.restarts.total()
             );
             self.shared.push(SupervisorEvent::Restarted { node: name, at_ns: now_ns() });
         }
@@ -300,8 +316,7 @@ impl Supervisor {
     pub fn stop_all(&mut self, grace: Duration) {
         for node in &self.nodes {
             if let Some(child) = &node.child {
-                // SAFETY: plain kill(2) on our own child.
-                unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+                let _ = nix_signal::kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
             }
         }
         let deadline = Instant::now() + grace;
@@ -348,7 +363,7 @@ impl Supervisor {
                     n.spec.name.clone(),
                     NodeReport {
                         kind: n.spec.kind.as_str().to_string(),
-                        restarts: n.restarts,
+                        restarts: n.restarts.total(),
                         exit: n.exit.clone(),
                         history: n.history.clone(),
                     },

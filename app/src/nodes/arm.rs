@@ -7,18 +7,18 @@
 
 use std::time::Duration;
 
-use foresight_core::bus::{topic, Bus};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{arm_flags, ArmCommand, ArmState, ControlMode};
-use foresight_core::setup::{ArmDriver, ArmSpec, Setup};
 use foresight_drivers::can::{DamiaoArm, PiperArm};
 use foresight_drivers::{Arm, JointLimits, SafetyGate, StandinArm};
+use foresight_runtime::bus::{topic, Bus};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::msg::{arm_flags, ArmCommand, ArmState, ControlMode};
+use foresight_runtime::setup::{ArmDriver, ArmSpec, Setup};
 
 use super::{can, servo};
 use crate::signals;
 
 fn open_arm(setup: &Setup, spec: &ArmSpec) -> anyhow::Result<Box<dyn Arm>> {
-    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone())?;
     Ok(match spec.driver {
         ArmDriver::Standin => {
             let initial = spec.initial.clone().unwrap_or_else(|| limits.middle());

@@ -8,11 +8,11 @@
 
 use std::time::Duration;
 
-use foresight_core::bus::{topic, Bus};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{FrameHeader, PixelFormat};
-use foresight_core::setup::{CameraDriver, CameraSpec, Setup};
 use foresight_drivers::camera::{TestPattern, VideoInput, VideoSource};
+use foresight_runtime::bus::{topic, Bus};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::msg::{FrameHeader, PixelFormat};
+use foresight_runtime::setup::{CameraDriver, CameraSpec, Setup};
 
 use crate::signals;
 

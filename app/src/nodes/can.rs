@@ -5,12 +5,12 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use anyhow::Context;
-use foresight_core::setup::{ArmDriver, ArmSpec, CanSpec, LeaderSpec, Setup};
 use foresight_drivers::calibration::Calibration;
 use foresight_drivers::can::damiao::MotorModel;
 use foresight_drivers::can::sim::{LeaderMotion, PiperRole, SimDamiao, SimDevice, SimMotor, SimPiper};
 use foresight_drivers::can::{CanSettings, DamiaoJoint};
 use foresight_drivers::JointLimits;
+use foresight_runtime::setup::{ArmDriver, ArmSpec, CanSpec, LeaderSpec, Setup};
 
 pub fn settings(can: &CanSpec) -> CanSettings {
     CanSettings { interface: can.interface.clone(), channel: can.channel.clone(), bitrate: can.bitrate }
@@ -19,9 +19,9 @@ pub fn settings(can: &CanSpec) -> CanSettings {
 /// The arm's calibration, or an identity one with the setup's limits when
 /// it has not been calibrated yet.
 pub fn calibration(setup: &Setup, id: &str, lower: &[f32], upper: &[f32]) -> anyhow::Result<Calibration> {
-    let limits = JointLimits::new(lower.to_vec(), upper.to_vec()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(lower.to_vec(), upper.to_vec())?;
     let dir = setup.calibration_dir();
-    match Calibration::load(&dir, id, limits.len()).map_err(anyhow::Error::msg)? {
+    match Calibration::load(&dir, id, limits.len())? {
         Some(c) => {
             tracing::info!("arm id `{id}`: calibration {}", Calibration::path(&dir, id).display());
             Ok(c)
@@ -45,7 +45,7 @@ pub fn damiao_joints(spec: &ArmSpec) -> anyhow::Result<Vec<DamiaoJoint>> {
             Ok(DamiaoJoint {
                 slave_id: m.slave_id,
                 master_id: m.master_id,
-                model: MotorModel::parse(&m.model).map_err(anyhow::Error::msg)?,
+                model: MotorModel::parse(&m.model)?,
                 kp: m.kp,
                 kd: m.kd,
             })
@@ -56,7 +56,7 @@ pub fn damiao_joints(spec: &ArmSpec) -> anyhow::Result<Vec<DamiaoJoint>> {
 /// Starts the simulated follower devices of `spec`'s bus, if it has any.
 pub fn simulate_arm(spec: &ArmSpec) -> anyhow::Result<Option<SimDevice>> {
     let Some(can) = spec.can.as_ref().filter(|c| c.simulate) else { return Ok(None) };
-    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone())?;
     let initial = spec.initial.clone().unwrap_or_else(|| limits.middle());
     let device = match spec.driver {
         ArmDriver::Piper => {

@@ -5,14 +5,14 @@
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use foresight_core::bus::{topic, Bus};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{ArmState, SimStatus};
-use foresight_core::setup::{LeaderDriver, LeaderSpec, Setup};
 use foresight_drivers::can::PiperLeader;
 use foresight_drivers::scripted::Waves;
 use foresight_drivers::sim::{demonstrate, Demonstration, EndEffectorWorld};
 use foresight_drivers::JointLimits;
+use foresight_runtime::bus::{topic, Bus};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::msg::{ArmState, SimStatus};
+use foresight_runtime::setup::{LeaderDriver, LeaderSpec, Setup};
 
 use super::can;
 
@@ -68,7 +68,7 @@ fn run_piper(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> 
 
 fn run_waves(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
-    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone())?;
     let operator = Waves::new(limits, spec.period_s, spec.amplitude);
     let mut out = bus.publisher::<ArmState>(&topic::arm_state(name))?;
     let mut ticker = Ticker::new(setup.control_hz);

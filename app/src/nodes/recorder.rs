@@ -14,31 +14,35 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use foresight_core::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{
-    recorder_command, recorder_state, ArmCommand, ArmState, FrameHeader, RecorderControl, RecorderStatus, SimStatus,
-};
-use foresight_core::setup::{RecordOptions, Setup};
 use foresight_data::v3::{CameraSpec, DatasetSpec, DatasetWriter, EpisodeRecorder, EpisodeSummary};
 use foresight_data::video::VideoSettings;
 use foresight_drivers::sim::EPISODE_STEPS;
+use foresight_runtime::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::msg::{
+    recorder_command, recorder_state, ArmCommand, ArmState, FrameHeader, RecorderControl, RecorderStatus, SimStatus,
+};
+use foresight_runtime::setup::Setup;
 
 use super::sim_rows::{SimRow, SimRows};
 
 use crate::signals;
 
-pub const ENV_DIR: &str = "FORESIGHT_RECORD_DIR";
-pub const ENV_EPISODES: &str = "FORESIGHT_RECORD_EPISODES";
-
 /// What the launcher passes to the recorder node.
-pub fn options_from_env() -> anyhow::Result<RecordOptions> {
-    let dir = std::env::var_os(ENV_DIR).context("the recorder node is started by `foresight run --record DIR`")?;
-    let episodes = match std::env::var(ENV_EPISODES) {
-        Ok(n) => Some(n.parse().with_context(|| format!("{ENV_EPISODES}={n}"))?),
-        Err(_) => None,
-    };
-    Ok(RecordOptions { dir: PathBuf::from(dir), episodes })
+pub struct Options {
+    pub dir: PathBuf,
+    /// The dataset's episodes when the run began: a restarted recorder
+    /// counts the run's episodes from there.
+    pub base: u64,
+    /// Stop once the run has saved this many.
+    pub episodes: Option<u32>,
+}
+
+impl Options {
+    pub fn from_args(args: &super::NodeArgs) -> anyhow::Result<Self> {
+        let dir = args.record_dir.clone().context("the recorder node is started by `foresight run --record DIR`")?;
+        Ok(Self { dir, base: args.record_base, episodes: args.record_episodes })
+    }
 }
 
 struct Camera {
@@ -100,8 +104,7 @@ enum Phase {
     Done,
 }
 
-pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
-    let opts = options_from_env()?;
+pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
     let (spec, arm_names) = dataset_spec(setup)?;
     let r = setup.recorder.clone();
     let video = VideoSettings { preset: r.preset.clone(), crf: r.crf, ..VideoSettings::default() };
@@ -137,7 +140,11 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     );
 
     let mut saving: Option<JoinHandle<anyhow::Result<EpisodeSummary>>> = None;
-    let mut saved = 0u32;
+    // Episodes this run saved before (when this recorder is a restarted one).
+    let mut saved = (already as u64).saturating_sub(opts.base) as u32;
+    if saved > 0 {
+        tracing::info!("restarted: the run saved {saved} episodes before; going on with the next");
+    }
     let mut last_save_s = 0.0f32;
     let mut ticker = Ticker::new(spec.fps as f64);
     let mut last_status = Instant::now() - Duration::from_secs(1);
@@ -152,7 +159,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
     let mut sim_rows = SimRows::new(arms.len(), cameras.len());
     // A simulated task names itself unless the setup says otherwise.
     let mut task = match &setup.sim {
-        Some(s) if r.task == foresight_core::setup::RecorderSpec::default().task => s.task.description().to_string(),
+        Some(s) if r.task == foresight_runtime::setup::RecorderSpec::default().task => s.task.description().to_string(),
         _ => r.task.clone(),
     };
 
@@ -220,6 +227,8 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                 }
                 let started = opts.episodes.map_or(0, |_| saved as usize + usize::from(saving.is_some()));
                 let enough = opts.episodes.is_some_and(|n| started >= n as usize) || target_reached;
+                // Stop (or discard-and-stop) during the reset ends the recording here.
+                stop_after |= matches!(command, Some(recorder_command::STOP) | Some(recorder_command::DISCARD));
                 if stop_after || enough {
                     phase = Phase::Done;
                 } else if match sim.as_mut() {
@@ -308,7 +317,19 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
                 if failed.is_some() {
                     continue;
                 }
-                if over || matches!(cmd, Some(recorder_command::NEXT) | Some(recorder_command::STOP)) {
+                let ending = over || matches!(cmd, Some(recorder_command::NEXT) | Some(recorder_command::STOP));
+                if ending && ep.is_empty() {
+                    // Nothing recorded (stopped at once): nothing to save.
+                    stop_after |= cmd == Some(recorder_command::STOP);
+                    let Phase::Recording { ep, .. } = std::mem::replace(
+                        &mut phase,
+                        Phase::Resetting { until: Instant::now() + Duration::from_secs_f64(r.reset_s) },
+                    ) else {
+                        unreachable!()
+                    };
+                    tracing::info!("episode {} stopped before its first frame: discarded, not saved", ep.index);
+                    writer.lock().expect("writer").discard(*ep)?;
+                } else if ending {
                     stop_after |= cmd == Some(recorder_command::STOP);
                     let Phase::Recording { ep, .. } = std::mem::replace(
                         &mut phase,

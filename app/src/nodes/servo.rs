@@ -6,14 +6,14 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use foresight_core::bus::{topic, Bus};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::ArmState;
-use foresight_core::setup::{ArmDriver, ArmSpec, LeaderDriver, LeaderSpec, ServoBusSpec, ServoMotorSpec, Setup};
 use foresight_drivers::calibration::Calibration;
 use foresight_drivers::scripted::Waves;
 use foresight_drivers::servo::{arm::model_number, Protocol, ServoArm, ServoBus, ServoJoint, SimMotor, SimulatedChain};
 use foresight_drivers::{Arm, JointLimits};
+use foresight_runtime::bus::{topic, Bus};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::msg::ArmState;
+use foresight_runtime::setup::{ArmDriver, ArmSpec, LeaderDriver, LeaderSpec, ServoBusSpec, ServoMotorSpec, Setup};
 
 use super::can;
 use crate::signals;
@@ -81,7 +81,7 @@ fn open(
 pub fn open_arm(setup: &Setup, spec: &ArmSpec) -> anyhow::Result<(Option<SimulatedChain>, ServoArm)> {
     let protocol = if spec.driver == ArmDriver::Dynamixel { Protocol::Dynamixel } else { Protocol::Feetech };
     let cal = can::calibration(setup, can::arm_id(spec), &spec.lower, &spec.upper)?;
-    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone())?;
     let initial = spec.initial.clone().unwrap_or_else(|| limits.middle());
     let servo = spec.servo.as_ref().expect("checked by the setup");
     let what = format!("arm `{}`", spec.name.get_ref());
@@ -109,7 +109,7 @@ pub fn open_for_calibration(setup: &Setup, name: &str) -> anyhow::Result<Option<
     } else {
         return Ok(None);
     };
-    let limits = JointLimits::new(lower.clone(), upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(lower.clone(), upper.clone())?;
     let servo = servo.expect("checked by the setup");
     let raw = Calibration::identity(&id, &limits);
     let operator = waves.map(|(period, amplitude)| Waves::new(limits.clone(), period, amplitude));
@@ -153,7 +153,7 @@ pub fn run_leader(bus: &Bus, setup: &Setup, spec: &LeaderSpec) -> anyhow::Result
     let name = spec.name.get_ref();
     let protocol = if spec.driver == LeaderDriver::Dynamixel { Protocol::Dynamixel } else { Protocol::Feetech };
     let cal = can::calibration(setup, can::leader_id(spec), &spec.lower, &spec.upper)?;
-    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(spec.lower.clone(), spec.upper.clone())?;
     let operator = Waves::new(limits.clone(), spec.period_s, spec.amplitude);
     let servo = spec.servo.as_ref().expect("checked by the setup");
     let what = format!("leader `{name}`");

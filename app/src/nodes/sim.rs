@@ -17,15 +17,15 @@
 //! until the next episode begins, and commands meant for the old one are
 //! dropped.
 
-use foresight_core::bus::{topic, Bus};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{
-    arm_flags, ArmCommand, ArmState, ControlMode, Episode, FrameHeader, Mode, PixelFormat, SimStatus,
-};
-use foresight_core::robots::vx300s;
-use foresight_core::setup::{Setup, SimSpec};
 use foresight_drivers::sim::{JointWorld, EPISODE_STEPS, JOINTS, MAX_REWARD};
 use foresight_drivers::{JointLimits, SafetyGate};
+use foresight_runtime::bus::{topic, Bus};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::msg::{
+    arm_flags, ArmCommand, ArmState, ControlMode, Episode, FrameHeader, Mode, PixelFormat, SimStatus,
+};
+use foresight_runtime::robots::vx300s;
+use foresight_runtime::setup::{Setup, SimSpec};
 use std::time::Duration;
 
 use crate::signals;
@@ -33,7 +33,7 @@ use crate::signals;
 pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
     let mut world = JointWorld::new(spec.task)?;
     world.reset(spec.seed)?;
-    let limits = JointLimits::new(vx300s::LOWER.to_vec(), vx300s::UPPER.to_vec()).map_err(anyhow::Error::msg)?;
+    let limits = JointLimits::new(vx300s::LOWER.to_vec(), vx300s::UPPER.to_vec())?;
     let mut ticker = Ticker::new(setup.control_hz);
     let period_ns = ticker.period_ns();
     let watchdog_ns = spec.watchdog_periods as u64 * period_ns;
@@ -209,7 +209,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
 }
 
 /// Drops every queued command.
-fn drain(commands: &mut [foresight_core::bus::Subscriber<ArmCommand>]) -> anyhow::Result<()> {
+fn drain(commands: &mut [foresight_runtime::bus::Subscriber<ArmCommand>]) -> anyhow::Result<()> {
     for sub in commands {
         while sub.try_recv()?.is_some() {}
     }

@@ -8,7 +8,7 @@
 
 use std::collections::VecDeque;
 
-use foresight_core::msg::{ArmCommand, ArmState};
+use foresight_runtime::msg::{ArmCommand, ArmState};
 
 /// One row: the sim's time, the followers' joints, the commands that
 /// followed, one frame per camera.

@@ -55,7 +55,7 @@ impl ConvBn {
             Some((w, shift)) => (w.clone(), shift.clone()),
             None => self.fold()?,
         };
-        crate::conv::conv2d(x, &w, Some(&shift), relu, self.padding, self.stride)
+        crate::kernels::conv2d(x, &w, Some(&shift), relu, self.padding, self.stride)
     }
 }
 

@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::weights::FieldError;
+
 /// Self-attention mask of the joint action + video decoder (POLICY.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -246,8 +248,8 @@ impl PolicyConfig {
     }
 
     /// A description of the first inconsistency, naming the field.
-    pub fn validate(&self) -> Result<(), String> {
-        let err = |field: &str, why: String| Err(format!("field `{field}`: {why}"));
+    pub fn validate(&self) -> Result<(), FieldError> {
+        let err = |field: &str, why: String| Err(FieldError::new(field, why));
         if self.cameras.is_empty() {
             return err("cameras", "at least one camera is needed".into());
         }
@@ -274,11 +276,17 @@ impl PolicyConfig {
                 return err(name, "must be positive".into());
             }
         }
-        if self.chunk > crate::msg::MAX_HORIZON {
-            return err("chunk", format!("{} exceeds the bus's ActionChunk ({})", self.chunk, crate::msg::MAX_HORIZON));
+        if self.chunk > foresight_runtime::msg::MAX_HORIZON {
+            return err(
+                "chunk",
+                format!("{} exceeds the bus's ActionChunk ({})", self.chunk, foresight_runtime::msg::MAX_HORIZON),
+            );
         }
-        if self.action_dim > crate::msg::MAX_ACTION_DIM {
-            return err("action_dim", format!("{} exceeds {}", self.action_dim, crate::msg::MAX_ACTION_DIM));
+        if self.action_dim > foresight_runtime::msg::MAX_ACTION_DIM {
+            return err(
+                "action_dim",
+                format!("{} exceeds {}", self.action_dim, foresight_runtime::msg::MAX_ACTION_DIM),
+            );
         }
         if let Some(l) = self.decoder_output_layer {
             if l >= self.decoder_layers {
@@ -347,9 +355,9 @@ mod tests {
     fn validation_names_the_field() {
         let mut c = PolicyConfig::preset("tiny").unwrap();
         c.decoder_output_layer = Some(5);
-        assert!(c.validate().unwrap_err().contains("decoder_output_layer"));
+        assert_eq!(c.validate().unwrap_err().field, "decoder_output_layer");
         let mut c = PolicyConfig::preset("tiny").unwrap();
         c.image_width = 100;
-        assert!(c.validate().unwrap_err().contains("image_height"));
+        assert_eq!(c.validate().unwrap_err().field, "image_height");
     }
 }

@@ -15,6 +15,7 @@ use std::collections::VecDeque;
 use serde::Serialize;
 
 use crate::tokenizer::metrics::FrameScore;
+use foresight_runtime::msg::ImaginationScores;
 
 /// An imagination waiting for its future.
 #[derive(Debug, Clone)]
@@ -289,26 +290,6 @@ impl ImaginationTally {
                 })
                 .collect(),
         }
-    }
-}
-
-/// One imagination's PSNR per horizon frame (dB), as it travels on the bus
-/// and into the `.rrd`.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct ImaginationScores {
-    pub imagined_db: Vec<f64>,
-    /// Empty without a tokenizer reconstruction.
-    pub ceiling_db: Vec<f64>,
-    pub floor_db: Vec<f64>,
-    /// None where nothing moved.
-    pub imagined_moving_db: Vec<Option<f64>>,
-    pub ceiling_moving_db: Vec<Option<f64>>,
-    pub floor_moving_db: Vec<Option<f64>>,
-}
-
-impl ImaginationScores {
-    pub fn frames(&self) -> usize {
-        self.imagined_db.len()
     }
 }
 

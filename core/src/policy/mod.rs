@@ -7,7 +7,6 @@ pub mod backbone;
 pub mod checkpoint;
 pub mod config;
 pub mod diffusion;
-pub mod execution;
 pub mod imagination;
 pub mod inference;
 pub mod masks;
@@ -21,7 +20,6 @@ pub mod transformer;
 
 pub use checkpoint::CheckpointError;
 pub use config::{AttentionMask, PolicyConfig};
-pub use execution::{ActionSchedule, Execution};
 pub use inference::{Noise, Observation, Policy, Prediction};
 pub use stats::NormStats;
 pub use train::{Trainer, TrainingEpisode};

@@ -204,7 +204,7 @@ impl ImaginationModel {
         for ((layer, memory), step) in self.decoder.iter().zip(&obs.cross).zip(&step.cross) {
             tgt = layer.forward(&tgt, &query_pos, memory, step, mask, train)?;
         }
-        let out = self.decoder_norm.forward(&tgt, train)?;
+        let out = self.decoder_norm.forward(&tgt)?;
         let actions = self.action_head.forward(&out.narrow(1, 0, c.chunk)?)?;
         let tokens = match noisy_tokens {
             Some(_) => Some(self.token_head.forward(&out.narrow(1, c.chunk, c.video_tokens())?)?),

@@ -1,12 +1,10 @@
-//! Small layers shared by the backbone and the transformer. Each has a
-//! `train` flag where the fused inference kernels (candle's layer-norm and
-//! last-dim softmax) have no gradient.
+//! Small layers shared by the backbone and the transformer; their products
+//! and norms go through [`crate::kernels`].
 
-use candle_core::{DType, Module, Result, Storage, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-use rayon::prelude::*;
 
-use crate::{blas, simd};
+use crate::kernels::{self, blas};
 
 /// `nn.Linear`: names `weight` (`[out, in]`) and `bias`, candle's
 /// initialisation; the product goes through [`blas::linear`].
@@ -81,90 +79,21 @@ impl LayerNorm {
         Ok(Self { weight, bias })
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        if train || !x.is_contiguous() {
-            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
-        } else {
-            candle_nn::ops::layer_norm(x, &self.weight, &self.bias, 1e-5)
-        }
-    }
-
-    /// `forward(x + y)`: at inference on the CPU in one pass over the rows,
-    /// without the sum as a tensor of its own.
-    pub fn forward_residual(&self, x: &Tensor, y: &Tensor, train: bool) -> Result<Tensor> {
-        let fits = x.dims() == y.dims() && x.rank() > 0 && x.dim(x.rank() - 1)? == self.weight.elem_count();
-        if train || !fits || !x.device().is_cpu() || x.dtype() != DType::F32 || y.dtype() != DType::F32 {
-            return self.forward(&(x + y)?, train);
-        }
-        let d = self.weight.elem_count();
-        let (x, y) = (x.contiguous()?, y.contiguous()?);
-        let (gamma, beta) = (self.weight.to_vec1::<f32>()?, self.bias.to_vec1::<f32>()?);
-        let (xs, xl) = x.storage_and_layout();
-        let (ys, yl) = y.storage_and_layout();
-        let (Storage::Cpu(xs), Storage::Cpu(ys)) = (&*xs, &*ys) else {
-            return self.forward(&(&x + &y)?, train);
-        };
-        let n = x.elem_count();
-        let (xv, yv) =
-            (&xs.as_slice::<f32>()?[xl.start_offset()..][..n], &ys.as_slice::<f32>()?[yl.start_offset()..][..n]);
-        let mut out = vec![0f32; n];
-        out.par_chunks_mut(d * 16).zip(xv.par_chunks(d * 16).zip(yv.par_chunks(d * 16))).for_each(|(o, (a, b))| {
-            for ((o, a), b) in o.chunks_exact_mut(d).zip(a.chunks_exact(d)).zip(b.chunks_exact(d)) {
-                residual_norm_row(o, a, b, &gamma, &beta);
-            }
-        });
-        Tensor::from_vec(out, x.dims(), x.device())
+    /// `forward(x + y)`, without the sum as a tensor of its own where it can.
+    pub fn forward_residual(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        kernels::residual_layer_norm(x, y, &self.weight, &self.bias)
     }
 }
 
-simd::dispatch! {
-    /// `out = LayerNorm(a + b)` for one row (eps 1e-5, biased variance, as PyTorch).
-    fn residual_norm_row(out: &mut [f32], a: &[f32], b: &[f32], gamma: &[f32], beta: &[f32]) -> () {
-        const LANES: usize = 8;
-        let len = out.len();
-        let split = len - len % LANES;
-        let mut sum = [0f32; LANES];
-        let lanes = out[..split].chunks_exact_mut(LANES).zip(a.chunks_exact(LANES)).zip(b.chunks_exact(LANES));
-        for ((o, x), y) in lanes {
-            for l in 0..LANES {
-                o[l] = x[l] + y[l];
-                sum[l] += o[l];
-            }
-        }
-        let mut rest = 0f32;
-        for j in split..len {
-            out[j] = a[j] + b[j];
-            rest += out[j];
-        }
-        let mean = (sum.iter().sum::<f32>() + rest) / len as f32;
-        let mut squares = [0f32; LANES];
-        for o in out[..split].chunks_exact(LANES) {
-            for l in 0..LANES {
-                squares[l] += (o[l] - mean) * (o[l] - mean);
-            }
-        }
-        let rest: f32 = out[split..].iter().map(|o| (o - mean) * (o - mean)).sum();
-        let inv_std = 1.0 / ((squares.iter().sum::<f32>() + rest) / len as f32 + 1e-5).sqrt();
-        for ((o, g), b) in out.iter_mut().zip(gamma).zip(beta) {
-            *o = (*o - mean) * inv_std * g + b;
-        }
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        kernels::layer_norm(x, &self.weight, &self.bias)
     }
 }
 
-pub fn softmax_last_dim(x: &Tensor, train: bool) -> Result<Tensor> {
-    if train {
-        candle_nn::ops::softmax(x, D::Minus1)
-    } else {
-        candle_nn::ops::softmax_last_dim(x)
-    }
-}
-
+/// Dropout with probability `p` in training, none otherwise.
 pub fn dropout(x: &Tensor, p: f64, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 {
-        candle_nn::ops::dropout(x, p as f32)
-    } else {
-        Ok(x.clone())
-    }
+    kernels::dropout(x, if train { p } else { 0.0 })
 }
 
 /// `Sequential(Linear, SiLU, Linear)`: names `0` and `2`.

@@ -14,6 +14,15 @@ pub struct AdamW {
     pub weight_decay: f64,
 }
 
+/// Saved moments that do not fit the parameters.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StateError {
+    #[error("optimizer state lacks `{key}`")]
+    Missing { key: String },
+    #[error("optimizer state `{key}` is {found:?}, the parameter is {parameter:?}")]
+    Shape { key: String, found: Vec<usize>, parameter: Vec<usize> },
+}
+
 const BETA1: f64 = 0.9;
 const BETA2: f64 = 0.999;
 const EPS: f64 = 1e-8;
@@ -55,13 +64,13 @@ impl AdamW {
     }
 
     /// Restores moments saved by [`AdamW::state`]; a missing or mis-shaped one is an error.
-    pub fn load_state(&mut self, state: &HashMap<String, Tensor>, steps: usize) -> std::result::Result<(), String> {
+    pub fn load_state(&mut self, state: &HashMap<String, Tensor>, steps: usize) -> std::result::Result<(), StateError> {
         for (i, (name, p)) in self.params.iter().enumerate() {
             for (prefix, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                 let key = format!("{prefix}.{name}");
-                let t = state.get(&key).ok_or_else(|| format!("optimizer state lacks `{key}`"))?;
+                let t = state.get(&key).ok_or_else(|| StateError::Missing { key: key.clone() })?;
                 if t.dims() != p.dims() {
-                    return Err(format!("optimizer state `{key}` is {:?}, the parameter is {:?}", t.dims(), p.dims()));
+                    return Err(StateError::Shape { key, found: t.dims().to_vec(), parameter: p.dims().to_vec() });
                 }
                 *slot = t.clone();
             }

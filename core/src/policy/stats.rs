@@ -5,6 +5,8 @@
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
+use crate::weights::FieldError;
+
 /// Smallest std and min–max range used, so constant dimensions stay finite.
 const MIN_STD: f32 = 1e-2;
 const MIN_RANGE: f32 = 1e-4;
@@ -102,7 +104,7 @@ impl NormStats {
     }
 
     /// The first inconsistency with the configuration's dimensions.
-    pub fn check(&self, state_dim: usize, action_dim: usize, token_dim: usize) -> Result<(), String> {
+    pub fn check(&self, state_dim: usize, action_dim: usize, token_dim: usize) -> Result<(), FieldError> {
         let fields = [
             ("qpos_mean", self.qpos_mean.len(), state_dim),
             ("qpos_std", self.qpos_std.len(), state_dim),
@@ -111,18 +113,18 @@ impl NormStats {
         ];
         for (name, got, want) in fields {
             if got != want {
-                return Err(format!("field `{name}` has {got} values, the config needs {want}"));
+                return Err(FieldError::new(name, format!("has {got} values, the config needs {want}")));
             }
         }
         for (name, v) in [("token_min", &self.token_min), ("token_max", &self.token_max)] {
             if let Some(v) = v {
                 if v.len() != token_dim {
-                    return Err(format!("field `{name}` has {} values, the config needs {token_dim}", v.len()));
+                    return Err(FieldError::new(name, format!("has {} values, the config needs {token_dim}", v.len())));
                 }
             }
         }
         if self.qpos_std.iter().any(|s| !(*s > 0.0)) {
-            return Err("field `qpos_std` must be positive".into());
+            return Err(FieldError::new("qpos_std", "must be positive"));
         }
         Ok(())
     }
@@ -157,6 +159,6 @@ mod tests {
         let back = s.denormalize_actions(&unit).unwrap().to_vec1::<f32>().unwrap();
         assert!((back[0] - 0.5).abs() < 1e-6 && (back[1] - 5.0).abs() < 1e-6);
         assert!(s.check(2, 2, 150).is_ok());
-        assert!(s.check(14, 2, 150).unwrap_err().contains("qpos_mean"));
+        assert_eq!(s.check(14, 2, 150).unwrap_err().field, "qpos_mean");
     }
 }

@@ -128,7 +128,7 @@ impl Trainer {
         let split = |prefix: &str| -> HashMap<String, Tensor> {
             moments.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone()))).collect()
         };
-        let file = |e: String| CheckpointError::file(&opt_path, e);
+        let file = |e: super::optim::StateError| CheckpointError::file(&opt_path, e);
         trainer.main.load_state(&split("main."), state.step).map_err(file)?;
         trainer.backbone.load_state(&split("backbone."), state.backbone_steps).map_err(file)?;
         trainer.step = state.step;

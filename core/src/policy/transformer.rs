@@ -4,8 +4,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::nn::{dropout, linear, softmax_last_dim, LayerNorm, Linear};
-use crate::{attention, blas};
+use super::nn::{dropout, linear, LayerNorm, Linear};
+use crate::kernels::{self, blas};
 
 mod frozen;
 use frozen::{FrozenCrossAttention, FrozenFeedForward, FrozenSelfAttention};
@@ -27,18 +27,6 @@ pub struct MultiHeadAttention {
 pub struct KeyValues {
     pub k: Tensor,
     pub v: Tensor,
-}
-
-impl KeyValues {
-    /// Keys followed by `other`'s along the sequence (`other` may have batch 1).
-    pub fn concat(&self, other: &KeyValues) -> Result<KeyValues> {
-        let cat = |a: &Tensor, b: &Tensor| {
-            let (batch, rows, d) = b.dims3()?;
-            let b = if batch == 1 { b.broadcast_as((a.dim(0)?, rows, d))? } else { b.clone() };
-            Tensor::cat(&[a, &b], 1)
-        };
-        Ok(KeyValues { k: cat(&self.k, &other.k)?, v: cat(&self.v, &other.v)? })
-    }
 }
 
 impl MultiHeadAttention {
@@ -107,30 +95,8 @@ impl MultiHeadAttention {
         mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
-        let out = if !train && attention::available(q) {
-            attention::attention(q, &kv.k, &kv.v, extra.map(|e| (&e.k, &e.v)), self.heads, mask)?
-        } else {
-            let joined;
-            let kv = match extra {
-                Some(e) => {
-                    joined = kv.concat(e)?;
-                    &joined
-                }
-                None => kv,
-            };
-            let (b, l, d) = q.dims3()?;
-            let split = |x: &Tensor| {
-                let (b, l, d) = x.dims3()?;
-                x.reshape((b, l, self.heads, d / self.heads))?.transpose(1, 2)?.contiguous()
-            };
-            let scale = 1.0 / ((d / self.heads) as f64).sqrt();
-            let mut scores = blas::matmul(&(split(q)? * scale)?, &split(&kv.k)?.t()?)?;
-            if let Some(m) = mask {
-                scores = scores.broadcast_add(m)?;
-            }
-            let weights = dropout(&softmax_last_dim(&scores, train)?, self.dropout, train)?;
-            blas::matmul(&weights, &split(&kv.v)?)?.transpose(1, 2)?.reshape((b, l, d))?
-        };
+        let dropout_p = if train { self.dropout } else { 0.0 };
+        let out = kernels::attention(q, &kv.k, &kv.v, extra.map(|e| (&e.k, &e.v)), self.heads, mask, dropout_p)?;
         self.out_proj.forward(&out)
     }
 }
@@ -188,16 +154,16 @@ impl EncoderLayer {
 
     pub fn forward(&self, x: &Tensor, pos: &Tensor, train: bool) -> Result<Tensor> {
         if let (false, Some((a, f))) = (train, &self.frozen) {
-            if a.fits(x.dim(1)?) && attention::available(x) {
-                let x = self.norm1.forward_residual(x, &a.forward(&self.self_attn, x, None)?, false)?;
-                return self.norm2.forward_residual(&x, &f.forward(&self.ff, &x)?, false);
+            if a.fits(x.dim(1)?) {
+                let x = self.norm1.forward_residual(x, &a.forward(&self.self_attn, x, None)?)?;
+                return self.norm2.forward_residual(&x, &f.forward(&self.ff, &x)?);
             }
         }
         let qk = x.broadcast_add(pos)?;
         let a = self.self_attn.self_attend(&qk, x, None, train)?;
-        let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)?)?, train)?;
+        let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)?)?)?;
         let f = self.ff.forward(&x, train)?;
-        self.norm2.forward(&(&x + dropout(&f, self.dropout, train)?)?, train)
+        self.norm2.forward(&(&x + dropout(&f, self.dropout, train)?)?)
     }
 }
 
@@ -239,7 +205,7 @@ impl DecoderLayer {
 
     /// Prepares the inference path for queries at each of `query_sets` and
     /// a memory at each of `memory_sets` (`[L, d]` positions, told apart by
-    /// their length L). Nothing changes where [`crate::blas::PackedWeight`]
+    /// their length L). Nothing changes where [`crate::kernels::blas::PackedWeight`]
     /// cannot run. The weights must not change after.
     pub fn freeze(&mut self, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<()> {
         let parts = (
@@ -274,15 +240,15 @@ impl DecoderLayer {
     ) -> Result<Option<Tensor>> {
         let Some(f) = &self.frozen else { return Ok(None) };
         let l = tgt.dim(1)?;
-        if !f.self_attn.fits(l) || !f.cross_attn.fits(l) || !attention::available(tgt) {
+        if !f.self_attn.fits(l) || !f.cross_attn.fits(l) {
             return Ok(None);
         }
         let a = f.self_attn.forward(&self.self_attn, tgt, mask)?;
-        let tgt = self.norm1.forward_residual(tgt, &a, false)?;
+        let tgt = self.norm1.forward_residual(tgt, &a)?;
         let c = f.cross_attn.forward(&self.cross_attn, &tgt, memory, step)?;
-        let tgt = self.norm2.forward_residual(&tgt, &c, false)?;
+        let tgt = self.norm2.forward_residual(&tgt, &c)?;
         let y = f.ff.forward(&self.ff, &tgt)?;
-        Ok(Some(self.norm3.forward_residual(&tgt, &y, false)?))
+        Ok(Some(self.norm3.forward_residual(&tgt, &y)?))
     }
 
     /// `memory`: the observation's cross-attention keys and values, then
@@ -303,10 +269,10 @@ impl DecoderLayer {
         }
         let qk = tgt.broadcast_add(query_pos)?;
         let a = self.self_attn.self_attend(&qk, tgt, mask, train)?;
-        let tgt = self.norm1.forward(&(tgt + dropout(&a, self.dropout, train)?)?, train)?;
+        let tgt = self.norm1.forward(&(tgt + dropout(&a, self.dropout, train)?)?)?;
         let c = self.cross_attn.attend(&tgt.broadcast_add(query_pos)?, memory, Some(step), None, train)?;
-        let tgt = self.norm2.forward(&(&tgt + dropout(&c, self.dropout, train)?)?, train)?;
+        let tgt = self.norm2.forward(&(&tgt + dropout(&c, self.dropout, train)?)?)?;
         let f = self.ff.forward(&tgt, train)?;
-        self.norm3.forward(&(&tgt + dropout(&f, self.dropout, train)?)?, train)
+        self.norm3.forward(&(&tgt + dropout(&f, self.dropout, train)?)?)
     }
 }

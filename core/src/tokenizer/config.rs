@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::weights::FieldError;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TokenizerConfig {
@@ -120,8 +122,8 @@ impl TokenizerConfig {
         1 + (latents.max(1) - 1) * self.temporal_compression
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        let err = |field: &str, why: String| Err(format!("`{field}`: {why}"));
+    pub fn validate(&self) -> Result<(), FieldError> {
+        let err = |field: &str, why: String| Err(FieldError::new(field, why));
         let pow2 = |n: usize| n.is_power_of_two();
         if self.levels.is_empty() || self.levels.iter().any(|&l| l < 2) {
             return err("levels", "every FSQ level must be at least 2".into());
@@ -182,6 +184,6 @@ mod tests {
         }
         let mut c = TokenizerConfig::preset("small").unwrap();
         c.spatial_compression = 6;
-        assert!(c.validate().unwrap_err().contains("spatial_compression"));
+        assert_eq!(c.validate().unwrap_err().field, "spatial_compression");
     }
 }

@@ -8,23 +8,25 @@ use super::model::VideoTokenizer;
 use super::patching::{frames_to_tensor, patchify, unpatchify};
 use crate::policy::PolicyConfig;
 
-/// Why `tokenizer` cannot decode what a policy with `policy` predicts.
-pub fn check_compatible(tokenizer: &VideoTokenizer, policy: &PolicyConfig) -> std::result::Result<(), String> {
+/// A tokenizer that cannot decode what a policy predicts: the codes'
+/// (temporal compression, spatial compression, channels) of each.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "the policy predicts codes of a {}×{}×{} tokenizer with {} channels; this tokenizer is {}×{}×{} with {}",
+    policy.0, policy.1, policy.1, policy.2, tokenizer.0, tokenizer.1, tokenizer.1, tokenizer.2
+)]
+pub struct Incompatible {
+    pub policy: (usize, usize, usize),
+    pub tokenizer: (usize, usize, usize),
+}
+
+/// Whether `tokenizer` decodes what a policy with `policy` predicts.
+pub fn check_compatible(tokenizer: &VideoTokenizer, policy: &PolicyConfig) -> std::result::Result<(), Incompatible> {
     let (t, v) = (&tokenizer.config, &policy.video);
-    if (t.temporal_compression, t.spatial_compression, t.embedding_dim())
-        != (v.temporal_compression, v.spatial_compression, v.latent_channels)
-    {
-        return Err(format!(
-            "the policy predicts codes of a {}×{}×{} tokenizer with {} channels; this tokenizer is {}×{}×{} with {}",
-            v.temporal_compression,
-            v.spatial_compression,
-            v.spatial_compression,
-            v.latent_channels,
-            t.temporal_compression,
-            t.spatial_compression,
-            t.spatial_compression,
-            t.embedding_dim()
-        ));
+    let tokenizer = (t.temporal_compression, t.spatial_compression, t.embedding_dim());
+    let policy = (v.temporal_compression, v.spatial_compression, v.latent_channels);
+    if tokenizer != policy {
+        return Err(Incompatible { policy, tokenizer });
     }
     Ok(())
 }
@@ -47,7 +49,7 @@ pub fn imagined_frames(
     let future = unpatchify(tokens, channels, patch, grid)?;
     let future = tok.fsq.snap(&future, 1)?.unsqueeze(0)?;
     let codes = Tensor::cat(&[current.clone(), future], 1)?;
-    let frames = tok.decode(&codes, false)?.squeeze(0)?;
+    let frames = tok.decode(&codes)?.squeeze(0)?;
     let n = frames.dim(0)?;
     frames.narrow(0, 1, n - 1)
 }

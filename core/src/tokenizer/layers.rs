@@ -7,10 +7,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::blas;
-use crate::blas::Bias;
-use crate::conv::conv2d;
-use crate::policy::nn::softmax_last_dim;
+use crate::kernels::{self, conv2d, softmax_last_dim, Bias};
 
 pub use super::norm::CausalNorm;
 
@@ -96,13 +93,13 @@ impl CausalConv3d {
             // [B, T, C, k, H·W], channel-major like the kernel's [C_out, C, k].
             let stacked = Tensor::stack(&views, 3)?.reshape((b * t_out, c * k, h * w))?;
             let kernel = self.weight.reshape((c_out, c * k))?;
-            let y = blas::with_bias(&kernel, &stacked, &self.bias, Bias::PerRow, false)?;
+            let y = kernels::with_bias(&kernel, &stacked, &self.bias, Bias::PerRow, false)?;
             return y.reshape((b, t_out, c_out, h, w));
         }
         let frames = x.reshape((b * t, c, h, w))?;
         let y = if self.space_kernel == 1 && self.stride == 1 {
             let kernel = self.weight.reshape((c_out, c))?;
-            let y = blas::with_bias(&kernel, &frames.reshape((b * t, c, h * w))?, &self.bias, Bias::PerRow, false)?;
+            let y = kernels::with_bias(&kernel, &frames.reshape((b * t, c, h * w))?, &self.bias, Bias::PerRow, false)?;
             y.reshape((b * t, c_out, h, w))?
         } else {
             conv2d(&frames, &self.weight.squeeze(2)?, Some(&self.bias), false, self.padding, self.stride)?
@@ -192,7 +189,7 @@ impl AttnBlock {
         })
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, t, c, h, w) = x.dims5()?;
         let n = self.norm.forward(x)?;
         let (q, k, v) = (self.q.forward(&n)?, self.k.forward(&n)?, self.v.forward(&n)?);
@@ -201,19 +198,19 @@ impl AttnBlock {
             // [B, T, C, H, W] → [B·H·W, T, C]
             let seq = |x: &Tensor| x.permute((0, 3, 4, 1, 2))?.reshape((b * h * w, t, c));
             let (q, k, v) = (seq(&q)?, seq(&k)?, seq(&v)?);
-            let scores = (blas::matmul(&q, &k.t()?)? * scale)?;
+            let scores = (kernels::matmul(&q, &k.t()?)? * scale)?;
             let future: Vec<f32> =
                 (0..t).flat_map(|i| (0..t).map(move |j| if j > i { f32::NEG_INFINITY } else { 0.0 })).collect();
             let mask = Tensor::from_vec(future, (1, t, t), x.device())?;
-            let weights = softmax_last_dim(&scores.broadcast_add(&mask)?, train)?;
-            blas::matmul(&weights, &v)?.reshape((b, h, w, t, c))?.permute((0, 3, 4, 1, 2))?
+            let weights = softmax_last_dim(&scores.broadcast_add(&mask)?)?;
+            kernels::matmul(&weights, &v)?.reshape((b, h, w, t, c))?.permute((0, 3, 4, 1, 2))?
         } else {
             // [B·T, H·W, C] queries against [B·T, C, H·W] keys.
             let q = q.reshape((b * t, c, h * w))?.transpose(1, 2)?;
             let k = k.reshape((b * t, c, h * w))?;
             let v = v.reshape((b * t, c, h * w))?;
-            let weights = softmax_last_dim(&(blas::matmul(&q, &k)? * scale)?, train)?;
-            blas::matmul(&v, &weights.transpose(1, 2)?)?.reshape((b, t, c, h, w))?
+            let weights = softmax_last_dim(&(kernels::matmul(&q, &k)? * scale)?)?;
+            kernels::matmul(&v, &weights.transpose(1, 2)?)?.reshape((b, t, c, h, w))?
         };
         x + self.proj_out.forward(&out.contiguous()?)?
     }
@@ -234,8 +231,8 @@ impl SpaceTimeAttention {
         })
     }
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.time.forward(&self.space.forward(x, train)?, train)
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.time.forward(&self.space.forward(x)?)
     }
 }
 

@@ -37,9 +37,9 @@ impl Middle {
         })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let h = self.block_1.forward(x)?;
-        let h = self.attn_1.forward(&h, train)?;
+        let h = self.attn_1.forward(&h)?;
         self.block_2.forward(&h)
     }
 }
@@ -88,20 +88,20 @@ impl Encoder {
         })
     }
 
-    pub fn forward(&self, frames: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward(&self, frames: &Tensor) -> Result<Tensor> {
         let mut h = self.conv_in.forward(&haar_patch(frames, self.patch)?)?;
         for level in &self.down {
             for (j, block) in level.blocks.iter().enumerate() {
                 h = block.forward(&h)?;
                 if let Some(attn) = level.attn.get(j) {
-                    h = attn.forward(&h, train)?;
+                    h = attn.forward(&h)?;
                 }
             }
             if let Some(down) = &level.resample {
                 h = down.forward(&h)?;
             }
         }
-        let h = self.mid.forward(&h, train)?;
+        let h = self.mid.forward(&h)?;
         self.conv_out.forward(&self.norm_out.forward_silu(&h)?)
     }
 }
@@ -154,13 +154,13 @@ impl Decoder {
         })
     }
 
-    pub fn forward(&self, z: &Tensor, train: bool) -> Result<Tensor> {
-        let mut h = self.mid.forward(&self.conv_in.forward(z)?, train)?;
+    pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
+        let mut h = self.mid.forward(&self.conv_in.forward(z)?)?;
         for level in self.up.iter().rev() {
             for (j, block) in level.blocks.iter().enumerate() {
                 h = block.forward(&h)?;
                 if let Some(attn) = level.attn.get(j) {
-                    h = attn.forward(&h, train)?;
+                    h = attn.forward(&h)?;
                 }
             }
             if let Some(up) = &level.resample {
@@ -220,24 +220,24 @@ impl VideoTokenizer {
     }
 
     /// The encoder's continuous latents before quantisation.
-    pub fn encode_latents(&self, frames: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn encode_latents(&self, frames: &Tensor) -> Result<Tensor> {
         self.check_frames(frames)?;
-        self.quant_conv.forward(&self.encoder.forward(frames, train)?)
+        self.quant_conv.forward(&self.encoder.forward(frames)?)
     }
 
     /// Frames → FSQ codes.
     pub fn encode(&self, frames: &Tensor) -> Result<Tensor> {
-        self.fsq.quantize(&self.encode_latents(frames, false)?, 2, false)
+        self.fsq.quantize(&self.encode_latents(frames)?, 2, false)
     }
 
     /// FSQ codes → frames (values are not clamped).
-    pub fn decode(&self, codes: &Tensor, train: bool) -> Result<Tensor> {
-        self.decoder.forward(&self.post_quant_conv.forward(codes)?, train)
+    pub fn decode(&self, codes: &Tensor) -> Result<Tensor> {
+        self.decoder.forward(&self.post_quant_conv.forward(codes)?)
     }
 
     /// Encode, quantise (straight-through when training) and decode.
     pub fn reconstruct(&self, frames: &Tensor, train: bool) -> Result<Tensor> {
-        let codes = self.fsq.quantize(&self.encode_latents(frames, train)?, 2, train)?;
-        self.decode(&codes, train)
+        let codes = self.fsq.quantize(&self.encode_latents(frames)?, 2, train)?;
+        self.decode(&codes)
     }
 }

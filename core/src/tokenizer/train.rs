@@ -327,7 +327,7 @@ pub fn evaluate(
                 (0..clip_frames).map(|i| crop(&e.frames[start + i * stride], e.width, 0, 0, h, w)).collect();
             let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
             let x = frames_to_tensor(&refs, h, w, device)?;
-            let recon = tokenizer.decode(&tokenizer.encode(&x)?, false)?.clamp(-1f32, 1f32)?;
+            let recon = tokenizer.decode(&tokenizer.encode(&x)?)?.clamp(-1f32, 1f32)?;
             sq_err += (&recon - &x)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
             count += x.elem_count();
             decoded.extend(tensor_to_frames(&recon.squeeze(0)?)?);

@@ -55,6 +55,16 @@ pub fn episodes_path(root: &Path, episode: usize) -> PathBuf {
     root.join(format!("meta/episodes/chunk-{c:03}/file-{f:03}.parquet"))
 }
 
+/// The episodes a dataset holds (its `info.json`'s `total_episodes`); 0 for
+/// a directory that is not a dataset yet.
+pub fn committed_episodes(root: &Path) -> u64 {
+    std::fs::read_to_string(info_path(root))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .and_then(|v| v["total_episodes"].as_u64())
+        .unwrap_or(0)
+}
+
 pub fn info_path(root: &Path) -> PathBuf {
     root.join("meta/info.json")
 }

@@ -45,6 +45,18 @@ impl DataRows {
     }
 }
 
+/// Where one camera's frames of an episode are: `videos/<key>/…` columns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeVideo {
+    /// The camera's feature key (`observation.images.top`).
+    pub key: String,
+    pub chunk: i64,
+    pub file: i64,
+    /// The episode's span in that file, s.
+    pub from_s: f64,
+    pub to_s: f64,
+}
+
 /// One row of `meta/episodes/…parquet`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeMeta {
@@ -55,8 +67,8 @@ pub struct EpisodeMeta {
     pub data_file: i64,
     pub from_index: i64,
     pub to_index: i64,
-    /// Per camera key: chunk, file, from and to timestamp in its video.
-    pub videos: Vec<(String, i64, i64, f64, f64)>,
+    /// Where each camera's frames of the episode are.
+    pub videos: Vec<EpisodeVideo>,
     pub meta_chunk: i64,
     pub meta_file: i64,
     /// Frames whose period strayed from 1/fps by more than the tolerance.
@@ -177,6 +189,13 @@ pub fn read_data(path: &Path) -> Result<DataRows, DataError> {
     Ok(rows)
 }
 
+impl EpisodeMeta {
+    /// Camera `key`'s place in the videos.
+    pub fn video(&self, key: &str) -> Option<&EpisodeVideo> {
+        self.videos.iter().find(|v| v.key == key)
+    }
+}
+
 pub fn write_episode_meta(path: &Path, m: &EpisodeMeta) -> Result<(), DataError> {
     let mut tasks = ListBuilder::new(StringBuilder::new());
     for t in &m.tasks {
@@ -192,11 +211,11 @@ pub fn write_episode_meta(path: &Path, m: &EpisodeMeta) -> Result<(), DataError>
         ("dataset_from_index".into(), i64s(&[m.from_index])),
         ("dataset_to_index".into(), i64s(&[m.to_index])),
     ];
-    for (key, chunk, file, from, to) in &m.videos {
+    for EpisodeVideo { key, chunk, file, from_s, to_s } in &m.videos {
         cols.push((format!("videos/{key}/chunk_index"), i64s(&[*chunk])));
         cols.push((format!("videos/{key}/file_index"), i64s(&[*file])));
-        cols.push((format!("videos/{key}/from_timestamp"), Arc::new(Float64Array::from(vec![*from]))));
-        cols.push((format!("videos/{key}/to_timestamp"), Arc::new(Float64Array::from(vec![*to]))));
+        cols.push((format!("videos/{key}/from_timestamp"), Arc::new(Float64Array::from(vec![*from_s]))));
+        cols.push((format!("videos/{key}/to_timestamp"), Arc::new(Float64Array::from(vec![*to_s]))));
     }
     cols.push(("meta/episodes/chunk_index".into(), i64s(&[m.meta_chunk])));
     cols.push(("meta/episodes/file_index".into(), i64s(&[m.meta_file])));
@@ -222,13 +241,13 @@ pub fn read_episode_meta(path: &Path, video_keys: &[String]) -> Result<Vec<Episo
                 .ok_or_else(|| err(path, "column `tasks` is not a list of strings"))?;
             let mut videos = Vec::new();
             for key in video_keys {
-                videos.push((
-                    key.clone(),
-                    int(&format!("videos/{key}/chunk_index"))?.value(row),
-                    int(&format!("videos/{key}/file_index"))?.value(row),
-                    float(&format!("videos/{key}/from_timestamp"))?.value(row),
-                    float(&format!("videos/{key}/to_timestamp"))?.value(row),
-                ));
+                videos.push(EpisodeVideo {
+                    key: key.clone(),
+                    chunk: int(&format!("videos/{key}/chunk_index"))?.value(row),
+                    file: int(&format!("videos/{key}/file_index"))?.value(row),
+                    from_s: float(&format!("videos/{key}/from_timestamp"))?.value(row),
+                    to_s: float(&format!("videos/{key}/to_timestamp"))?.value(row),
+                });
             }
             // Ours: absent from datasets other tools wrote.
             let opt_int = |name: &str| {

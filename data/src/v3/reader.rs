@@ -133,8 +133,8 @@ impl Dataset {
 
     pub fn video_file(&self, e: &EpisodeMeta, key: &str) -> Option<PathBuf> {
         let t = self.info["video_path"].as_str()?;
-        let (_, chunk, file, _, _) = e.videos.iter().find(|v| v.0 == key)?;
-        Some(template(&self.root, t, key, *chunk, *file))
+        let v = e.video(key)?;
+        Some(template(&self.root, t, key, v.chunk, v.file))
     }
 
     /// The episode's rows (from its data file, which may hold others).
@@ -174,7 +174,7 @@ impl EpisodeSource for Dataset {
                 let path = self
                     .video_file(e, key)
                     .ok_or_else(|| DataError::Invalid(format!("episode {index}: no video for {key}")))?;
-                let (_, _, _, from, to) = e.videos.iter().find(|v| &v.0 == key).cloned().expect("listed");
+                let (from, to) = e.video(key).map(|v| (v.from_s, v.to_s)).expect("listed");
                 let (frames, _) = video::decode(&path, from, to)?;
                 let shape = &self.info["features"][key]["shape"];
                 images.push(CameraFrames {

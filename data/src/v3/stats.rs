@@ -6,6 +6,7 @@
 
 use std::collections::BTreeMap;
 
+use foresight_runtime::stats::interpolated_quantile;
 use serde_json::{json, Map, Value};
 
 use crate::DataError;
@@ -22,15 +23,6 @@ pub struct FeatureStats {
     pub std: Vec<f64>,
     /// In the order of `QUANTILES`.
     pub quantiles: [Vec<f64>; 5],
-}
-
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let pos = q * (sorted.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
 }
 
 impl FeatureStats {
@@ -55,7 +47,7 @@ impl FeatureStats {
             s.mean.push(mean);
             s.std.push(var.sqrt());
             for (k, (_, q)) in QUANTILES.iter().enumerate() {
-                s.quantiles[k].push(quantile(&col, *q));
+                s.quantiles[k].push(interpolated_quantile(&col, *q));
             }
         }
         s
@@ -124,16 +116,17 @@ impl FeatureStats {
         Value::Object(m)
     }
 
-    pub fn from_json(key: &str, v: &Value) -> Result<Self, String> {
-        let flat = |name: &str| -> Result<Vec<f64>, String> {
-            let a = v.get(name).and_then(Value::as_array).ok_or_else(|| format!("`{key}.{name}` is missing"))?;
+    pub fn from_json(key: &str, v: &Value) -> Result<Self, StatsFieldError> {
+        let flat = |name: &str| -> Result<Vec<f64>, StatsFieldError> {
+            let field = || format!("{key}.{name}");
+            let a = v.get(name).and_then(Value::as_array).ok_or_else(|| StatsFieldError::Missing(field()))?;
             a.iter()
                 .map(|x| {
                     let mut x = x;
                     while let Some(inner) = x.as_array().and_then(|a| a.first()) {
                         x = inner;
                     }
-                    x.as_f64().ok_or_else(|| format!("`{key}.{name}` holds a non-number"))
+                    x.as_f64().ok_or_else(|| StatsFieldError::NotANumber(field()))
                 })
                 .collect()
         };
@@ -153,6 +146,15 @@ impl FeatureStats {
             quantiles,
         })
     }
+}
+
+/// A feature's statistic in `stats.json` that is absent or not numbers.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StatsFieldError {
+    #[error("`{0}` is missing")]
+    Missing(String),
+    #[error("`{0}` holds a non-number")]
+    NotANumber(String),
 }
 
 /// All features' statistics.

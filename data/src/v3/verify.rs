@@ -102,7 +102,7 @@ pub fn verify(root: &Path, repair: bool) -> Result<VerifyReport, DataError> {
                 p.push(format!("episode {k}: {} is missing", path.display()));
                 continue;
             }
-            let (_, _, _, from, to) = e.videos.iter().find(|v| &v.0 == key).cloned().expect("listed");
+            let (from, to) = e.video(key).map(|v| (v.from_s, v.to_s)).expect("listed");
             match video::probe(&path) {
                 Ok(v) => {
                     let times: Vec<f64> =

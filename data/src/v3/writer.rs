@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use serde_json::Value;
 
-use super::parquet_io::{self, DataRows, EpisodeMeta};
+use super::parquet_io::{self, DataRows, EpisodeMeta, EpisodeVideo};
 use super::stats::{DatasetStats, FeatureStats};
 use super::{chunk_file, data_path, episodes_path, info_json, info_path, video_path, DatasetSpec, Totals};
 use crate::video::{VideoEncoder, VideoSettings};
@@ -225,7 +225,15 @@ impl DatasetWriter {
             data_file: file as i64,
             from_index: from as i64,
             to_index: (from + n) as i64,
-            videos: self.spec.cameras.iter().map(|c| (c.key(), chunk as i64, file as i64, 0.0, duration)).collect(),
+            videos: (self.spec.cameras.iter())
+                .map(|c| EpisodeVideo {
+                    key: c.key(),
+                    chunk: chunk as i64,
+                    file: file as i64,
+                    from_s: 0.0,
+                    to_s: duration,
+                })
+                .collect(),
             meta_chunk: chunk as i64,
             meta_file: file as i64,
             off_period_frames: ep.off_period as i64,

@@ -6,7 +6,7 @@
 
 use std::collections::BTreeMap;
 
-use foresight_core::python;
+use foresight_runtime::python;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 

@@ -9,7 +9,7 @@
 use std::sync::atomic::AtomicU64;
 use std::time::Duration;
 
-use foresight_core::clock::now_ns;
+use foresight_runtime::clock::now_ns;
 
 use super::damiao::{self, MotorModel};
 use super::damiao_registers;

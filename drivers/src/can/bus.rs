@@ -10,13 +10,13 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use foresight_core::clock::now_ns;
+use foresight_runtime::clock::now_ns;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyModule};
 use serde::Serialize;
 
 use super::CanFrame;
-use foresight_core::python;
+use foresight_runtime::python;
 
 const BRIDGE: &std::ffi::CStr = pyo3::ffi::c_str!(include_str!("../../python/foresight_can.py"));
 

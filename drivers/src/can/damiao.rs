@@ -62,11 +62,11 @@ impl MotorModel {
         }
     }
 
-    pub fn parse(text: &str) -> Result<Self, String> {
-        Self::ALL.into_iter().find(|m| m.name().eq_ignore_ascii_case(text)).ok_or_else(|| {
-            let names: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
-            format!("unknown Damiao model `{text}`; known: {}", names.join(", "))
-        })
+    pub fn parse(text: &str) -> Result<Self, UnknownModel> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name().eq_ignore_ascii_case(text))
+            .ok_or_else(|| UnknownModel { text: text.to_string() })
     }
 
     /// The factory defaults of the MIT ranges (PMAX/VMAX/TMAX registers).
@@ -84,6 +84,13 @@ impl MotorModel {
         };
         MitRanges { p_max, v_max, t_max }
     }
+}
+
+/// A motor model name that is not a Damiao model.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("unknown Damiao model `{text}`; known: {}", MotorModel::ALL.map(MotorModel::name).join(", "))]
+pub struct UnknownModel {
+    pub text: String,
 }
 
 /// `x` in `[lo, hi]` → an unsigned `bits`-wide integer, truncating like the
@@ -418,6 +425,6 @@ mod tests {
     #[test]
     fn models_parse_by_name() {
         assert_eq!(MotorModel::parse("dm4340").unwrap(), MotorModel::DM4340);
-        assert!(MotorModel::parse("DM9999").unwrap_err().contains("DM4310"));
+        assert!(MotorModel::parse("DM9999").unwrap_err().to_string().contains("DM4310"));
     }
 }

@@ -37,37 +37,63 @@ impl CanFrame {
 
     /// Parses candump's compact notation: `123#0102`, `1F334455#`,
     /// `123#R` (remote). Spaces and `.` between bytes are allowed.
-    pub fn parse(text: &str) -> Result<Self, String> {
+    pub fn parse(text: &str) -> Result<Self, ParseError> {
         let text = text.trim();
-        let (id_text, data_text) =
-            text.split_once('#').ok_or_else(|| format!("`{text}`: expected ID#DATA, e.g. 151#0101000000000000"))?;
+        let err = |why: Syntax| ParseError { text: text.to_string(), why };
+        let (id_text, data_text) = text.split_once('#').ok_or_else(|| err(Syntax::NoHash))?;
         if id_text.is_empty() || id_text.len() > 8 {
-            return Err(format!("`{text}`: the id must be 1–8 hex digits"));
+            return Err(err(Syntax::IdLength));
         }
-        let id = u32::from_str_radix(id_text, 16).map_err(|_| format!("`{text}`: `{id_text}` is not a hex id"))?;
+        let id = u32::from_str_radix(id_text, 16).map_err(|_| err(Syntax::IdNotHex(id_text.to_string())))?;
         // candump writes 3 digits for standard ids and 8 for extended ones.
         let extended = id_text.len() > 3 || id > 0x7FF;
         if id > 0x1FFF_FFFF {
-            return Err(format!("`{text}`: id {id:#x} does not fit in 29 bits"));
+            return Err(err(Syntax::IdTooWide(id)));
         }
         if data_text.eq_ignore_ascii_case("r") {
             return Ok(Self { extended, remote: true, ..Self::new(id, &[]) });
         }
         let hex: String = data_text.chars().filter(|c| *c != '.' && !c.is_whitespace()).collect();
         if !hex.len().is_multiple_of(2) {
-            return Err(format!("`{text}`: the data has an odd number of hex digits"));
+            return Err(err(Syntax::OddDigits));
         }
         if hex.len() > 16 {
-            return Err(format!("`{text}`: {} data bytes; a classic CAN frame carries at most 8", hex.len() / 2));
+            return Err(err(Syntax::TooLong(hex.len() / 2)));
         }
         let mut bytes = Vec::with_capacity(8);
         for k in (0..hex.len()).step_by(2) {
-            let b = u8::from_str_radix(&hex[k..k + 2], 16)
-                .map_err(|_| format!("`{text}`: `{}` is not a hex byte", &hex[k..k + 2]))?;
+            let b =
+                u8::from_str_radix(&hex[k..k + 2], 16).map_err(|_| err(Syntax::ByteNotHex(hex[k..k + 2].into())))?;
             bytes.push(b);
         }
         Ok(Self { extended, ..Self::new(id, &bytes) })
     }
+}
+
+/// A frame in candump's notation that does not parse: the text and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("`{text}`: {why}")]
+pub struct ParseError {
+    pub text: String,
+    pub why: Syntax,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Syntax {
+    #[error("expected ID#DATA, e.g. 151#0101000000000000")]
+    NoHash,
+    #[error("the id must be 1–8 hex digits")]
+    IdLength,
+    #[error("`{0}` is not a hex id")]
+    IdNotHex(String),
+    #[error("id {0:#x} does not fit in 29 bits")]
+    IdTooWide(u32),
+    #[error("the data has an odd number of hex digits")]
+    OddDigits,
+    #[error("{0} data bytes; a classic CAN frame carries at most 8")]
+    TooLong(usize),
+    #[error("`{0}` is not a hex byte")]
+    ByteNotHex(String),
 }
 
 /// Prints candump's notation, the inverse of [`CanFrame::parse`].
@@ -106,10 +132,12 @@ mod tests {
 
     #[test]
     fn bad_notation_says_what_is_wrong() {
-        assert!(CanFrame::parse("151").unwrap_err().contains("ID#DATA"));
-        assert!(CanFrame::parse("15G#00").unwrap_err().contains("not a hex id"));
-        assert!(CanFrame::parse("151#000").unwrap_err().contains("odd"));
-        assert!(CanFrame::parse("151#000102030405060708").unwrap_err().contains("at most 8"));
-        assert!(CanFrame::parse("3FFFFFFF#00").unwrap_err().contains("29 bits"));
+        let why = |t: &str| CanFrame::parse(t).unwrap_err().why;
+        assert_eq!(why("151"), Syntax::NoHash);
+        assert_eq!(why("15G#00"), Syntax::IdNotHex("15G".into()));
+        assert_eq!(why("151#000"), Syntax::OddDigits);
+        assert_eq!(why("151#000102030405060708"), Syntax::TooLong(9));
+        assert_eq!(why("3FFFFFFF#00"), Syntax::IdTooWide(0x3FFF_FFFF));
+        assert!(CanFrame::parse("151").unwrap_err().to_string().contains("`151`: expected ID#DATA"));
     }
 }

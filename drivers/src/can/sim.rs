@@ -17,7 +17,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use foresight_core::clock::{now_ns, Ticker};
+use foresight_runtime::clock::{now_ns, Ticker};
 
 use super::damiao::{self, Control, MotorModel, MotorState, Reply};
 use super::damiao_registers;

@@ -7,9 +7,9 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use foresight_core::clock::now_ns;
-use foresight_core::msg::{ArmCommand, Mode};
-use foresight_core::setup::GripperMap;
+use foresight_runtime::clock::now_ns;
+use foresight_runtime::msg::{ArmCommand, Mode};
+use foresight_runtime::setup::GripperMap;
 
 use super::PiperLeader;
 use crate::arm::Arm;

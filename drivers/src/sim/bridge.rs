@@ -3,7 +3,7 @@
 use pyo3::prelude::*;
 use pyo3::types::PyModule;
 
-use foresight_core::python;
+use foresight_runtime::python;
 
 /// A failure in the simulation, with what to do about it where known.
 #[derive(Debug, thiserror::Error)]

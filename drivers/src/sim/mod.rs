@@ -10,7 +10,7 @@ pub use bridge::SimError;
 pub use scripted::{demonstrate, Demonstration};
 pub use world::{EndEffectorWorld, JointWorld, JOINTS};
 
-pub use foresight_core::setup::AlohaTask;
+pub use foresight_runtime::setup::AlohaTask;
 
 /// Control steps of one scripted episode (ACT: 400 at 50 Hz).
 pub const EPISODE_STEPS: usize = 400;

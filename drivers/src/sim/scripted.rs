@@ -3,6 +3,8 @@
 //! and rolled out there, so that the result is a joint trajectory a leader
 //! can play to the followers.
 
+use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
+
 use super::world::{EndEffectorWorld, GripperPose, JOINTS};
 use super::{AlohaTask, SimError, EPISODE_STEPS};
 
@@ -13,20 +15,24 @@ pub struct Waypoint {
     pub pose: GripperPose,
 }
 
-/// Hamilton product of quaternions (w, x, y, z).
-pub fn quat_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
-    [
-        a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-        a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-        a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-        a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
-    ]
+/// MuJoCo's (w, x, y, z) to nalgebra's quaternion and back.
+fn to_quaternion(q: [f64; 4]) -> Quaternion<f64> {
+    Quaternion::new(q[0], q[1], q[2], q[3])
 }
 
-/// Rotation by `degrees` about a unit `axis`.
+fn to_wxyz(q: Quaternion<f64>) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
+/// Hamilton product of quaternions (w, x, y, z): `a` then `b` in the body frame.
+pub fn quat_mul(a: [f64; 4], b: [f64; 4]) -> [f64; 4] {
+    to_wxyz(to_quaternion(a) * to_quaternion(b))
+}
+
+/// Rotation by `degrees` about `axis`, as (w, x, y, z).
 pub fn quat_axis_angle(axis: [f64; 3], degrees: f64) -> [f64; 4] {
-    let h = degrees.to_radians() / 2.0;
-    [h.cos(), axis[0] * h.sin(), axis[1] * h.sin(), axis[2] * h.sin()]
+    let axis = Unit::new_normalize(Vector3::from(axis));
+    to_wxyz(*UnitQuaternion::from_axis_angle(&axis, degrees.to_radians()).quaternion())
 }
 
 fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {

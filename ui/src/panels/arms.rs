@@ -5,7 +5,7 @@ use std::collections::HashMap;
 
 use eframe::egui::{self, Color32, Stroke};
 use egui_plot::{HLine, Legend, Line, LineStyle, Plot, PlotPoints};
-use foresight_core::msg::arm_flags;
+use foresight_runtime::msg::arm_flags;
 
 use super::missing;
 use crate::model::{ArmView, Model, HISTORY_S};

@@ -3,10 +3,10 @@
 //! operator with both hands on the leader arms can drive a session.
 
 use eframe::egui::{self, Color32, Key, RichText};
-use foresight_core::msg::{recorder_state, Mode};
+use foresight_runtime::msg::{recorder_state, Mode};
 
 use crate::model::Model;
-use foresight_core::operator::Command;
+use foresight_runtime::operator::Command;
 
 /// Keys and what they do; also shown in the window's help line.
 pub const SHORTCUTS: &[(Key, Command, &str)] = &[
@@ -76,7 +76,7 @@ pub fn show(ui: &mut egui::Ui, model: &Model) -> Vec<Command> {
     out
 }
 
-fn recording(ui: &mut egui::Ui, status: Option<&foresight_core::msg::RecorderStatus>, out: &mut Vec<Command>) {
+fn recording(ui: &mut egui::Ui, status: Option<&foresight_runtime::msg::RecorderStatus>, out: &mut Vec<Command>) {
     let text = match status {
         None => "recorder starting...".to_string(),
         Some(s) => match s.state {

@@ -9,25 +9,27 @@
 //! policy mode; in teleop they are only shown. A sim's new episode starts
 //! the policy afresh.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
-use foresight_core::bus::{topic, Bus, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
-use foresight_core::clock::{now_ns, Ticker};
-use foresight_core::msg::{
-    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat, SimStatus,
-};
 use foresight_core::policy::train::{resize_rgb, shifted_chw};
-use foresight_core::policy::{ActionSchedule, Noise, Observation, Policy};
-use foresight_core::setup::{PolicySpec, Setup};
+use foresight_core::policy::{Noise, Observation, Policy};
+use foresight_core::seeded;
 use foresight_core::tokenizer::imagine::{check_compatible, current_codes, imagined_frames};
 use foresight_core::tokenizer::patching::tensor_to_frames;
 use foresight_core::tokenizer::VideoTokenizer;
-use foresight_core::{seeded, stats};
 use foresight_drivers::sim::EPISODE_STEPS;
+use foresight_runtime::bus::{topic, Bus, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
+use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::execution::ActionSchedule;
+use foresight_runtime::msg::{
+    ActionChunk, ArmCommand, ArmState, ControlMode, FrameHeader, ImaginedHeader, Mode, PixelFormat, SimStatus,
+};
+use foresight_runtime::setup::{PolicySpec, Setup};
+use foresight_runtime::stats;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
@@ -36,14 +38,10 @@ use crate::signals;
 mod reality;
 use reality::{publish_frames, reconstruct, Reality};
 
-/// Overrides the setup's `[policy] checkpoint` (set by `foresight run --policy DIR`).
-pub const ENV_CHECKPOINT: &str = "FORESIGHT_POLICY_CHECKPOINT";
-/// Overrides the setup's tokenizer for imagined frames (`foresight run --tokenizer DIR`).
-pub const ENV_TOKENIZER: &str = "FORESIGHT_POLICY_TOKENIZER";
-
-pub fn checkpoint_dir(setup: &Setup) -> anyhow::Result<PathBuf> {
-    match std::env::var_os(ENV_CHECKPOINT) {
-        Some(dir) => Ok(PathBuf::from(dir)),
+/// `given` (`foresight run --policy DIR`), else the setup's `[policy] checkpoint`.
+fn checkpoint_dir(setup: &Setup, given: Option<&Path>) -> anyhow::Result<PathBuf> {
+    match given {
+        Some(dir) => Ok(dir.to_path_buf()),
         None => setup.policy_checkpoint().context("the setup has no [policy] and there is no --policy"),
     }
 }
@@ -109,9 +107,9 @@ struct Answer {
     observed: Option<Vec<u8>>,
 }
 
-/// The tokenizer for imagined frames: the environment's, else the setup's.
-fn tokenizer_dir(setup: &Setup) -> Option<PathBuf> {
-    std::env::var_os(ENV_TOKENIZER).map(PathBuf::from).or_else(|| setup.policy_tokenizer())
+/// The tokenizer for imagined frames: `given` (`foresight run --tokenizer DIR`), else the setup's.
+fn tokenizer_dir(setup: &Setup, given: Option<&Path>) -> Option<PathBuf> {
+    given.map(Path::to_path_buf).or_else(|| setup.policy_tokenizer())
 }
 
 struct Arm {
@@ -166,8 +164,8 @@ fn lead_steps(took: Duration, period_ns: u64, chunk: usize) -> usize {
     need.clamp(1, chunk.saturating_sub(1).max(1))
 }
 
-pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
-    let dir = checkpoint_dir(setup)?;
+pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Option<&Path>) -> anyhow::Result<()> {
+    let dir = checkpoint_dir(setup, checkpoint)?;
     let device = device();
     let policy = Policy::load(&dir, &device).with_context(|| format!("policy checkpoint {}", dir.display()))?;
     let config = policy.config.clone();
@@ -211,7 +209,7 @@ pub fn run(bus: &Bus, setup: &Setup) -> anyhow::Result<()> {
         Some(_) => Some(bus.subscriber(topic::SIM_STATUS)?),
         None => None,
     };
-    let tokenizer = match tokenizer_dir(setup) {
+    let tokenizer = match tokenizer_dir(setup, tokenizer) {
         Some(t) => {
             let tok = foresight_core::tokenizer::load(&t, &device)
                 .with_context(|| format!("policy tokenizer {}", t.display()))?;
@@ -562,7 +560,7 @@ fn publish_chunk(
         observation_ns: answer.ticket.observation_ns,
         period_ns,
         executing: executing as u32,
-        horizon: answer.actions.len().min(foresight_core::msg::MAX_HORIZON) as u32,
+        horizon: answer.actions.len().min(foresight_runtime::msg::MAX_HORIZON) as u32,
         action_dim: answer.actions.first().map_or(0, |a| a.len()) as u32,
         ..Default::default()
     };

@@ -6,11 +6,11 @@ use std::collections::HashMap;
 use std::sync::mpsc;
 
 use anyhow::Context;
-use foresight_core::bus::{topic, Bus, Publisher, SlicePublisher};
-use foresight_core::msg::{ImaginationScore, ImaginedHeader, PixelFormat};
 use foresight_core::policy::imagination::{Arrived, FutureWatch, HorizonScores};
 use foresight_core::tokenizer::patching::{frames_to_tensor, tensor_to_frames};
 use foresight_core::tokenizer::VideoTokenizer;
+use foresight_runtime::bus::{topic, Bus, Publisher, SlicePublisher};
+use foresight_runtime::msg::{ImaginationScore, ImaginedHeader, PixelFormat};
 
 use super::Job;
 
@@ -109,7 +109,7 @@ pub(super) fn reconstruct(
 ) -> anyhow::Result<Vec<Vec<u8>>> {
     let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
     let clip = frames_to_tensor(&refs, c.image_height, c.image_width, tok.device())?;
-    let decoded = tok.decode(&tok.encode(&clip)?, false)?.squeeze(0)?;
+    let decoded = tok.decode(&tok.encode(&clip)?)?.squeeze(0)?;
     let n = decoded.dim(0)?;
     Ok(tensor_to_frames(&decoded.narrow(0, 1, n - 1)?)?)
 }

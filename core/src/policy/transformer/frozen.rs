@@ -11,8 +11,7 @@
 use candle_core::{Result, Tensor};
 
 use super::{FeedForward, KeyValues, MultiHeadAttention};
-use crate::attention;
-use crate::blas::{self, PackedWeight, RowBias};
+use crate::kernels::{self, blas, PackedWeight, RowBias};
 use crate::policy::nn::Linear;
 
 fn vector(l: &Linear) -> RowBias<'_> {
@@ -63,7 +62,7 @@ impl FrozenSelfAttention {
         };
         let qkv = self.in_proj.forward(x, RowBias::PerPosition(bias), false)?;
         let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
-        let out = attention::attention(&q, &k, &v, None, a.heads, mask)?;
+        let out = kernels::attention(&q, &k, &v, None, a.heads, mask, 0.0)?;
         self.out_proj.forward(&out, vector(&a.out_proj), false)
     }
 }
@@ -124,7 +123,7 @@ impl FrozenCrossAttention {
             candle_core::bail!("frozen cross-attention: no positions for {} queries", x.dim(1)?);
         };
         let q = self.q_proj.forward(x, RowBias::PerPosition(bias), false)?;
-        let out = attention::attention(&q, &memory.k, &memory.v, Some((&step.k, &step.v)), a.heads, None)?;
+        let out = kernels::attention(&q, &memory.k, &memory.v, Some((&step.k, &step.v)), a.heads, None, 0.0)?;
         self.out_proj.forward(&out, vector(&a.out_proj), false)
     }
 }

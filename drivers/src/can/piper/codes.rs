@@ -5,6 +5,15 @@
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
+/// A name that is none of a field's names, nor a number.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("`{text}` is not a {field}; one of {} or a number", names.join(", "))]
+pub struct UnknownCode {
+    pub text: String,
+    pub field: &'static str,
+    pub names: &'static [&'static str],
+}
+
 macro_rules! code_enum {
     ($(#[$doc:meta])* $name:ident { $($variant:ident = $value:literal => $text:literal),+ $(,)? }) => {
         $(#[$doc])*
@@ -36,12 +45,13 @@ macro_rules! code_enum {
                 }
             }
 
-            pub fn parse(text: &str) -> Result<Self, String> {
+            pub fn parse(text: &str) -> Result<Self, UnknownCode> {
                 match text {
                     $($text => Ok(Self::$variant),)+
-                    t => parse_number(t).map(Self::from_u8).ok_or_else(|| {
-                        let names = [$($text),+];
-                        format!("`{t}` is not a {}; one of {} or a number", stringify!($name), names.join(", "))
+                    t => parse_number(t).map(Self::from_u8).ok_or_else(|| UnknownCode {
+                        text: t.to_string(),
+                        field: stringify!($name),
+                        names: &[$($text),+],
                     }),
                 }
             }

@@ -11,8 +11,8 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use crate::blas::{self, OutPtr, NO_TRANS, ROW_MAJOR, TRANS};
-use crate::simd;
+use crate::kernels::blas::{self, OutPtr, NO_TRANS, ROW_MAJOR, TRANS};
+use multiversion::multiversion;
 
 /// Whether [`attention`] can run here (the CPU with a BLAS library, f32).
 pub fn available(x: &Tensor) -> bool {
@@ -117,12 +117,12 @@ impl<'a> Rows<'a> {
     }
 }
 
-simd::dispatch! {
-    /// [`exp_shifted`] on each `len`-long row of `scores`, the inverse sums into `inverse_sums`.
-    fn exp_rows(scores: &mut [f32], len: usize, inverse_sums: &mut [f32]) -> () {
-        for (row, inv) in scores.chunks_exact_mut(len).zip(inverse_sums.iter_mut()) {
-            *inv = exp_shifted(row);
-        }
+/// [`exp_shifted`] on each `len`-long row of `scores`, the inverse sums into
+/// `inverse_sums`; compiled also for AVX2 + FMA and picked at run time.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn exp_rows(scores: &mut [f32], len: usize, inverse_sums: &mut [f32]) {
+    for (row, inv) in scores.chunks_exact_mut(len).zip(inverse_sums.iter_mut()) {
+        *inv = exp_shifted(row);
     }
 }
 

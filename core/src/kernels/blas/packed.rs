@@ -16,7 +16,6 @@ use candle_core::{DType, Result, Storage, Tensor};
 use rayon::prelude::*;
 
 use super::OutPtr;
-use crate::simd;
 
 /// Output columns per panel (two 8-lane registers).
 const PANEL: usize = 16;
@@ -48,7 +47,7 @@ impl PackedWeight {
     /// `w` `[out, in]` packed, or `None` where this kernel cannot run (no
     /// AVX2/FMA, not an f32 CPU tensor): callers keep the BLAS path then.
     pub fn new(w: &Tensor) -> Result<Option<Self>> {
-        if !simd::wide() || !w.device().is_cpu() || w.dtype() != DType::F32 || w.rank() != 2 {
+        if !avx2_fma() || !w.device().is_cpu() || w.dtype() != DType::F32 || w.rank() != 2 {
             return Ok(None);
         }
         let (out, inner) = w.dims2()?;
@@ -156,6 +155,19 @@ fn pack_rows(x: &[f32], m: usize, k: usize) -> Vec<f32> {
         }
     });
     blocks
+}
+
+/// Whether this CPU has the AVX2 and FMA the tile kernel is written in
+/// (always false off x86-64).
+fn avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// `tile[i][j] += Σₖ rows[k][i] · panel[k][j]` for the first `rows` × `cols`

@@ -1,7 +1,7 @@
 //! The bus through real iceoryx2 shared memory (one process, two ports).
 
-use foresight_core::bus::{self, topic, Bus};
-use foresight_core::msg::{ArmCommand, ArmState, ControlMode, FrameHeader, Mode, PixelFormat};
+use foresight_runtime::bus::{self, topic, Bus};
+use foresight_runtime::msg::{ArmCommand, ArmState, ControlMode, FrameHeader, Mode, PixelFormat};
 use std::time::Duration;
 
 fn setup_name(test: &str) -> String {

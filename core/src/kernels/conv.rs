@@ -6,12 +6,12 @@
 //! and width need different output paddings (a stride-2 convolution of an
 //! 80×120 map). Here the patches are gathered by a native loop, their
 //! gradient scatters back (col2im, the exact adjoint), and the product goes
-//! through [`crate::blas`].
+//! through [`crate::kernels::blas`].
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use crate::blas::{self, Bias, OutPtr};
+use crate::kernels::blas::{self, Bias, OutPtr};
 
 /// `x` `[B, C, H, W]` convolved with `w` `[C_out, C, k, k]` (zero padding,
 /// square kernel and stride), plus `bias` `[C_out]`, then ReLU when `relu`:

@@ -107,7 +107,9 @@ pub struct NodeSpec {
     pub name: String,
     pub kind: NodeKind,
     pub restart: Restart,
+    /// At most this many restarts within `restart_window_s`.
     pub max_restarts: u32,
+    pub restart_window_s: f64,
 }
 
 /// A setup file that could not be used.
@@ -236,6 +238,7 @@ impl Setup {
                 kind: NodeKind::Camera,
                 restart: c.restart,
                 max_restarts: c.max_restarts,
+                restart_window_s: c.restart_window_s,
             });
         }
         for a in &self.arm {
@@ -244,6 +247,7 @@ impl Setup {
                 kind: NodeKind::Arm,
                 restart: a.restart,
                 max_restarts: a.max_restarts,
+                restart_window_s: a.restart_window_s,
             });
         }
         if let Some(sim) = &self.sim {
@@ -252,6 +256,7 @@ impl Setup {
                 kind: NodeKind::Sim,
                 restart: sim.restart,
                 max_restarts: sim.max_restarts,
+                restart_window_s: sim.restart_window_s,
             });
         }
         for l in &self.leader {
@@ -260,6 +265,7 @@ impl Setup {
                 kind: NodeKind::Leader,
                 restart: l.restart,
                 max_restarts: l.max_restarts,
+                restart_window_s: l.restart_window_s,
             });
         }
         if let Some(p) = &self.policy {
@@ -268,6 +274,7 @@ impl Setup {
                 kind: NodeKind::Policy,
                 restart: p.restart,
                 max_restarts: p.max_restarts,
+                restart_window_s: p.restart_window_s,
             });
         }
         if self.record.is_some() {
@@ -276,6 +283,7 @@ impl Setup {
                 kind: NodeKind::Recorder,
                 restart: self.recorder.restart,
                 max_restarts: self.recorder.max_restarts,
+                restart_window_s: self.recorder.restart_window_s,
             });
         }
         v

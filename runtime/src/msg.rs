@@ -429,6 +429,26 @@ pub mod recorder_command {
 /// Most imagined frames one [`ImaginationScore`] carries (ALOHA's preset imagines 8).
 pub const MAX_IMAGINED: usize = 16;
 
+/// One imagination's PSNR per horizon frame (dB), as it travels on the bus
+/// and into the `.rrd`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ImaginationScores {
+    pub imagined_db: Vec<f64>,
+    /// Empty without a tokenizer reconstruction.
+    pub ceiling_db: Vec<f64>,
+    pub floor_db: Vec<f64>,
+    /// None where nothing moved.
+    pub imagined_moving_db: Vec<Option<f64>>,
+    pub ceiling_moving_db: Vec<Option<f64>>,
+    pub floor_moving_db: Vec<Option<f64>>,
+}
+
+impl ImaginationScores {
+    pub fn frames(&self) -> usize {
+        self.imagined_db.len()
+    }
+}
+
 /// How one imagination compared with what then happened, per horizon
 /// frame `i` (at `observation + (i + 1) · frame_period`): PSNR in dB of the
 /// imagined frame, of the tokenizer's reconstruction of the real frame (the
@@ -453,7 +473,7 @@ pub struct ImaginationScore {
 }
 
 impl ImaginationScore {
-    pub fn new(observation_ns: u64, frame_period_ns: u64, s: &crate::policy::imagination::ImaginationScores) -> Self {
+    pub fn new(observation_ns: u64, frame_period_ns: u64, s: &ImaginationScores) -> Self {
         // Unmeasured slots (past `frames`, no reconstruction, nothing moving) are NaN.
         fn slots(values: impl Iterator<Item = Option<f64>>) -> [f32; MAX_IMAGINED] {
             let mut out = [f32::NAN; MAX_IMAGINED];
@@ -479,7 +499,7 @@ impl ImaginationScore {
     }
 
     /// Back to per-frame values (NaN → None; an all-NaN ceiling → empty).
-    pub fn scores(&self) -> crate::policy::imagination::ImaginationScores {
+    pub fn scores(&self) -> ImaginationScores {
         let n = (self.frames as usize).min(MAX_IMAGINED);
         let opt = |v: &[f32; MAX_IMAGINED]| -> Vec<Option<f64>> {
             v[..n].iter().map(|x| (!x.is_nan()).then_some(*x as f64)).collect()
@@ -490,7 +510,7 @@ impl ImaginationScore {
             false => whole(&self.ceiling_db),
         };
         let ceiling_moving = if ceiling.is_empty() { Vec::new() } else { opt(&self.ceiling_moving_db) };
-        crate::policy::imagination::ImaginationScores {
+        ImaginationScores {
             imagined_db: whole(&self.imagined_db),
             ceiling_db: ceiling,
             floor_db: whole(&self.floor_db),
@@ -537,7 +557,6 @@ mod tests {
 
     #[test]
     fn imagination_scores_survive_the_bus_message() {
-        use crate::policy::imagination::ImaginationScores;
         let s = ImaginationScores {
             imagined_db: vec![20.0, 18.5],
             ceiling_db: vec![30.0, 29.0],

@@ -9,7 +9,7 @@ use toml::Spanned;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum Restart {
-    /// Start it again, up to `max_restarts` times.
+    /// Start it again, up to `max_restarts` times within `restart_window_s`.
     #[default]
     OnFailure,
     /// Stop the whole run.
@@ -18,6 +18,11 @@ pub enum Restart {
 
 fn default_max_restarts() -> u32 {
     3
+}
+
+/// The window `max_restarts` counts over, s.
+fn default_restart_window_s() -> f64 {
+    60.0
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -167,6 +172,8 @@ pub struct ArmSpec {
     pub restart: Restart,
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
+    #[serde(default = "default_restart_window_s")]
+    pub restart_window_s: f64,
 }
 
 fn default_max_step() -> f32 {
@@ -232,6 +239,8 @@ pub struct LeaderSpec {
     pub restart: Restart,
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
+    #[serde(default = "default_restart_window_s")]
+    pub restart_window_s: f64,
 }
 
 fn default_wave_period() -> f32 {
@@ -278,6 +287,8 @@ pub struct CameraSpec {
     pub restart: Restart,
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
+    #[serde(default = "default_restart_window_s")]
+    pub restart_window_s: f64,
 }
 
 fn default_width() -> u32 {
@@ -412,6 +423,8 @@ pub struct SimSpec {
     pub restart: Restart,
     #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
+    #[serde(default = "default_restart_window_s")]
+    pub restart_window_s: f64,
 }
 
 /// The sim's rendered camera.
@@ -459,6 +472,7 @@ pub struct RecorderSpec {
     pub crf: u32,
     pub restart: Restart,
     pub max_restarts: u32,
+    pub restart_window_s: f64,
 }
 
 impl Default for RecorderSpec {
@@ -472,8 +486,11 @@ impl Default for RecorderSpec {
             robot_type: None,
             preset: "ultrafast".into(),
             crf: 23,
-            restart: Restart::Never,
-            max_restarts: 0,
+            // The writer repairs what a killed recorder left and appends:
+            // a restarted recorder goes on with the next episode.
+            restart: Restart::OnFailure,
+            max_restarts: default_max_restarts(),
+            restart_window_s: default_restart_window_s(),
         }
     }
 }
@@ -490,7 +507,7 @@ pub struct RecordOptions {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicySpec {
-    /// Checkpoint directory (relative to the setup file); see [`crate::policy::checkpoint`].
+    /// Checkpoint directory (relative to the setup file); see `foresight_core::policy::checkpoint`.
     pub checkpoint: PathBuf,
     /// Start the run in policy mode instead of teleop.
     #[serde(default)]
@@ -519,6 +536,8 @@ pub struct PolicySpec {
     pub restart: Restart,
     #[serde(default)]
     pub max_restarts: u32,
+    #[serde(default = "default_restart_window_s")]
+    pub restart_window_s: f64,
 }
 
 fn default_imagine_hz() -> f64 {
@@ -527,10 +546,10 @@ fn default_imagine_hz() -> f64 {
 
 impl PolicySpec {
     /// How the node turns chunks into commands.
-    pub fn execution(&self) -> crate::policy::Execution {
+    pub fn execution(&self) -> crate::execution::Execution {
         match self.temporal_ensemble {
-            Some(k) => crate::policy::Execution::TemporalEnsemble { k },
-            None => crate::policy::Execution::OpenLoop { actions: self.execute_actions },
+            Some(k) => crate::execution::Execution::TemporalEnsemble { k },
+            None => crate::execution::Execution::OpenLoop { actions: self.execute_actions },
         }
     }
 
@@ -547,6 +566,7 @@ impl PolicySpec {
             tokenizer: None,
             restart: Restart::default(),
             max_restarts: 0,
+            restart_window_s: default_restart_window_s(),
         }
     }
 }

@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use foresight_core::setup::{NodeKind, Restart, Setup};
+use foresight_runtime::setup::{NodeKind, Restart, Setup};
 
 const GOOD: &str = r#"
 name = "bench"

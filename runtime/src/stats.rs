@@ -101,6 +101,17 @@ pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
+/// Linearly interpolated quantile of sorted values (NumPy's default, which
+/// LeRobot's dataset statistics use); 0 for none.
+pub fn interpolated_quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let pos = q * (sorted.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -118,6 +129,15 @@ mod tests {
         assert_eq!(t.observe(1, 3), 0);
         assert_eq!(t.drops(), 2);
         assert_eq!(t.publishers(), 2);
+    }
+
+    #[test]
+    fn quantiles_interpolate_between_ranks() {
+        let v = [1.0, 2.0, 4.0, 8.0];
+        assert_eq!(interpolated_quantile(&v, 0.0), 1.0);
+        assert_eq!(interpolated_quantile(&v, 0.5), 3.0);
+        assert_eq!(interpolated_quantile(&v, 1.0), 8.0);
+        assert_eq!(interpolated_quantile(&[], 0.5), 0.0);
     }
 
     #[test]

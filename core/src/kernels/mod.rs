@@ -1,0 +1,95 @@
+//! The CPU kernels the policy and the tokenizer run on, and the one place
+//! that decides, call by call, whether a fused kernel or candle's composed
+//! ops compute a result. Layers call the functions here and never ask.
+//!
+//! A fused kernel runs where its inputs are f32 on the CPU (with a BLAS
+//! library, for the ones that multiply) and no gradient is wanted: the
+//! gradient-free kernels have no backward pass, and in training the inputs
+//! track their op graph ([`Tensor::track_op`]), so the composed ops run
+//! there, with their gradients. The measurements behind each kernel are in
+//! its module's docs.
+
+pub mod attention;
+pub mod blas;
+pub mod conv;
+mod frame_norm;
+mod layer_norm;
+
+use candle_core::{Result, Tensor, D};
+
+pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, RowBias};
+pub use conv::conv2d;
+pub use frame_norm::frame_norm;
+pub use layer_norm::{layer_norm, residual_layer_norm};
+
+/// Whether no gradient flows through any of `ts`.
+pub(crate) fn gradient_free(ts: &[&Tensor]) -> bool {
+    ts.iter().all(|t| !t.track_op())
+}
+
+/// Softmax over the last dimension: candle's fused op where no gradient is
+/// wanted, its composed one (which has a backward pass) where one is.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if gradient_free(&[x]) {
+        candle_nn::ops::softmax_last_dim(x)
+    } else {
+        candle_nn::ops::softmax(x, D::Minus1)
+    }
+}
+
+/// Dropout with probability `p` (none at `p = 0`).
+pub fn dropout(x: &Tensor, p: f64) -> Result<Tensor> {
+    if p > 0.0 {
+        candle_nn::ops::dropout(x, p as f32)
+    } else {
+        Ok(x.clone())
+    }
+}
+
+/// Multi-head attention: `softmax(q·kᵀ / √d_head + mask) · v` per head, with
+/// `dropout` on the weights. `q` `[B, Lq, d]`; `k`, `v` `[B, Lk, d]`;
+/// `extra`: keys and values `[B|1, E, d]` that follow `k` and `v`; `mask`
+/// additive, `[B|1, 1, Lq, Lk + E]` or `[Lq, Lk + E]`. Returns `[B, Lq, d]`,
+/// the heads side by side. One pass per head ([`attention::attention`])
+/// where no gradient and no dropout are wanted; candle's ops otherwise.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    extra: Option<(&Tensor, &Tensor)>,
+    heads: usize,
+    mask: Option<&Tensor>,
+    dropout_p: f64,
+) -> Result<Tensor> {
+    let mut inputs = vec![q, k, v];
+    if let Some((ek, ev)) = extra {
+        inputs.extend([ek, ev]);
+    }
+    if dropout_p == 0.0 && gradient_free(&inputs) && attention::available(q) {
+        return attention::attention(q, k, v, extra, heads, mask);
+    }
+    let (k, v) = match extra {
+        None => (k.clone(), v.clone()),
+        Some((ek, ev)) => {
+            // `extra` may have batch 1: it is broadcast to `k`'s.
+            let cat = |a: &Tensor, e: &Tensor| {
+                let (batch, rows, d) = e.dims3()?;
+                let e = if batch == 1 { e.broadcast_as((a.dim(0)?, rows, d))? } else { e.clone() };
+                Tensor::cat(&[a, &e], 1)
+            };
+            (cat(k, ek)?, cat(v, ev)?)
+        }
+    };
+    let (b, l, d) = q.dims3()?;
+    let split = |x: &Tensor| {
+        let (b, l, d) = x.dims3()?;
+        x.reshape((b, l, heads, d / heads))?.transpose(1, 2)?.contiguous()
+    };
+    let scale = 1.0 / ((d / heads) as f64).sqrt();
+    let mut scores = matmul(&(split(q)? * scale)?, &split(&k)?.t()?)?;
+    if let Some(m) = mask {
+        scores = scores.broadcast_add(m)?;
+    }
+    let weights = dropout(&softmax_last_dim(&scores)?, dropout_p)?;
+    matmul(&weights, &split(&v)?)?.transpose(1, 2)?.reshape((b, l, d))
+}
