@@ -17,6 +17,12 @@
 #   ABLATION=1 nice scripts/train-sim-policy.sh   # the same without video prediction
 #   STAGES="record tokenizer" scripts/train-sim-policy.sh
 #   STAGES=ship scripts/train-sim-policy.sh       # then commit assets/
+#   FROM_SHIPPED=1 nice scripts/train-sim-policy.sh  # $WORK lost: go on from assets/
+#
+# FROM_SHIPPED=1 starts an empty $WORK from what was shipped: the shipped
+# tokenizer is copied (its optimiser state is not shipped, so it is not
+# trained further) and the policy warm-starts from the shipped weights and
+# step (`train --init`: fresh optimiser moments, the same schedule).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -53,8 +59,10 @@ if want record; then
     sed -e 's/^crf = .*/crf = 18/' -e 's/^name = "sim-transfer-cube-small"/name = "sim-policy-recording"/' \
       assets/setups/sim-transfer-cube-small.toml >"$WORK/record-setup.toml"
     log record "$EPISODES episodes"
+    # The run's own checks (stalls, tracking) can fail on a loaded machine
+    # without harm to the data; the dataset is verified next either way.
     "$bin" run --setup "$WORK/record-setup.toml" --headless --record "$data" --episodes "$EPISODES" \
-      --report "$WORK/record-report.json"
+      --report "$WORK/record-report.json" || log record "the run reported failures (see $WORK/record-report.json)"
   fi
   "$bin" dataset verify "$data"
   log record done "$("$bin" dataset info "$data" | awk "NR == 1")"
@@ -63,7 +71,14 @@ fi
 # 2. The tokenizer, on every episode's whole frames at the policy's size.
 tok=$WORK/tokenizer
 size=$(python3 -c "import json; c=json.load(open('$POLICY_CONFIG')); print(f\"{c['image_height']}x{c['image_width']}\")")
-if want tokenizer; then
+if want tokenizer && [ -n "${FROM_SHIPPED:-}" ] && [ ! -d "$tok" ]; then
+  mkdir -p "$tok"
+  cp assets/tokenizer/sim-cube/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tok/"
+  log tokenizer "copied the shipped one (step $(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])"))"
+fi
+if want tokenizer && [ -n "${FROM_SHIPPED:-}" ]; then
+  "$bin" tokenizer eval --checkpoint "$tok" --dataset "$data" --json | tee "$WORK/tokenizer-eval.json"
+elif want tokenizer; then
   resume=()
   [ -f "$tok/training.json" ] && resume=(--resume)
   done_steps=$(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])" 2>/dev/null || echo 0)
@@ -89,16 +104,42 @@ fi
 # 4. The policy, evaluated every EVAL_EVERY steps; the best checkpoint kept.
 ckpt=$WORK/$RUN
 best=$WORK/$RUN-best
+# The score: success rate, then the mean highest reward (how far episodes
+# got: 1 touched, 2 lifted, 3 both grippers, 4 transferred), so that early
+# rounds without a success still rank.
+score_of() {
+  python3 -c "
+import json
+t = json.load(open('$1'))['task']
+r = [e['max_reward'] for e in t['results']]
+print(f\"{t['success_rate']:.3f} {sum(r) / len(r):.3f}\")" 2>/dev/null || echo "0 0"
+}
 if want policy; then
+  if [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ] && [ ! -d "$best" ]; then
+    # The shipped checkpoint is the best so far, scored as a round is.
+    "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy assets/policy/sim-cube \
+      --episodes "$EVAL_EPISODES" --imagine-hz 0 --report "$WORK/$RUN-eval-shipped.json" >/dev/null 2>&1 || true
+    rm -rf "$best.tmp" && cp -rL assets/policy/sim-cube "$best.tmp" && rm -rf "$best.tmp/tokenizer"
+    score_of "$WORK/$RUN-eval-shipped.json" >"$best.tmp/score" && mv "$best.tmp" "$best"
+    log "$RUN" "shipped checkpoint: success, mean max reward: $(cat "$best/score")"
+  fi
   token_args=(--tokens "$tokens")
   [ -n "${ABLATION:-}" ] && token_args=()
   while :; do
     step=$(python3 -c "import json; print(json.load(open('$ckpt/training.json'))['step'])" 2>/dev/null || echo 0)
+    init=()
+    if [ "$step" -eq 0 ] && [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ]; then
+      init=(--init assets/policy/sim-cube)
+      step=$(python3 -c "import json; print(json.load(open('assets/policy/sim-cube/training.json'))['step'])")
+      log "$RUN" "warm start from assets/policy/sim-cube at step $step"
+    fi
     [ "$step" -ge "$POLICY_STEPS" ] && break
     next=$((step + EVAL_EVERY))
     [ "$next" -gt "$POLICY_STEPS" ] && next=$POLICY_STEPS
     # One learning-rate schedule over all POLICY_STEPS; each round stops at the next evaluation.
-    if [ "$step" -eq 0 ]; then
+    if [ ${#init[@]} -gt 0 ]; then
+      "$bin" train --dataset "$data" "${init[@]}" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
+    elif [ "$step" -eq 0 ]; then
       "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" \
         "${token_args[@]}"
     else
@@ -107,14 +148,7 @@ if want policy; then
     [ -z "${ABLATION:-}" ] && ln -sfn "$tok" "$ckpt/tokenizer"
     "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ckpt" --episodes "$EVAL_EPISODES" \
       --imagine-hz 0 --report "$WORK/$RUN-eval-$next.json" >/dev/null 2>&1 || true
-    # The score: success rate, then the mean highest reward (how far episodes
-    # got: 1 touched, 2 lifted, 3 both grippers, 4 transferred), so that early
-    # rounds without a success still rank.
-    score=$(python3 -c "
-import json
-t = json.load(open('$WORK/$RUN-eval-$next.json'))['task']
-r = [e['max_reward'] for e in t['results']]
-print(f\"{t['success_rate']:.3f} {sum(r) / len(r):.3f}\")" 2>/dev/null || echo "0 0")
+    score=$(score_of "$WORK/$RUN-eval-$next.json")
     best_score=$(cat "$best/score" 2>/dev/null || echo "-1 -1")
     log "$RUN" "step $next success, mean max reward: $score (best $best_score)"
     if python3 -c "import sys; sys.exit(0 if tuple(map(float, '$score'.split())) > tuple(map(float, '$best_score'.split())) else 1)"; then

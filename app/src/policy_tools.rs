@@ -39,6 +39,11 @@ pub struct TrainArgs {
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
+    /// Continue from this checkpoint's weights and step with fresh optimiser
+    /// moments, into --out: for a run whose checkpoint was lost but whose
+    /// result was kept (a shipped policy holds weights only).
+    #[arg(long, value_name = "CHECKPOINT", conflicts_with_all = ["resume", "config", "preset"])]
+    pub init: Option<PathBuf>,
     /// Video-token cache (from `foresight tokenizer encode`): one
     /// `episode_NNNNNN.safetensors` per episode. Without it the token loss is off.
     #[arg(long)]
@@ -260,14 +265,18 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let dev = device();
     let source = open_dataset(&args.dataset)?;
     foresight_data::video::preload()?;
-    let (trainer, episodes, data) = if args.resume {
-        let mut trainer = Trainer::resume(&args.out, &dev)?;
+    let (trainer, episodes, data) = if args.resume || args.init.is_some() {
+        let mut trainer = match &args.init {
+            Some(dir) => Trainer::warm_start(dir, &dev)?,
+            None => Trainer::resume(&args.out, &dev)?,
+        };
+        let from = args.init.as_deref().unwrap_or(&args.out);
         if let Some(n) = args.steps {
             trainer.config.train.steps = n;
         }
         let uses_tokens = trainer.config.train.token_loss_weight > 0.0;
         if uses_tokens && args.tokens.is_none() {
-            bail!("{}: this run predicts video tokens; resume it with --tokens DIR", args.out.display());
+            bail!("{}: this run predicts video tokens; continue it with --tokens DIR", from.display());
         }
         let mut config = trainer.config.clone();
         let tokens = if uses_tokens { args.tokens.as_deref() } else { None };

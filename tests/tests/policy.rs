@@ -62,6 +62,19 @@ fn a_trained_policy_predicts_resumes_and_drives_the_followers() {
     assert!(log.contains("steps 12→14 of 30"), "{log}");
     assert_eq!(read_json(&ckpt.join("training.json"))["step"], 14);
     assert_eq!(read_json(&ckpt.join("config.json"))["train"]["steps"], 30);
+    // A warm start (--init) goes on from the weights and the step, into a
+    // new directory, with optimiser moments of its own.
+    let warm = setup.file("warm");
+    let out = Command::new(bin())
+        .args(["train", "--dataset", setup.file("dataset").to_str().unwrap(), "--until", "16"])
+        .args(["--init", ckpt.to_str().unwrap(), "--out", warm.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("steps 14→16 of 30"), "{}", stderr(&out));
+    let state = read_json(&warm.join("training.json"));
+    assert_eq!((state["step"].as_u64(), state["main_steps"].as_u64()), (Some(16), Some(2)), "{state}");
+    assert_eq!(read_json(&ckpt.join("training.json"))["step"], 14, "the source is left as it was");
     // The checkpoint says what it learned from (a stand-in recording: no sim seeds).
     let data = read_json(&ckpt.join("training_data.json"));
     assert_eq!(

@@ -45,6 +45,10 @@ pub fn read_training_data(dir: &Path) -> Result<Option<TrainingData>, Checkpoint
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainingState {
     pub step: usize,
+    /// The main optimiser's own step count, which differs from `step` after
+    /// a warm start (absent in older checkpoints: equal to `step`).
+    #[serde(default)]
+    pub main_steps: Option<usize>,
     pub backbone_steps: usize,
     pub seed: u64,
     pub last_loss: Option<f64>,

@@ -109,6 +109,27 @@ impl Trainer {
     /// Continues from a checkpoint written by [`Trainer::save`]: weights,
     /// optimiser moments, step and sampling seed.
     pub fn resume(dir: &Path, device: &Device) -> std::result::Result<Self, CheckpointError> {
+        let (mut trainer, state) = Self::from_weights(dir, device)?;
+        let opt_path = dir.join(checkpoint::OPTIMIZER);
+        let moments = checkpoint::read_tensors(&opt_path, device)?;
+        let split = |prefix: &str| -> HashMap<String, Tensor> {
+            moments.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone()))).collect()
+        };
+        let file = |e: super::optim::StateError| CheckpointError::file(&opt_path, e);
+        trainer.main.load_state(&split("main."), state.main_steps.unwrap_or(state.step)).map_err(file)?;
+        trainer.backbone.load_state(&split("backbone."), state.backbone_steps).map_err(file)?;
+        Ok(trainer)
+    }
+
+    /// Continues a run whose optimiser moments are lost (a shipped checkpoint
+    /// keeps weights only): the checkpoint's weights, configuration,
+    /// statistics and step, so that one learning-rate schedule still spans
+    /// the run, with fresh moments (AdamW's bias correction starts over with them).
+    pub fn warm_start(dir: &Path, device: &Device) -> std::result::Result<Self, CheckpointError> {
+        Self::from_weights(dir, device).map(|(trainer, _)| trainer)
+    }
+
+    fn from_weights(dir: &Path, device: &Device) -> std::result::Result<(Self, TrainingState), CheckpointError> {
         let config = checkpoint::read_config(dir)?;
         let stats = checkpoint::read_stats(dir, &config)?;
         let state: TrainingState = checkpoint::read_json(&dir.join(checkpoint::TRAINING))?;
@@ -120,20 +141,13 @@ impl Trainer {
         let mut trainer = Trainer::new(config, stats, device, state.seed ^ state.step as u64).map_err(candle)?;
         for (name, var) in trainer.varmap.data().lock().unwrap().iter() {
             if let Some(t) = tensors.get(name) {
-                var.set(t).map_err(candle)?;
+                // A half-precision shipped checkpoint trains on in f32.
+                var.set(&t.to_dtype(DType::F32).map_err(candle)?).map_err(candle)?;
             }
         }
-        let opt_path = dir.join(checkpoint::OPTIMIZER);
-        let moments = checkpoint::read_tensors(&opt_path, device)?;
-        let split = |prefix: &str| -> HashMap<String, Tensor> {
-            moments.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_string(), v.clone()))).collect()
-        };
-        let file = |e: super::optim::StateError| CheckpointError::file(&opt_path, e);
-        trainer.main.load_state(&split("main."), state.step).map_err(file)?;
-        trainer.backbone.load_state(&split("backbone."), state.backbone_steps).map_err(file)?;
         trainer.step = state.step;
         trainer.seed = state.seed;
-        Ok(trainer)
+        Ok((trainer, state))
     }
 
     pub fn device(&self) -> &Device {
@@ -266,7 +280,13 @@ impl Trainer {
             moments.extend(opt.state().into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
         }
         checkpoint::write_tensors(&moments, &dir.join(checkpoint::OPTIMIZER))?;
-        let state = TrainingState { step: self.step, backbone_steps: self.backbone.steps, seed: self.seed, last_loss };
+        let state = TrainingState {
+            step: self.step,
+            main_steps: Some(self.main.steps),
+            backbone_steps: self.backbone.steps,
+            seed: self.seed,
+            last_loss,
+        };
         checkpoint::write_json(&state, &dir.join(checkpoint::TRAINING))
     }
 
