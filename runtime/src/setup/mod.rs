@@ -231,60 +231,32 @@ impl Setup {
     /// Every process the launcher starts, in start order (cameras and arms
     /// before the leaders that drive them).
     pub fn nodes(&self) -> Vec<NodeSpec> {
+        let node = |name: &str, kind, restart, max_restarts, restart_window_s| NodeSpec {
+            name: name.to_string(),
+            kind,
+            restart,
+            max_restarts,
+            restart_window_s,
+        };
         let mut v = Vec::new();
         for c in &self.camera {
-            v.push(NodeSpec {
-                name: c.name.get_ref().clone(),
-                kind: NodeKind::Camera,
-                restart: c.restart,
-                max_restarts: c.max_restarts,
-                restart_window_s: c.restart_window_s,
-            });
+            v.push(node(c.name.get_ref(), NodeKind::Camera, c.restart, c.max_restarts, c.restart_window_s));
         }
         for a in &self.arm {
-            v.push(NodeSpec {
-                name: a.name.get_ref().clone(),
-                kind: NodeKind::Arm,
-                restart: a.restart,
-                max_restarts: a.max_restarts,
-                restart_window_s: a.restart_window_s,
-            });
+            v.push(node(a.name.get_ref(), NodeKind::Arm, a.restart, a.max_restarts, a.restart_window_s));
         }
-        if let Some(sim) = &self.sim {
-            v.push(NodeSpec {
-                name: sim.name.get_ref().clone(),
-                kind: NodeKind::Sim,
-                restart: sim.restart,
-                max_restarts: sim.max_restarts,
-                restart_window_s: sim.restart_window_s,
-            });
+        if let Some(s) = &self.sim {
+            v.push(node(s.name.get_ref(), NodeKind::Sim, s.restart, s.max_restarts, s.restart_window_s));
         }
         for l in &self.leader {
-            v.push(NodeSpec {
-                name: l.name.get_ref().clone(),
-                kind: NodeKind::Leader,
-                restart: l.restart,
-                max_restarts: l.max_restarts,
-                restart_window_s: l.restart_window_s,
-            });
+            v.push(node(l.name.get_ref(), NodeKind::Leader, l.restart, l.max_restarts, l.restart_window_s));
         }
         if let Some(p) = &self.policy {
-            v.push(NodeSpec {
-                name: "policy".into(),
-                kind: NodeKind::Policy,
-                restart: p.restart,
-                max_restarts: p.max_restarts,
-                restart_window_s: p.restart_window_s,
-            });
+            v.push(node("policy", NodeKind::Policy, p.restart, p.max_restarts, p.restart_window_s));
         }
         if self.record.is_some() {
-            v.push(NodeSpec {
-                name: "recorder".into(),
-                kind: NodeKind::Recorder,
-                restart: self.recorder.restart,
-                max_restarts: self.recorder.max_restarts,
-                restart_window_s: self.recorder.restart_window_s,
-            });
+            let r = &self.recorder;
+            v.push(node("recorder", NodeKind::Recorder, r.restart, r.max_restarts, r.restart_window_s));
         }
         v
     }
