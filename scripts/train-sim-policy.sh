@@ -71,23 +71,24 @@ fi
 # 2. The tokenizer, on every episode's whole frames at the policy's size.
 tok=$WORK/tokenizer
 size=$(python3 -c "import json; c=json.load(open('$POLICY_CONFIG')); print(f\"{c['image_height']}x{c['image_width']}\")")
-if want tokenizer && [ -n "${FROM_SHIPPED:-}" ] && [ ! -d "$tok" ]; then
-  mkdir -p "$tok"
-  cp assets/tokenizer/sim-cube/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tok/"
-  log tokenizer "copied the shipped one (step $(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])"))"
-fi
-if want tokenizer && [ -n "${FROM_SHIPPED:-}" ]; then
-  "$bin" tokenizer eval --checkpoint "$tok" --dataset "$data" --json | tee "$WORK/tokenizer-eval.json"
-elif want tokenizer; then
-  resume=()
-  [ -f "$tok/training.json" ] && resume=(--resume)
-  done_steps=$(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])" 2>/dev/null || echo 0)
-  if [ "$done_steps" -lt "$TOKENIZER_STEPS" ]; then
-    log tokenizer "from step $done_steps to $TOKENIZER_STEPS"
-    # Whole frames at the policy's size, clips of 9, moving pixels weighted 11×.
-    "$bin" tokenizer train --dataset "$data" --config "$TOKENIZER_CONFIG" --out "$tok" --steps "$TOKENIZER_STEPS" \
-      --frame-size "$size" --crop "$size" --batch-size 2 --lr 2e-3 --moving-weight 10 \
-      --held-out 1 --checkpoint-every 250 "${resume[@]}"
+if want tokenizer; then
+  if [ -n "${FROM_SHIPPED:-}" ]; then
+    if [ ! -d "$tok" ]; then
+      mkdir -p "$tok"
+      cp assets/tokenizer/sim-cube/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tok/"
+      log tokenizer "copied the shipped one (step $(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])"))"
+    fi
+  else
+    resume=()
+    [ -f "$tok/training.json" ] && resume=(--resume)
+    done_steps=$(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])" 2>/dev/null || echo 0)
+    if [ "$done_steps" -lt "$TOKENIZER_STEPS" ]; then
+      log tokenizer "from step $done_steps to $TOKENIZER_STEPS"
+      # Whole frames at the policy's size, clips of 9, moving pixels weighted 11×.
+      "$bin" tokenizer train --dataset "$data" --config "$TOKENIZER_CONFIG" --out "$tok" --steps "$TOKENIZER_STEPS" \
+        --frame-size "$size" --crop "$size" --batch-size 2 --lr 2e-3 --moving-weight 10 \
+        --held-out 1 --checkpoint-every 250 "${resume[@]}"
+    fi
   fi
   "$bin" tokenizer eval --checkpoint "$tok" --dataset "$data" --json | tee "$WORK/tokenizer-eval.json"
   log tokenizer done "$(cat "$WORK/tokenizer-eval.json")"

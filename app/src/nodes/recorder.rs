@@ -318,49 +318,40 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
                     continue;
                 }
                 let ending = over || matches!(cmd, Some(recorder_command::NEXT) | Some(recorder_command::STOP));
-                if ending && ep.is_empty() {
-                    // Nothing recorded (stopped at once): nothing to save.
-                    stop_after |= cmd == Some(recorder_command::STOP);
+                let discarding =
+                    !ending && matches!(cmd, Some(recorder_command::RERECORD) | Some(recorder_command::DISCARD));
+                if ending || discarding {
+                    stop_after |=
+                        cmd == Some(if discarding { recorder_command::DISCARD } else { recorder_command::STOP });
                     let Phase::Recording { ep, .. } = std::mem::replace(
                         &mut phase,
                         Phase::Resetting { until: Instant::now() + Duration::from_secs_f64(r.reset_s) },
                     ) else {
                         unreachable!()
                     };
-                    tracing::info!("episode {} stopped before its first frame: discarded, not saved", ep.index);
-                    writer.lock().expect("writer").discard(*ep)?;
-                } else if ending {
-                    stop_after |= cmd == Some(recorder_command::STOP);
-                    let Phase::Recording { ep, .. } = std::mem::replace(
-                        &mut phase,
-                        Phase::Resetting { until: Instant::now() + Duration::from_secs_f64(r.reset_s) },
-                    ) else {
-                        unreachable!()
-                    };
-                    if let Some(prev) = saving.take() {
-                        // Saves go in order; the previous one is long done by now.
-                        if let Err(e) = prev.join().expect("save thread") {
-                            failed = Some(format!("{e:#}"));
-                            continue;
+                    if discarding || ep.is_empty() {
+                        match discarding {
+                            true => tracing::info!("episode {} discarded", ep.index),
+                            // Nothing recorded (stopped at once): nothing to save.
+                            false => tracing::info!("episode {} stopped before its first frame: discarded", ep.index),
                         }
-                        saved += 1;
+                        writer.lock().expect("writer").discard(*ep)?;
+                    } else {
+                        if let Some(prev) = saving.take() {
+                            // Saves go in order; the previous one is long done by now.
+                            if let Err(e) = prev.join().expect("save thread") {
+                                failed = Some(format!("{e:#}"));
+                                continue;
+                            }
+                            saved += 1;
+                        }
+                        tracing::info!("episode {} stopped after {} frames; saving", ep.index, ep.len());
+                        let w = writer.clone();
+                        saving = Some(std::thread::spawn(move || {
+                            let finished = ep.finish()?;
+                            Ok(w.lock().expect("writer").commit(finished)?)
+                        }));
                     }
-                    tracing::info!("episode {} stopped after {} frames; saving", ep.index, ep.len());
-                    let w = writer.clone();
-                    saving = Some(std::thread::spawn(move || {
-                        let finished = ep.finish()?;
-                        Ok(w.lock().expect("writer").commit(finished)?)
-                    }));
-                } else if matches!(cmd, Some(recorder_command::RERECORD) | Some(recorder_command::DISCARD)) {
-                    let Phase::Recording { ep, .. } = std::mem::replace(
-                        &mut phase,
-                        Phase::Resetting { until: Instant::now() + Duration::from_secs_f64(r.reset_s) },
-                    ) else {
-                        unreachable!()
-                    };
-                    tracing::info!("episode {} discarded", ep.index);
-                    writer.lock().expect("writer").discard(*ep)?;
-                    stop_after |= cmd == Some(recorder_command::DISCARD);
                 }
             }
             Phase::Done => {
