@@ -6,11 +6,11 @@ use std::path::Path;
 
 use anyhow::Context;
 use candle_core::Tensor;
-use foresight_core::policy::train::{resize_rgb, shifted_chw};
+use foresight_core::policy::preprocess::{resize_rgb, shifted_chw};
 use foresight_core::policy::{Noise, Observation, Policy};
 use foresight_core::tokenizer::imagine::{check_compatible, current_codes, imagined_frames};
+use foresight_core::tokenizer::metrics::psnr_from_mse;
 use foresight_core::tokenizer::patching::{frames_to_tensor, tensor_to_frames};
-use foresight_core::tokenizer::train::psnr_from_mse;
 use foresight_data::Episode;
 
 use crate::rrd::RrdLog;

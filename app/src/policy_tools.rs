@@ -8,7 +8,8 @@ use anyhow::{bail, Context};
 use candle_core::{DType, Tensor};
 use clap::{Args, Subcommand};
 use foresight_core::policy::checkpoint::{self, TrainingData};
-use foresight_core::policy::train::{resize_rgb, EpisodeTokens, Trainer, TrainingEpisode};
+use foresight_core::policy::preprocess::resize_rgb;
+use foresight_core::policy::train::{EpisodeTokens, Trainer, TrainingEpisode};
 use foresight_core::policy::{Noise, NormStats, Observation, Policy, PolicyConfig};
 use foresight_data::EpisodeSource;
 

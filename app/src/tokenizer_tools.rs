@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand};
-use foresight_core::policy::train::resize_rgb;
+use foresight_core::policy::preprocess::resize_rgb;
 use foresight_core::policy::PolicyConfig;
 use foresight_core::tokenizer::checkpoint::{self as tok_checkpoint, EvalReport};
 use foresight_core::tokenizer::imagine::{check_compatible, future_tokens};

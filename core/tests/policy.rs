@@ -103,11 +103,10 @@ fn the_frozen_inference_path_matches_the_plain_one() {
                 let t = var.as_tensor();
                 var.set(&(t + pattern(t.dims(), i as f32, 0.2)).unwrap()).unwrap();
             }
-            let mut frozen = plain.clone();
-            frozen.freeze().unwrap();
+            let frozen = plain.clone().freeze().unwrap();
             let obs = observation(&c, 2, 0.3);
             let encoded = plain.encode(&obs.images, &obs.qpos, false).unwrap();
-            let frozen_encoded = frozen.encode(&obs.images, &obs.qpos, false).unwrap();
+            let frozen_encoded = frozen.encode(&obs.images, &obs.qpos).unwrap();
             let mut diffs = vec![("memory", relative_diff(&encoded.memory, &frozen_encoded.memory))];
             for (a, b) in encoded.cross.iter().zip(&frozen_encoded.cross) {
                 diffs.push(("memory keys", relative_diff(&a.k, &b.k)));
@@ -119,7 +118,7 @@ fn the_frozen_inference_path_matches_the_plain_one() {
             for tokens in [None, Some(&video)] {
                 let m = masks::additive(&c, tokens.is_some(), None, &dev).unwrap();
                 let a = plain.denoise(&encoded, &step, &actions, tokens, m.as_ref(), false).unwrap();
-                let b = frozen.denoise(&frozen_encoded, &step, &actions, tokens, m.as_ref(), false).unwrap();
+                let b = frozen.denoise(&frozen_encoded, &step, &actions, tokens, m.as_ref()).unwrap();
                 diffs.push(("actions", relative_diff(&a.actions, &b.actions)));
                 if let (Some(x), Some(y)) = (&a.tokens, &b.tokens) {
                     diffs.push(("tokens", relative_diff(x, y)));

@@ -2,7 +2,7 @@
 //! affine are buffers, eps 1e-5), up to layer4. Names follow torchvision
 //! under `model.backbones.0.0.body`.
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, ModuleT, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
@@ -13,11 +13,17 @@ pub fn is_frozen(name: &str) -> bool {
     name.contains(".body.") && (name.contains(".bn") || name.contains("downsample.1"))
 }
 
+/// A convolution of the backbone: trainable ([`ConvBn`]) or folded for
+/// inference ([`FoldedConv`]).
+pub trait Conv {
+    /// The convolution (and its BatchNorm), then ReLU when `relu`.
+    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor>;
+}
+
 /// A bias-free convolution followed by frozen BatchNorm, folded into one
-/// convolution at every forward so the convolution weight still trains
-/// (once, at [`ResNet18::freeze`], for inference).
+/// convolution at every forward so the convolution weight still trains.
 #[derive(Debug, Clone)]
-struct ConvBn {
+pub struct ConvBn {
     weight: Tensor,
     gamma: Tensor,
     beta: Tensor,
@@ -25,8 +31,15 @@ struct ConvBn {
     var: Tensor,
     stride: usize,
     padding: usize,
-    /// The folded kernel and bias, once the weights no longer change.
-    folded: Option<(Tensor, Tensor)>,
+}
+
+/// A [`ConvBn`] folded once: the kernel scaled by the BatchNorm, and its bias.
+#[derive(Debug, Clone)]
+pub struct FoldedConv {
+    weight: Tensor,
+    bias: Tensor,
+    stride: usize,
+    padding: usize,
 }
 
 impl ConvBn {
@@ -38,35 +51,38 @@ impl ConvBn {
         let beta = bn.get_with_hints(c_out, "bias", Init::Const(0.0))?;
         let mean = bn.get_with_hints(c_out, "running_mean", Init::Const(0.0))?;
         let var = bn.get_with_hints(c_out, "running_var", Init::Const(1.0))?;
-        Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2, folded: None })
+        Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2 })
     }
 
-    /// The convolution and the BatchNorm, then ReLU when `relu`.
-    /// The convolution kernel scaled by the BatchNorm, and its bias.
-    fn fold(&self) -> Result<(Tensor, Tensor)> {
+    fn fold(&self) -> Result<FoldedConv> {
         // Detached: the statistics are constants, as in DETR.
         let scale = (self.gamma.detach() * (self.var.detach() + BN_EPS)?.sqrt()?.recip()?)?;
-        let shift = (self.beta.detach() - (self.mean.detach() * &scale)?)?;
-        Ok((self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?, shift))
+        let bias = (self.beta.detach() - (self.mean.detach() * &scale)?)?;
+        let weight = self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
+        Ok(FoldedConv { weight, bias, stride: self.stride, padding: self.padding })
     }
+}
 
+impl Conv for ConvBn {
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        let (w, shift) = match &self.folded {
-            Some((w, shift)) => (w.clone(), shift.clone()),
-            None => self.fold()?,
-        };
-        crate::kernels::conv2d(x, &w, Some(&shift), relu, self.padding, self.stride)
+        self.fold()?.forward(x, relu)
+    }
+}
+
+impl Conv for FoldedConv {
+    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        crate::kernels::conv2d(x, &self.weight, Some(&self.bias), relu, self.padding, self.stride)
     }
 }
 
 #[derive(Debug, Clone)]
-struct BasicBlock {
-    conv1: ConvBn,
-    conv2: ConvBn,
-    downsample: Option<ConvBn>,
+pub struct BasicBlock<C> {
+    conv1: C,
+    conv2: C,
+    downsample: Option<C>,
 }
 
-impl BasicBlock {
+impl BasicBlock<ConvBn> {
     fn new(c_in: usize, c_out: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
         let conv1 = ConvBn::new(c_in, c_out, 3, stride, vb.pp("conv1"), vb.pp("bn1"))?;
         let conv2 = ConvBn::new(c_out, c_out, 3, 1, vb.pp("conv2"), vb.pp("bn2"))?;
@@ -78,6 +94,16 @@ impl BasicBlock {
         Ok(Self { conv1, conv2, downsample })
     }
 
+    fn fold(&self) -> Result<BasicBlock<FoldedConv>> {
+        Ok(BasicBlock {
+            conv1: self.conv1.fold()?,
+            conv2: self.conv2.fold()?,
+            downsample: self.downsample.as_ref().map(ConvBn::fold).transpose()?,
+        })
+    }
+}
+
+impl<C: Conv> BasicBlock<C> {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.conv2.forward(&self.conv1.forward(x, true)?, false)?;
         let skip = match &self.downsample {
@@ -90,10 +116,14 @@ impl BasicBlock {
 
 /// ResNet-18 body: `[B, 3, H, W]` (ImageNet-normalised) → `[B, 8·width, H/32, W/32]`.
 #[derive(Debug, Clone)]
-pub struct ResNet18 {
-    stem: ConvBn,
-    layers: Vec<Vec<BasicBlock>>,
+pub struct ResNet18<C = ConvBn> {
+    stem: C,
+    layers: Vec<Vec<BasicBlock<C>>>,
 }
+
+/// The backbone for inference: every BatchNorm folded into its convolution
+/// once (11 M weights that were scaled again at every encode).
+pub type FrozenResNet18 = ResNet18<FoldedConv>;
 
 impl ResNet18 {
     pub fn new(width: usize, vb: VarBuilder) -> Result<Self> {
@@ -112,18 +142,15 @@ impl ResNet18 {
         Ok(Self { stem, layers })
     }
 
-    /// Folds every BatchNorm into its convolution once (11 M weights that
-    /// were scaled again at every encode). For weights that no longer change.
-    pub fn freeze(&mut self) -> Result<()> {
-        let blocks = self.layers.iter_mut().flatten();
-        let convs = blocks.flat_map(|b| [Some(&mut b.conv1), Some(&mut b.conv2), b.downsample.as_mut()]).flatten();
-        for conv in std::iter::once(&mut self.stem).chain(convs) {
-            conv.folded = Some(conv.fold()?);
-        }
-        Ok(())
+    /// For weights that no longer change.
+    pub fn freeze(&self) -> Result<FrozenResNet18> {
+        let layers = self.layers.iter().map(|l| l.iter().map(BasicBlock::fold).collect()).collect::<Result<_>>()?;
+        Ok(ResNet18 { stem: self.stem.fold()?, layers })
     }
+}
 
-    pub fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+impl<C: Conv> ResNet18<C> {
+    fn body(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let x = self.stem.forward(x, true)?;
         let mut x = max_pool_3x3_stride_2(&x, train)?;
         for layer in &self.layers {
@@ -132,6 +159,18 @@ impl ResNet18 {
             }
         }
         Ok(x)
+    }
+}
+
+impl ModuleT for ResNet18 {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.body(x, train)
+    }
+}
+
+impl Module for FrozenResNet18 {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.body(x, false)
     }
 }
 

@@ -10,7 +10,7 @@ use super::checkpoint::{self, CheckpointError};
 use super::config::{AttentionMask, PolicyConfig};
 use super::diffusion::{Ddim, NoiseSchedule};
 use super::masks;
-use super::model::{EncodedObservation, ImaginationModel, StepToken};
+use super::model::{EncodedObservation, FrozenModel, ImaginationModel, StepToken};
 use super::stats::NormStats;
 
 /// A batch of observations: `images` `[B, cameras, 3, H, W]` in [0, 1],
@@ -41,15 +41,15 @@ pub struct Prediction {
 pub struct Policy {
     pub config: PolicyConfig,
     pub stats: NormStats,
-    pub model: ImaginationModel,
+    pub model: FrozenModel,
     ddim: Ddim,
     /// The step token of each of the sampler's timesteps, in their order.
     step_tokens: Vec<StepToken>,
 }
 
 impl Policy {
-    pub fn new(mut model: ImaginationModel, stats: NormStats) -> Result<Self> {
-        model.freeze()?;
+    pub fn new(model: ImaginationModel, stats: NormStats) -> Result<Self> {
+        let model = model.freeze()?;
         let config = model.config.clone();
         let schedule = NoiseSchedule::squaredcos_cap_v2(config.diffusion.train_steps);
         let ddim = Ddim::new(schedule, config.diffusion.inference_steps);
@@ -78,7 +78,7 @@ impl Policy {
     }
 
     pub fn encode(&self, obs: &Observation) -> Result<EncodedObservation> {
-        self.model.encode(&obs.images, &self.normalized_qpos(&obs.qpos)?, false)
+        self.model.encode(&obs.images, &self.normalized_qpos(&obs.qpos)?)
     }
 
     fn initial(&self, given: Option<&Tensor>, shape: &[usize]) -> Result<Tensor> {
@@ -115,7 +115,7 @@ impl Policy {
                     &fresh
                 }
             };
-            let out = self.model.denoise(memory, step, &actions, tokens.as_ref(), mask.as_ref(), false)?;
+            let out = self.model.denoise(memory, step, &actions, tokens.as_ref(), mask.as_ref())?;
             actions = self.ddim.step(&out.actions, &actions, t)?;
             if let (Some(x), Some(x0)) = (tokens.as_ref(), out.tokens.as_ref()) {
                 tokens = Some(self.ddim.step(x0, x, t)?);

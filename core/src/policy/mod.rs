@@ -14,6 +14,7 @@ pub mod model;
 pub mod nn;
 pub mod optim;
 pub mod positions;
+pub mod preprocess;
 pub mod stats;
 pub mod train;
 pub mod transformer;

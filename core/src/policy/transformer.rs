@@ -1,14 +1,14 @@
 //! DETR's post-norm transformer layers, batch-first (`[B, L, d]`).
 //! Attention weights use PyTorch's packed `in_proj_weight` (q; k; v).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::nn::{dropout, linear, LayerNorm, Linear};
 use crate::kernels::{self, blas};
 
 mod frozen;
-use frozen::{FrozenCrossAttention, FrozenFeedForward, FrozenSelfAttention};
+pub use frozen::{FrozenDecoderLayer, FrozenEncoderLayer};
 
 #[derive(Debug, Clone)]
 pub struct MultiHeadAttention {
@@ -112,8 +112,10 @@ impl FeedForward {
     fn new(d: usize, ff: usize, dropout: f64, vb: &VarBuilder) -> Result<Self> {
         Ok(Self { linear1: linear(d, ff, vb.pp("linear1"))?, linear2: linear(ff, d, vb.pp("linear2"))?, dropout })
     }
+}
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+impl ModuleT for FeedForward {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let h = dropout(&self.linear1.forward_relu(x)?, self.dropout, train)?;
         self.linear2.forward(&h)
     }
@@ -127,7 +129,6 @@ pub struct EncoderLayer {
     norm1: LayerNorm,
     norm2: LayerNorm,
     dropout: f64,
-    frozen: Option<(FrozenSelfAttention, FrozenFeedForward)>,
 }
 
 impl EncoderLayer {
@@ -138,31 +139,15 @@ impl EncoderLayer {
             norm1: LayerNorm::new(d, vb.pp("norm1"))?,
             norm2: LayerNorm::new(d, vb.pp("norm2"))?,
             dropout,
-            frozen: None,
         })
     }
 
-    /// Prepares the inference path for inputs at positions `pos` `[L, d]`
-    /// (see [`DecoderLayer::freeze`]).
-    pub fn freeze(&mut self, pos: &Tensor) -> Result<()> {
-        let attention = FrozenSelfAttention::new(&self.self_attn, std::slice::from_ref(pos))?;
-        if let (Some(a), Some(f)) = (attention, FrozenFeedForward::new(&self.ff)?) {
-            self.frozen = Some((a, f));
-        }
-        Ok(())
-    }
-
-    pub fn forward(&self, x: &Tensor, pos: &Tensor, train: bool) -> Result<Tensor> {
-        if let (false, Some((a, f))) = (train, &self.frozen) {
-            if a.fits(x.dim(1)?) {
-                let x = self.norm1.forward_residual(x, &a.forward(&self.self_attn, x, None)?)?;
-                return self.norm2.forward_residual(&x, &f.forward(&self.ff, &x)?);
-            }
-        }
+    /// `x` `[B, L, d]` at positions `pos` `[1|B, L, d]`; dropout when `train`.
+    pub fn forward_t(&self, x: &Tensor, pos: &Tensor, train: bool) -> Result<Tensor> {
         let qk = x.broadcast_add(pos)?;
         let a = self.self_attn.self_attend(&qk, x, None, train)?;
         let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)?)?)?;
-        let f = self.ff.forward(&x, train)?;
+        let f = self.ff.forward_t(&x, train)?;
         self.norm2.forward(&(&x + dropout(&f, self.dropout, train)?)?)
     }
 }
@@ -173,20 +158,12 @@ impl EncoderLayer {
 #[derive(Debug, Clone)]
 pub struct DecoderLayer {
     self_attn: MultiHeadAttention,
-    pub cross_attn: MultiHeadAttention,
+    cross_attn: MultiHeadAttention,
     ff: FeedForward,
     norm1: LayerNorm,
     norm2: LayerNorm,
     norm3: LayerNorm,
     dropout: f64,
-    frozen: Option<FrozenDecoderLayer>,
-}
-
-#[derive(Debug, Clone)]
-struct FrozenDecoderLayer {
-    self_attn: FrozenSelfAttention,
-    cross_attn: FrozenCrossAttention,
-    ff: FrozenFeedForward,
 }
 
 impl DecoderLayer {
@@ -199,61 +176,23 @@ impl DecoderLayer {
             norm2: LayerNorm::new(d, vb.pp("norm2"))?,
             norm3: LayerNorm::new(d, vb.pp("norm3"))?,
             dropout,
-            frozen: None,
         })
-    }
-
-    /// Prepares the inference path for queries at each of `query_sets` and
-    /// a memory at each of `memory_sets` (`[L, d]` positions, told apart by
-    /// their length L). Nothing changes where [`crate::kernels::blas::PackedWeight`]
-    /// cannot run. The weights must not change after.
-    pub fn freeze(&mut self, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<()> {
-        let parts = (
-            FrozenSelfAttention::new(&self.self_attn, query_sets)?,
-            FrozenCrossAttention::new(&self.cross_attn, query_sets, memory_sets)?,
-            FrozenFeedForward::new(&self.ff)?,
-        );
-        if let (Some(self_attn), Some(cross_attn), Some(ff)) = parts {
-            self.frozen = Some(FrozenDecoderLayer { self_attn, cross_attn, ff });
-        }
-        Ok(())
     }
 
     /// The cross-attention keys and values of `memory` `[B, L, d]`;
     /// `with_pos` is `memory` plus its positions.
     pub fn memory_key_values(&self, memory: &Tensor, with_pos: &Tensor) -> Result<KeyValues> {
-        if let Some(f) = &self.frozen {
-            if let Some(kv) = f.cross_attn.memory(&self.cross_attn, memory)? {
-                return Ok(kv);
-            }
-        }
         self.cross_attn.key_values(with_pos, memory)
     }
 
-    /// The frozen layer's pass for `tgt` `[B, L, d]`, if it was frozen for L queries.
-    fn forward_frozen(
-        &self,
-        tgt: &Tensor,
-        memory: &KeyValues,
-        step: &KeyValues,
-        mask: Option<&Tensor>,
-    ) -> Result<Option<Tensor>> {
-        let Some(f) = &self.frozen else { return Ok(None) };
-        let l = tgt.dim(1)?;
-        if !f.self_attn.fits(l) || !f.cross_attn.fits(l) {
-            return Ok(None);
-        }
-        let a = f.self_attn.forward(&self.self_attn, tgt, mask)?;
-        let tgt = self.norm1.forward_residual(tgt, &a)?;
-        let c = f.cross_attn.forward(&self.cross_attn, &tgt, memory, step)?;
-        let tgt = self.norm2.forward_residual(&tgt, &c)?;
-        let y = f.ff.forward(&self.ff, &tgt)?;
-        Ok(Some(self.norm3.forward_residual(&tgt, &y)?))
+    /// The diffusion-step token's: `time` as its value, `time_key` (with its position) as its key.
+    pub fn step_key_values(&self, time: &Tensor, time_key: &Tensor) -> Result<KeyValues> {
+        self.cross_attn.key_values(time_key, time)
     }
 
     /// `memory`: the observation's cross-attention keys and values, then
-    /// `step`'s (the diffusion-step token).
-    pub fn forward(
+    /// `step`'s (the diffusion-step token); dropout when `train`.
+    pub fn forward_t(
         &self,
         tgt: &Tensor,
         query_pos: &Tensor,
@@ -262,17 +201,12 @@ impl DecoderLayer {
         mask: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
-        if !train {
-            if let Some(out) = self.forward_frozen(tgt, memory, step, mask)? {
-                return Ok(out);
-            }
-        }
         let qk = tgt.broadcast_add(query_pos)?;
         let a = self.self_attn.self_attend(&qk, tgt, mask, train)?;
         let tgt = self.norm1.forward(&(tgt + dropout(&a, self.dropout, train)?)?)?;
         let c = self.cross_attn.attend(&tgt.broadcast_add(query_pos)?, memory, Some(step), None, train)?;
         let tgt = self.norm2.forward(&(&tgt + dropout(&c, self.dropout, train)?)?)?;
-        let f = self.ff.forward(&tgt, train)?;
+        let f = self.ff.forward_t(&tgt, train)?;
         self.norm3.forward(&(&tgt + dropout(&f, self.dropout, train)?)?)
     }
 }

@@ -101,6 +101,12 @@ pub fn mean_frame<'a>(frames: impl IntoIterator<Item = &'a [u8]>) -> Option<Vec<
     (n > 0).then(|| sum.iter().map(|s| (s / n as f64).round() as u8).collect())
 }
 
+/// PSNR of images in [-1, 1], on the usual [0, 1] scale.
+pub fn psnr_from_mse(mse_pm1: f64) -> f64 {
+    let mse01 = (mse_pm1 / 4.0).max(1e-12);
+    -10.0 * mse01.log10()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -238,7 +238,7 @@ impl TokenizerTrainer {
         let grads = loss.backward()?;
         self.opt.step(&grads)?;
         self.step += 1;
-        Ok((loss.to_scalar::<f32>()?, psnr_from_mse(mse.to_scalar::<f32>()? as f64)))
+        Ok((loss.to_scalar::<f32>()?, metrics::psnr_from_mse(mse.to_scalar::<f32>()? as f64)))
     }
 
     pub fn weights(&self) -> HashMap<String, Tensor> {
@@ -268,12 +268,6 @@ fn crop(frame: &[u8], width: usize, y: usize, x: usize, h: usize, w: usize) -> V
         out.extend_from_slice(&frame[(row * width + x) * 3..(row * width + x + w) * 3]);
     }
     out
-}
-
-/// PSNR of images in [-1, 1], on the usual [0, 1] scale.
-pub fn psnr_from_mse(mse_pm1: f64) -> f64 {
-    let mse01 = (mse_pm1 / 4.0).max(1e-12);
-    -10.0 * mse01.log10()
 }
 
 /// The frame indices of a clip starting at `start`, clamped at the end, and
@@ -355,8 +349,8 @@ pub fn evaluate(
     }
     let scored = originals.iter().filter(|w| w.len() == mean_rgb.len()).count().max(1);
     Ok(EvalReport {
-        psnr_db: psnr_from_mse(sq_err / count as f64),
-        baseline_psnr_db: psnr_from_mse(base_mse),
+        psnr_db: metrics::psnr_from_mse(sq_err / count as f64),
+        baseline_psnr_db: metrics::psnr_from_mse(base_mse),
         frames: frames_total,
         moving_psnr_db: recon_score.moving_psnr_db(),
         baseline_moving_psnr_db: mean_score.moving_psnr_db(),

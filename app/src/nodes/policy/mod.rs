@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
-use foresight_core::policy::train::{resize_rgb, shifted_chw};
+use foresight_core::policy::preprocess::{resize_rgb, shifted_chw};
 use foresight_core::policy::{Noise, Observation, Policy};
 use foresight_core::seeded;
 use foresight_core::tokenizer::imagine::{check_compatible, current_codes, imagined_frames};

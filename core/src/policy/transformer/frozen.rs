@@ -1,5 +1,5 @@
-//! The inference path of layers whose weights no longer change
-//! ([`super::EncoderLayer::freeze`], [`super::DecoderLayer::freeze`]).
+//! The transformer layers for inference, once their weights no longer
+//! change ([`EncoderLayer::freeze`], [`DecoderLayer::freeze`]).
 //!
 //! Each weight is packed once for [`PackedWeight`], and the positions'
 //! share of every projection is computed once per position set, since
@@ -10,7 +10,7 @@
 
 use candle_core::{Result, Tensor};
 
-use super::{FeedForward, KeyValues, MultiHeadAttention};
+use super::{DecoderLayer, EncoderLayer, FeedForward, KeyValues, MultiHeadAttention};
 use crate::kernels::{self, blas, PackedWeight, RowBias};
 use crate::policy::nn::Linear;
 
@@ -23,18 +23,126 @@ fn for_length(biases: &[Tensor], l: usize) -> Option<&Tensor> {
     biases.iter().find(|b| b.dim(0).is_ok_and(|n| n == l))
 }
 
+/// An encoder layer for inference.
+#[derive(Debug, Clone)]
+pub enum FrozenEncoderLayer {
+    /// Packed weights for the CPU kernels, for inputs at one position set.
+    Packed { layer: EncoderLayer, self_attn: PackedSelfAttention, ff: PackedFeedForward },
+    /// Where they cannot run (another device or dtype): the trained layer without dropout.
+    Eval(EncoderLayer),
+}
+
+impl EncoderLayer {
+    /// The layer for inputs at positions `pos` `[L, d]`.
+    pub fn freeze(self, pos: &Tensor) -> Result<FrozenEncoderLayer> {
+        let self_attn = PackedSelfAttention::new(&self.self_attn, std::slice::from_ref(pos))?;
+        Ok(match (self_attn, PackedFeedForward::new(&self.ff)?) {
+            (Some(self_attn), Some(ff)) => FrozenEncoderLayer::Packed { layer: self, self_attn, ff },
+            _ => FrozenEncoderLayer::Eval(self),
+        })
+    }
+}
+
+impl FrozenEncoderLayer {
+    /// `x` `[B, L, d]` at positions `pos` `[1, L, d]` (those it was frozen for).
+    pub fn forward(&self, x: &Tensor, pos: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Packed { layer, self_attn, ff } => {
+                let x = layer.norm1.forward_residual(x, &self_attn.forward(&layer.self_attn, x, None)?)?;
+                layer.norm2.forward_residual(&x, &ff.forward(&layer.ff, &x)?)
+            }
+            Self::Eval(layer) => layer.forward_t(x, pos, false),
+        }
+    }
+}
+
+/// A decoder layer for inference.
+#[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant, reason = "a few layers per model, made once")]
+pub enum FrozenDecoderLayer {
+    /// Packed weights for the CPU kernels, for queries at each of the query
+    /// position sets and a memory at each of the memory position sets.
+    Packed {
+        layer: DecoderLayer,
+        self_attn: PackedSelfAttention,
+        cross_attn: PackedCrossAttention,
+        ff: PackedFeedForward,
+    },
+    /// Where they cannot run (another device or dtype): the trained layer without dropout.
+    Eval(DecoderLayer),
+}
+
+impl DecoderLayer {
+    /// The layer for queries at each of `query_sets` and a memory at each of
+    /// `memory_sets` (`[L, d]` positions, told apart by their length L).
+    pub fn freeze(self, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<FrozenDecoderLayer> {
+        let parts = (
+            PackedSelfAttention::new(&self.self_attn, query_sets)?,
+            PackedCrossAttention::new(&self.cross_attn, query_sets, memory_sets)?,
+            PackedFeedForward::new(&self.ff)?,
+        );
+        Ok(match parts {
+            (Some(self_attn), Some(cross_attn), Some(ff)) => {
+                FrozenDecoderLayer::Packed { layer: self, self_attn, cross_attn, ff }
+            }
+            _ => FrozenDecoderLayer::Eval(self),
+        })
+    }
+}
+
+impl FrozenDecoderLayer {
+    fn layer(&self) -> &DecoderLayer {
+        match self {
+            Self::Packed { layer, .. } | Self::Eval(layer) => layer,
+        }
+    }
+
+    /// See [`DecoderLayer::memory_key_values`].
+    pub fn memory_key_values(&self, memory: &Tensor, with_pos: &Tensor) -> Result<KeyValues> {
+        match self {
+            Self::Packed { layer, cross_attn, .. } => cross_attn.memory(&layer.cross_attn, memory),
+            Self::Eval(layer) => layer.memory_key_values(memory, with_pos),
+        }
+    }
+
+    /// See [`DecoderLayer::step_key_values`].
+    pub fn step_key_values(&self, time: &Tensor, time_key: &Tensor) -> Result<KeyValues> {
+        self.layer().step_key_values(time, time_key)
+    }
+
+    /// See [`DecoderLayer::forward_t`]; `tgt` `[B, L, d]` with L one of the query sets' lengths.
+    pub fn forward(
+        &self,
+        tgt: &Tensor,
+        query_pos: &Tensor,
+        memory: &KeyValues,
+        step: &KeyValues,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let Self::Packed { layer, self_attn, cross_attn, ff } = self else {
+            return self.layer().forward_t(tgt, query_pos, memory, step, mask, false);
+        };
+        let a = self_attn.forward(&layer.self_attn, tgt, mask)?;
+        let tgt = layer.norm1.forward_residual(tgt, &a)?;
+        let c = cross_attn.forward(&layer.cross_attn, &tgt, memory, step)?;
+        let tgt = layer.norm2.forward_residual(&tgt, &c)?;
+        let y = ff.forward(&layer.ff, &tgt)?;
+        layer.norm3.forward_residual(&tgt, &y)
+    }
+}
+
 /// Self-attention with positions on q and k (none on v), then the output
 /// projection.
 #[derive(Debug, Clone)]
-pub(super) struct FrozenSelfAttention {
+pub struct PackedSelfAttention {
     in_proj: PackedWeight,
     out_proj: PackedWeight,
     /// Per position set, `[L, 3d]`.
     biases: Vec<Tensor>,
 }
 
-impl FrozenSelfAttention {
-    pub fn new(a: &MultiHeadAttention, position_sets: &[Tensor]) -> Result<Option<Self>> {
+impl PackedSelfAttention {
+    fn new(a: &MultiHeadAttention, position_sets: &[Tensor]) -> Result<Option<Self>> {
         let d = a.d();
         let (Some(in_proj), Some(out_proj)) =
             (PackedWeight::new(&Tensor::cat(&[&a.wqk, &a.wv], 0)?)?, PackedWeight::new(a.out_proj.weight())?)
@@ -50,15 +158,11 @@ impl FrozenSelfAttention {
         Ok(Some(Self { in_proj, out_proj, biases }))
     }
 
-    pub fn fits(&self, l: usize) -> bool {
-        for_length(&self.biases, l).is_some()
-    }
-
-    /// `x` `[B, L, d]` with L one of the position sets' lengths ([`Self::fits`]).
-    pub fn forward(&self, a: &MultiHeadAttention, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    /// `x` `[B, L, d]` with L one of the position sets' lengths.
+    fn forward(&self, a: &MultiHeadAttention, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
         let d = a.d();
         let Some(bias) = for_length(&self.biases, x.dim(1)?) else {
-            candle_core::bail!("frozen self-attention: no positions for {} rows", x.dim(1)?);
+            candle_core::bail!("packed self-attention: no positions for {} rows", x.dim(1)?);
         };
         let qkv = self.in_proj.forward(x, RowBias::PerPosition(bias), false)?;
         let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
@@ -70,7 +174,7 @@ impl FrozenSelfAttention {
 /// Cross-attention: the query's projection with its positions, the
 /// memory's keys (with its positions) and values in one product.
 #[derive(Debug, Clone)]
-pub(super) struct FrozenCrossAttention {
+pub struct PackedCrossAttention {
     q_proj: PackedWeight,
     kv_proj: PackedWeight,
     out_proj: PackedWeight,
@@ -80,8 +184,8 @@ pub(super) struct FrozenCrossAttention {
     memory_biases: Vec<Tensor>,
 }
 
-impl FrozenCrossAttention {
-    pub fn new(a: &MultiHeadAttention, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<Option<Self>> {
+impl PackedCrossAttention {
+    fn new(a: &MultiHeadAttention, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<Option<Self>> {
         let d = a.d();
         let (wq, wk) = (a.wqk.narrow(0, 0, d)?, a.wqk.narrow(0, d, d)?);
         let (Some(q_proj), Some(kv_proj), Some(out_proj)) = (
@@ -104,23 +208,21 @@ impl FrozenCrossAttention {
         Ok(Some(Self { q_proj, kv_proj, out_proj, query_biases, memory_biases }))
     }
 
-    pub fn fits(&self, l: usize) -> bool {
-        for_length(&self.query_biases, l).is_some()
-    }
-
     /// The memory's keys and values, `[B, L, d]` each (column blocks of one
-    /// product), if its length is one of the memory position sets'.
-    pub fn memory(&self, a: &MultiHeadAttention, memory: &Tensor) -> Result<Option<KeyValues>> {
+    /// product); its length must be one of the memory position sets'.
+    fn memory(&self, a: &MultiHeadAttention, memory: &Tensor) -> Result<KeyValues> {
         let d = a.d();
-        let Some(bias) = for_length(&self.memory_biases, memory.dim(1)?) else { return Ok(None) };
+        let Some(bias) = for_length(&self.memory_biases, memory.dim(1)?) else {
+            candle_core::bail!("packed cross-attention: no positions for a memory of {} tokens", memory.dim(1)?);
+        };
         let kv = self.kv_proj.forward(memory, RowBias::PerPosition(bias), false)?;
-        Ok(Some(KeyValues { k: kv.narrow(2, 0, d)?, v: kv.narrow(2, d, d)? }))
+        Ok(KeyValues { k: kv.narrow(2, 0, d)?, v: kv.narrow(2, d, d)? })
     }
 
-    /// `x` `[B, L, d]` ([`Self::fits`]) over `memory` and then `step`.
-    pub fn forward(&self, a: &MultiHeadAttention, x: &Tensor, memory: &KeyValues, step: &KeyValues) -> Result<Tensor> {
+    /// `x` `[B, L, d]` (L one of the query sets' lengths) over `memory` and then `step`.
+    fn forward(&self, a: &MultiHeadAttention, x: &Tensor, memory: &KeyValues, step: &KeyValues) -> Result<Tensor> {
         let Some(bias) = for_length(&self.query_biases, x.dim(1)?) else {
-            candle_core::bail!("frozen cross-attention: no positions for {} queries", x.dim(1)?);
+            candle_core::bail!("packed cross-attention: no positions for {} queries", x.dim(1)?);
         };
         let q = self.q_proj.forward(x, RowBias::PerPosition(bias), false)?;
         let out = kernels::attention(&q, &memory.k, &memory.v, Some((&step.k, &step.v)), a.heads, None, 0.0)?;
@@ -129,20 +231,20 @@ impl FrozenCrossAttention {
 }
 
 #[derive(Debug, Clone)]
-pub(super) struct FrozenFeedForward {
+pub struct PackedFeedForward {
     linear1: PackedWeight,
     linear2: PackedWeight,
 }
 
-impl FrozenFeedForward {
-    pub fn new(ff: &FeedForward) -> Result<Option<Self>> {
+impl PackedFeedForward {
+    fn new(ff: &FeedForward) -> Result<Option<Self>> {
         match (PackedWeight::new(ff.linear1.weight())?, PackedWeight::new(ff.linear2.weight())?) {
             (Some(linear1), Some(linear2)) => Ok(Some(Self { linear1, linear2 })),
             _ => Ok(None),
         }
     }
 
-    pub fn forward(&self, ff: &FeedForward, x: &Tensor) -> Result<Tensor> {
+    fn forward(&self, ff: &FeedForward, x: &Tensor) -> Result<Tensor> {
         let h = self.linear1.forward(x, vector(&ff.linear1), true)?;
         self.linear2.forward(&h, vector(&ff.linear2), false)
     }
