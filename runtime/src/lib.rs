@@ -8,6 +8,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod bus;
+pub mod chunk_scheduler;
 pub mod clock;
 pub mod execution;
 pub mod kinematics;
