@@ -10,6 +10,7 @@
 pub mod bus;
 pub mod chunk_scheduler;
 pub mod clock;
+pub mod episode_phases;
 pub mod execution;
 pub mod kinematics;
 pub mod msg;

@@ -1,6 +1,8 @@
 //! The recorder node: follower states, the commands sent to them (the
 //! actions) and camera frames in; a LeRobotDataset v3.0 out, one episode at
-//! a time, with a reset period between episodes.
+//! a time, with a reset period between episodes. When to begin, save or
+//! discard an episode is [`EpisodePhases`]'s decision; this file reads the
+//! bus and writes the dataset.
 //!
 //! A row is made for every frame of the first recorded camera, at that
 //! frame's measured capture time, with the latest frame of every other
@@ -16,15 +18,15 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use foresight_data::v3::{CameraSpec, DatasetSpec, DatasetWriter, EpisodeRecorder, EpisodeSummary};
 use foresight_data::video::VideoSettings;
-use foresight_drivers::sim::EPISODE_STEPS;
-use foresight_runtime::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber};
+use foresight_runtime::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber, WakeListener};
 use foresight_runtime::clock::{now_ns, Ticker};
+use foresight_runtime::episode_phases::{Command, DiscardReason, EpisodePhases, EpisodePlan, Inputs, Phase, Step};
 use foresight_runtime::msg::{
-    recorder_command, recorder_state, ArmCommand, ArmState, FrameHeader, RecorderControl, RecorderStatus, SimStatus,
+    recorder_command, recorder_state, ArmCommand, ArmState, FrameHeader, RecorderControl, RecorderStatus,
 };
 use foresight_runtime::setup::Setup;
 
-use super::sim_rows::{SimRow, SimRows};
+use super::sim_rows::{SimEpisodes, SimRow, SimRows};
 
 use crate::signals;
 
@@ -90,20 +92,6 @@ fn dataset_spec(setup: &Setup) -> anyhow::Result<(DatasetSpec, Vec<String>)> {
     Ok((spec, followers.into_iter().map(|f| f.name).collect()))
 }
 
-enum Phase {
-    /// `start_ns`: frames captured before it (queued while the episode was
-    /// being set up) belong to the reset, not to the episode.
-    Recording {
-        ep: Box<EpisodeRecorder>,
-        started: Instant,
-        start_ns: u64,
-    },
-    Resetting {
-        until: Instant,
-    },
-    Done,
-}
-
 pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
     let (spec, arm_names) = dataset_spec(setup)?;
     let r = setup.recorder.clone();
@@ -139,17 +127,19 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
         r.reset_s
     );
 
-    let mut saving: Option<JoinHandle<anyhow::Result<EpisodeSummary>>> = None;
     // Episodes this run saved before (when this recorder is a restarted one).
-    let mut saved = (already as u64).saturating_sub(opts.base) as u32;
-    if saved > 0 {
-        tracing::info!("restarted: the run saved {saved} episodes before; going on with the next");
+    let saved_before = (already as u64).saturating_sub(opts.base) as u32;
+    if saved_before > 0 {
+        tracing::info!("restarted: the run saved {saved_before} episodes before; going on with the next");
     }
+    let plan =
+        EpisodePlan { episode_s: r.episode_s, reset_s: r.reset_s, episodes: opts.episodes, sim: setup.sim.is_some() };
+    let mut phases = EpisodePhases::new(plan, saved_before, now_ns());
+    let mut ep: Option<Box<EpisodeRecorder>> = None;
+    let mut saving: Option<JoinHandle<anyhow::Result<EpisodeSummary>>> = None;
     let mut last_save_s = 0.0f32;
     let mut ticker = Ticker::new(spec.fps as f64);
     let mut last_status = Instant::now() - Duration::from_secs(1);
-    let mut phase = Phase::Resetting { until: Instant::now() };
-    let mut stop_after = false;
     let mut failed = None;
     let mut sim = match &setup.sim {
         Some(_) => Some(SimEpisodes::new(bus, setup.control_hz)?),
@@ -168,31 +158,24 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
         if saving.as_ref().is_some_and(|h| h.is_finished()) {
             match saving.take().expect("checked").join().expect("save thread") {
                 Ok(s) => {
-                    saved += 1;
+                    phases.saved();
                     last_save_s = s.save_s as f32;
-                    tracing::info!(
-                        "episode {} saved: {} frames, {:.2} s, {} off-period frames (max period error {:.1} ms), saved {:.3} s after stop",
-                        s.index,
-                        s.frames,
-                        s.duration_s,
-                        s.off_period_frames,
-                        s.max_period_error_s * 1e3,
-                        s.save_s
-                    );
+                    log_saved(&s);
                 }
                 Err(e) => failed = Some(format!("{e:#}")),
             }
         }
         if let Some(e) = &failed {
             // The episode in progress goes; what was saved stays as it was.
-            if let Phase::Recording { ep, .. } = std::mem::replace(&mut phase, Phase::Done) {
+            if let Some(ep) = ep.take() {
                 writer.lock().expect("writer").abandon(*ep);
             }
             if let Some(h) = saving.take() {
                 if h.join().expect("save thread").is_ok() {
-                    saved += 1;
+                    phases.saved();
                 }
             }
+            let saved = phases.saved_count();
             tracing::error!(
                 "recording stopped: {e}; the episode in progress is dropped, the {saved} saved before are intact"
             );
@@ -203,197 +186,123 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
             }
             bail!("recording failed: {e}");
         }
-        let target_reached = opts.episodes.is_some_and(|n| saved >= n);
-        if signals::stop_requested() || (matches!(phase, Phase::Done) && saving.is_none()) {
+        if signals::stop_requested() || phases.finished() {
             break;
         }
 
-        let mut command = None;
+        let mut inputs = Inputs::default();
         while let Some(c) = control.try_recv()? {
             if c.command == recorder_command::SET_TASK {
                 task = c.task_text().to_string();
                 tracing::info!("task from the next episode on: {task}");
             } else {
-                command = Some(c.command);
+                inputs.command = Command::from_code(c.command).or(inputs.command);
             }
         }
-        match &mut phase {
-            Phase::Resetting { until } => {
+        match (phases.phase(), ep.as_mut()) {
+            (Phase::Recording { since_ns }, Some(e)) => {
+                // Sim rows are stamped with the sim's clock, from 0.
+                let start_ns = if sim.is_some() { 0 } else { since_ns };
+                let recorded = match sim.as_mut() {
+                    Some(s) => record_sim_steps(s, e, &mut sim_rows, &mut cameras, &mut arms, &wake)?,
+                    None => {
+                        let rows = if cameras.is_empty() {
+                            ticker.wait();
+                            drain(&mut cameras, &mut arms)?;
+                            vec![(now_ns(), None)]
+                        } else {
+                            wake.wait(Duration::from_millis(5));
+                            poll_rows(&mut cameras, &mut arms)?
+                        };
+                        let end_ns = start_ns + (r.episode_s * 1e9) as u64;
+                        record_rows(e, rows, start_ns, end_ns, &mut cameras, &arms)?
+                    }
+                };
+                match recorded {
+                    Ok(over) => inputs.episode_over = over,
+                    Err(err) => {
+                        failed = Some(format!("{err:#}"));
+                        continue;
+                    }
+                }
+                inputs.episode_empty = e.is_empty();
+            }
+            (Phase::Resetting { .. }, _) => {
                 wake.wait(Duration::from_millis(10));
-                match sim.is_some() {
-                    // The next episode's first step must still be queued when it begins.
-                    true => feed(&mut sim_rows, &mut cameras, &mut arms)?,
-                    false => drain(&mut cameras, &mut arms)?,
-                }
-                let started = opts.episodes.map_or(0, |_| saved as usize + usize::from(saving.is_some()));
-                let enough = opts.episodes.is_some_and(|n| started >= n as usize) || target_reached;
-                // Stop (or discard-and-stop) during the reset ends the recording here.
-                stop_after |= matches!(command, Some(recorder_command::STOP) | Some(recorder_command::DISCARD));
-                if stop_after || enough {
-                    phase = Phase::Done;
-                } else if match sim.as_mut() {
-                    Some(s) => s.next_episode_began()?,
-                    None => Instant::now() >= *until,
-                } {
-                    sim_rows.reset();
-                    let ep = writer.lock().expect("writer").begin(&task)?;
-                    tracing::info!("recording episode {} ({task})", ep.index);
-                    // Sim rows are stamped with the sim's clock, from 0.
-                    let start_ns = if sim.is_some() { 0 } else { now_ns() };
-                    phase = Phase::Recording { ep: Box::new(ep), started: Instant::now(), start_ns };
+                match sim.as_mut() {
+                    Some(s) => {
+                        // The next episode's first step must still be queued when it begins.
+                        feed(&mut sim_rows, &mut cameras, &mut arms)?;
+                        inputs.sim_episode_began = s.next_episode_began()?;
+                    }
+                    None => drain(&mut cameras, &mut arms)?,
                 }
             }
-            Phase::Recording { ep, started, start_ns } => {
-                let end_ns = match &sim {
-                    Some(_) => u64::MAX,
-                    None => *start_ns + (r.episode_s * 1e9) as u64,
-                };
-                let mut sim_over = false;
-                let rows = if let Some(s) = sim.as_mut() {
-                    wake.wait(Duration::from_millis(5));
-                    // Statuses first: every message of their steps is queued by then.
-                    let (steps, over) = s.steps()?;
-                    sim_over = over;
-                    if let Some(st) = steps.first() {
-                        ep.set_sim_seed(st.seed);
-                    }
-                    feed(&mut sim_rows, &mut cameras, &mut arms)?;
-                    let period = s.period_ns;
-                    let mut done: Vec<SimRow> = steps
-                        .iter()
-                        .filter_map(|st| {
-                            sim_rows.step(st.step as u64 * period, st.header.timestamp_ns, st.header.publish_ns)
-                        })
-                        .collect();
-                    if over {
-                        done.extend(sim_rows.finish());
-                    }
-                    for row in done {
-                        let images: Vec<&[u8]> = row.images.iter().map(|f| f.as_slice()).collect();
-                        if let Err(e) = ep.add_frame(row.t_ns, &row.state, &row.action, &images) {
-                            failed = Some(format!("{e:#}"));
-                            break;
-                        }
-                    }
-                    Vec::new()
-                } else if cameras.is_empty() {
-                    ticker.wait();
-                    drain(&mut cameras, &mut arms)?;
-                    vec![(now_ns(), None)]
-                } else {
-                    wake.wait(Duration::from_millis(5));
-                    poll_rows(&mut cameras, &mut arms)?
-                };
-                let mut over = false;
-                for (t, first) in rows {
-                    if t < *start_ns {
-                        continue;
-                    }
-                    if t >= end_ns {
-                        over = true;
-                        break;
-                    }
-                    if let Some(bytes) = first {
-                        cameras[0].latest = Some(bytes);
-                    }
-                    let (Some(state), images) = (joined(&arms, |a| a.state.as_deref()), images(&cameras)) else {
-                        continue;
-                    };
-                    let action =
-                        joined(&arms, |a| a.action.as_deref().or(a.state.as_deref())).unwrap_or_else(|| state.clone());
-                    let Some(images) = images else { continue };
-                    if let Err(e) = ep.add_frame(t, &state, &action, &images) {
-                        failed = Some(format!("{e:#}"));
-                        break;
-                    }
-                }
-                // Without frames (a stalled camera) the wall clock ends it;
-                // a simulated episode ends with the sim's.
-                let over = match &sim {
-                    Some(_) => sim_over,
-                    None => over || started.elapsed().as_secs_f64() >= r.episode_s + 0.5,
-                };
-                let cmd = command.take();
-                if failed.is_some() {
-                    continue;
-                }
-                let ending = over || matches!(cmd, Some(recorder_command::NEXT) | Some(recorder_command::STOP));
-                let discarding =
-                    !ending && matches!(cmd, Some(recorder_command::RERECORD) | Some(recorder_command::DISCARD));
-                if ending || discarding {
-                    stop_after |=
-                        cmd == Some(if discarding { recorder_command::DISCARD } else { recorder_command::STOP });
-                    let Phase::Recording { ep, .. } = std::mem::replace(
-                        &mut phase,
-                        Phase::Resetting { until: Instant::now() + Duration::from_secs_f64(r.reset_s) },
-                    ) else {
-                        unreachable!()
-                    };
-                    if discarding || ep.is_empty() {
-                        match discarding {
-                            true => tracing::info!("episode {} discarded", ep.index),
-                            // Nothing recorded (stopped at once): nothing to save.
-                            false => tracing::info!("episode {} stopped before its first frame: discarded", ep.index),
-                        }
-                        writer.lock().expect("writer").discard(*ep)?;
-                    } else {
-                        if let Some(prev) = saving.take() {
-                            // Saves go in order; the previous one is long done by now.
-                            if let Err(e) = prev.join().expect("save thread") {
-                                failed = Some(format!("{e:#}"));
-                                continue;
-                            }
-                            saved += 1;
-                        }
-                        tracing::info!("episode {} stopped after {} frames; saving", ep.index, ep.len());
-                        let w = writer.clone();
-                        saving = Some(std::thread::spawn(move || {
-                            let finished = ep.finish()?;
-                            Ok(w.lock().expect("writer").commit(finished)?)
-                        }));
-                    }
-                }
-            }
-            Phase::Done => {
+            _ => {
                 wake.wait(Duration::from_millis(10));
                 drain(&mut cameras, &mut arms)?;
             }
         }
+        match phases.tick(now_ns(), &inputs) {
+            Step::Wait | Step::Finish => {}
+            Step::Begin => {
+                sim_rows.reset();
+                let e = writer.lock().expect("writer").begin(&task)?;
+                tracing::info!("recording episode {} ({task})", e.index);
+                ep = Some(Box::new(e));
+            }
+            Step::Discard(why) => {
+                let e = ep.take().context("an episode to discard")?;
+                match why {
+                    DiscardReason::Asked => tracing::info!("episode {} discarded", e.index),
+                    _ => tracing::info!("episode {} stopped before its first frame: discarded", e.index),
+                }
+                writer.lock().expect("writer").discard(*e)?;
+            }
+            Step::Save => {
+                let e = ep.take().context("an episode to save")?;
+                if let Some(prev) = saving.take() {
+                    // Saves go in order; the previous one is long done by now.
+                    match prev.join().expect("save thread") {
+                        Ok(_) => phases.saved(),
+                        Err(err) => {
+                            failed = Some(format!("{err:#}"));
+                            continue;
+                        }
+                    }
+                }
+                tracing::info!("episode {} stopped after {} frames; saving", e.index, e.len());
+                let w = writer.clone();
+                saving = Some(std::thread::spawn(move || {
+                    let finished = e.finish()?;
+                    Ok(w.lock().expect("writer").commit(finished)?)
+                }));
+            }
+        }
         if last_status.elapsed() >= Duration::from_millis(100) {
             last_status = Instant::now();
-            let (state, episode, frames, remaining) = match &phase {
-                Phase::Recording { ep, started, .. } => {
-                    (recorder_state::RECORDING, ep.index, ep.len(), r.episode_s - started.elapsed().as_secs_f64())
-                }
-                Phase::Resetting { until } => {
-                    (recorder_state::RESETTING, 0, 0, until.saturating_duration_since(Instant::now()).as_secs_f64())
-                }
-                Phase::Done => (recorder_state::DONE, 0, 0, 0.0),
-            };
-            let state =
-                if state == recorder_state::DONE && saving.is_some() { recorder_state::RESETTING } else { state };
-            publish_status(&mut status_out, state, episode, frames, saved, remaining, last_save_s)?;
+            let (state, remaining) = phases.status(now_ns());
+            let (episode, frames) = ep.as_ref().map_or((0, 0), |e| (e.index, e.len()));
+            publish_status(&mut status_out, state, episode, frames, phases.saved_count(), remaining, last_save_s)?;
         }
     }
     // Stopping: an episode in progress is saved if it has a second of data.
-    if let Phase::Recording { ep, .. } = phase {
-        if ep.duration_s() >= 1.0 {
-            tracing::info!("run stopping: saving the episode in progress ({} frames)", ep.len());
-            let finished = ep.finish()?;
-            if let Some(prev) = saving.take() {
-                prev.join().expect("save thread")?;
-                saved += 1;
+    if let Some(e) = ep.take() {
+        match phases.stop(e.duration_s()) {
+            Some(Step::Save) => {
+                tracing::info!("run stopping: saving the episode in progress ({} frames)", e.len());
+                let finished = e.finish()?;
+                writer.lock().expect("writer").commit(finished)?;
+                phases.saved();
             }
-            writer.lock().expect("writer").commit(finished)?;
-            saved += 1;
-        } else {
-            writer.lock().expect("writer").discard(*ep)?;
+            _ => writer.lock().expect("writer").discard(*e)?,
         }
     }
     if let Some(prev) = saving.take() {
         prev.join().expect("save thread")?;
-        saved += 1;
+        phases.saved();
     }
+    let saved = phases.saved_count();
     publish_status(&mut status_out, recorder_state::DONE, 0, 0, saved, 0.0, last_save_s)?;
     let drops: Vec<String> =
         spec.cameras.iter().zip(&cameras).map(|(c, s)| format!("{} {}", c.name, s.frames.stats().drops())).collect();
@@ -406,6 +315,87 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
         }
     );
     Ok(())
+}
+
+/// Whether the episode's data reached its end, or the dataset's error (the
+/// recording fails, what was saved stays); the outer error is the bus's.
+type Recorded = anyhow::Result<bool>;
+
+fn log_saved(s: &EpisodeSummary) {
+    tracing::info!(
+        "episode {} saved: {} frames, {:.2} s, {} off-period frames (max period error {:.1} ms), saved {:.3} s after stop",
+        s.index,
+        s.frames,
+        s.duration_s,
+        s.off_period_frames,
+        s.max_period_error_s * 1e3,
+        s.save_s
+    );
+}
+
+/// A simulated episode's new steps into `ep`; whether the sim's episode is over.
+fn record_sim_steps(
+    sim: &mut SimEpisodes,
+    ep: &mut EpisodeRecorder,
+    sim_rows: &mut SimRows,
+    cameras: &mut [Camera],
+    arms: &mut [Arm],
+    wake: &WakeListener,
+) -> anyhow::Result<Recorded> {
+    wake.wait(Duration::from_millis(5));
+    // Statuses first: every message of their steps is queued by then.
+    let (steps, over) = sim.steps()?;
+    if let Some(st) = steps.first() {
+        ep.set_sim_seed(st.seed);
+    }
+    feed(sim_rows, cameras, arms)?;
+    let period = sim.period_ns;
+    let mut done: Vec<SimRow> = steps
+        .iter()
+        .filter_map(|st| sim_rows.step(st.step as u64 * period, st.header.timestamp_ns, st.header.publish_ns))
+        .collect();
+    if over {
+        done.extend(sim_rows.finish());
+    }
+    for row in done {
+        let images: Vec<&[u8]> = row.images.iter().map(|f| f.as_slice()).collect();
+        if let Err(e) = ep.add_frame(row.t_ns, &row.state, &row.action, &images) {
+            return Ok(Err(e.into()));
+        }
+    }
+    Ok(Ok(over))
+}
+
+/// Rows at the first camera's capture times (or the node's clock) into
+/// `ep`, from `start_ns` until `end_ns`; whether a row reached `end_ns`.
+fn record_rows(
+    ep: &mut EpisodeRecorder,
+    rows: Vec<(u64, Option<Vec<u8>>)>,
+    start_ns: u64,
+    end_ns: u64,
+    cameras: &mut [Camera],
+    arms: &[Arm],
+) -> anyhow::Result<Recorded> {
+    for (t, first) in rows {
+        // Frames captured before the episode began (queued while it was set up) belong to the reset.
+        if t < start_ns {
+            continue;
+        }
+        if t >= end_ns {
+            return Ok(Ok(true));
+        }
+        if let Some(bytes) = first {
+            cameras[0].latest = Some(bytes);
+        }
+        let (Some(state), Some(images)) = (joined(arms, |a| a.state.as_deref()), images(cameras)) else {
+            continue;
+        };
+        let action = joined(arms, |a| a.action.as_deref().or(a.state.as_deref())).unwrap_or_else(|| state.clone());
+        if let Err(e) = ep.add_frame(t, &state, &action, &images) {
+            return Ok(Err(e.into()));
+        }
+    }
+    Ok(Ok(false))
 }
 
 fn publish_status(
@@ -501,74 +491,4 @@ fn feed(rows: &mut SimRows, cameras: &mut [Camera], arms: &mut [Arm]) -> anyhow:
         }
     }
     Ok(())
-}
-
-/// A simulated setup's episodes: one recorded episode per sim episode, one
-/// row per sim step, stamped with the sim's clock (steps × period), so the
-/// data is right however fast or slow the sim runs.
-struct SimEpisodes {
-    status: Subscriber<SimStatus>,
-    period_ns: u64,
-    /// The sim episode being recorded, and the last one recorded.
-    current: Option<u32>,
-    done: Option<u32>,
-    last_step: u32,
-    pending: Option<SimStatus>,
-}
-
-impl SimEpisodes {
-    fn new(bus: &Bus, control_hz: f64) -> anyhow::Result<Self> {
-        Ok(Self {
-            status: bus.subscriber(topic::SIM_STATUS)?,
-            period_ns: (1e9 / control_hz) as u64,
-            current: None,
-            done: None,
-            last_step: 0,
-            pending: None,
-        })
-    }
-
-    /// The status put back last, else the next one on the bus.
-    fn next(&mut self) -> anyhow::Result<Option<SimStatus>> {
-        match self.pending.take() {
-            Some(s) => Ok(Some(s)),
-            None => Ok(self.status.try_recv()?),
-        }
-    }
-
-    /// True once a sim episode this recorder has not recorded is under way.
-    fn next_episode_began(&mut self) -> anyhow::Result<bool> {
-        while let Some(s) = self.next()? {
-            if s.episode != u32::MAX && Some(s.episode) != self.done && (s.step as usize) <= 1 {
-                self.current = Some(s.episode);
-                self.last_step = 0;
-                // This step is the episode's first row.
-                self.pending = Some(s);
-                return Ok(true);
-            }
-        }
-        Ok(false)
-    }
-
-    /// The statuses of the steps taken since the last call, and whether the
-    /// episode is over (all its steps, or the sim moved on).
-    fn steps(&mut self) -> anyhow::Result<(Vec<SimStatus>, bool)> {
-        let mut out = Vec::new();
-        while let Some(s) = self.next()? {
-            if Some(s.episode) != self.current {
-                self.pending = Some(s);
-                self.done = self.current;
-                return Ok((out, true));
-            }
-            if s.step > self.last_step {
-                out.push(s);
-                self.last_step = s.step;
-            }
-            if s.step as usize > EPISODE_STEPS {
-                self.done = self.current;
-                return Ok((out, true));
-            }
-        }
-        Ok((out, false))
-    }
 }

@@ -1,4 +1,5 @@
-//! A simulated episode's rows, step by step: each sim step with its own arm
+//! What the recorder makes of a simulated run: which sim episode to record
+//! ([`SimEpisodes`]), and its rows, step by step ([`SimRows`]): each sim step with its own arm
 //! states and camera frames (matched on the step's stamp, which the sim puts
 //! on all of them), and as its action the last command each arm was sent
 //! before the next step. The recorder reads the bus in batches whenever it
@@ -8,7 +9,9 @@
 
 use std::collections::VecDeque;
 
-use foresight_runtime::msg::{ArmCommand, ArmState};
+use foresight_drivers::sim::EPISODE_STEPS;
+use foresight_runtime::bus::{topic, Bus, Subscriber};
+use foresight_runtime::msg::{ArmCommand, ArmState, SimStatus};
 
 /// One row: the sim's time, the followers' joints, the commands that
 /// followed, one frame per camera.
@@ -135,6 +138,76 @@ fn push<T>(q: &mut VecDeque<T>, v: T) {
         q.pop_front();
     }
     q.push_back(v);
+}
+
+/// A simulated setup's episodes: one recorded episode per sim episode, one
+/// row per sim step, stamped with the sim's clock (steps × period), so the
+/// data is right however fast or slow the sim runs.
+pub struct SimEpisodes {
+    status: Subscriber<SimStatus>,
+    pub period_ns: u64,
+    /// The sim episode being recorded, and the last one recorded.
+    current: Option<u32>,
+    done: Option<u32>,
+    last_step: u32,
+    pending: Option<SimStatus>,
+}
+
+impl SimEpisodes {
+    pub fn new(bus: &Bus, control_hz: f64) -> anyhow::Result<Self> {
+        Ok(Self {
+            status: bus.subscriber(topic::SIM_STATUS)?,
+            period_ns: (1e9 / control_hz) as u64,
+            current: None,
+            done: None,
+            last_step: 0,
+            pending: None,
+        })
+    }
+
+    /// The status put back last, else the next one on the bus.
+    fn next(&mut self) -> anyhow::Result<Option<SimStatus>> {
+        match self.pending.take() {
+            Some(s) => Ok(Some(s)),
+            None => Ok(self.status.try_recv()?),
+        }
+    }
+
+    /// True once a sim episode this recorder has not recorded is under way.
+    pub fn next_episode_began(&mut self) -> anyhow::Result<bool> {
+        while let Some(s) = self.next()? {
+            if s.episode != u32::MAX && Some(s.episode) != self.done && (s.step as usize) <= 1 {
+                self.current = Some(s.episode);
+                self.last_step = 0;
+                // This step is the episode's first row.
+                self.pending = Some(s);
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    /// The statuses of the steps taken since the last call, and whether the
+    /// episode is over (all its steps, or the sim moved on).
+    pub fn steps(&mut self) -> anyhow::Result<(Vec<SimStatus>, bool)> {
+        let mut out = Vec::new();
+        while let Some(s) = self.next()? {
+            if Some(s.episode) != self.current {
+                self.pending = Some(s);
+                self.done = self.current;
+                return Ok((out, true));
+            }
+            if s.step > self.last_step {
+                out.push(s);
+                self.last_step = s.step;
+            }
+            if s.step as usize > EPISODE_STEPS {
+                self.done = self.current;
+                return Ok((out, true));
+            }
+        }
+        Ok((out, false))
+    }
 }
 
 #[cfg(test)]
