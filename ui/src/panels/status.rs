@@ -8,7 +8,9 @@ use crate::FrameTimer;
 
 pub fn show(ui: &mut egui::Ui, model: &Model, frames: &FrameTimer) {
     let (p50, p99) = frames.percentiles_ms();
-    ui.label(format!("window: {:.0} fps · frame p50 {p50:.1} ms · p99 {p99:.1} ms", frames.fps()));
+    // One line however long the figures get (a slow frame must not move the panel).
+    let timing = format!("window: {:.0} fps · frame p50 {p50:.1} ms · p99 {p99:.1} ms", frames.fps());
+    ui.add(egui::Label::new(timing).truncate());
     if let Some(c) = model.policy.as_ref().and_then(|p| p.chunk.as_ref()) {
         ui.label(format!("policy: observation to chunk {:.0} ms", c.latency_ms));
     }
