@@ -134,6 +134,11 @@ enum BenchCommand {
         train_steps: usize,
         #[arg(long, default_value_t = 2)]
         train_batch: usize,
+        /// Also time the same network and algorithm in PyTorch with this
+        /// Python (torch and torchvision installed; scripts/bench-pytorch.sh
+        /// makes one) and print the ratios.
+        #[arg(long, value_name = "PYTHON")]
+        compare_pytorch: Option<PathBuf>,
     },
     /// Video tokenizer: encode/decode latency of 9 frames at 480×640 and
     /// 240×320, training steps per second.
@@ -249,8 +254,9 @@ fn main() -> ExitCode {
             BenchCommand::Record { json, seconds, cameras, preset } => {
                 bench::record::run(json, seconds, cameras, &preset).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::Policy { preset, json, runs, train_steps, train_batch } => {
-                let o = bench::policy::PolicyBenchOptions { preset, json, runs, train_steps, train_batch };
+            BenchCommand::Policy { preset, json, runs, train_steps, train_batch, compare_pytorch } => {
+                let o =
+                    bench::policy::PolicyBenchOptions { preset, compare_pytorch, json, runs, train_steps, train_batch };
                 bench::policy::run(&o).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Tokenizer { config, checkpoint, json, runs, train_steps } => {

@@ -3,7 +3,11 @@
 //! public implementation's way), an imported checkpoint's predict
 //! (`decoder_output_layer = 0`), and training steps per second.
 
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::Instant;
+
+use anyhow::Context;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -78,6 +82,8 @@ fn train_rate(c: &PolicyConfig, steps: usize, dev: &Device) -> anyhow::Result<f6
 
 pub struct PolicyBenchOptions {
     pub preset: String,
+    /// A Python with torch and torchvision: time `core/scripts/bench_pytorch.py` too.
+    pub compare_pytorch: Option<PathBuf>,
     pub json: bool,
     pub runs: usize,
     pub train_steps: usize,
@@ -121,8 +127,9 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
     full.train.batch_size = o.train_batch;
     let full_rate = train_rate(&full, o.train_steps.clamp(1, 3), &dev)?;
     let p50 = |v: &serde_json::Value| v["p50"].as_f64().unwrap_or(f64::NAN);
-    let out = json!({
+    let mut out = json!({
         "preset": c.preset,
+        "cpu": cpu_model(),
         "device": format!("{dev:?}"),
         "threads": candle_core::utils::get_num_threads(),
         "matmul": foresight_core::kernels::blas::backend(),
@@ -136,10 +143,84 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         "train_steps_per_s": { "tiny": tiny_rate, c.preset.clone(): full_rate },
         "train_batch": { "tiny": tiny.train.batch_size, c.preset.clone(): o.train_batch },
     });
+    if let Some(python) = &o.compare_pytorch {
+        say("PyTorch, the same network and algorithm (core/scripts/bench_pytorch.py)");
+        let threads = candle_core::utils::get_num_threads();
+        let torch = pytorch(python, &c, o.runs, threads)?;
+        let ratio = |key: &str| p50(&torch[key]) / p50(&out[key]);
+        let ratios = json!({
+            "encode": ratio("encode_ms"),
+            "predict": ratio("predict_ms"),
+            "predict_imported": ratio("predict_imported_ms"),
+            "imagine": ratio("imagine_ms"),
+        });
+        if !o.json {
+            eprintln!(
+                "\n{} ({} threads); Foresight: {}; PyTorch {}: {}",
+                out["cpu"].as_str().unwrap_or("?"),
+                threads,
+                foresight_core::kernels::blas::backend(),
+                torch["torch"].as_str().unwrap_or("?"),
+                torch["build"]
+            );
+            eprintln!("| p50 | Foresight | PyTorch | PyTorch ÷ Foresight |\n|---|---|---|---|");
+            for (name, key) in [
+                ("encode", "encode_ms"),
+                ("predict", "predict_ms"),
+                ("imported predict", "predict_imported_ms"),
+                ("imagine", "imagine_ms"),
+            ] {
+                eprintln!("| {name} | {:.0} ms | {:.0} ms | {:.2}× |", p50(&out[key]), p50(&torch[key]), ratio(key));
+            }
+        }
+        out["pytorch"] = torch;
+        out["pytorch_over_foresight"] = ratios;
+    }
     if o.json {
         println!("{}", serde_json::to_string(&out)?);
     } else {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
     Ok(())
+}
+
+/// The CPU's model name, for saying which CPU a figure came from.
+pub(crate) fn cpu_model() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = info.lines().find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')));
+    model.map_or_else(|| std::env::consts::ARCH.to_string(), |(_, m)| m.trim().to_string())
+}
+
+/// The PyTorch reference (`core/scripts/bench_pytorch.py`, built into the
+/// binary so it runs from anywhere) on `config`, with `python`.
+fn pytorch(python: &Path, config: &PolicyConfig, runs: usize, threads: usize) -> anyhow::Result<serde_json::Value> {
+    const SCRIPT: &str = include_str!("../../../core/scripts/bench_pytorch.py");
+    let dir = std::env::temp_dir().join(format!("foresight-bench-pytorch-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
+    let (script, config_file) = (dir.join("bench_pytorch.py"), dir.join("config.json"));
+    std::fs::write(&script, SCRIPT).with_context(|| format!("{}", script.display()))?;
+    std::fs::write(&config_file, serde_json::to_string(config)?)
+        .with_context(|| format!("{}", config_file.display()))?;
+    let output = Command::new(python)
+        .arg(&script)
+        .args(["--config".as_ref(), config_file.as_os_str()])
+        .args(["--runs", &runs.to_string(), "--threads", &threads.to_string(), "--json"])
+        .output()
+        .with_context(|| {
+            format!("{}: cannot run it (scripts/bench-pytorch.sh makes a Python with torch)", python.display())
+        });
+    let _ = std::fs::remove_dir_all(&dir);
+    let output = output?;
+    if !output.status.success() {
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        anyhow::bail!(
+            "{}: the PyTorch bench failed ({}): {}",
+            python.display(),
+            output.status,
+            stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("no message")
+        );
+    }
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    serde_json::from_str(stdout.trim())
+        .with_context(|| format!("{}: the PyTorch bench printed no JSON: {stdout}", python.display()))
 }
