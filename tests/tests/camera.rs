@@ -69,7 +69,9 @@ fn a_video_file_plays_as_a_camera_at_its_own_rate_and_records_faithfully() {
     let r = read_json(&report);
     let s = &r["streams"][format!("foresight/{}/camera/top/frame", setup.name)];
     let hz = s["rate_hz"].as_f64().unwrap();
-    assert!((18.0..21.0).contains(&hz), "the clip's 20 fps, past its 2 s end (looped): {hz} Hz: {s:#}");
+    // Over the 3 s a run of one episode lasts, one late frame and its catch-up move the rate by a hertz;
+    // as fast as it decodes would be hundreds.
+    assert!((17.0..23.0).contains(&hz), "the clip's 20 fps, past its 2 s end (looped): {hz} Hz: {s:#}");
     assert_eq!(s["drops"], 0, "{s:#}");
 
     // The recorded episode is the clip, frame for frame, from wherever it joined.

@@ -68,7 +68,7 @@ fn open(
     };
     let port = chain.as_ref().map_or_else(|| PathBuf::from(&servo.port), |c| c.path().to_path_buf());
     let mut bus = ServoBus::open(&port, servo.baud, protocol)?;
-    bus.reply_timeout = Duration::from_secs_f64(servo.reply_timeout_ms / 1e3);
+    bus.reply_timeout = Duration::from_secs_f64(servo.reply_timeout_ms() / 1e3);
     let joints = servos
         .iter()
         .map(|m| ServoJoint { id: m.id, model: m.model.clone(), current_limit: m.current_limit })

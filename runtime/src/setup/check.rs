@@ -300,7 +300,7 @@ impl Setup {
             let msg = format!("`{n}`: `servo.port` is empty; name the serial port or set `servo.simulate = true`");
             return Err(self.error_at(text, name, msg));
         }
-        if !(bus.reply_timeout_ms > 0.0) || bus.baud == 0 {
+        if !(bus.reply_timeout_ms() > 0.0) || bus.baud == 0 {
             let msg = format!("`{n}`: `servo.baud` and `servo.reply_timeout_ms` must be positive");
             return Err(self.error_at(text, name, msg));
         }

@@ -53,9 +53,10 @@ pub struct ServoBusSpec {
     /// the node's process: the driver speaks the real protocol to it.
     #[serde(default)]
     pub simulate: bool,
-    /// Fixed part of a reply's deadline beyond its bytes' time on the wire, ms.
-    #[serde(default = "default_reply_timeout_ms")]
-    pub reply_timeout_ms: f64,
+    /// Fixed part of a reply's deadline beyond its bytes' time on the wire,
+    /// ms; see [`ServoBusSpec::reply_timeout_ms`].
+    #[serde(default, rename = "reply_timeout_ms")]
+    pub reply_timeout: Option<f64>,
     /// A simulated motor (`simulate_dropout_id`, else the last) stops
     /// answering for `[start_s, length_s]` after the node starts: rehearses
     /// an unplugged cable.
@@ -68,8 +69,15 @@ pub struct ServoBusSpec {
 fn default_servo_baud() -> u32 {
     1_000_000
 }
-fn default_reply_timeout_ms() -> f64 {
-    10.0
+
+impl ServoBusSpec {
+    /// The reply deadline's fixed part, ms: the setup's, else 10 on a real
+    /// port and 30 for a simulated chain, a thread that shares the CPU with
+    /// everything else, where a scheduler delay past 10 ms is no fault of
+    /// the motors (seen on a loaded 2-core machine).
+    pub fn reply_timeout_ms(&self) -> f64 {
+        self.reply_timeout.unwrap_or(if self.simulate { 30.0 } else { 10.0 })
+    }
 }
 
 /// One servo of an arm, in joint order.
