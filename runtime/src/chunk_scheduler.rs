@@ -109,7 +109,8 @@ pub struct ChunkScheduler {
     origin_ns: u64,
     last_sent: Option<u64>,
     in_flight: bool,
-    /// When the last imagination was asked for: wall time, and step.
+    /// When the last imagination was asked for: wall time (outside a
+    /// lockstep policy), and step (in it).
     last_imagine_ns: Option<u64>,
     last_imagine_step: Option<u64>,
     /// Latest inference times, for how early to ask.
@@ -278,8 +279,12 @@ impl ChunkScheduler {
         if !(execute || imagine) {
             return None;
         }
-        if imagine {
-            (self.last_imagine_ns, self.last_imagine_step) = (Some(now_ns), Some(step));
+        // Each clock keeps its own last imagination: one shown before policy
+        // mode began must not shift a lockstep policy's imagination steps.
+        match (imagine, s.lockstep && policy) {
+            (true, true) => self.last_imagine_step = Some(step),
+            (true, false) => self.last_imagine_ns = Some(now_ns),
+            (false, _) => {}
         }
         Some(Ticket { step, generation: self.generation, imagine, execute })
     }

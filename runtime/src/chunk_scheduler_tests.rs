@@ -198,6 +198,19 @@ fn lockstep_policy_imagines_every_so_many_simulated_steps() {
 }
 
 #[test]
+fn an_imagination_shown_before_policy_mode_leaves_the_lockstep_schedule_as_it_was() {
+    let mut s = ChunkScheduler::new(SchedulerSettings { imagine_hz: 10.0, ..settings(true) }, 0);
+    s.sim_status(0, 1, 0);
+    // Held at the episode's start: the node imagines for the window.
+    let shown = s.tick(0, true).ask.expect("an imagination to show");
+    assert!(shown.imagine && !shown.execute);
+    assert_eq!(s.answered(&shown, Duration::ZERO, &chunk(0.0, 10)), Answered::Shown);
+    s.set_mode(Mode::Policy);
+    let first = s.tick(0, true).ask.expect("the first executed chunk");
+    assert!(first.execute && first.imagine, "imagined as if nothing was shown before: {first:?}");
+}
+
+#[test]
 fn on_the_wall_clock_a_chunk_is_imagined_only_if_it_can_be_asked_for_in_time() {
     let mut s = policy(SchedulerSettings { imagine_hz: 100.0, ..settings(false) });
     let t = s.tick(0, true).ask.expect("asked");

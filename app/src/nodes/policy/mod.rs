@@ -173,7 +173,11 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
     let mut frame_times: Vec<u64> = vec![0; cameras.len()];
     let mut latency_ms: Vec<f64> = Vec::new();
     // Noise comes from a seed: the episode's in a sim, so an evaluation replays exactly.
+    // Chunks only shown (teleop, hold) draw from their own stream: when one
+    // is asked for beside an episode's start depends on timing, and it must
+    // not shift the executed chunks' noise.
     let mut rng = StdRng::seed_from_u64(now_ns());
+    let mut shown_rng = StdRng::seed_from_u64(now_ns() ^ 0x5eed);
 
     while !signals::stop_requested() {
         let now = if lockstep {
@@ -252,7 +256,8 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
         if let Some(plan) = tick.ask {
             let watch_t = if lockstep { sim_step * period_ns } else { frame_times[video_index] };
             let ticket = Ticket { plan, observation_ns: now_ns(), watch_t };
-            let request = observe(&config, &frames, &arms, imagined_out.is_some(), video_index, &mut rng, ticket);
+            let noise = if plan.execute { &mut rng } else { &mut shown_rng };
+            let request = observe(&config, &frames, &arms, imagined_out.is_some(), video_index, noise, ticket);
             inference.jobs.send(Job::Infer(request)).context("the inference thread ended")?;
         }
         if let Some(action) = tick.command {
