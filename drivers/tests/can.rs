@@ -5,8 +5,11 @@ use std::time::{Duration, Instant};
 
 use foresight_drivers::calibration::Calibration;
 use foresight_drivers::can::damiao::{MitRanges, MotorModel};
+use foresight_drivers::can::piper;
 use foresight_drivers::can::sim::{LeaderMotion, PiperRole, SimDamiao, SimMotor, SimPiper};
-use foresight_drivers::can::{CanBus, CanFrame, CanSettings, DamiaoArm, DamiaoJoint, PiperArm, PiperLeader};
+use foresight_drivers::can::{
+    CanBus, CanFrame, CanSettings, DamiaoArm, DamiaoJoint, PiperArm, PiperControl, PiperLeader,
+};
 use foresight_drivers::{Arm, JointLimits};
 
 fn can_counters(arm: &dyn Arm) -> foresight_drivers::can::CounterSnapshot {
@@ -70,6 +73,41 @@ fn piper_follower_reaches_its_target() {
     // Feedback at 200 Hz (11 frames a tick); our commands as fast as the loop ran.
     assert!(c.frames_in > 1000 && c.frames_out > 100, "{c:?}");
     assert_eq!((c.unknown_ids, c.malformed, c.send_failures), (0, 0, 0));
+}
+
+#[test]
+fn piper_follower_in_mit_mode_sends_mit_frames_and_a_free_joint_stays() {
+    let _serial = serial();
+    let (_sim, mut arm, settings) = follower("mit");
+    let sniffer = CanBus::open(&settings).unwrap();
+    let (kp, kd) = ([40.0, 40.0, 40.0, 0.0, 20.0, 20.0], [1.0, 1.0, 1.0, 0.5, 0.5, 0.5]);
+    arm.set_control(PiperControl::Mit { kp, kd });
+    let target = [0.3, 1.0, -1.0, 0.2, -0.2, 0.5, 0.05];
+    let q = drive(&mut arm, &target, 1.0);
+    for j in [0, 1, 2, 4, 5, 6] {
+        assert!((q[j] - target[j]).abs() < 2e-3, "joint {j}: {} vs {}", q[j], target[j]);
+    }
+    assert!((q[3] - HOME[3]).abs() < 1e-3, "J4 has kp 0 and must stay free where it was: {}", q[3]);
+
+    let (mut mit, mut move_j, mut mode_mit) = (vec![0; 6], 0, false);
+    while let Some(event) = sniffer.try_recv() {
+        let foresight_drivers::can::CanEvent::Frame { frame, .. } = event else { continue };
+        match piper::decode(&frame) {
+            Ok(piper::Message::JointMit(m)) => {
+                let j = (m.joint - 1) as usize;
+                mit[j] += 1;
+                assert!((m.kp - f64::from(kp[j])).abs() < 0.2 && (m.kd - f64::from(kd[j])).abs() < 0.01, "{m:?}");
+                assert!((m.position_rad - f64::from(target[j])).abs() < 2e-3, "{m:?}");
+            }
+            Ok(piper::Message::JointControl(_)) => move_j += 1,
+            Ok(piper::Message::MotionCtrl2(m)) => mode_mit |= m.mit_mode == piper::MitMode::Mit,
+            _ => {}
+        }
+    }
+    assert!(mit.iter().all(|n| *n > 50), "0x15A–0x15F per joint: {mit:?}");
+    assert_eq!(move_j, 0, "no MOVE J frames in MIT mode");
+    assert!(mode_mit, "0x151 with mit_mode = mit went out");
+    assert_eq!(arm.fault(), None);
 }
 
 #[test]

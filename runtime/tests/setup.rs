@@ -179,3 +179,28 @@ fn a_scripted_operator_needs_a_sim_and_two_arms() {
     let e = parse(&SIM.replace("task = \"insertion\"", "task = \"stacking\"")).unwrap_err();
     assert!(e.contains("unknown variant `stacking`") && e.contains("transfer-cube"), "{e}");
 }
+
+#[test]
+fn piper_mit_gains_are_checked() {
+    let piper = r#"
+name = "p"
+
+[[arm]]
+name = "left"
+driver = "piper"
+can = { interface = "virtual", channel = "x", simulate = true }
+MIT
+"#;
+    let with = |mit: &str| parse(&piper.replace("MIT", mit));
+    let s = with("mit = { kp = [40, 40, 40, 20, 20, 20], kd = [1.0] }").unwrap();
+    let (kp, kd) = s.arm[0].mit.as_ref().unwrap().gains().unwrap();
+    assert_eq!((kp[3], kd[5]), (20.0, 1.0));
+    let e = with("mit = { kp = [40, 40], kd = [1.0] }").unwrap_err();
+    assert!(e.contains("take 6 values") && e.contains("got 2 and 1"), "{e}");
+    let e = with("mit = { kp = [40, 40, 40, 20, 600, 20], kd = [1.0] }").unwrap_err();
+    assert!(e.contains("joint 5") && e.contains("kp 600"), "{e}");
+    assert!(e.starts_with("setups/x.toml:5:"), "points at the arm: {e}");
+    let e = parse(&GOOD.replace("restart = \"never\"", "restart = \"never\"\nmit = { kp = [1.0], kd = [1.0] }"))
+        .unwrap_err();
+    assert!(e.contains("`mit` is for Piper followers"), "{e}");
+}

@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use foresight_drivers::can::{DamiaoArm, PiperArm};
+use foresight_drivers::can::{DamiaoArm, PiperArm, PiperControl};
 use foresight_drivers::{Arm, JointLimits, SafetyGate, StandinArm};
 use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::{now_ns, Ticker};
@@ -28,6 +28,9 @@ fn open_arm(setup: &Setup, spec: &ArmSpec) -> anyhow::Result<Box<dyn Arm>> {
             let bus = can::settings(spec.can.as_ref().expect("checked by the setup"));
             let cal = can::calibration(setup, can::arm_id(spec), &spec.lower, &spec.upper)?;
             let mut arm = PiperArm::connect(&bus, cal)?;
+            if let Some((kp, kd)) = spec.mit.as_ref().and_then(|m| m.gains()) {
+                arm.set_control(PiperControl::Mit { kp, kd });
+            }
             arm.wait_for_feedback(Duration::from_secs(2))?;
             Box::new(arm)
         }

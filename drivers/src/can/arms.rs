@@ -131,7 +131,17 @@ fn drain(bus: &CanBus, mut on_frame: impl FnMut(&CanFrame, u64)) -> Option<Strin
     error
 }
 
-/// A Piper follower in CAN control, MOVE J.
+/// How a Piper follower's joints are driven.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PiperControl {
+    /// The arm controller's position loop (MOVE J, 0x155–0x157).
+    MoveJ,
+    /// Each joint driver's MIT loop (0x15A–0x15F): the target position at
+    /// zero velocity and feed-forward torque, with these gains (J1…J6).
+    Mit { kp: [f32; 6], kd: [f32; 6] },
+}
+
+/// A Piper follower in CAN control: MOVE J, or MIT per joint.
 pub struct PiperArm {
     bus: CanBus,
     cal: Calibration,
@@ -141,6 +151,7 @@ pub struct PiperArm {
     bus_error: Option<(String, u64)>,
     /// 0x151's speed, % of the arm's maximum.
     pub speed_percent: u8,
+    control: PiperControl,
     commands: u64,
 }
 
@@ -168,8 +179,28 @@ impl PiperArm {
             fault: None,
             bus_error: None,
             speed_percent: 100,
+            control: PiperControl::MoveJ,
             commands: 0,
         })
+    }
+
+    /// Switches between MOVE J and MIT; the mode frame goes out with the next command.
+    pub fn set_control(&mut self, control: PiperControl) {
+        self.control = control;
+        self.commands = 0;
+    }
+
+    pub fn control(&self) -> PiperControl {
+        self.control
+    }
+
+    /// 0x151 for the current control: MIT mode is MOVE J's frame with `mit_mode = mit`.
+    fn mode_frame(&self) -> CanFrame {
+        let mut m = piper::MotionCtrl2::can_joint(self.speed_percent);
+        if let PiperControl::Mit { .. } = self.control {
+            m.mit_mode = piper::MitMode::Mit;
+        }
+        piper::encode(&Message::MotionCtrl2(m))
     }
 
     /// Every this many commands the mode frame (0x151) goes out again.
@@ -206,14 +237,26 @@ impl Arm for PiperArm {
 
     fn command(&mut self, target: &[f32]) {
         let raw = self.cal.to_raw(target);
-        let mut frames = Vec::with_capacity(5);
+        let mut frames = Vec::with_capacity(8);
         // The mode frame now and then, not with every command: it only has
         // to win the arm back after a reset or an e-stop release.
         if self.commands.is_multiple_of(Self::MODE_EVERY) {
-            frames.push(piper::encode(&Message::MotionCtrl2(piper::MotionCtrl2::can_joint(self.speed_percent))));
+            frames.push(self.mode_frame());
         }
         self.commands += 1;
-        frames.extend(piper::joint_frames(true, &raw[..6]));
+        match self.control {
+            PiperControl::MoveJ => frames.extend(piper::joint_frames(true, &raw[..6])),
+            PiperControl::Mit { kp, kd } => frames.extend((0..piper::JOINTS).map(|j| {
+                piper::encode(&Message::JointMit(piper::JointMit {
+                    joint: j as u8 + 1,
+                    position_rad: f64::from(raw[j]),
+                    velocity_rad_s: 0.0,
+                    kp: f64::from(kp[j]),
+                    kd: f64::from(kd[j]),
+                    torque_nm: 0.0,
+                }))
+            })),
+        }
         frames.push(piper::encode(&Message::GripperControl(piper::GripperControl {
             stroke_m: raw[6] as f64,
             effort_nm: 1.0,

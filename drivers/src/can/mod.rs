@@ -11,7 +11,7 @@ pub mod piper;
 pub mod sim;
 pub mod teleop;
 
-pub use arms::{DamiaoArm, DamiaoJoint, LeaderReading, PiperArm, PiperLeader, FEEDBACK_TIMEOUT_NS};
+pub use arms::{DamiaoArm, DamiaoJoint, LeaderReading, PiperArm, PiperControl, PiperLeader, FEEDBACK_TIMEOUT_NS};
 pub use bus::{BusCounters, CanBus, CanError, CanEvent, CanSettings, CounterSnapshot};
 pub use frame::CanFrame;
 

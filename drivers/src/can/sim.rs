@@ -2,8 +2,8 @@
 //! `virtual` interface (which only connects buses inside one process: they
 //! run on a thread of the process that drives them).
 //!
-//! - [`SimPiper`] as a follower: takes 0x151/0x471/0x155–0x157/0x159/0x150,
-//!   servoes within the vendor's limits and reports 0x2A1, 0x2A5–0x2A8 and
+//! - [`SimPiper`] as a follower: takes 0x151/0x471/0x155–0x157/0x159/0x150
+//!   and, in MIT mode, 0x15A–0x15F; servoes within the vendor's limits and reports 0x2A1, 0x2A5–0x2A8 and
 //!   0x251–0x256 at 200 Hz. End-pose (0x2A2–0x2A4) and driver-status
 //!   (0x261–0x266) frames are not simulated.
 //! - [`SimPiper`] as a leader: once set to teaching input (0x470 `FA`) it
@@ -147,6 +147,10 @@ struct PiperModel {
     target: [f32; 7],
     enabled: bool,
     ctrl_mode: CtrlMode,
+    /// 0x151 last asked for MIT mode: 0x15A–0x15F move the joints.
+    mit: bool,
+    /// The last MIT stiffness per joint: 0 leaves the joint free.
+    mit_kp: [f32; 6],
     estop: bool,
     over_limit: u8,
     leader: bool,
@@ -161,6 +165,8 @@ impl PiperModel {
             target: initial,
             enabled: false,
             ctrl_mode: CtrlMode::Standby,
+            mit: false,
+            mit_kp: [0.0; 6],
             estop: false,
             over_limit: 0,
             leader: false,
@@ -188,7 +194,10 @@ impl PiperModel {
         let Ok(message) = piper::decode(frame) else { return };
         let moving = self.enabled && self.ctrl_mode == CtrlMode::Can && !self.estop;
         match message {
-            Message::MotionCtrl2(m) => self.ctrl_mode = m.ctrl_mode,
+            Message::MotionCtrl2(m) => {
+                self.ctrl_mode = m.ctrl_mode;
+                self.mit = m.mit_mode == piper::MitMode::Mit;
+            }
             Message::MotorEnable(m) => self.enabled = m.enable,
             Message::MotionCtrl1(m) => match m.emergency_stop {
                 EmergencyStop::Stop => self.estop = true,
@@ -201,6 +210,11 @@ impl PiperModel {
                 self.set_target(j, p.positions_rad[0] as f32);
                 self.set_target(j + 1, p.positions_rad[1] as f32);
             }
+            Message::JointMit(m) if moving && self.mit => {
+                let j = (m.joint - 1) as usize;
+                self.set_target(j, m.position_rad as f32);
+                self.mit_kp[j] = m.kp as f32;
+            }
             Message::GripperControl(g) if moving => self.set_target(6, g.stroke_m as f32),
             _ => {}
         }
@@ -209,7 +223,9 @@ impl PiperModel {
     fn advance(&mut self, dt: f32) {
         let alpha = 1.0 - (-dt / SimPiper::TAU_S).exp();
         for j in 0..7 {
-            let goal = if self.enabled && !self.estop { self.target[j] } else { self.q[j] };
+            // A free MIT joint stays put: there is no gravity here.
+            let free = self.mit && j < piper::JOINTS && self.mit_kp[j] <= 0.0;
+            let goal = if self.enabled && !self.estop && !free { self.target[j] } else { self.q[j] };
             let step = (alpha * (goal - self.q[j])).clamp(-SimPiper::MAX_SPEED * dt, SimPiper::MAX_SPEED * dt);
             self.q[j] += step;
             self.dq[j] = step / dt;

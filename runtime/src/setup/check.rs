@@ -236,6 +236,10 @@ impl Setup {
 
     fn check_arm_driver(&self, text: &str, a: &ArmSpec) -> Result<(), SetupError> {
         let n = a.name.get_ref();
+        if a.mit.is_some() && a.driver != ArmDriver::Piper {
+            let msg = format!("arm `{n}`: `mit` is for Piper followers (Damiao motors take `kp`/`kd` each)");
+            return Err(self.error_at(text, &a.name, msg));
+        }
         match a.driver {
             ArmDriver::Standin => {
                 if a.can.is_some() || !a.motors.is_empty() {
@@ -249,6 +253,26 @@ impl Setup {
                     let msg =
                         format!("arm `{n}`: a Piper has 7 joints (6 + gripper), the limits give {}", a.lower.len());
                     return Err(self.error_at(text, &a.name, msg));
+                }
+                if let Some(mit) = &a.mit {
+                    let Some((kp, kd)) = mit.gains() else {
+                        let msg = format!(
+                            "arm `{n}`: `mit.kp` and `mit.kd` take 6 values (J1…J6) or one for all, got {} and {}",
+                            mit.kp.len(),
+                            mit.kd.len()
+                        );
+                        return Err(self.error_at(text, &a.name, msg));
+                    };
+                    let bad = |v: &[f32; 6], hi: f32| v.iter().position(|g| !(0.0..=hi).contains(g));
+                    if let Some(j) = bad(&kp, 500.0).or(bad(&kd, 5.0)) {
+                        let msg = format!(
+                            "arm `{n}`: joint {}: MIT kp must be in 0–500 and kd in 0–5, got kp {} and kd {}",
+                            j + 1,
+                            kp[j],
+                            kd[j]
+                        );
+                        return Err(self.error_at(text, &a.name, msg));
+                    }
                 }
             }
             ArmDriver::Dynamixel | ArmDriver::Feetech => {

@@ -129,6 +129,28 @@ pub struct DamiaoMotorSpec {
     pub kd: f32,
 }
 
+/// A Piper follower's MIT gains, J1…J6: six values, or one for every joint.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PiperMitSpec {
+    /// Stiffness, N·m/rad (0–500 on the wire).
+    pub kp: Vec<f32>,
+    /// Damping, N·m·s/rad (0–5).
+    pub kd: Vec<f32>,
+}
+
+impl PiperMitSpec {
+    /// Per joint, a single value repeated; None when a list has neither 1 nor 6 entries.
+    pub fn gains(&self) -> Option<([f32; 6], [f32; 6])> {
+        let six = |v: &[f32]| match v.len() {
+            1 => Some([v[0]; 6]),
+            6 => v.try_into().ok(),
+            _ => None,
+        };
+        Some((six(&self.kp)?, six(&self.kd)?))
+    }
+}
+
 fn default_kp() -> f32 {
     30.0
 }
@@ -158,6 +180,10 @@ pub struct ArmSpec {
     /// Damiao arms: the motors, in joint order.
     #[serde(default)]
     pub motors: Vec<DamiaoMotorSpec>,
+    /// Piper followers: drive the joints through their drivers' MIT loops
+    /// (0x15A–0x15F) with these gains instead of the controller's MOVE J.
+    #[serde(default)]
+    pub mit: Option<PiperMitSpec>,
     /// Servo arms (`dynamixel`, `feetech`): the bus.
     #[serde(default)]
     pub servo: Option<ServoBusSpec>,
