@@ -120,6 +120,16 @@ enum BenchCommand {
         json: bool,
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
+        /// The buses: `virtual` (native) or `python-can:virtual` (python-can's
+        /// own, the path hardware adapters take).
+        #[arg(long, default_value = "virtual")]
+        interface: String,
+        /// Two arms of 8 Damiao motors in MIT mode instead, each loop at `--hz`.
+        #[arg(long)]
+        damiao: bool,
+        /// The Damiao loops' rate.
+        #[arg(long, default_value_t = 1000.0, requires = "damiao")]
+        hz: f64,
     },
     /// Policy latency (predict, imagine, the encoder re-run per step) and training rate.
     Policy {
@@ -263,7 +273,14 @@ fn main() -> ExitCode {
                 let o = bench::tokenizer::TokenizerBenchOptions { config, checkpoint, json, runs, train_steps };
                 bench::tokenizer::run(&o).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::Control { json, seconds } => bench::control::run(json, seconds).map(|()| ExitCode::SUCCESS),
+            BenchCommand::Control { json, seconds, interface, damiao, hz } => {
+                let run = if damiao {
+                    bench::control::run_damiao(json, seconds, &interface, hz)
+                } else {
+                    bench::control::run(json, seconds, &interface)
+                };
+                run.map(|()| ExitCode::SUCCESS)
+            }
             BenchCommand::BusSender { transport, width, height, rate, seconds, setup_name, socket } => {
                 bench::bus::sender(&transport, width, height, rate, seconds, &setup_name, &socket)
                     .map(|()| ExitCode::SUCCESS)

@@ -48,10 +48,6 @@ def recv_many(bus, timeout, limit):
     return out
 
 
-def send(bus, arbitration_id, extended, data):
-    bus.send(can.Message(arbitration_id=arbitration_id, is_extended_id=extended, data=data))
-
-
 def send_many(bus, frames):
     """Sends (id, extended, data) tuples in order; returns how many went out."""
     sent = 0

@@ -1,5 +1,6 @@
-//! CAN arms over python-can's virtual bus with simulated devices: the real
-//! drivers, the real protocol, no hardware.
+//! CAN arms over virtual buses (native, and python-can's for the path
+//! hardware adapters take) with simulated devices: the real drivers, the
+//! real protocol, no hardware.
 
 use std::time::{Duration, Instant};
 
@@ -27,8 +28,17 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 }
 
 fn virtual_bus(channel: &str) -> CanSettings {
+    bus_on(NATIVE, channel)
+}
+
+/// The backends: the native `virtual` interface, and python-can's own
+/// (the path every hardware adapter takes).
+const NATIVE: &str = "virtual";
+const PYTHON_CAN: &str = "python-can:virtual";
+
+fn bus_on(interface: &str, channel: &str) -> CanSettings {
     CanSettings {
-        interface: "virtual".into(),
+        interface: interface.into(),
         channel: format!("test-{channel}-{}", std::process::id()),
         bitrate: None,
     }
@@ -37,7 +47,11 @@ fn virtual_bus(channel: &str) -> CanSettings {
 const HOME: [f32; 7] = [0.0, 0.5, -0.5, 0.0, 0.3, 0.0, 0.02];
 
 fn follower(channel: &str) -> (foresight_drivers::can::sim::SimDevice, PiperArm, CanSettings) {
-    let settings = virtual_bus(channel);
+    follower_on(NATIVE, channel)
+}
+
+fn follower_on(interface: &str, channel: &str) -> (foresight_drivers::can::sim::SimDevice, PiperArm, CanSettings) {
+    let settings = bus_on(interface, channel);
     let sim = SimPiper::spawn(&settings, PiperRole::Follower, HOME).unwrap();
     let cal = Calibration::identity("sim", &PiperArm::vendor_limits());
     let mut arm = PiperArm::connect(&settings, cal).unwrap();
@@ -112,13 +126,22 @@ fn piper_follower_in_mit_mode_sends_mit_frames_and_a_free_joint_stays() {
 
 #[test]
 fn leader_drives_follower_through_the_protocol() {
+    leader_drives_follower_on(NATIVE);
+}
+
+#[test]
+fn leader_drives_follower_through_python_can() {
+    leader_drives_follower_on(PYTHON_CAN);
+}
+
+fn leader_drives_follower_on(interface: &str) {
     let _serial = serial();
-    let leader_bus = virtual_bus("leader");
+    let leader_bus = bus_on(interface, "leader");
     let motion = LeaderMotion { period_s: 4.0, amplitude: 0.3 };
     let _operator = SimPiper::spawn(&leader_bus, PiperRole::Leader(motion), HOME).unwrap();
     let cal = Calibration::identity("sim-leader", &PiperArm::vendor_limits());
     let mut leader = PiperLeader::connect(&leader_bus, cal).unwrap();
-    let (_sim, mut arm, _) = follower("follow");
+    let (_sim, mut arm, _) = follower_on(interface, "follow");
     let (t0, mut readings, mut worst) = (Instant::now(), 0, 0f32);
     while t0.elapsed() < Duration::from_secs(3) {
         // The first set may take a while (the simulated arm switching to
@@ -136,13 +159,19 @@ fn leader_drives_follower_through_the_protocol() {
     // 200 Hz leader for 3 s; the follower lags a 30 ms servo on a 4 s wave
     // (about 0.04 rad; a scheduling hiccup on a busy machine adds some).
     assert!(readings > 500, "{readings} leader readings");
-    assert!(worst < 0.15, "worst tracking error {worst} rad");
+    assert!(worst < 0.15, "{interface}: worst tracking error {worst} rad");
 }
 
 #[test]
 fn malformed_and_foreign_frames_are_counted_not_fatal() {
+    for interface in [NATIVE, PYTHON_CAN] {
+        malformed_frames_on(interface);
+    }
+}
+
+fn malformed_frames_on(interface: &str) {
     let _serial = serial();
-    let (_sim, mut arm, settings) = follower("garbage");
+    let (_sim, mut arm, settings) = follower_on(interface, "garbage");
     let injector = CanBus::open_polled(&settings).unwrap();
     for text in ["123#00", "2A5#0001", "2A6#00010203040506", "00000151#0000000000000000"] {
         injector.send(&CanFrame::parse(text).unwrap()).unwrap();
@@ -180,13 +209,16 @@ fn a_silent_arm_is_a_fault_until_it_answers_again() {
 
 #[test]
 fn a_dead_adapter_is_a_fault_and_sends_fail_cleanly() {
-    let _serial = serial();
-    let (_sim, mut arm, _) = follower("busoff");
-    arm.bus().pull_plug();
-    drive(&mut arm, &HOME, 0.1);
-    let fault = arm.fault().expect("a fault");
-    assert!(fault.contains("bus error") || fault.contains("no feedback"), "{fault}");
-    assert!(can_counters(&arm).send_failures >= 1);
+    for interface in [NATIVE, PYTHON_CAN] {
+        let _serial = serial();
+        let (_sim, mut arm, _) = follower_on(interface, "busoff");
+        arm.bus().pull_plug();
+        drive(&mut arm, &HOME, 0.1);
+        let fault = arm.fault().expect("a fault");
+        assert!(fault.contains("bus error") || fault.contains("no feedback"), "{interface}: {fault}");
+        let c = can_counters(&arm);
+        assert!(c.send_failures >= 1 && c.bus_errors >= 1, "{interface}: {c:?}");
+    }
 }
 
 #[test]

@@ -496,6 +496,15 @@ impl DamiaoArm {
         &self.ranges
     }
 
+    pub fn bus(&self) -> &CanBus {
+        &self.bus
+    }
+
+    /// When each motor's last reply arrived, ns (0: none yet).
+    pub fn reply_times_ns(&self) -> &[u64] {
+        &self.seen_ns
+    }
+
     /// Commands that the motors' ranges had to clamp.
     pub fn clamped(&self) -> u64 {
         self.clamped.load(std::sync::atomic::Ordering::Relaxed)

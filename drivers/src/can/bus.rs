@@ -1,29 +1,26 @@
-//! A python-can `Bus` behind a Rust handle. A reader thread takes the GIL
-//! only while python-can works and hands frames over a channel, so a control
-//! loop never waits on Python to receive. Sends call python-can directly: a
-//! send is one short non-blocking call, and a queue would add a thread hop
-//! to every command.
+//! A CAN bus behind one Rust handle, whichever backend carries it: the
+//! native in-process `virtual` interface, or python-can for adapters
+//! (`python_bus.rs`). Frames arrive on a channel, so a control loop never
+//! waits on Python to receive; counters are kept the same way for both.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::Receiver;
 use std::sync::Arc;
-use std::thread::JoinHandle;
 use std::time::Duration;
 
 use foresight_runtime::clock::now_ns;
-use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyModule};
 use serde::Serialize;
 
+use super::python_bus::PythonPort;
+use super::virtual_bus::VirtualPort;
 use super::CanFrame;
-use foresight_runtime::python;
 
-const BRIDGE: &std::ffi::CStr = pyo3::ffi::c_str!(include_str!("../../python/foresight_can.py"));
-
-/// Where a bus is: python-can's interface, channel and bitrate.
+/// Where a bus is: the interface, channel and bitrate.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct CanSettings {
-    /// `socketcan`, `slcan`, `pcan`, `gs_usb`, `kvaser`, `virtual`, …
+    /// `virtual` (native, in this process), or a python-can interface:
+    /// `socketcan`, `slcan`, `pcan`, `gs_usb`, `kvaser`, … A `python-can:`
+    /// prefix forces python-can (`python-can:virtual` is python-can's own).
     pub interface: String,
     pub channel: String,
     pub bitrate: Option<u32>,
@@ -46,9 +43,10 @@ pub struct CanError {
 /// What the reader thread hands over.
 #[derive(Debug, Clone, PartialEq)]
 pub enum CanEvent {
-    /// A frame (data, remote or error frame) and when it left python-can.
+    /// A frame (data, remote or error frame) and when it arrived (virtual:
+    /// when it was sent; python-can: when it left python-can).
     Frame { frame: CanFrame, received_ns: u64 },
-    /// python-can raised while receiving (bus-off, adapter gone, …).
+    /// Receiving failed (bus-off, adapter gone, …).
     BusError(String),
 }
 
@@ -96,71 +94,55 @@ impl BusCounters {
     }
 }
 
-/// One open python-can bus.
+/// The prefix that sends an interface to python-can even where a native one exists.
+pub const PYTHON_CAN_PREFIX: &str = "python-can:";
+
+enum Port {
+    Virtual(VirtualPort),
+    Python(PythonPort),
+}
+
+/// One open bus.
 pub struct CanBus {
     name: String,
-    bus: Arc<Py<PyAny>>,
-    module: Arc<Py<PyModule>>,
+    port: Port,
     rx: Option<Receiver<CanEvent>>,
     counters: Arc<BusCounters>,
-    stop: Arc<AtomicBool>,
-    reader: Option<JoinHandle<()>>,
+    /// When a closed virtual bus last reported so: once per [`CLOSED_REPORT_NS`].
+    closed_reported_ns: AtomicU64,
 }
 
-fn hint(text: &str) -> &'static str {
-    if text.contains("No module named 'can'") {
-        "; python-can is missing from the project's virtual environment: run scripts/bootstrap.sh \
-         (or set FORESIGHT_VENV)"
-    } else if text.contains("Network is down") || text.contains("No such device") {
-        "; is the interface up? (ip link set can0 up type can bitrate 1000000)"
-    } else {
-        ""
-    }
-}
+/// How often a closed virtual bus reports its failure, like python-can's
+/// reader retrying a dead adapter.
+const CLOSED_REPORT_NS: u64 = 50_000_000;
 
 impl CanBus {
-    /// Opens the bus and starts its reader thread.
+    /// Opens the bus; its frames come out of [`CanBus::try_recv`] and
+    /// [`CanBus::recv_timeout`].
     pub fn open(settings: &CanSettings) -> Result<Self, CanError> {
         let mut bus = Self::open_polled(settings)?;
-        let (tx, rx) = mpsc::channel();
-        let (handle, module, counters, stop) =
-            (bus.bus.clone(), bus.module.clone(), bus.counters.clone(), bus.stop.clone());
-        let name = bus.name.clone();
-        let reader = std::thread::Builder::new()
-            .name(format!("can-{}", settings.channel))
-            .spawn(move || read_loop(&name, &handle, &module, &counters, &stop, &tx))
-            .map_err(|e| CanError { bus: bus.name.clone(), message: format!("starting the reader thread: {e}") })?;
-        bus.rx = Some(rx);
-        bus.reader = Some(reader);
+        if let Port::Python(port) = &mut bus.port {
+            bus.rx = Some(port.start_reader(&settings.channel)?);
+        }
         Ok(bus)
     }
 
     /// Opens the bus without a reader thread: the owner calls
     /// [`CanBus::poll`] itself (simulated devices, which live on a thread of
-    /// their own anyway).
+    /// their own anyway). A virtual bus needs no thread either way.
     pub fn open_polled(settings: &CanSettings) -> Result<Self, CanError> {
-        let name = settings.to_string();
-        let fail = |py: Python<'_>, what: &str, e: PyErr| {
-            let text = python::describe(py, &e);
-            CanError { bus: name.clone(), message: format!("{what}: {text}{}", hint(&text)) }
+        let counters = Arc::new(BusCounters::default());
+        let (port, rx) = match settings.interface.strip_prefix(PYTHON_CAN_PREFIX) {
+            None if settings.interface == "virtual" => {
+                let (port, rx) = VirtualPort::open(&settings.channel);
+                (Port::Virtual(port), Some(rx))
+            }
+            forced => {
+                let interface = forced.unwrap_or(&settings.interface);
+                (Port::Python(PythonPort::open(settings, interface, counters.clone())?), None)
+            }
         };
-        let (bus, module) = Python::attach(|py| {
-            let module = python::bridge(py, c"foresight_can", c"foresight_can.py", BRIDGE)
-                .map_err(|e| fail(py, "loading python-can", e))?;
-            let bus = module
-                .call_method1("open_bus", (&settings.interface, &settings.channel, settings.bitrate))
-                .map_err(|e| fail(py, "opening", e))?;
-            Ok::<_, CanError>((bus.unbind(), module.unbind()))
-        })?;
-        Ok(Self {
-            name,
-            bus: Arc::new(bus),
-            module: Arc::new(module),
-            rx: None,
-            counters: Arc::new(BusCounters::default()),
-            stop: Arc::new(AtomicBool::new(false)),
-            reader: None,
-        })
+        Ok(Self { name: settings.to_string(), port, rx, counters, closed_reported_ns: AtomicU64::new(0) })
     }
 
     pub fn name(&self) -> &str {
@@ -172,158 +154,113 @@ impl CanBus {
     }
 
     pub fn send(&self, frame: &CanFrame) -> Result<(), CanError> {
-        let result = Python::attach(|py| {
-            let data = PyBytes::new(py, frame.bytes());
-            self.module
-                .bind(py)
-                .call_method1("send", (self.bus.bind(py), frame.id, frame.extended, data))
-                .map(|_| ())
-                .map_err(|e| python::describe(py, &e))
-        });
-        match result {
-            Ok(()) => {
-                BusCounters::bump(&self.counters.frames_out);
-                Ok(())
-            }
-            Err(message) => {
-                BusCounters::bump(&self.counters.send_failures);
-                Err(CanError { bus: self.name.clone(), message: format!("sending {frame}: {message}") })
-            }
-        }
+        self.send_all(std::slice::from_ref(frame))
     }
 
-    /// Sends frames in order with one call into Python (one GIL hand-over
-    /// for a whole command). Stops at the first failure.
+    /// Sends frames in order with one call into the backend (for python-can,
+    /// one GIL hand-over for a whole command). Stops at the first failure.
     pub fn send_all(&self, frames: &[CanFrame]) -> Result<(), CanError> {
-        let result = Python::attach(|py| {
-            let items: Vec<(u32, bool, Bound<'_, PyBytes>)> =
-                frames.iter().map(|f| (f.id, f.extended, PyBytes::new(py, f.bytes()))).collect();
-            self.module
-                .bind(py)
-                .call_method1("send_many", (self.bus.bind(py), items))
-                .map(|_| ())
-                .map_err(|e| python::describe(py, &e))
-        });
+        let result = match &self.port {
+            Port::Virtual(port) => port.send_all(frames),
+            Port::Python(port) => port.send_all(frames),
+        };
         match result {
-            Ok(_) => {
+            Ok(()) => {
                 self.counters.frames_out.fetch_add(frames.len() as u64, Ordering::Relaxed);
                 Ok(())
             }
             Err(message) => {
                 BusCounters::bump(&self.counters.send_failures);
-                Err(CanError { bus: self.name.clone(), message: format!("sending {} frames: {message}", frames.len()) })
+                let what = match frames {
+                    [one] => one.to_string(),
+                    _ => format!("{} frames", frames.len()),
+                };
+                Err(CanError { bus: self.name.clone(), message: format!("sending {what}: {message}") })
             }
         }
     }
 
     /// Puts an error frame on the bus (simulated faults; tests).
     pub fn send_error_frame(&self) -> Result<(), CanError> {
-        Python::attach(|py| {
-            self.module.bind(py).call_method1("send_error_frame", (self.bus.bind(py),)).map(|_| ()).map_err(|e| {
-                CanError {
-                    bus: self.name.clone(),
-                    message: format!("sending an error frame: {}", python::describe(py, &e)),
-                }
-            })
-        })
+        let result = match &self.port {
+            Port::Virtual(port) => port.send_all(&[CanFrame::error_frame(0)]),
+            Port::Python(port) => port.send_error_frame(),
+        };
+        result.map_err(|e| CanError { bus: self.name.clone(), message: format!("sending an error frame: {e}") })
     }
 
-    /// The next event from the reader thread, if one is waiting.
+    /// The next event, if one is waiting.
     pub fn try_recv(&self) -> Option<CanEvent> {
-        self.rx.as_ref()?.try_recv().ok()
+        if self.is_closed_virtual() {
+            return self.closed_event();
+        }
+        let event = self.rx.as_ref()?.try_recv().ok()?;
+        Some(self.count_in(event))
     }
 
     /// The next event, waiting up to `timeout`.
     pub fn recv_timeout(&self, timeout: Duration) -> Option<CanEvent> {
-        self.rx.as_ref()?.recv_timeout(timeout).ok()
+        if self.is_closed_virtual() {
+            let event = self.closed_event();
+            if event.is_none() {
+                std::thread::sleep(timeout);
+            }
+            return event;
+        }
+        let event = self.rx.as_ref()?.recv_timeout(timeout).ok()?;
+        Some(self.count_in(event))
     }
 
     /// Receives directly (buses opened with [`CanBus::open_polled`]): waits
     /// up to `timeout` for a frame, then takes what else is queued.
     pub fn poll(&self, timeout: Duration, out: &mut Vec<CanEvent>) {
-        poll_once(&self.name, &self.bus, &self.module, &self.counters, timeout, out);
+        match &self.port {
+            Port::Python(port) => port.poll(timeout, out),
+            Port::Virtual(_) => {
+                out.extend(self.recv_timeout(timeout));
+                while out.len() < 64 {
+                    let Some(event) = self.try_recv() else { break };
+                    out.push(event);
+                }
+            }
+        }
     }
 
     /// Closes the adapter under the handle, as if it were unplugged: every
     /// later send and receive fails. For fault tests and simulated bus-off.
     pub fn pull_plug(&self) {
-        Python::attach(|py| {
-            let _ = self.module.bind(py).call_method1("shutdown", (self.bus.bind(py),));
-        });
-    }
-}
-
-impl Drop for CanBus {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::SeqCst);
-        if let Some(reader) = self.reader.take() {
-            let _ = reader.join();
-        }
-        self.pull_plug();
-    }
-}
-
-const READ_TIMEOUT: Duration = Duration::from_millis(20);
-
-fn read_loop(
-    name: &str,
-    bus: &Py<PyAny>,
-    module: &Py<PyModule>,
-    counters: &BusCounters,
-    stop: &AtomicBool,
-    tx: &mpsc::Sender<CanEvent>,
-) {
-    let mut batch = Vec::with_capacity(64);
-    while !stop.load(Ordering::SeqCst) {
-        poll_once(name, bus, module, counters, READ_TIMEOUT, &mut batch);
-        let failed = batch.iter().any(|e| matches!(e, CanEvent::BusError(_)));
-        for event in batch.drain(..) {
-            if tx.send(event).is_err() {
-                return;
-            }
-        }
-        if failed {
-            // A dead adapter fails at once; do not spin on it.
-            std::thread::sleep(Duration::from_millis(50));
+        match &self.port {
+            Port::Virtual(port) => port.close(),
+            Port::Python(port) => port.pull_plug(),
         }
     }
-}
 
-type RawFrame<'py> = (u32, bool, bool, bool, Bound<'py, PyBytes>, f64);
-
-fn poll_once(
-    name: &str,
-    bus: &Py<PyAny>,
-    module: &Py<PyModule>,
-    counters: &BusCounters,
-    timeout: Duration,
-    out: &mut Vec<CanEvent>,
-) {
-    Python::attach(|py| {
-        let result = module.bind(py).call_method1("recv_many", (bus.bind(py), timeout.as_secs_f64(), 64));
-        let frames = match result.and_then(|r| r.extract::<Vec<RawFrame<'_>>>()) {
-            Ok(frames) => frames,
-            Err(e) => {
-                BusCounters::bump(&counters.bus_errors);
-                out.push(CanEvent::BusError(format!("{name}: receiving: {}", python::describe(py, &e))));
-                return;
+    /// The python-can reader counts as it receives; virtual frames are
+    /// counted here, as they are taken.
+    fn count_in(&self, event: CanEvent) -> CanEvent {
+        if let (Port::Virtual(_), CanEvent::Frame { frame, .. }) = (&self.port, &event) {
+            BusCounters::bump(&self.counters.frames_in);
+            if frame.error {
+                BusCounters::bump(&self.counters.error_frames);
             }
-        };
-        let received_ns = now_ns();
-        for (id, extended, error, remote, data, _stamp) in frames {
-            let bytes = data.as_bytes();
-            let len = bytes.len().min(8);
-            let mut frame = CanFrame::new(id & 0x1FFF_FFFF, &bytes[..len]);
-            (frame.extended, frame.error, frame.remote) = (extended, error, remote);
-            BusCounters::bump(&counters.frames_in);
-            if error {
-                BusCounters::bump(&counters.error_frames);
-            }
-            if bytes.len() > 8 {
-                // CAN FD on a classic-CAN protocol: keep the head, count it.
-                BusCounters::bump(&counters.malformed);
-            }
-            out.push(CanEvent::Frame { frame, received_ns });
         }
-    });
+        event
+    }
+
+    fn is_closed_virtual(&self) -> bool {
+        matches!(&self.port, Port::Virtual(port) if port.is_closed())
+    }
+
+    /// A closed virtual bus fails its receives, as python-can's does once
+    /// shut down: an error every [`CLOSED_REPORT_NS`], nothing between.
+    fn closed_event(&self) -> Option<CanEvent> {
+        let now = now_ns();
+        let last = self.closed_reported_ns.load(Ordering::Relaxed);
+        if last != 0 && now - last < CLOSED_REPORT_NS {
+            return None;
+        }
+        self.closed_reported_ns.store(now, Ordering::Relaxed);
+        BusCounters::bump(&self.counters.bus_errors);
+        Some(CanEvent::BusError(format!("{}: receiving: the adapter is closed", self.name)))
+    }
 }

@@ -1,6 +1,6 @@
-//! CAN arms: a python-can bus handle, the Piper and Damiao protocols, and
-//! simulated devices that answer like the real ones on python-can's
-//! in-process `virtual` interface.
+//! CAN arms: a bus handle (a native in-process `virtual` interface, or
+//! python-can for adapters), the Piper and Damiao protocols, and simulated
+//! devices that answer like the real ones on a `virtual` bus.
 
 mod arms;
 mod bus;
@@ -8,11 +8,13 @@ pub mod damiao;
 pub mod damiao_registers;
 mod frame;
 pub mod piper;
+mod python_bus;
 pub mod sim;
 pub mod teleop;
+mod virtual_bus;
 
 pub use arms::{DamiaoArm, DamiaoJoint, LeaderReading, PiperArm, PiperControl, PiperLeader, FEEDBACK_TIMEOUT_NS};
-pub use bus::{BusCounters, CanBus, CanError, CanEvent, CanSettings, CounterSnapshot};
+pub use bus::{BusCounters, CanBus, CanError, CanEvent, CanSettings, CounterSnapshot, PYTHON_CAN_PREFIX};
 pub use frame::CanFrame;
 
 /// Why a frame could not be read as a protocol message.

@@ -1,5 +1,5 @@
-//! Simulated CAN devices that answer like the real ones, for python-can's
-//! `virtual` interface (which only connects buses inside one process: they
+//! Simulated CAN devices that answer like the real ones, on a `virtual`
+//! bus (which only connects buses inside one process: they
 //! run on a thread of the process that drives them).
 //!
 //! - [`SimPiper`] as a follower: takes 0x151/0x471/0x155–0x157/0x159/0x150

@@ -219,14 +219,15 @@ impl Setup {
             let msg = format!("`{n}`: {what} needs `can = {{ interface = \"socketcan\", channel = \"can0\" }}`");
             return Err(self.error_at(text, name, msg));
         };
-        if can.simulate && can.interface != "virtual" {
+        let in_process = matches!(can.interface.as_str(), "virtual" | "python-can:virtual");
+        if can.simulate && !in_process {
             let msg = format!(
-                "`{n}`: `can.simulate` runs simulated devices on python-can's `virtual` interface, not on `{}`",
+                "`{n}`: `can.simulate` runs simulated devices on a `virtual` bus in this process, not on `{}`",
                 can.interface
             );
             return Err(self.error_at(text, name, msg));
         }
-        if can.interface == "virtual" && !can.simulate {
+        if in_process && !can.simulate {
             let msg =
                 format!("`{n}`: nothing answers on a `virtual` bus outside this process; set `can.simulate = true`");
             return Err(self.error_at(text, name, msg));

@@ -97,13 +97,15 @@ pub struct ServoMotorSpec {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CanSpec {
-    /// `socketcan`, `slcan`, `pcan`, `gs_usb`, `kvaser`, `virtual`, …
+    /// `virtual` (native, inside one process), or a python-can interface:
+    /// `socketcan`, `slcan`, `pcan`, `gs_usb`, `kvaser`, … (`python-can:`
+    /// in front forces python-can: `python-can:virtual` is python-can's own).
     pub interface: String,
     pub channel: String,
     #[serde(default)]
     pub bitrate: Option<u32>,
     /// Run simulated devices on this bus inside the node's process (only
-    /// with `interface = "virtual"`, which does not cross processes).
+    /// with a `virtual` interface, which does not cross processes).
     #[serde(default)]
     pub simulate: bool,
     /// Simulated devices go silent for `[start_s, length_s]` after the node
