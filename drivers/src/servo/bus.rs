@@ -96,12 +96,24 @@ pub struct ServoCounters {
     pub error_statuses: u64,
 }
 
+fn open_hint(e: &serialport::Error) -> &'static str {
+    match e.kind {
+        serialport::ErrorKind::NoDevice | serialport::ErrorKind::Io(std::io::ErrorKind::NotFound) => {
+            " (is the adapter plugged in? `ls /dev/serial/by-id/` lists the ones that are)"
+        }
+        serialport::ErrorKind::Io(std::io::ErrorKind::PermissionDenied) => {
+            " (add yourself to the `dialout` group, then log in again)"
+        }
+        _ => "",
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
     #[error("{port}: {source}")]
     Io { port: String, source: std::io::Error },
-    #[error("{port}: cannot open: {source}")]
-    Open { port: String, source: serialport::Error },
+    #[error("{port}: cannot open: {reason}{}", open_hint(reason))]
+    Open { port: String, reason: serialport::Error },
     #[error("{port}: motor {id} did not answer within {ms:.1} ms")]
     Timeout { port: String, id: u8, ms: f64 },
     #[error("{port}: {source}")]
@@ -143,7 +155,7 @@ impl ServoBus {
         let port = serialport::new(&name, baud)
             .timeout(Duration::from_millis(1))
             .open()
-            .map_err(|source| BusError::Open { port: name.clone(), source })?;
+            .map_err(|reason| BusError::Open { port: name.clone(), reason })?;
         low_latency(path);
         Ok(Self {
             port,
