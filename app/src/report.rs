@@ -34,6 +34,9 @@ pub struct Report {
     /// `--record`: where, how many episodes, how the recorder ended.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub recording: Option<RecordingReport>,
+    /// With two cameras or more: how far apart in time their frames are.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera_sync: Option<crate::console::CameraSyncReport>,
     /// The window's frame timer, when the run had a window.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub window: Option<foresight_ui::WindowSummary>,

@@ -24,8 +24,8 @@ pub fn sleep_until_ns(deadline_ns: u64) {
 }
 
 /// A fixed-rate loop that does not drift: tick `k` is due at `start + k·period`.
-/// When a tick is late by more than a period, the schedule restarts from now
-/// instead of firing a burst of catch-up ticks.
+/// When a tick is late by more than a period, the missed ticks are skipped
+/// (the schedule keeps its phase) instead of fired in a burst.
 pub struct Ticker {
     period_ns: u64,
     next_ns: u64,
@@ -35,6 +35,21 @@ impl Ticker {
     pub fn new(rate_hz: f64) -> Self {
         let period_ns = (1e9 / rate_hz).round() as u64;
         Self { period_ns, next_ns: now_ns() }
+    }
+
+    /// Ticks on the machine's grid: at `k·period + phase·period` of
+    /// `CLOCK_MONOTONIC`, so loops at one rate in different processes tick
+    /// together (every camera of a setup captures at the same instants).
+    /// `phase` in [0, 1): a consumer at 0.5 runs half a period after them.
+    pub fn aligned(rate_hz: f64, phase: f64) -> Self {
+        let period_ns = (1e9 / rate_hz).round() as u64;
+        let offset = (phase.rem_euclid(1.0) * period_ns as f64) as u64;
+        let now = now_ns();
+        let mut next_ns = now - now % period_ns + offset;
+        if next_ns < now {
+            next_ns += period_ns;
+        }
+        Self { period_ns, next_ns }
     }
 
     pub fn period_ns(&self) -> u64 {
@@ -70,8 +85,33 @@ impl Ticker {
         self.next_ns += self.period_ns;
         let now = now_ns();
         if now > self.next_ns + self.period_ns {
-            self.next_ns = now + self.period_ns;
+            // Skip the missed ticks, keeping the schedule's phase.
+            self.next_ns += ((now - self.next_ns) / self.period_ns + 1) * self.period_ns;
         }
         due
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn aligned_tickers_share_the_grid_and_keep_it_after_a_stall() {
+        let period = 10_000_000;
+        let mut a = Ticker::aligned(100.0, 0.0);
+        std::thread::sleep(std::time::Duration::from_millis(3));
+        let b = Ticker::aligned(100.0, 0.0);
+        let h = Ticker::aligned(100.0, 0.5);
+        assert_eq!(a.next_ns() % period, 0);
+        assert_eq!(b.next_ns() % period, 0);
+        assert_eq!(h.next_ns() % period, period / 2);
+        a.wait();
+        // A stall of several periods: the next tick is still on the grid.
+        std::thread::sleep(std::time::Duration::from_millis(35));
+        let due = a.wait();
+        assert_eq!(due % period, 0);
+        assert_eq!(a.next_ns() % period, 0);
+        assert!(a.next_ns() > now_ns(), "missed ticks are skipped, not fired");
     }
 }

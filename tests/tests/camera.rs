@@ -102,3 +102,25 @@ fn a_missing_video_source_is_one_line_before_anything_starts() {
     assert!(last.contains("setup.toml:8:"), "names the camera's line: {log}");
     assert!(setup.processes().is_empty(), "nothing started: {:?}", setup.processes());
 }
+
+#[test]
+fn four_cameras_capture_together_and_the_report_says_how_far_apart() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("standin-4cams.toml", "camera-skew", |t| t);
+    let report = setup.file("r.json");
+    let out =
+        wait_output(setup.spawn(&["--duration", "4", "--report", report.to_str().unwrap()]), Duration::from_secs(60));
+    let log = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{log}");
+    let sync = &read_json(&report)["camera_sync"];
+    assert_eq!(sync["reference"], "top", "{sync:#}");
+    assert_eq!(sync["cameras"].as_array().map(|c| c.len()), Some(4), "{sync:#}");
+    // About 3 s of 30 fps after the first second's start-up.
+    assert!(sync["sets"].as_u64().unwrap() > 60, "{sync:#}");
+    // Four free-running cameras at 30 fps would sit ~20 ms apart (random
+    // phases in a 33 ms period); on one clock grid they capture together,
+    // and what is left is four processes waking on two cores.
+    let p50 = sync["skew_ms"]["p50"].as_f64().unwrap();
+    assert!(p50 < 5.0, "frame sets {p50:.1} ms apart at the median: {sync:#}");
+    assert!(log.contains("cameras top, left_wrist, right_wrist, front apart"), "{log}");
+}

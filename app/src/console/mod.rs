@@ -29,6 +29,8 @@ pub mod recording;
 
 /// The recorder node's name.
 const RECORDER: &str = "recorder";
+mod camera_sync;
+pub use camera_sync::CameraSyncReport;
 mod summary;
 
 pub struct ConsoleOptions {
@@ -49,6 +51,7 @@ pub struct ConsoleSummary {
     pub teleop: BTreeMap<String, TrackingReport>,
     pub recording: Option<RecordingReport>,
     pub imagination: Option<ImaginationReport>,
+    pub camera_sync: Option<CameraSyncReport>,
     pub events: Vec<Event>,
     pub failures: Vec<String>,
 }
@@ -100,6 +103,7 @@ struct Console {
     followers: Vec<Follower>,
     leaders: Vec<Leader>,
     cameras: Vec<Camera>,
+    camera_sync: Option<camera_sync::CameraSync>,
     pairs: Vec<Pair>,
     mode_out: Publisher<ControlMode>,
     mode: Mode,
@@ -191,6 +195,8 @@ impl Console {
             });
         }
         let mut cameras = Vec::new();
+        let rates: Vec<(String, f64)> = setup.cameras().iter().map(|c| (c.name.clone(), c.fps)).collect();
+        let camera_sync = camera_sync::CameraSync::new(&rates);
         for c in setup.cameras() {
             cameras.push(Camera {
                 frames: bus.slice_subscriber(&topic::camera_frame(&c.name))?,
@@ -252,6 +258,7 @@ impl Console {
             followers,
             leaders,
             cameras,
+            camera_sync,
             pairs,
             mode_out,
             mode: Mode::Hold,
@@ -421,6 +428,9 @@ impl Console {
                     rrd.image(&self.cameras[i].name, h.header.timestamp_ns, h.width, h.height, frame.bytes())?;
                 }
                 drop(frame);
+                if let Some(sync) = &mut self.camera_sync {
+                    sync.frame(i, h.header.timestamp_ns, now_ns());
+                }
                 let node = self.cameras[i].node.clone();
                 self.heard_from(&node, h.header.publish_ns)?;
             }

@@ -95,7 +95,9 @@ impl Console {
             }
         }
         let imagination = self.policy.as_ref().and_then(|p| p.imagination());
+        let camera_sync = self.camera_sync.as_ref().map(|c| c.report());
         Ok(ConsoleSummary {
+            camera_sync,
             task,
             policy,
             imagination,

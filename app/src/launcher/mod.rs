@@ -205,6 +205,7 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::report::EvalReport>) -> anyh
         eval,
         task: summary.task,
         policy: summary.policy,
+        camera_sync: summary.camera_sync,
         recording: summary.recording.map(|mut r| {
             // What is on disk, which includes the episode the recorder
             // saves while it stops (after the console has reported).
@@ -271,6 +272,17 @@ fn print_summary(r: &Report) {
         eprintln!(
             "  {name:<44} {:>6} msgs {:>7.1} Hz  drops {:<3} latency p50 {:>6.0} µs  p99 {:>6.0} µs",
             s.messages, s.rate_hz, s.drops, s.latency_us.p50, s.latency_us.p99
+        );
+    }
+    if let Some(c) = &r.camera_sync {
+        eprintln!(
+            "  cameras {} apart: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms ({} frame sets around `{}`)",
+            c.cameras.join(", "),
+            c.skew_ms.p50,
+            c.skew_ms.p99,
+            c.skew_ms.max,
+            c.sets,
+            c.reference
         );
     }
     if let Some(im) = &r.imagination {

@@ -5,6 +5,8 @@
 //! video source paces a file by its frames' presentation times (looping on
 //! with the times carried on) and publishes a live source's frames as they
 //! arrive; each frame's capture time is when it was due (a file) or read (live).
+//! Paced sources tick on the machine's clock grid ([`Ticker::aligned`]), so
+//! a setup's cameras at one rate capture at the same instants.
 
 use std::time::Duration;
 
@@ -27,7 +29,8 @@ fn run_pattern(bus: &Bus, spec: &CameraSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
     let pattern = TestPattern::new(spec.width, spec.height);
     let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), pattern.len())?;
-    let mut ticker = Ticker::new(spec.fps);
+    // On the machine's grid: cameras at one rate capture together.
+    let mut ticker = Ticker::aligned(spec.fps, 0.0);
     tracing::info!("camera `{name}` up: {}×{} at {} fps", spec.width, spec.height, spec.fps);
     let mut index = 0u64;
     while !signals::stop_requested() {
@@ -82,7 +85,9 @@ fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> 
     // Without times of its own, a file plays at the setup's rate.
     let fallback_period = 1.0 / if source.rate_hz > 0.0 { source.rate_hz } else { spec.fps };
     let mut frame = vec![0u8; len];
-    let (start_ns, mut first_pts, mut carried_s, mut last_pts, mut frames) = (now_ns(), None, 0.0f64, 0.0f64, 0u64);
+    // A file starts on the machine's grid at its rate, like the test pattern.
+    let start_ns = Ticker::aligned(1.0 / fallback_period, 0.0).next_ns();
+    let (mut first_pts, mut carried_s, mut last_pts, mut frames) = (None, 0.0f64, 0.0f64, 0u64);
     while !signals::stop_requested() {
         let Some(f) = source.next_into(&mut frame)? else {
             tracing::info!("camera `{name}`: {} ended after {frames} frames", input.source);

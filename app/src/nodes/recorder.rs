@@ -50,6 +50,15 @@ impl Options {
 struct Camera {
     frames: SliceSubscriber<FrameHeader>,
     latest: Option<Vec<u8>>,
+    /// The latest frame's capture time.
+    latest_ns: u64,
+}
+
+impl Camera {
+    fn keep(&mut self, f: &foresight_runtime::bus::SliceSample<FrameHeader>) {
+        self.latest = Some(f.bytes().to_vec());
+        self.latest_ns = f.header().header.timestamp_ns;
+    }
 }
 
 struct Arm {
@@ -102,7 +111,11 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
     let writer = Arc::new(Mutex::new(writer));
     let mut cameras = Vec::new();
     for c in &spec.cameras {
-        cameras.push(Camera { frames: bus.slice_subscriber(&topic::camera_frame(&c.name))?, latest: None });
+        cameras.push(Camera {
+            frames: bus.slice_subscriber(&topic::camera_frame(&c.name))?,
+            latest: None,
+            latest_ns: 0,
+        });
     }
     let mut arms = Vec::new();
     for name in &arm_names {
@@ -139,6 +152,8 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
     let mut saving: Option<JoinHandle<anyhow::Result<EpisodeSummary>>> = None;
     let mut last_save_s = 0.0f32;
     let mut ticker = Ticker::new(spec.fps as f64);
+    // First-camera frames waiting for the other cameras' frames of their instant.
+    let mut pending = PendingRows::new(spec.fps as f64);
     let mut last_status = Instant::now() - Duration::from_secs(1);
     let mut failed = None;
     let mut sim = match &setup.sim {
@@ -212,7 +227,7 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
                             vec![(now_ns(), None)]
                         } else {
                             wake.wait(Duration::from_millis(5));
-                            poll_rows(&mut cameras, &mut arms)?
+                            poll_rows(&mut cameras, &mut arms, &mut pending)?
                         };
                         let end_ns = start_ns + (r.episode_s * 1e9) as u64;
                         record_rows(e, rows, start_ns, end_ns, &mut cameras, &arms)?
@@ -386,6 +401,7 @@ fn record_rows(
         }
         if let Some(bytes) = first {
             cameras[0].latest = Some(bytes);
+            cameras[0].latest_ns = t;
         }
         let (Some(state), Some(images)) = (joined(arms, |a| a.state.as_deref()), images(cameras)) else {
             continue;
@@ -425,7 +441,7 @@ fn publish_status(
 fn drain(cameras: &mut [Camera], arms: &mut [Arm]) -> anyhow::Result<()> {
     for c in cameras.iter_mut() {
         if let Some(f) = c.frames.latest()? {
-            c.latest = Some(f.bytes().to_vec());
+            c.keep(&f);
         }
     }
     poll_arms(arms)
@@ -445,19 +461,52 @@ fn poll_arms(arms: &mut [Arm]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// New frames of the first camera are rows: their capture times. The other
-/// cameras and the arms are brought up to date first.
-fn poll_rows(cameras: &mut [Camera], arms: &mut [Arm]) -> anyhow::Result<Vec<(u64, Option<Vec<u8>>)>> {
+/// New frames of the first camera are rows: their capture times. A row
+/// waits for the other cameras' frames of its instant (cameras at one rate
+/// capture together, `Ticker::aligned`, but deliver a little apart), at
+/// most a period; the arms are brought up to date first.
+struct PendingRows {
+    frames: std::collections::VecDeque<(u64, Vec<u8>)>,
+    period_ns: u64,
+}
+
+impl PendingRows {
+    fn new(fps: f64) -> Self {
+        Self { frames: Default::default(), period_ns: (1e9 / fps.max(1.0)) as u64 }
+    }
+
+    /// Whether the row at `t` can be made: every other camera has a frame
+    /// from within half a period before it, or it has waited a period.
+    fn ready(&self, t: u64, others_latest_ns: &[u64], now: u64) -> bool {
+        let arrived = others_latest_ns.iter().all(|l| l + self.period_ns / 2 >= t);
+        arrived || now >= t + self.period_ns
+    }
+}
+
+fn poll_rows(
+    cameras: &mut [Camera],
+    arms: &mut [Arm],
+    pending: &mut PendingRows,
+) -> anyhow::Result<Vec<(u64, Option<Vec<u8>>)>> {
     poll_arms(arms)?;
     for c in cameras.iter_mut().skip(1) {
         if let Some(f) = c.frames.latest()? {
-            c.latest = Some(f.bytes().to_vec());
+            c.keep(&f);
         }
     }
-    let mut rows = Vec::new();
     // Usually one; more if this loop fell behind.
     while let Some(f) = cameras[0].frames.try_recv()? {
-        rows.push((f.header().header.timestamp_ns, Some(f.bytes().to_vec())));
+        pending.frames.push_back((f.header().header.timestamp_ns, f.bytes().to_vec()));
+    }
+    let mut rows = Vec::new();
+    let now = now_ns();
+    while let Some(&(t, _)) = pending.frames.front() {
+        let others: Vec<u64> = cameras[1..].iter().map(|c| c.latest_ns).collect();
+        if !pending.ready(t, &others, now) {
+            break;
+        }
+        let (t, bytes) = pending.frames.pop_front().expect("checked");
+        rows.push((t, Some(bytes)));
     }
     Ok(rows)
 }
@@ -491,4 +540,24 @@ fn feed(rows: &mut SimRows, cameras: &mut [Camera], arms: &mut [Arm]) -> anyhow:
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PendingRows;
+
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn a_row_waits_for_the_other_cameras_frames_of_its_instant_at_most_a_period() {
+        let p = PendingRows::new(30.0);
+        let t = 1_000 * MS;
+        // The others' latest are the previous instant's: wait.
+        assert!(!p.ready(t, &[t - 33 * MS, t], t + MS));
+        // Both delivered this instant's (a little after or before t): go.
+        assert!(p.ready(t, &[t + MS, t - MS], t + 2 * MS));
+        // A camera that stalls holds a row a period at most.
+        assert!(p.ready(t, &[t - 200 * MS, t], t + 34 * MS));
+        assert!(p.ready(t, &[], t));
+    }
 }

@@ -372,6 +372,7 @@ impl Setup {
                 node: c.name.get_ref().clone(),
                 width: c.width,
                 height: c.height,
+                fps: c.fps,
             })
             .collect();
         if let Some(cam) = self.sim.as_ref().and_then(|s| s.camera.as_ref().map(|c| (s, c))) {
@@ -380,6 +381,7 @@ impl Setup {
                 node: cam.0.name.get_ref().clone(),
                 width: cam.1.width,
                 height: cam.1.height,
+                fps: self.control_hz / f64::from(cam.1.every.max(1)),
             });
         }
         v
@@ -417,4 +419,5 @@ pub struct CameraStream {
     pub node: String,
     pub width: u32,
     pub height: u32,
+    pub fps: f64,
 }
