@@ -79,6 +79,7 @@ pub fn run(cmd: &DatasetCommand) -> Result<bool> {
                         "seconds": e.length as f64 / ds.fps() as f64,
                         "off_period_frames": e.off_period_frames,
                         "max_period_error_ms": e.max_period_error_s * 1e3,
+                        "stale_camera_frames": e.stale_camera_frames,
                         "sim_seed": e.sim_seed,
                     })
                 })
@@ -117,8 +118,12 @@ pub fn run(cmd: &DatasetCommand) -> Result<bool> {
                 println!("  tasks:   {}", ds.tasks().join(" | "));
                 for e in &episodes {
                     let seed = e["sim_seed"].as_i64().map(|s| format!("  sim seed {s}")).unwrap_or_default();
+                    let stale = match e["stale_camera_frames"].as_i64() {
+                        Some(n) if n > 0 => format!("  {n} rows with a stalled camera's frame"),
+                        _ => String::new(),
+                    };
                     println!(
-                        "  episode {:>4}: {:>6} frames {:>7.2} s  off-period {:>3}  max period error {:.1} ms{seed}",
+                        "  episode {:>4}: {:>6} frames {:>7.2} s  off-period {:>3}  max period error {:.1} ms{stale}{seed}",
                         e["index"],
                         e["frames"],
                         e["seconds"].as_f64().unwrap_or(0.0),

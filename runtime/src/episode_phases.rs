@@ -26,6 +26,9 @@ pub struct EpisodePlan {
     pub episodes: Option<u32>,
     /// Episodes follow a sim's: one begins when the sim's does.
     pub sim: bool,
+    /// Throw away an episode in which a camera stopped delivering, instead
+    /// of keeping it with the stale rows counted.
+    pub discard_camera_loss: bool,
 }
 
 /// An operator's command to the recorder.
@@ -65,6 +68,9 @@ pub struct Inputs {
     pub episode_over: bool,
     /// The episode in hand has no frame yet.
     pub episode_empty: bool,
+    /// A camera stopped delivering during the episode in hand (some rows
+    /// carry a stale frame of it).
+    pub camera_lost: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -83,6 +89,8 @@ pub enum DiscardReason {
     Empty,
     /// The run stopped less than a second into it.
     TooShort,
+    /// A camera stopped delivering during it, and the setup discards such episodes.
+    CameraLost,
 }
 
 /// What to do now.
@@ -178,6 +186,8 @@ impl EpisodePhases {
             Step::Discard(DiscardReason::Asked)
         } else if inputs.episode_empty {
             Step::Discard(DiscardReason::Empty)
+        } else if inputs.camera_lost && self.plan.discard_camera_loss {
+            Step::Discard(DiscardReason::CameraLost)
         } else {
             self.saving += 1;
             Step::Save

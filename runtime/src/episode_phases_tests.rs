@@ -6,7 +6,7 @@ use crate::msg::recorder_state;
 const S: u64 = 1_000_000_000;
 
 fn wall() -> EpisodePlan {
-    EpisodePlan { episode_s: 10.0, reset_s: 3.0, episodes: None, sim: false }
+    EpisodePlan { episode_s: 10.0, reset_s: 3.0, episodes: None, sim: false, discard_camera_loss: false }
 }
 
 fn with(command: Command) -> Inputs {
@@ -200,4 +200,16 @@ fn command_codes_map_to_commands_and_setting_the_task_is_none_of_them() {
     assert_eq!(Command::from_code(code::DISCARD), Some(Command::Discard));
     assert_eq!(Command::from_code(code::SET_TASK), None);
     assert_eq!(Command::from_code(77), None);
+}
+
+#[test]
+fn an_episode_that_lost_a_camera_is_kept_or_discarded_as_the_setup_says() {
+    let lost = Inputs { episode_over: true, camera_lost: true, ..Inputs::default() };
+    let mut p = recording(wall());
+    assert_eq!(p.tick(S, &lost), Step::Save, "marked, kept");
+    let mut p = recording(EpisodePlan { discard_camera_loss: true, ..wall() });
+    assert_eq!(p.tick(S, &lost), Step::Discard(DiscardReason::CameraLost));
+    // The next one is recorded as usual, and it counts toward the target.
+    assert_eq!(p.tick(4 * S, &Inputs::default()), Step::Begin);
+    assert_eq!(p.tick(5 * S, &over()), Step::Save);
 }

@@ -124,3 +124,91 @@ fn four_cameras_capture_together_and_the_report_says_how_far_apart() {
     assert!(p50 < 5.0, "frame sets {p50:.1} ms apart at the median: {sync:#}");
     assert!(log.contains("cameras top, left_wrist, right_wrist, front apart"), "{log}");
 }
+
+/// An MJPEG stream over HTTP (what IP cameras and `ustreamer` serve): a
+/// live source that can be "unplugged" by killing the server.
+const MJPEG_SERVER: &str = r#"
+import socket, sys, time
+from fractions import Fraction
+import av, numpy as np
+ctx = av.CodecContext.create("mjpeg", "w")
+ctx.width, ctx.height, ctx.pix_fmt, ctx.time_base = 160, 120, "yuvj420p", Fraction(1, 30)
+srv = socket.socket(); srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+srv.bind(("127.0.0.1", int(sys.argv[1]))); srv.listen(4)
+while True:
+    conn, _ = srv.accept(); conn.recv(4096)
+    conn.sendall(b"HTTP/1.0 200 OK\r\nContent-Type: multipart/x-mixed-replace;boundary=frame\r\n\r\n")
+    i, t0 = 0, time.monotonic()
+    try:
+        while True:
+            img = np.zeros((120, 160, 3), np.uint8); img[:, :, 1] = (7 * i) % 256
+            f = av.VideoFrame.from_ndarray(img, format="rgb24").reformat(format="yuvj420p")
+            jpeg = b"".join(bytes(p) for p in ctx.encode(f))
+            conn.sendall(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg + b"\r\n")
+            i += 1; time.sleep(max(0.0, t0 + i / 30 - time.monotonic()))
+    except (BrokenPipeError, ConnectionResetError):
+        conn.close()
+"#;
+
+fn mjpeg_server(port: u16) -> std::process::Child {
+    Command::new(root().join(".venv/bin/python")).args(["-c", MJPEG_SERVER, &port.to_string()]).spawn().unwrap()
+}
+
+#[test]
+fn an_unplugged_live_camera_stalls_comes_back_and_its_episode_is_marked() {
+    let (r, ds, log) = unplug_run("camera-unplug", "");
+    assert!(log.contains("camera `wrist`: lost"), "{log}");
+    assert!(log.contains("camera `wrist`: back after"), "{log}");
+    assert_eq!(r["nodes"]["wrist"]["restarts"], 0, "the node stayed up: {:#}", r["nodes"]);
+    let failures: Vec<&str> = r["failures"].as_array().unwrap().iter().filter_map(|f| f.as_str()).collect();
+    let stream = format!("foresight/{}/camera/wrist/frame", r["setup"].as_str().unwrap());
+    assert!(
+        failures.iter().any(|f| f.contains(&stream) && f.contains("stalled")),
+        "the stall is the run's failure: {failures:?}"
+    );
+    assert!(failures.iter().all(|f| f.contains(&stream)), "and the only one (arms unaffected): {failures:?}");
+    assert!(r["streams"][&stream]["messages"].as_u64().unwrap() > 60, "frames before and after: {:#}", r["streams"]);
+    assert_eq!(ds.len(), 1, "the episode is kept (camera_loss = mark)");
+    let stale = ds.episode_info(0).unwrap().stale_camera_frames;
+    // About 2 s of 30 fps rows carried the wrist camera's last frame.
+    assert!((30..=120).contains(&stale), "{stale} rows marked stale");
+}
+
+#[test]
+fn with_camera_loss_discard_the_episode_that_lost_a_camera_is_recorded_again() {
+    let (_, ds, log) = unplug_run("camera-unplug-discard", "camera_loss = \"discard\"\n");
+    assert!(log.contains("discarded: a camera stopped delivering"), "{log}");
+    assert_eq!(ds.len(), 1, "the next episode took its place");
+    assert_eq!(ds.episode_info(0).unwrap().stale_camera_frames, 0);
+}
+
+/// One episode recorded while the wrist camera's stream is down from 3 s to 5 s.
+fn unplug_run(test: &str, recorder: &str) -> (serde_json::Value, foresight_data::v3::Dataset, String) {
+    let _serial = serial();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let wrist = format!(
+        "[[camera]]\nname = \"wrist\"\ndriver = \"video\"\nsource = \"http://127.0.0.1:{port}/\"\n\
+         input_format = \"mpjpeg\"\nwidth = 160\nheight = 120\nfps = 30\n"
+    );
+    let setup = TestSetup::from_asset("standin.toml", test, |t| {
+        t.replacen("# Joint order", &format!("{wrist}\n# Joint order"), 1)
+            + "\n[recorder]\nepisode_s = 7.0\nreset_s = 0.2\n"
+            + recorder
+    });
+    let mut server = mjpeg_server(port);
+    std::thread::sleep(Duration::from_millis(1500));
+    let (report, dir) = (setup.file("r.json"), setup.file("dataset"));
+    let args = ["--record", dir.to_str().unwrap(), "--episodes", "1", "--duration", "40", "--report"];
+    let run = setup.spawn(&[&args[..], &[report.to_str().unwrap()]].concat());
+    // Unplugged 3 s in, for 2 s.
+    std::thread::sleep(Duration::from_secs(3));
+    server.kill().unwrap();
+    server.wait().unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let mut server = mjpeg_server(port);
+    let out = wait_output(run, Duration::from_secs(90));
+    server.kill().unwrap();
+    let _ = server.wait();
+    let log = String::from_utf8_lossy(&out.stderr).into_owned();
+    (read_json(&report), foresight_data::v3::Dataset::open(&dir).unwrap(), log)
+}

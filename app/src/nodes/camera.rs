@@ -45,14 +45,16 @@ fn run_pattern(bus: &Bus, spec: &CameraSpec) -> anyhow::Result<()> {
 
 fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
+    let source_name = setup.camera_source(spec).expect("checked by the setup");
+    // A file is paced by its own times; a device or a stream delivers in real time.
+    let live = spec.input_format.is_some() || source_name.contains("://");
     let input = VideoInput {
-        source: setup.camera_source(spec).expect("checked by the setup"),
+        source: source_name,
         input_format: spec.input_format.clone(),
         options: spec.input_options.clone(),
-        looped: spec.looped,
+        // A live source that ends is lost (unplugged, the stream down), not over.
+        looped: spec.looped && !live,
     };
-    // A file is paced by its own times; a device or a stream delivers in real time.
-    let live = input.input_format.is_some() || input.source.contains("://");
     let mut source = VideoSource::open(name, &input, spec.width, spec.height)?;
     let len = source.frame_len();
     let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), len)?;
@@ -89,12 +91,30 @@ fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> 
     let start_ns = Ticker::aligned(1.0 / fallback_period, 0.0).next_ns();
     let (mut first_pts, mut carried_s, mut last_pts, mut frames) = (None, 0.0f64, 0.0f64, 0u64);
     while !signals::stop_requested() {
-        let Some(f) = source.next_into(&mut frame)? else {
-            tracing::info!("camera `{name}`: {} ended after {frames} frames", input.source);
-            while !signals::stop_requested() {
-                std::thread::sleep(Duration::from_millis(20));
+        let f = match source.next_into(&mut frame) {
+            Ok(Some(f)) => f,
+            Ok(None) if !live => {
+                tracing::info!("camera `{name}`: {} ended after {frames} frames", input.source);
+                while !signals::stop_requested() {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                break;
             }
-            break;
+            Err(e) if !live => return Err(e.into()),
+            lost => {
+                let why = match lost {
+                    Err(e) => e.to_string(),
+                    _ => format!("{} stopped after {frames} frames", input.source),
+                };
+                drop(source);
+                match reopen(name, &input, spec, &why) {
+                    Some(s) => {
+                        source = s;
+                        continue;
+                    }
+                    None => break,
+                }
+            }
         };
         let pts = f.pts_s.unwrap_or(frames as f64 * fallback_period);
         if f.restarted {
@@ -120,4 +140,28 @@ fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> 
         frames += 1;
     }
     Ok(())
+}
+
+/// A live source that was lost: tries it again every half second until it
+/// answers (Some) or the run stops (None). The stream stalls meanwhile, and
+/// the console reports the stall; the node stays up, so nothing restarts.
+fn reopen(name: &str, input: &VideoInput, spec: &CameraSpec, why: &str) -> Option<VideoSource> {
+    tracing::warn!("camera `{name}`: lost ({why}); opening it again every 0.5 s");
+    let lost = std::time::Instant::now();
+    let mut last_said = lost;
+    while !signals::stop_requested() {
+        std::thread::sleep(Duration::from_millis(500));
+        match VideoSource::open(name, input, spec.width, spec.height) {
+            Ok(s) => {
+                tracing::info!("camera `{name}`: back after {:.1} s", lost.elapsed().as_secs_f64());
+                return Some(s);
+            }
+            Err(e) if last_said.elapsed() >= Duration::from_secs(10) => {
+                tracing::warn!("camera `{name}`: still gone after {:.0} s: {e}", lost.elapsed().as_secs_f64());
+                last_said = std::time::Instant::now();
+            }
+            Err(_) => {}
+        }
+    }
+    None
 }

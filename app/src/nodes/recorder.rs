@@ -52,6 +52,8 @@ struct Camera {
     latest: Option<Vec<u8>>,
     /// The latest frame's capture time.
     latest_ns: u64,
+    /// Its frame period.
+    period_ns: u64,
 }
 
 impl Camera {
@@ -110,11 +112,14 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
     let already = writer.totals().episodes;
     let writer = Arc::new(Mutex::new(writer));
     let mut cameras = Vec::new();
+    let streams = setup.cameras();
     for c in &spec.cameras {
+        let fps = streams.iter().find(|s| s.name == c.name).map_or(spec.fps as f64, |s| s.fps);
         cameras.push(Camera {
             frames: bus.slice_subscriber(&topic::camera_frame(&c.name))?,
             latest: None,
             latest_ns: 0,
+            period_ns: (1e9 / fps.max(1.0)) as u64,
         });
     }
     let mut arms = Vec::new();
@@ -145,8 +150,13 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
     if saved_before > 0 {
         tracing::info!("restarted: the run saved {saved_before} episodes before; going on with the next");
     }
-    let plan =
-        EpisodePlan { episode_s: r.episode_s, reset_s: r.reset_s, episodes: opts.episodes, sim: setup.sim.is_some() };
+    let plan = EpisodePlan {
+        episode_s: r.episode_s,
+        reset_s: r.reset_s,
+        episodes: opts.episodes,
+        sim: setup.sim.is_some(),
+        discard_camera_loss: r.camera_loss == foresight_runtime::setup::CameraLoss::Discard,
+    };
     let mut phases = EpisodePhases::new(plan, saved_before, now_ns());
     let mut ep: Option<Box<EpisodeRecorder>> = None;
     let mut saving: Option<JoinHandle<anyhow::Result<EpisodeSummary>>> = None;
@@ -241,6 +251,7 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
                     }
                 }
                 inputs.episode_empty = e.is_empty();
+                inputs.camera_lost = e.stale_camera_frames() > 0;
             }
             (Phase::Resetting { .. }, _) => {
                 wake.wait(Duration::from_millis(10));
@@ -270,6 +281,11 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
                 let e = ep.take().context("an episode to discard")?;
                 match why {
                     DiscardReason::Asked => tracing::info!("episode {} discarded", e.index),
+                    DiscardReason::CameraLost => tracing::warn!(
+                        "episode {} discarded: a camera stopped delivering during it ({} rows with a stale frame; [recorder] camera_loss = \"discard\")",
+                        e.index,
+                        e.stale_camera_frames()
+                    ),
                     _ => tracing::info!("episode {} stopped before its first frame: discarded", e.index),
                 }
                 writer.lock().expect("writer").discard(*e)?;
@@ -338,12 +354,13 @@ type Recorded = anyhow::Result<bool>;
 
 fn log_saved(s: &EpisodeSummary) {
     tracing::info!(
-        "episode {} saved: {} frames, {:.2} s, {} off-period frames (max period error {:.1} ms), saved {:.3} s after stop",
+        "episode {} saved: {} frames, {:.2} s, {} off-period frames (max period error {:.1} ms), {} rows with a stalled camera's frame, saved {:.3} s after stop",
         s.index,
         s.frames,
         s.duration_s,
         s.off_period_frames,
         s.max_period_error_s * 1e3,
+        s.stale_camera_frames,
         s.save_s
     );
 }
@@ -410,6 +427,11 @@ fn record_rows(
         if let Err(e) = ep.add_frame(t, &state, &action, &images) {
             return Ok(Err(e.into()));
         }
+        // A camera whose newest frame is a period and a half older than the
+        // row has stopped delivering: its frame in this row is stale.
+        if cameras[1..].iter().any(|c| c.latest_ns + c.period_ns * 3 / 2 < t) {
+            ep.note_stale_camera_frame();
+        }
     }
     Ok(Ok(false))
 }
@@ -475,10 +497,11 @@ impl PendingRows {
         Self { frames: Default::default(), period_ns: (1e9 / fps.max(1.0)) as u64 }
     }
 
-    /// Whether the row at `t` can be made: every other camera has a frame
-    /// from within half a period before it, or it has waited a period.
-    fn ready(&self, t: u64, others_latest_ns: &[u64], now: u64) -> bool {
-        let arrived = others_latest_ns.iter().all(|l| l + self.period_ns / 2 >= t);
+    /// Whether the row at `t` can be made: every other camera (latest
+    /// capture, period) has a frame from within half its period before it,
+    /// or the row has waited a period.
+    fn ready(&self, t: u64, others: &[(u64, u64)], now: u64) -> bool {
+        let arrived = others.iter().all(|(latest, period)| latest + period / 2 >= t);
         arrived || now >= t + self.period_ns
     }
 }
@@ -501,7 +524,7 @@ fn poll_rows(
     let mut rows = Vec::new();
     let now = now_ns();
     while let Some(&(t, _)) = pending.frames.front() {
-        let others: Vec<u64> = cameras[1..].iter().map(|c| c.latest_ns).collect();
+        let others: Vec<(u64, u64)> = cameras[1..].iter().map(|c| (c.latest_ns, c.period_ns)).collect();
         if !pending.ready(t, &others, now) {
             break;
         }
@@ -553,11 +576,14 @@ mod tests {
         let p = PendingRows::new(30.0);
         let t = 1_000 * MS;
         // The others' latest are the previous instant's: wait.
-        assert!(!p.ready(t, &[t - 33 * MS, t], t + MS));
+        let period = 33 * MS;
+        assert!(!p.ready(t, &[(t - 33 * MS, period), (t, period)], t + MS));
         // Both delivered this instant's (a little after or before t): go.
-        assert!(p.ready(t, &[t + MS, t - MS], t + 2 * MS));
+        assert!(p.ready(t, &[(t + MS, period), (t - MS, period)], t + 2 * MS));
+        // A 15 fps camera's frame 30 ms before is its nearest.
+        assert!(p.ready(t, &[(t - 30 * MS, 2 * period)], t + MS));
         // A camera that stalls holds a row a period at most.
-        assert!(p.ready(t, &[t - 200 * MS, t], t + 34 * MS));
+        assert!(p.ready(t, &[(t - 200 * MS, period), (t, period)], t + 34 * MS));
         assert!(p.ready(t, &[], t));
     }
 }

@@ -75,6 +75,8 @@ pub struct EpisodeMeta {
     pub off_period_frames: i64,
     /// Largest |period − 1/fps|, s.
     pub max_period_error_s: f64,
+    /// Rows that carried a camera frame older than a period and a half.
+    pub stale_camera_frames: i64,
     /// The sim's scene seed, for a simulated episode (null otherwise), so
     /// that an evaluation can keep clear of the seeds a policy trained on.
     pub sim_seed: Option<i64>,
@@ -221,6 +223,7 @@ pub fn write_episode_meta(path: &Path, m: &EpisodeMeta) -> Result<(), DataError>
     cols.push(("meta/episodes/file_index".into(), i64s(&[m.meta_file])));
     cols.push(("foresight/off_period_frames".into(), i64s(&[m.off_period_frames])));
     cols.push(("foresight/max_period_error_s".into(), Arc::new(Float64Array::from(vec![m.max_period_error_s]))));
+    cols.push(("foresight/stale_camera_frames".into(), i64s(&[m.stale_camera_frames])));
     cols.push(("foresight/sim_seed".into(), Arc::new(Int64Array::from(vec![m.sim_seed]))));
     let batch = RecordBatch::try_from_iter(cols).map_err(|e| err(path, e))?;
     write_batch(path, &batch)
@@ -271,6 +274,7 @@ pub fn read_episode_meta(path: &Path, video_keys: &[String]) -> Result<Vec<Episo
                 meta_file: opt_int("meta/episodes/file_index").unwrap_or(0),
                 off_period_frames: opt_int("foresight/off_period_frames").unwrap_or(0),
                 max_period_error_s: opt_float("foresight/max_period_error_s").unwrap_or(0.0),
+                stale_camera_frames: opt_int("foresight/stale_camera_frames").unwrap_or(0),
                 sim_seed: opt_int("foresight/sim_seed"),
             });
         }

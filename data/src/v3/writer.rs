@@ -48,6 +48,9 @@ pub struct EpisodeSummary {
     pub duration_s: f64,
     pub off_period_frames: usize,
     pub max_period_error_s: f64,
+    /// Rows where some camera's frame was older than a period and a half:
+    /// that camera had stopped delivering (unplugged, stalled).
+    pub stale_camera_frames: usize,
     /// From `finish` (the operator's "stop") to the commit.
     pub save_s: f64,
 }
@@ -141,6 +144,7 @@ impl DatasetWriter {
             samples: vec![Vec::new(); self.spec.cameras.len()],
             off_period: 0,
             max_period_error_s: 0.0,
+            stale_camera_frames: 0,
             sim_seed: None,
         })
     }
@@ -238,6 +242,7 @@ impl DatasetWriter {
             meta_file: file as i64,
             off_period_frames: ep.off_period as i64,
             max_period_error_s: ep.max_period_error_s,
+            stale_camera_frames: ep.stale_camera_frames as i64,
             sim_seed: ep.sim_seed.map(i64::from),
         };
         let staged_meta = ep.staging.join("episode.parquet");
@@ -272,6 +277,7 @@ impl DatasetWriter {
             duration_s: duration,
             off_period_frames: ep.off_period,
             max_period_error_s: ep.max_period_error_s,
+            stale_camera_frames: ep.stale_camera_frames,
             save_s: ep.finished_at.elapsed().as_secs_f64(),
         })
     }
@@ -390,10 +396,22 @@ pub struct EpisodeRecorder {
     samples: Vec<Vec<Vec<u8>>>,
     off_period: usize,
     max_period_error_s: f64,
+    stale_camera_frames: usize,
     sim_seed: Option<u32>,
 }
 
 impl EpisodeRecorder {
+    /// The row just added carried a camera frame older than a period and a
+    /// half (the recorder judges it: it knows the capture times).
+    pub fn note_stale_camera_frame(&mut self) {
+        self.stale_camera_frames += 1;
+    }
+
+    /// Rows so far that carried a stale camera frame.
+    pub fn stale_camera_frames(&self) -> usize {
+        self.stale_camera_frames
+    }
+
     /// Names the seed a simulated episode's scene was reset to.
     pub fn set_sim_seed(&mut self, seed: u32) {
         self.sim_seed = Some(seed);
@@ -500,6 +518,7 @@ impl EpisodeRecorder {
             samples: self.samples,
             off_period: self.off_period,
             max_period_error_s: self.max_period_error_s,
+            stale_camera_frames: self.stale_camera_frames,
             sim_seed: self.sim_seed,
             finished_at,
         })
@@ -516,6 +535,7 @@ pub struct FinishedEpisode {
     samples: Vec<Vec<Vec<u8>>>,
     off_period: usize,
     max_period_error_s: f64,
+    stale_camera_frames: usize,
     sim_seed: Option<u32>,
     finished_at: Instant,
 }

@@ -506,9 +506,21 @@ pub struct RecorderSpec {
     /// x264 preset and quality (lower crf: larger files, better frames).
     pub preset: String,
     pub crf: u32,
+    /// An episode in which a camera stopped delivering: `mark` keeps it
+    /// with its stale rows counted (`foresight/stale_camera_frames`),
+    /// `discard` throws it away.
+    pub camera_loss: CameraLoss,
     pub restart: Restart,
     pub max_restarts: u32,
     pub restart_window_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraLoss {
+    #[default]
+    Mark,
+    Discard,
 }
 
 impl Default for RecorderSpec {
@@ -522,6 +534,7 @@ impl Default for RecorderSpec {
             robot_type: None,
             preset: "ultrafast".into(),
             crf: 23,
+            camera_loss: CameraLoss::Mark,
             // The writer repairs what a killed recorder left and appends:
             // a restarted recorder goes on with the next episode.
             restart: Restart::OnFailure,
