@@ -4,6 +4,7 @@
 mod bench;
 mod calibrate;
 mod calibrate_import;
+mod camera_tools;
 mod can_tools;
 mod console;
 mod dataset_tools;
@@ -54,6 +55,11 @@ enum Command {
     Dataset {
         #[command(subcommand)]
         which: dataset_tools::DatasetCommand,
+    },
+    /// Cameras: list what the machine has, preview one of a setup.
+    Camera {
+        #[command(subcommand)]
+        which: camera_tools::CameraCommand,
     },
     /// CAN tools: decode, encode, dump.
     Can {
@@ -249,6 +255,7 @@ fn main() -> ExitCode {
             policy_tools::predict(&checkpoint, &input, &output, imagine).map(|()| ExitCode::SUCCESS)
         }
         Command::Can { which } => can_tools::run(&which).map(|()| ExitCode::SUCCESS),
+        Command::Camera { which } => camera_tools::run(&which).map(|()| ExitCode::SUCCESS),
         Command::Bench { which } => match which {
             BenchCommand::Bus { json, seconds, receiver } => {
                 let mut opts = bench::bus::BusBenchOptions { json, seconds, ..Default::default() };

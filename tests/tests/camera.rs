@@ -212,3 +212,42 @@ fn unplug_run(test: &str, recorder: &str) -> (serde_json::Value, foresight_data:
     let log = String::from_utf8_lossy(&out.stderr).into_owned();
     (read_json(&report), foresight_data::v3::Dataset::open(&dir).unwrap(), log)
 }
+
+#[test]
+fn camera_preview_saves_a_setups_camera_alone_and_camera_list_answers() {
+    let setup = video_setup("camera-preview", "clip.mp4", "");
+    let clip = setup.file("clip.mp4");
+    make_clip(&clip);
+    let out_dir = setup.file("preview");
+    let out = Command::new(bin())
+        .args(["camera", "preview", "--setup", setup.path.to_str().unwrap(), "--camera", "top", "--frames", "3"])
+        .args(["--out", out_dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("(h264, 160×120 at 20.00 fps) as 160×120"), "{text}");
+    let clip_frames = foresight_data::video::decode(&clip, 0.0, 1e9).unwrap().0;
+    for (k, want) in clip_frames.iter().take(3).enumerate() {
+        let png = image::open(out_dir.join(format!("top-{k}.png"))).unwrap().to_rgb8();
+        assert_eq!(png.dimensions(), (160, 120));
+        let err = mean_abs(png.as_raw(), want);
+        assert!(err < 6.0, "preview frame {k} is the clip's frame {k}: mean abs error {err:.1}");
+    }
+    let out = Command::new(bin())
+        .args(["camera", "preview", "--setup", setup.path.to_str().unwrap(), "--camera", "side"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("no [[camera]] named `side` (cameras: top)"), "{err}");
+
+    // This machine may have no camera at all; the listing says what it found either way.
+    let out = Command::new(bin()).args(["camera", "list", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let listed: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let devices = listed["v4l2"].as_array().expect("a list of devices");
+    eprintln!("camera list found {} V4L2 device(s) here", devices.len());
+    for d in devices {
+        assert!(d["path"].as_str().is_some_and(|p| p.starts_with("/dev/")), "{d:#}");
+    }
+}

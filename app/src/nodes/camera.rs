@@ -55,6 +55,7 @@ fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> 
         // A live source that ends is lost (unplugged, the stream down), not over.
         looped: spec.looped && !live,
     };
+    crate::camera_tools::check_v4l2_mode(name, &input)?;
     let mut source = VideoSource::open(name, &input, spec.width, spec.height)?;
     let len = source.frame_len();
     let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), len)?;
