@@ -16,9 +16,9 @@ fn bus_line<'a>(log: &'a str, who: &str) -> &'a str {
     log.lines().find(|l| l.contains(&format!("{who} bus:"))).unwrap_or_else(|| panic!("no `{who} bus:` line in\n{log}"))
 }
 
-fn teleop_run(asset: &str, test: &str, pairs: &[&str], arms: &[&str]) {
+fn teleop_run(asset: &str, test: &str, hz: f64, pairs: &[&str], arms: &[&str]) {
     let _serial = serial();
-    let setup = TestSetup::from_asset(asset, test, |t| t);
+    let setup = TestSetup::from_asset(asset, test, |t| t.replacen("control_hz = 50", &format!("control_hz = {hz}"), 1));
     let report = setup.file("r.json");
     let out =
         wait_output(setup.spawn(&["--duration", "6", "--report", report.to_str().unwrap()]), Duration::from_secs(60));
@@ -28,12 +28,12 @@ fn teleop_run(asset: &str, test: &str, pairs: &[&str], arms: &[&str]) {
     assert_eq!(r["ok"], true, "{r:#}");
     for arm in arms {
         let s = &r["streams"][format!("foresight/{}/arm/{arm}/state", setup.name)];
-        let hz = s["rate_hz"].as_f64().unwrap();
-        assert!((40.0..55.0).contains(&hz), "{arm} at {hz} Hz: {s:#}");
+        let got = s["rate_hz"].as_f64().unwrap();
+        assert!((0.8 * hz..1.1 * hz).contains(&got), "{arm} at {got} Hz, not {hz}: {s:#}");
     }
     for pair in pairs {
         let t = &r["teleop"][*pair];
-        assert!(t["samples"].as_u64().unwrap() > 150, "{pair}: {t:#}");
+        assert!(t["samples"].as_u64().unwrap() as f64 > 3.0 * hz, "{pair}: {t:#}");
         let max = t["max_error_rad"].as_f64().unwrap();
         assert!(max < 0.15, "{pair} tracked within {max} rad: {t:#}");
         assert_eq!(t["fault_states"], 0, "{pair}: {t:#}");
@@ -50,6 +50,7 @@ fn two_dynamixel_pairs_follow_their_leaders() {
     teleop_run(
         "servo-sim-aloha.toml",
         "servo-aloha",
+        50.0,
         &["leader-left->left", "leader-right->right"],
         &["left", "right", "leader-left", "leader-right"],
     );
@@ -57,7 +58,21 @@ fn two_dynamixel_pairs_follow_their_leaders() {
 
 #[test]
 fn an_so101_feetech_pair_follows_its_leader() {
-    teleop_run("servo-sim-so101.toml", "servo-so101", &["leader->follower"], &["follower", "leader"]);
+    teleop_run("servo-sim-so101.toml", "servo-so101", 50.0, &["leader->follower"], &["follower", "leader"]);
+}
+
+/// 200 Hz: four times ALOHA's rate, what a Dynamixel chain at 1 Mbps
+/// carries with room (`bench servo`: 571 Hz by the bytes); every process of
+/// the run shares the 2 cores here.
+#[test]
+fn two_dynamixel_pairs_follow_their_leaders_at_200_hz() {
+    teleop_run(
+        "servo-sim-aloha.toml",
+        "servo-aloha-200",
+        200.0,
+        &["leader-left->left", "leader-right->right"],
+        &["left", "right", "leader-left", "leader-right"],
+    );
 }
 
 #[test]

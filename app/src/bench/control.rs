@@ -269,15 +269,7 @@ pub fn run_damiao(json: bool, seconds: f64, interface: &str, hz: f64) -> Result<
             channel: format!("bench-damiao-{side}-{}", std::process::id()),
             bitrate: None,
         };
-        let motors: Vec<SimMotor> = (0..models.len() as u32)
-            .map(|j| SimMotor {
-                slave_id: j + 1,
-                master_id: j + 0x11,
-                model: models[j as usize],
-                initial: 0.0,
-                ranges: None,
-            })
-            .collect();
+        let motors = SimMotor::chain(&models);
         devices.push(SimDamiao::spawn(&settings, motors.clone())?);
         let joints = motors
             .iter()

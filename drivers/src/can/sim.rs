@@ -302,6 +302,21 @@ pub struct SimMotor {
     pub ranges: Option<damiao::MitRanges>,
 }
 
+impl SimMotor {
+    /// A chain of these models at rest: slave ids 1, 2, …, replies on 0x11, 0x12, …
+    pub fn chain(models: &[MotorModel]) -> Vec<SimMotor> {
+        (0..models.len() as u32)
+            .map(|j| SimMotor {
+                slave_id: j + 1,
+                master_id: j + 0x11,
+                model: models[j as usize],
+                initial: 0.0,
+                ranges: None,
+            })
+            .collect()
+    }
+}
+
 pub struct SimDamiao;
 
 impl SimDamiao {
