@@ -128,6 +128,27 @@ fn a_silent_motor_a_corrupt_burst_and_a_hardware_error_are_named() {
 }
 
 #[test]
+fn a_port_that_vanishes_fails_every_transaction_and_says_so() {
+    let (mut chain, mut bus) = dynamixel_arm();
+    let ids: Vec<u8> = (1..=7).collect();
+    let field = dynamixel::table::PRESENT_POSITION;
+    assert_eq!(bus.sync_read(field, &ids).unwrap().len(), 7);
+    chain.vanish();
+    for _ in 0..3 {
+        match bus.sync_read(field, &ids) {
+            Err(e @ BusError::Io { .. }) => {
+                let text = e.to_string();
+                assert!(
+                    text.contains(&chain.path().display().to_string()) && text.contains("the port is gone"),
+                    "{text}"
+                );
+            }
+            other => panic!("a gone port must fail as I/O, not look like a silent motor: {other:?}"),
+        }
+    }
+}
+
+#[test]
 fn opening_a_follower_holds_it_where_it_is_whatever_its_goal_register_held() {
     use foresight_drivers::calibration::Calibration;
     use foresight_drivers::servo::{ServoArm, ServoJoint};

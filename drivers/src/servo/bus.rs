@@ -96,6 +96,19 @@ pub struct ServoCounters {
     pub error_statuses: u64,
 }
 
+fn io_hint(e: &std::io::Error) -> &'static str {
+    // The tty is there but nothing is behind it any more (a USB adapter
+    // unplugged reads EIO or ENODEV; a closed pty writes EPIPE).
+    use nix::errno::Errno;
+    let gone = [Errno::EIO, Errno::ENXIO, Errno::ENODEV, Errno::EPIPE].map(|e| e as i32);
+    let by_kind = matches!(e.kind(), std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::NotConnected);
+    if by_kind || e.raw_os_error().is_some_and(|code| gone.contains(&code)) {
+        " (the port is gone: adapter unplugged or powered off?)"
+    } else {
+        ""
+    }
+}
+
 fn open_hint(e: &serialport::Error) -> &'static str {
     match e.kind {
         serialport::ErrorKind::NoDevice | serialport::ErrorKind::Io(std::io::ErrorKind::NotFound) => {
@@ -110,7 +123,7 @@ fn open_hint(e: &serialport::Error) -> &'static str {
 
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
-    #[error("{port}: {source}")]
+    #[error("{port}: {source}{}", io_hint(source))]
     Io { port: String, source: std::io::Error },
     #[error("{port}: cannot open: {reason}{}", open_hint(reason))]
     Open { port: String, reason: serialport::Error },

@@ -131,6 +131,15 @@ impl SimulatedChain {
         f(&mut self.control.lock().unwrap())
     }
 
+    /// The adapter is unplugged: the chain stops and its end of the pty
+    /// closes, so the port fails every read and write from now on (EIO).
+    pub fn vanish(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+
     /// The chain's state, for a thread that stages faults over time.
     pub fn shared(&self) -> Arc<Mutex<ChainControl>> {
         self.control.clone()
