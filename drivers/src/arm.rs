@@ -27,6 +27,16 @@ pub trait Arm {
     fn bus_counters(&self) -> Option<ArmBusCounters> {
         None
     }
+    /// Lets the arm go limp: torque off on every motor that still answers
+    /// (`on_fault = "torque-off"`). Err names the motors that did not take it.
+    fn torque_off(&mut self) -> Result<(), String> {
+        Err("this arm cannot turn its torque off".into())
+    }
+    /// Torque back on after [`Arm::torque_off`], holding where the arm is
+    /// now (the goal is set to the present position first: no jump).
+    fn torque_on_here(&mut self) -> Result<(), String> {
+        Err("this arm cannot turn its torque on".into())
+    }
 }
 
 /// Traffic counters of an arm's bus, of whichever kind it is.
@@ -42,6 +52,8 @@ pub enum ArmBusCounters {
 #[derive(Debug, Clone)]
 pub struct StandinArm {
     limits: JointLimits,
+    /// Torque off: it stays where it is and ignores its target.
+    limp: bool,
     tau_s: f32,
     position: Vec<f32>,
     velocity: Vec<f32>,
@@ -53,12 +65,13 @@ impl StandinArm {
     pub fn new(limits: JointLimits, initial: Vec<f32>, tau_s: f32) -> Self {
         let mut position = initial;
         limits.clamp(&mut position);
-        Self { velocity: vec![0.0; position.len()], target: position.clone(), position, limits, tau_s, last_ns: None }
+        let velocity = vec![0.0; position.len()];
+        Self { velocity, target: position.clone(), position, limits, limp: false, tau_s, last_ns: None }
     }
 
     fn advance(&mut self, dt: f32) {
         // Exact discretisation of ẋ = (target − x)/τ over dt.
-        let alpha = 1.0 - (-dt / self.tau_s).exp();
+        let alpha = if self.limp { 0.0 } else { 1.0 - (-dt / self.tau_s).exp() };
         for j in 0..self.position.len() {
             let before = self.position[j];
             self.position[j] += alpha * (self.target[j] - before);
@@ -77,6 +90,17 @@ impl Arm for StandinArm {
         let n = self.target.len().min(target.len());
         self.target[..n].copy_from_slice(&target[..n]);
         self.limits.clamp(&mut self.target);
+    }
+
+    fn torque_off(&mut self) -> Result<(), String> {
+        self.limp = true;
+        Ok(())
+    }
+
+    fn torque_on_here(&mut self) -> Result<(), String> {
+        self.limp = false;
+        self.target.clone_from(&self.position);
+        Ok(())
     }
 
     fn read(&mut self, now_ns: u64) -> ArmReading {

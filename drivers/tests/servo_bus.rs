@@ -167,3 +167,42 @@ fn opening_a_follower_holds_it_where_it_is_whatever_its_goal_register_held() {
     let q = arm.read(0).position;
     assert!(q.iter().all(|v| v.abs() < 0.01), "the arm stayed at its centre: {q:?}");
 }
+
+#[test]
+fn torque_off_reaches_every_motor_that_answers_and_torque_on_holds_where_the_arm_is() {
+    use foresight_drivers::calibration::Calibration;
+    use foresight_drivers::servo::{ServoArm, ServoJoint};
+    use foresight_drivers::{Arm, JointLimits};
+
+    let motors = (1..=3).map(|id| SimMotor::new(id, XM430, 2048.0)).collect();
+    let chain = SimulatedChain::start(Protocol::Dynamixel, motors).unwrap();
+    let mut bus = ServoBus::open(chain.path(), 1_000_000, Protocol::Dynamixel).unwrap();
+    bus.reply_timeout = UNDER_LOAD;
+    let joints: Vec<ServoJoint> =
+        (1..=3).map(|id| ServoJoint { id, model: "XM430-W350".into(), current_limit: None }).collect();
+    let limits = JointLimits::new(vec![-3.0; 3], vec![3.0; 3]).unwrap();
+    let mut arm = ServoArm::open(bus, joints, Calibration::identity("arm", &limits), true).unwrap();
+    let torque = |chain: &SimulatedChain| -> Vec<u8> {
+        let at = dynamixel::table::TORQUE_ENABLE.0 as usize;
+        chain.with(|c| c.motors.iter().map(|m| m.read_field(at, 1)[0]).collect())
+    };
+    assert_eq!(torque(&chain), vec![1, 1, 1]);
+
+    chain.with(|c| c.motors[1].silent = true);
+    let e = arm.torque_off().unwrap_err();
+    assert!(e.contains("motor 2 did not answer"), "names the motor it could not confirm: {e}");
+    let t = torque(&chain);
+    assert_eq!((t[0], t[2]), (0, 0), "the others went limp: {t:?}");
+
+    // Limp, the arm is moved by hand; torque comes back where it now is.
+    chain.with(|c| {
+        c.motors[1].silent = false;
+        c.motors[0].position = 2500.0;
+    });
+    arm.torque_off().unwrap();
+    arm.torque_on_here().unwrap();
+    assert_eq!(torque(&chain), vec![1, 1, 1]);
+    let goal_at = dynamixel::table::GOAL_POSITION.0 as usize;
+    let goal = chain.with(|c| i32::from_le_bytes(c.motors[0].read_field(goal_at, 4).try_into().unwrap()));
+    assert_eq!(goal, 2500, "the goal is where the arm was left, not where it was");
+}

@@ -106,6 +106,35 @@ fn a_follower_motor_that_stops_answering_is_named_and_the_arm_holds_until_it_ans
 }
 
 #[test]
+fn with_on_fault_torque_off_a_faulted_follower_goes_limp_and_comes_back_where_it_is() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("servo-sim-aloha.toml", "servo-torque-off", |t| {
+        t.replacen(
+            "servo = { port = \"\", baud = 1000000, simulate = true }",
+            "servo = { port = \"\", baud = 1000000, simulate = true, simulate_dropout_s = [2.0, 1.0], simulate_dropout_id = 8 }",
+            1,
+        )
+        .replacen("max_step = 0.1\n", "max_step = 0.1\non_fault = \"torque-off\"\n", 1)
+    });
+    let report = setup.file("r.json");
+    let out =
+        wait_output(setup.spawn(&["--duration", "6", "--report", report.to_str().unwrap()]), Duration::from_secs(60));
+    let log = stderr(&out);
+    let fault =
+        log.lines().find(|l| l.contains("arm `left` fault:")).unwrap_or_else(|| panic!("no fault line:\n{log}"));
+    // Motor 8 is the silent one: it cannot take the torque-off, the other six do.
+    assert!(fault.contains("motor 8 did not answer") && fault.contains("torque off"), "{fault}");
+    assert!(log.contains("arm `left` fault cleared; torque on where the arm is now"), "{log}");
+    let r = read_json(&report);
+    assert_eq!(r["teleop"]["leader-right->right"]["fault_states"], 0, "{:#}", r["teleop"]);
+    for n in ["left", "right", "leader-left", "leader-right"] {
+        assert_eq!(r["nodes"][n]["restarts"], 0, "{n}: {:#}", r["nodes"]);
+    }
+    let left = &r["teleop"]["leader-left->left"];
+    assert!(left["fault_states"].as_u64().unwrap() >= 10, "about 50 states in the second of silence: {left:#}");
+}
+
+#[test]
 fn calibrate_walks_a_servo_leader_through_and_the_run_uses_it() {
     let _serial = serial();
     let setup = TestSetup::from_asset("servo-sim-so101.toml", "servo-calibrate", |t| t);

@@ -12,7 +12,7 @@ use foresight_drivers::{Arm, JointLimits, SafetyGate, StandinArm};
 use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::{now_ns, Ticker};
 use foresight_runtime::msg::{arm_flags, ArmCommand, ArmState, ControlMode};
-use foresight_runtime::setup::{ArmDriver, ArmSpec, Setup};
+use foresight_runtime::setup::{ArmDriver, ArmSpec, OnFault, Setup};
 
 use super::{can, servo};
 use crate::signals;
@@ -65,6 +65,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &ArmSpec) -> anyhow::Result<()> {
     tracing::info!("arm `{name}` up at {} Hz ({} joints, {:?})", setup.control_hz, arm.limits().len(), spec.driver);
 
     let (mut last_hold, mut last_fault, mut last_sent_ns) = (None, None, 0);
+    let mut on_fault = FaultResponse { policy: spec.on_fault, limp: false, retrying: false };
     let mut reading = arm.read(now_ns());
     while !signals::stop_requested() {
         let due = ticker.next_ns();
@@ -91,13 +92,11 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &ArmSpec) -> anyhow::Result<()> {
         let now = now_ns();
         reading = arm.read(now);
         let fault = arm.fault();
-        if fault != last_fault {
-            match &fault {
-                Some(f) => tracing::warn!("arm `{name}` fault: {f}; holding"),
-                None => tracing::info!("arm `{name}` fault cleared"),
-            }
-            last_fault = fault.clone();
+        if on_fault.update(name, arm.as_mut(), fault.as_deref(), fault != last_fault) {
+            // It moved while limp: hold and ramp from where it is now.
+            gate.rebase();
         }
+        last_fault = fault.clone();
         gate.set_fault(fault.is_some());
         let out = gate.step(now, &reading.position);
         let changed = out.hold != last_hold;
@@ -120,7 +119,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &ArmSpec) -> anyhow::Result<()> {
             let mut state = ArmState::new(&reading.position);
             state.velocity[..reading.velocity.len()].copy_from_slice(&reading.velocity);
             state.effort[..reading.effort.len()].copy_from_slice(&reading.effort);
-            state.flags = out.flags | arm_flags::ENABLED;
+            state.flags = out.flags | if on_fault.limp { 0 } else { arm_flags::ENABLED };
             state.header.timestamp_ns = now;
             state_out.publish(state)?;
         }
@@ -135,4 +134,51 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &ArmSpec) -> anyhow::Result<()> {
     }
     tracing::info!("arm `{name}` stopped, holding");
     Ok(())
+}
+
+/// What a device fault does beyond the gate's hold: with `on_fault =
+/// "torque-off"`, torque off when it begins, back on where the arm then is
+/// once it clears (tried again every tick until the motors take it).
+struct FaultResponse {
+    policy: OnFault,
+    limp: bool,
+    /// Torque did not come back on the first time (said once).
+    retrying: bool,
+}
+
+impl FaultResponse {
+    /// The arm's fault as of this reading (`changed` since the last);
+    /// true when torque has just come back on.
+    fn update(&mut self, name: &str, arm: &mut dyn Arm, fault: Option<&str>, changed: bool) -> bool {
+        match fault {
+            Some(f) if changed => match (self.policy, self.limp) {
+                (OnFault::TorqueOff, false) => {
+                    self.limp = true;
+                    match arm.torque_off() {
+                        Ok(()) => tracing::warn!("arm `{name}` fault: {f}; torque off (on_fault = \"torque-off\")"),
+                        Err(e) => tracing::warn!("arm `{name}` fault: {f}; torque off, but not on every motor: {e}"),
+                    }
+                }
+                (_, true) => tracing::warn!("arm `{name}` fault: {f}; torque stays off"),
+                (OnFault::Hold, false) => tracing::warn!("arm `{name}` fault: {f}; holding"),
+            },
+            Some(_) => {}
+            None if self.limp => match arm.torque_on_here() {
+                Ok(()) => {
+                    self.limp = false;
+                    self.retrying = false;
+                    tracing::info!("arm `{name}` fault cleared; torque on where the arm is now");
+                    return true;
+                }
+                Err(e) if !self.retrying => {
+                    self.retrying = true;
+                    tracing::warn!("arm `{name}` fault cleared, but torque is not back on yet ({e}); trying each tick");
+                }
+                Err(_) => {}
+            },
+            None if changed => tracing::info!("arm `{name}` fault cleared"),
+            None => {}
+        }
+        false
+    }
 }

@@ -302,6 +302,21 @@ impl Arm for PiperArm {
     fn bus_counters(&self) -> Option<crate::arm::ArmBusCounters> {
         Some(crate::arm::ArmBusCounters::Can(self.bus.counters().snapshot()))
     }
+
+    fn torque_off(&mut self) -> Result<(), String> {
+        let off = Message::MotorEnable(piper::MotorEnable { motor: piper::ALL_MOTORS, enable: false });
+        self.bus.send(&piper::encode(&off)).map_err(|e| e.to_string())
+    }
+
+    fn torque_on_here(&mut self) -> Result<(), String> {
+        let on = Message::MotorEnable(piper::MotorEnable { motor: piper::ALL_MOTORS, enable: true });
+        self.bus.send(&piper::encode(&on)).map_err(|e| e.to_string())?;
+        // The controller still holds the target from before: replace it with here.
+        self.commands = 0;
+        let here = self.cal.to_joint(&self.feedback.q);
+        self.command(&here);
+        Ok(())
+    }
 }
 
 /// A leader reading: the joints, and when the last of their frames arrived.
@@ -578,5 +593,20 @@ impl Arm for DamiaoArm {
 
     fn bus_counters(&self) -> Option<crate::arm::ArmBusCounters> {
         Some(crate::arm::ArmBusCounters::Can(self.bus.counters().snapshot()))
+    }
+
+    fn torque_off(&mut self) -> Result<(), String> {
+        let frames: Vec<CanFrame> =
+            self.joints.iter().map(|j| damiao::control_frame(j.slave_id, damiao::Control::Disable)).collect();
+        self.bus.send_all(&frames).map_err(|e| e.to_string())
+    }
+
+    fn torque_on_here(&mut self) -> Result<(), String> {
+        let frames: Vec<CanFrame> =
+            self.joints.iter().map(|j| damiao::control_frame(j.slave_id, damiao::Control::Enable)).collect();
+        self.bus.send_all(&frames).map_err(|e| e.to_string())?;
+        let here = self.cal.to_joint(&self.q);
+        self.command(&here);
+        Ok(())
     }
 }

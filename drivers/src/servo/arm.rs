@@ -138,19 +138,26 @@ impl ServoArm {
             }
         }
         if follower {
-            // The goal register may hold anything (the last session's goal):
-            // hold where the arm is before the torque comes on, so it does not jump.
-            let sign = feetech::table::SIGN_BIT_POSITION;
-            let here: Vec<(u8, i64)> = self
-                .bus
-                .sync_read(protocol.present_position(), &self.ids)?
-                .iter()
-                .map(|r| (r.id, protocol.position_raw(protocol.signed(&r.data, sign))))
-                .collect();
-            self.bus.sync_write(protocol.goal_position(), &here)?;
-            for &id in &self.ids {
-                self.bus.write(id, torque, 1)?;
-            }
+            self.configure_goals_and_torque()?;
+        }
+        Ok(())
+    }
+
+    /// The goal register may hold anything (the last session's goal, or
+    /// where the arm was before it went limp): hold where the arm is before
+    /// the torque comes on, so it does not jump.
+    fn configure_goals_and_torque(&mut self) -> Result<(), BusError> {
+        let protocol = self.bus.protocol();
+        let sign = feetech::table::SIGN_BIT_POSITION;
+        let here: Vec<(u8, i64)> = self
+            .bus
+            .sync_read(protocol.present_position(), &self.ids)?
+            .iter()
+            .map(|r| (r.id, protocol.position_raw(protocol.signed(&r.data, sign))))
+            .collect();
+        self.bus.sync_write(protocol.goal_position(), &here)?;
+        for &id in &self.ids {
+            self.bus.write(id, protocol.torque_enable(), 1)?;
         }
         Ok(())
     }
@@ -232,5 +239,25 @@ impl Arm for ServoArm {
 
     fn bus_counters(&self) -> Option<crate::arm::ArmBusCounters> {
         Some(crate::arm::ArmBusCounters::Servo(self.bus.counters()))
+    }
+
+    fn torque_off(&mut self) -> Result<(), String> {
+        let torque = self.bus.protocol().torque_enable();
+        // Motor by motor: one that does not answer must not keep the others stiff.
+        let failed: Vec<String> = self
+            .ids
+            .clone()
+            .into_iter()
+            .filter_map(|id| self.bus.write(id, torque, 0).err().map(|e| e.to_string()))
+            .collect();
+        if failed.is_empty() {
+            Ok(())
+        } else {
+            Err(failed.join("; "))
+        }
+    }
+
+    fn torque_on_here(&mut self) -> Result<(), String> {
+        self.configure_goals_and_torque().map_err(|e| e.to_string())
     }
 }

@@ -44,6 +44,11 @@ impl SimMotor {
         (address..address + size).map(|a| self.table.get(a).copied().unwrap_or(0)).collect()
     }
 
+    /// Bytes of the control table (what a test checks the driver wrote).
+    pub fn read_field(&self, address: usize, size: usize) -> Vec<u8> {
+        self.field(address, size)
+    }
+
     /// Sets bytes of the control table (a fault a test stages).
     pub fn set_field(&mut self, address: usize, bytes: &[u8]) {
         self.set(address, bytes);

@@ -25,6 +25,16 @@ fn default_restart_window_s() -> f64 {
     60.0
 }
 
+/// What a follower does on a device fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnFault {
+    #[default]
+    Hold,
+    /// Limp: only for an arm that rests safely without torque (or a jig).
+    TorqueOff,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ArmDriver {
@@ -204,6 +214,11 @@ pub struct ArmSpec {
     /// Control periods without a fresh command before the arm holds.
     #[serde(default = "default_watchdog_periods")]
     pub watchdog_periods: u32,
+    /// On a device fault: `hold` where it is (the motors keep their last
+    /// goal), or `torque-off` on every motor that still answers, back on
+    /// where the arm then is once the fault clears.
+    #[serde(default)]
+    pub on_fault: OnFault,
     #[serde(default)]
     pub restart: Restart,
     #[serde(default = "default_max_restarts")]
