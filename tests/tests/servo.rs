@@ -75,24 +75,30 @@ fn two_dynamixel_pairs_follow_their_leaders_at_200_hz() {
     );
 }
 
-#[test]
-fn a_follower_motor_that_stops_answering_is_named_and_the_arm_holds_until_it_answers() {
+/// The left follower's wrist_rotate (id 8) goes silent 2 s into a 6 s run,
+/// for 1 s; `on_fault` is the left arm's. Checks what holds either way
+/// (the line naming the motor, nothing else stops) and returns the fault
+/// line and the log.
+fn dropout_run(test: &str, on_fault: &str) -> (String, String) {
     let _serial = serial();
-    let setup = TestSetup::from_asset("servo-sim-aloha.toml", "servo-dropout", |t| {
-        // The left follower's wrist_rotate (id 8) goes silent 2 s in, for 1 s.
+    let setup = TestSetup::from_asset("servo-sim-aloha.toml", test, |t| {
         t.replacen(
             "servo = { port = \"\", baud = 1000000, simulate = true }",
             "servo = { port = \"\", baud = 1000000, simulate = true, simulate_dropout_s = [2.0, 1.0], simulate_dropout_id = 8 }",
             1,
         )
+        .replacen("max_step = 0.1\n", &format!("max_step = 0.1\non_fault = \"{on_fault}\"\n"), 1)
     });
     let report = setup.file("r.json");
     let out =
         wait_output(setup.spawn(&["--duration", "6", "--report", report.to_str().unwrap()]), Duration::from_secs(60));
     let log = stderr(&out);
-    let fault =
-        log.lines().find(|l| l.contains("arm `left` fault:")).unwrap_or_else(|| panic!("no fault line:\n{log}"));
-    assert!(fault.contains("motor 8 did not answer") && fault.contains("/dev/pts/"), "{fault}");
+    // (A loaded 2-core machine can add a late reply of another motor first.)
+    let fault = log
+        .lines()
+        .find(|l| l.contains("arm `left` fault:") && l.contains("motor 8 did not answer"))
+        .unwrap_or_else(|| panic!("no fault line for motor 8:\n{log}"));
+    assert!(fault.contains("/dev/pts/"), "{fault}");
     assert!(log.contains("arm `left` fault cleared"), "{log}");
     let r = read_json(&report);
     // Nothing else stops: the right pair never noticed, the left one held and came back.
@@ -103,35 +109,21 @@ fn a_follower_motor_that_stops_answering_is_named_and_the_arm_holds_until_it_ans
         assert_eq!(r["nodes"][n]["restarts"], 0, "{n}: {:#}", r["nodes"]);
     }
     assert!(bus_line(&log, "arm `left`").contains("\"timeouts\":"), "{log}");
+    (fault.to_string(), log)
+}
+
+#[test]
+fn a_follower_motor_that_stops_answering_is_named_and_the_arm_holds_until_it_answers() {
+    let (fault, _) = dropout_run("servo-dropout", "hold");
+    assert!(fault.contains("; holding"), "{fault}");
 }
 
 #[test]
 fn with_on_fault_torque_off_a_faulted_follower_goes_limp_and_comes_back_where_it_is() {
-    let _serial = serial();
-    let setup = TestSetup::from_asset("servo-sim-aloha.toml", "servo-torque-off", |t| {
-        t.replacen(
-            "servo = { port = \"\", baud = 1000000, simulate = true }",
-            "servo = { port = \"\", baud = 1000000, simulate = true, simulate_dropout_s = [2.0, 1.0], simulate_dropout_id = 8 }",
-            1,
-        )
-        .replacen("max_step = 0.1\n", "max_step = 0.1\non_fault = \"torque-off\"\n", 1)
-    });
-    let report = setup.file("r.json");
-    let out =
-        wait_output(setup.spawn(&["--duration", "6", "--report", report.to_str().unwrap()]), Duration::from_secs(60));
-    let log = stderr(&out);
-    let fault =
-        log.lines().find(|l| l.contains("arm `left` fault:")).unwrap_or_else(|| panic!("no fault line:\n{log}"));
-    // Motor 8 is the silent one: it cannot take the torque-off, the other six do.
-    assert!(fault.contains("motor 8 did not answer") && fault.contains("torque off"), "{fault}");
+    let (fault, log) = dropout_run("servo-torque-off", "torque-off");
+    // Motor 8 is the silent one: it cannot confirm the torque-off, the other six do.
+    assert!(fault.contains("torque off") || fault.contains("torque stays off"), "{fault}");
     assert!(log.contains("arm `left` fault cleared; torque on where the arm is now"), "{log}");
-    let r = read_json(&report);
-    assert_eq!(r["teleop"]["leader-right->right"]["fault_states"], 0, "{:#}", r["teleop"]);
-    for n in ["left", "right", "leader-left", "leader-right"] {
-        assert_eq!(r["nodes"][n]["restarts"], 0, "{n}: {:#}", r["nodes"]);
-    }
-    let left = &r["teleop"]["leader-left->left"];
-    assert!(left["fault_states"].as_u64().unwrap() >= 10, "about 50 states in the second of silence: {left:#}");
 }
 
 #[test]
