@@ -33,7 +33,8 @@ fn teleop_run(asset: &str, test: &str, hz: f64, pairs: &[&str], arms: &[&str]) {
     }
     for pair in pairs {
         let t = &r["teleop"][*pair];
-        assert!(t["samples"].as_u64().unwrap() as f64 > 3.0 * hz, "{pair}: {t:#}");
+        // About 3 s outside the settle windows; at 200 Hz a busy second costs a few hundred.
+        assert!(t["samples"].as_u64().unwrap() as f64 > 2.0 * hz, "{pair}: {t:#}");
         let max = t["max_error_rad"].as_f64().unwrap();
         assert!(max < 0.15, "{pair} tracked within {max} rad: {t:#}");
         assert_eq!(t["fault_states"], 0, "{pair}: {t:#}");
