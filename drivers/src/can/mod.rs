@@ -5,6 +5,7 @@
 mod arms;
 mod bus;
 pub mod damiao;
+mod damiao_arm;
 pub mod damiao_registers;
 mod frame;
 pub mod piper;
@@ -13,8 +14,9 @@ pub mod sim;
 pub mod teleop;
 mod virtual_bus;
 
-pub use arms::{DamiaoArm, DamiaoJoint, LeaderReading, PiperArm, PiperControl, PiperLeader, FEEDBACK_TIMEOUT_NS};
+pub use arms::{LeaderReading, PiperArm, PiperControl, PiperLeader, FEEDBACK_TIMEOUT_NS};
 pub use bus::{BusCounters, CanBus, CanError, CanEvent, CanSettings, CounterSnapshot, PYTHON_CAN_PREFIX};
+pub use damiao_arm::{DamiaoArm, DamiaoJoint};
 pub use frame::CanFrame;
 
 /// Why a frame could not be read as a protocol message.
