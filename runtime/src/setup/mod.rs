@@ -10,9 +10,11 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use toml::Spanned;
 
+mod buses;
 mod check;
 mod spec;
 
+pub use buses::*;
 pub use spec::*;
 
 #[derive(Debug, Clone, Deserialize)]
