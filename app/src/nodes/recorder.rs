@@ -523,8 +523,8 @@ fn poll_rows(
     }
     let mut rows = Vec::new();
     let now = now_ns();
+    let others: Vec<(u64, u64)> = cameras[1..].iter().map(|c| (c.latest_ns, c.period_ns)).collect();
     while let Some(&(t, _)) = pending.frames.front() {
-        let others: Vec<(u64, u64)> = cameras[1..].iter().map(|c| (c.latest_ns, c.period_ns)).collect();
         if !pending.ready(t, &others, now) {
             break;
         }
