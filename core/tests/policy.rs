@@ -9,7 +9,7 @@ use foresight_core::policy::checkpoint::{self, CheckpointError};
 use foresight_core::policy::masks;
 use foresight_core::policy::model::ImaginationModel;
 use foresight_core::policy::train::{Trainer, TrainingEpisode};
-use foresight_core::policy::{AttentionMask, Noise, NormStats, Observation, Policy, PolicyConfig};
+use foresight_core::policy::{AttentionMask, BackboneNorm, Noise, NormStats, Observation, Policy, PolicyConfig};
 use foresight_core::seeded;
 
 fn stats(c: &PolicyConfig) -> NormStats {
@@ -84,9 +84,14 @@ fn the_frozen_inference_path_matches_the_plain_one() {
     let dev = Device::Cpu;
     let worst = std::env::var("FROZEN_SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(1u64);
     for seed in 0..worst {
-        for mask in [AttentionMask::Unidirectional, AttentionMask::Full] {
+        for (mask, norm) in [
+            (AttentionMask::Unidirectional, BackboneNorm::FrozenBatchNorm),
+            (AttentionMask::Full, BackboneNorm::FrozenBatchNorm),
+            (AttentionMask::Unidirectional, BackboneNorm::GroupNorm),
+        ] {
             let mut c = PolicyConfig::preset("tiny").unwrap();
             c.attention = mask;
+            c.backbone_norm = norm;
             let varmap = VarMap::new();
             let plain = ImaginationModel::new(&c, seeded::var_builder(&varmap, seed, DType::F32, &dev)).unwrap();
             // Layer norms start alike (1, 0); make each its own.
@@ -95,7 +100,7 @@ fn the_frozen_inference_path_matches_the_plain_one() {
                 .lock()
                 .unwrap()
                 .iter()
-                .filter(|(n, _)| n.contains("norm"))
+                .filter(|(n, _)| n.contains("norm") || n.contains(".bn") || n.contains("downsample.1"))
                 .map(|(n, v)| (n.clone(), v.clone()))
                 .collect();
             norms.sort_by(|a, b| a.0.cmp(&b.0));
@@ -126,9 +131,9 @@ fn the_frozen_inference_path_matches_the_plain_one() {
             }
             for (what, d) in diffs {
                 if worst > 1 {
-                    eprintln!("seed {seed} {mask:?} {what}: {d:.2e}");
+                    eprintln!("seed {seed} {mask:?} {norm:?} {what}: {d:.2e}");
                 }
-                assert!(d < 1e-4, "seed {seed}, {mask:?}: {what} differ by {d:.2e} of their largest value");
+                assert!(d < 1e-4, "seed {seed}, {mask:?}, {norm:?}: {what} differ by {d:.2e} of their largest value");
             }
         }
     }
@@ -233,6 +238,33 @@ fn tiny_overfits_one_fixed_batch() {
     }
     let last = trainer.loss(&batch, false).unwrap().1;
     assert!(last <= 0.1 * initial, "loss {initial} → {last}: less than a 90% reduction");
+}
+
+/// From scratch, frozen BatchNorm is the identity; GroupNorm's affine trains
+/// under the same names, and no running statistics are saved.
+#[test]
+fn a_group_norm_backbone_trains_its_norms_and_round_trips() {
+    let mut c = tiny_without_tokens();
+    c.backbone_norm = BackboneNorm::GroupNorm;
+    let episodes = synthetic_episodes(&c, 1, 25);
+    let mut trainer = Trainer::new(c.clone(), stats(&c), &Device::Cpu, 3).unwrap();
+    let gamma = "model.backbones.0.0.body.layer1.0.bn2.weight";
+    let before = trainer.weights()[gamma].copy().unwrap();
+    for _ in 0..3 {
+        let b = trainer.sample_batch(&episodes).unwrap();
+        trainer.train_step(&b).unwrap();
+    }
+    let w = trainer.weights();
+    assert!(max_diff(&before, &w[gamma]) > 0.0, "{gamma} did not train");
+    assert!(!w.keys().any(|k| k.contains("running_")), "GroupNorm saved running statistics");
+    let dir = tempdir("group-norm");
+    trainer.save(&dir, Some(1.0)).unwrap();
+    let loaded = Policy::load(&dir, &Device::Cpu).unwrap();
+    assert_eq!(loaded.config.backbone_norm, BackboneNorm::GroupNorm);
+    let (obs, n) = (observation(&c, 1, 3.0), noise(&c, 1));
+    let a = trainer.policy().unwrap().predict(&obs, &n).unwrap();
+    let b = loaded.predict(&obs, &n).unwrap();
+    assert_eq!(max_diff(&a.actions, &b.actions), 0.0);
 }
 
 #[test]

@@ -1,66 +1,118 @@
-//! ResNet-18 with frozen BatchNorm (DETR's `FrozenBatchNorm2d`: statistics and
-//! affine are buffers, eps 1e-5), up to layer4. Names follow torchvision
-//! under `model.backbones.0.0.body`.
+//! ResNet-18 up to layer4, names following torchvision under
+//! `model.backbones.0.0.body`. Its BatchNorm is frozen (DETR's
+//! `FrozenBatchNorm2d`: statistics and affine are buffers, eps 1e-5) as in the
+//! paper, or GroupNorm for training from scratch ([`BackboneNorm`]).
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, ModuleT, Result, Shape, Tensor};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::{GroupNorm, Init, VarBuilder};
 use rayon::prelude::*;
+
+use super::config::BackboneNorm;
 
 const BN_EPS: f64 = 1e-5;
 
-/// Names of the backbone's frozen buffers: never handed to the optimiser.
-pub fn is_frozen(name: &str) -> bool {
-    name.contains(".body.") && (name.contains(".bn") || name.contains("downsample.1"))
+/// Names of the backbone's frozen BatchNorm buffers: never handed to the
+/// optimiser. (GroupNorm's affine, under the same names, trains.)
+pub fn is_frozen(name: &str, norm: BackboneNorm) -> bool {
+    norm == BackboneNorm::FrozenBatchNorm
+        && name.contains(".body.")
+        && (name.contains(".bn") || name.contains("downsample.1"))
 }
 
 /// A convolution of the backbone: trainable ([`ConvBn`]) or folded for
 /// inference ([`FoldedConv`]).
 pub trait Conv {
-    /// The convolution (and its BatchNorm), then ReLU when `relu`.
+    /// The convolution (and its normalisation), then ReLU when `relu`.
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor>;
 }
 
-/// A bias-free convolution followed by frozen BatchNorm, folded into one
-/// convolution at every forward so the convolution weight still trains.
+/// A bias-free convolution followed by its normalisation.
 #[derive(Debug, Clone)]
 pub struct ConvBn {
     weight: Tensor,
-    gamma: Tensor,
-    beta: Tensor,
-    mean: Tensor,
-    var: Tensor,
+    norm: Norm,
     stride: usize,
     padding: usize,
 }
 
-/// A [`ConvBn`] folded once: the kernel scaled by the BatchNorm, and its bias.
+#[derive(Debug, Clone)]
+enum Norm {
+    /// Folded into the convolution at every forward, so its weight still trains.
+    Frozen {
+        gamma: Tensor,
+        beta: Tensor,
+        mean: Tensor,
+        var: Tensor,
+    },
+    Group(GroupNorm),
+}
+
+/// A [`ConvBn`] for weights that no longer change: a frozen BatchNorm folded
+/// once into the kernel and a bias; a GroupNorm kept after the convolution.
 #[derive(Debug, Clone)]
 pub struct FoldedConv {
     weight: Tensor,
-    bias: Tensor,
+    bias: Option<Tensor>,
+    group_norm: Option<GroupNorm>,
     stride: usize,
     padding: usize,
 }
 
 impl ConvBn {
-    fn new(c_in: usize, c_out: usize, k: usize, stride: usize, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
+    fn new(shape: ConvShape, norm: BackboneNorm, conv: VarBuilder, bn: VarBuilder) -> Result<Self> {
+        let ConvShape { c_in, c_out, k, stride } = shape;
         let fan_in = (c_in * k * k) as f64;
         let init = Init::Randn { mean: 0.0, stdev: (2.0 / fan_in).sqrt() };
         let weight = conv.get_with_hints((c_out, c_in, k, k), "weight", init)?;
-        let gamma = bn.get_with_hints(c_out, "weight", Init::Const(1.0))?;
-        let beta = bn.get_with_hints(c_out, "bias", Init::Const(0.0))?;
-        let mean = bn.get_with_hints(c_out, "running_mean", Init::Const(0.0))?;
-        let var = bn.get_with_hints(c_out, "running_var", Init::Const(1.0))?;
-        Ok(Self { weight, gamma, beta, mean, var, stride, padding: k / 2 })
+        let norm = match norm {
+            BackboneNorm::FrozenBatchNorm => Norm::Frozen {
+                gamma: bn.get_with_hints(c_out, "weight", Init::Const(1.0))?,
+                beta: bn.get_with_hints(c_out, "bias", Init::Const(0.0))?,
+                mean: bn.get_with_hints(c_out, "running_mean", Init::Const(0.0))?,
+                var: bn.get_with_hints(c_out, "running_var", Init::Const(1.0))?,
+            },
+            BackboneNorm::GroupNorm => Norm::Group(candle_nn::group_norm(groups(c_out), c_out, BN_EPS, bn)?),
+        };
+        Ok(Self { weight, norm, stride, padding: k / 2 })
     }
 
     fn fold(&self) -> Result<FoldedConv> {
-        // Detached: the statistics are constants, as in DETR.
-        let scale = (self.gamma.detach() * (self.var.detach() + BN_EPS)?.sqrt()?.recip()?)?;
-        let bias = (self.beta.detach() - (self.mean.detach() * &scale)?)?;
-        let weight = self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
-        Ok(FoldedConv { weight, bias, stride: self.stride, padding: self.padding })
+        let (stride, padding) = (self.stride, self.padding);
+        match &self.norm {
+            Norm::Frozen { gamma, beta, mean, var } => {
+                // Detached: the statistics are constants, as in DETR.
+                let scale = (gamma.detach() * (var.detach() + BN_EPS)?.sqrt()?.recip()?)?;
+                let bias = (beta.detach() - (mean.detach() * &scale)?)?;
+                let weight = self.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
+                Ok(FoldedConv { weight, bias: Some(bias), group_norm: None, stride, padding })
+            }
+            Norm::Group(gn) => Ok(FoldedConv {
+                weight: self.weight.clone(),
+                bias: None,
+                group_norm: Some(gn.clone()),
+                stride,
+                padding,
+            }),
+        }
     }
+}
+
+/// One group per 16 channels (Diffusion Policy's choice), or one group where
+/// 16 does not divide the channels.
+fn groups(channels: usize) -> usize {
+    if channels.is_multiple_of(16) {
+        channels / 16
+    } else {
+        1
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ConvShape {
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
 }
 
 impl Conv for ConvBn {
@@ -71,7 +123,15 @@ impl Conv for ConvBn {
 
 impl Conv for FoldedConv {
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        crate::kernels::conv2d(x, &self.weight, Some(&self.bias), relu, self.padding, self.stride)
+        let Some(gn) = &self.group_norm else {
+            return crate::kernels::conv2d(x, &self.weight, self.bias.as_ref(), relu, self.padding, self.stride);
+        };
+        let y = crate::kernels::conv2d(x, &self.weight, None, false, self.padding, self.stride)?.apply(gn)?;
+        if relu {
+            y.relu()
+        } else {
+            Ok(y)
+        }
     }
 }
 
@@ -83,11 +143,12 @@ pub struct BasicBlock<C> {
 }
 
 impl BasicBlock<ConvBn> {
-    fn new(c_in: usize, c_out: usize, stride: usize, vb: VarBuilder) -> Result<Self> {
-        let conv1 = ConvBn::new(c_in, c_out, 3, stride, vb.pp("conv1"), vb.pp("bn1"))?;
-        let conv2 = ConvBn::new(c_out, c_out, 3, 1, vb.pp("conv2"), vb.pp("bn2"))?;
+    fn new(c_in: usize, c_out: usize, stride: usize, norm: BackboneNorm, vb: VarBuilder) -> Result<Self> {
+        let shape = |c_in, k, stride| ConvShape { c_in, c_out, k, stride };
+        let conv1 = ConvBn::new(shape(c_in, 3, stride), norm, vb.pp("conv1"), vb.pp("bn1"))?;
+        let conv2 = ConvBn::new(shape(c_out, 3, 1), norm, vb.pp("conv2"), vb.pp("bn2"))?;
         let downsample = if stride != 1 || c_in != c_out {
-            Some(ConvBn::new(c_in, c_out, 1, stride, vb.pp("downsample.0"), vb.pp("downsample.1"))?)
+            Some(ConvBn::new(shape(c_in, 1, stride), norm, vb.pp("downsample.0"), vb.pp("downsample.1"))?)
         } else {
             None
         };
@@ -121,21 +182,24 @@ pub struct ResNet18<C = ConvBn> {
     layers: Vec<Vec<BasicBlock<C>>>,
 }
 
-/// The backbone for inference: every BatchNorm folded into its convolution
-/// once (11 M weights that were scaled again at every encode).
+/// The backbone for inference: every frozen BatchNorm folded into its
+/// convolution once (11 M weights that were scaled again at every encode).
 pub type FrozenResNet18 = ResNet18<FoldedConv>;
 
 impl ResNet18 {
-    pub fn new(width: usize, vb: VarBuilder) -> Result<Self> {
-        let stem = ConvBn::new(3, width, 7, 2, vb.pp("conv1"), vb.pp("bn1"))?;
+    pub fn new(width: usize, norm: BackboneNorm, vb: VarBuilder) -> Result<Self> {
+        let stem_shape = ConvShape { c_in: 3, c_out: width, k: 7, stride: 2 };
+        let stem = ConvBn::new(stem_shape, norm, vb.pp("conv1"), vb.pp("bn1"))?;
         let mut layers = Vec::new();
         let mut c_in = width;
         for (i, mult) in [1, 2, 4, 8].into_iter().enumerate() {
             let c_out = width * mult;
             let stride = if i == 0 { 1 } else { 2 };
             let vb = vb.pp(format!("layer{}", i + 1));
-            let blocks =
-                vec![BasicBlock::new(c_in, c_out, stride, vb.pp("0"))?, BasicBlock::new(c_out, c_out, 1, vb.pp("1"))?];
+            let blocks = vec![
+                BasicBlock::new(c_in, c_out, stride, norm, vb.pp("0"))?,
+                BasicBlock::new(c_out, c_out, 1, norm, vb.pp("1"))?,
+            ];
             layers.push(blocks);
             c_in = c_out;
         }
@@ -243,6 +307,7 @@ impl CustomOp1 for MaxPool3x3Stride2 {
 mod tests {
     use super::*;
     use candle_core::Device;
+    use candle_nn::VarMap;
 
     #[test]
     fn both_max_pools_match_candles() {
@@ -258,5 +323,25 @@ mod tests {
                 assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{h}×{w}, train {train}");
             }
         }
+    }
+
+    fn feature_std(norm: BackboneNorm) -> f32 {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let net = ResNet18::new(16, norm, crate::seeded::var_builder(&varmap, 1, DType::F32, &dev)).unwrap();
+        let x = Tensor::randn(0f32, 1f32, (2, 3, 120, 160), &dev).unwrap();
+        let y = net.forward_t(&x, false).unwrap().flatten_all().unwrap();
+        let mean = y.mean_all().unwrap();
+        y.broadcast_sub(&mean).unwrap().sqr().unwrap().mean_all().unwrap().sqrt().unwrap().to_scalar().unwrap()
+    }
+
+    /// Why GroupNorm from scratch: frozen BatchNorm at its initial buffers is
+    /// the identity, and every residual block adds its branch's variance.
+    #[test]
+    fn from_scratch_frozen_batch_norm_features_grow_and_group_norm_ones_do_not() {
+        let (frozen, group) = (feature_std(BackboneNorm::FrozenBatchNorm), feature_std(BackboneNorm::GroupNorm));
+        eprintln!("layer4 feature std at initialisation: frozen BatchNorm {frozen:.2}, GroupNorm {group:.2}");
+        assert!(group < 3.0, "GroupNorm features: std {group}");
+        assert!(frozen > 3.0 * group, "frozen BatchNorm features: std {frozen} (GroupNorm {group})");
     }
 }

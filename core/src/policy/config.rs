@@ -19,6 +19,20 @@ pub enum AttentionMask {
     Causal,
 }
 
+/// How the backbone normalises its convolutions.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackboneNorm {
+    /// The paper's: BatchNorm whose statistics and affine are constants, for
+    /// pretrained weights. From scratch it is the identity, and the
+    /// un-normalised ResNet's features grow block by block.
+    #[default]
+    FrozenBatchNorm,
+    /// GroupNorm, trainable affine, one group per 16 channels (Diffusion
+    /// Policy's change to ResNet-18 for training from scratch).
+    GroupNorm,
+}
+
 /// How the diffusion step is turned into a sinusoid.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -45,6 +59,8 @@ pub struct PolicyConfig {
     pub chunk: usize,
     /// ResNet-18 base width (64 in the paper; smaller for `tiny`).
     pub backbone_width: usize,
+    #[serde(default)]
+    pub backbone_norm: BackboneNorm,
     pub hidden_dim: usize,
     pub heads: usize,
     pub feedforward_dim: usize,
@@ -112,6 +128,7 @@ impl PolicyConfig {
             action_dim: 14,
             chunk: 100,
             backbone_width: 64,
+            backbone_norm: BackboneNorm::FrozenBatchNorm,
             hidden_dim: 512,
             heads: 8,
             feedforward_dim: 3200,

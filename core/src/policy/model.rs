@@ -206,7 +206,7 @@ impl ImaginationModel {
         Ok(Self {
             config: c.clone(),
             embeddings: Embeddings::new(c, &m)?,
-            backbone: ResNet18::new(c.backbone_width, m.pp("backbones.0.0.body"))?,
+            backbone: ResNet18::new(c.backbone_width, c.backbone_norm, m.pp("backbones.0.0.body"))?,
             encoder,
             decoder,
         })

@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 
 use super::backbone;
 use super::checkpoint::{self, CheckpointError, TrainingState};
-use super::config::PolicyConfig;
+use super::config::{BackboneNorm, PolicyConfig};
 use super::diffusion::NoiseSchedule;
 use super::inference::Policy;
 use super::masks;
@@ -91,7 +91,7 @@ impl Trainer {
     pub fn new(config: PolicyConfig, stats: NormStats, device: &Device, seed: u64) -> Result<Self> {
         let varmap = VarMap::new();
         let model = ImaginationModel::new(&config, crate::seeded::var_builder(&varmap, seed, DType::F32, device))?;
-        let (backbone_params, main_params) = split_params(&varmap);
+        let (backbone_params, main_params) = split_params(&varmap, config.backbone_norm);
         let t = &config.train;
         Ok(Self {
             main: AdamW::new(main_params, t.lr, t.weight_decay)?,
@@ -303,13 +303,13 @@ impl Trainer {
 type Params = Vec<(String, Var)>;
 
 /// (backbone convolutions, everything else); frozen BatchNorm buffers are in neither.
-fn split_params(varmap: &VarMap) -> (Params, Params) {
+fn split_params(varmap: &VarMap, norm: BackboneNorm) -> (Params, Params) {
     let mut all: Vec<(String, Var)> =
         varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     all.sort_by(|a, b| a.0.cmp(&b.0));
     let (backbone, main): (Vec<_>, Vec<_>) = all
         .into_iter()
-        .filter(|(name, _)| !backbone::is_frozen(name))
+        .filter(|(name, _)| !backbone::is_frozen(name, norm))
         .partition(|(name, _)| name.contains(".backbones."));
     (backbone, main)
 }
