@@ -14,6 +14,7 @@ mod imagination;
 mod launcher;
 mod nodes;
 mod operator;
+mod policy_fit;
 mod policy_tools;
 mod report;
 mod rrd;
@@ -253,6 +254,9 @@ fn main() -> ExitCode {
         Command::Tokenizer { which } => tokenizer_tools::run(which).map(|()| ExitCode::SUCCESS),
         Command::Policy { which: policy_tools::PolicyCommand::Predict { checkpoint, input, output, imagine } } => {
             policy_tools::predict(&checkpoint, &input, &output, imagine).map(|()| ExitCode::SUCCESS)
+        }
+        Command::Policy { which: policy_tools::PolicyCommand::Fit(args) } => {
+            policy_fit::run(&args).map(|()| ExitCode::SUCCESS)
         }
         Command::Can { which } => can_tools::run(&which).map(|()| ExitCode::SUCCESS),
         Command::Camera { which } => camera_tools::run(&which).map(|()| ExitCode::SUCCESS),

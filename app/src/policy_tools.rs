@@ -1,4 +1,5 @@
-//! `foresight train` and `foresight policy predict`: the policy's command line.
+//! `foresight train` and `foresight policy predict`: the policy's command line
+//! (`policy fit` is in `policy_fit.rs`).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -74,6 +75,9 @@ pub enum PolicyCommand {
         #[arg(long)]
         imagine: bool,
     },
+    /// How closely its chunks follow a dataset's recorded actions, beside a
+    /// policy that ignores the observation (the mean chunk).
+    Fit(crate::policy_fit::FitArgs),
 }
 
 pub fn predict(checkpoint: &Path, input: &Path, output: &Path, imagine: bool) -> anyhow::Result<()> {

@@ -1,0 +1,199 @@
+//! `foresight policy fit`: how closely a checkpoint's chunks follow a
+//! dataset's actions, offline, beside a policy that cannot see.
+//!
+//! At a given frame of every episode the checkpoint predicts its chunk from
+//! that frame's image and state; the error is the mean absolute difference
+//! from the recorded actions that followed (radians, per arm). The blind
+//! baseline is the mean over episodes of those recorded chunks: what a policy
+//! that ignores the observation would do best. At frame 0 of a scripted
+//! dataset every episode starts from the same pose, so only the image tells
+//! the episodes apart: a checkpoint no better than the blind baseline there
+//! does not see where the object is.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use candle_core::Tensor;
+use clap::Args;
+use foresight_core::policy::preprocess::{resize_rgb, shifted_chw};
+use foresight_core::policy::{Noise, Observation, Policy};
+use serde::Serialize;
+
+use crate::nodes::policy::device;
+
+#[derive(Args)]
+pub struct FitArgs {
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// A LeRobotDataset v3.0 directory or a directory of ACT/ALOHA HDF5 episodes.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Frames (within each episode) at which to predict.
+    #[arg(long, value_delimiter = ',', default_value = "0,50,100,200")]
+    frames: Vec<usize>,
+    /// The first N episodes only (default: all).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Seed of the sampler's initial noise (the same for every episode).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One episode's chunk at a frame: (predicted, recorded), rows × action dims.
+type ChunkPair = (Vec<Vec<f32>>, Vec<Vec<f32>>);
+
+/// One frame's figures, mean absolute errors in action units (radians for
+/// joints), left arm then right arm (the first and second half of the action).
+#[derive(Debug, Serialize)]
+pub struct FitRow {
+    pub frame: usize,
+    pub episodes: usize,
+    pub policy: [f64; 2],
+    pub blind: [f64; 2],
+    /// The same per action dimension.
+    pub policy_per_dim: Vec<f64>,
+    pub blind_per_dim: Vec<f64>,
+}
+
+pub fn run(args: &FitArgs) -> anyhow::Result<()> {
+    let dev = device();
+    let policy = Policy::load(&args.checkpoint, &dev)?;
+    let c = policy.config.clone();
+    let source = crate::policy_tools::open_dataset(&args.dataset)?;
+    foresight_data::video::preload()?;
+    let n = args.episodes.unwrap_or(usize::MAX).min(source.episodes());
+    // Per frame: every episode's (predicted, recorded) chunk, padded rows dropped.
+    let mut chunks: Vec<Vec<ChunkPair>> = vec![Vec::new(); args.frames.len()];
+    for index in 0..n {
+        let ep = source.episode(index, true)?;
+        let mut images = Vec::new();
+        let mut qpos = Vec::new();
+        let mut used = Vec::new();
+        for (slot, &t) in args.frames.iter().enumerate() {
+            if t >= ep.len() {
+                continue;
+            }
+            for name in &c.cameras {
+                let Some(cam) = ep.images.iter().find(|cam| &cam.camera == name) else {
+                    bail!("{}: episode {index} has no camera `{name}`", args.dataset.display());
+                };
+                let (h, w) = (cam.height as usize, cam.width as usize);
+                let frame = resize_rgb(&cam.frames[t], h, w, c.image_height, c.image_width);
+                shifted_chw(&frame, c.image_height, c.image_width, 0, 0, &mut images);
+            }
+            qpos.extend_from_slice(&ep.states[t]);
+            used.push((slot, t));
+        }
+        if used.is_empty() {
+            continue;
+        }
+        let b = used.len();
+        let obs = Observation {
+            images: Tensor::from_vec(images, (b, c.cameras.len(), 3, c.image_height, c.image_width), &dev)?,
+            qpos: Tensor::from_vec(qpos, (b, c.state_dim), &dev)?,
+        };
+        let noise = seeded_noise(args.seed, b, c.chunk, c.action_dim, &dev)?;
+        let predicted = policy.predict(&obs, &noise)?.actions.to_vec3::<f32>()?;
+        for ((slot, t), predicted) in used.into_iter().zip(predicted) {
+            let recorded: Vec<Vec<f32>> = ep.actions.iter().skip(t).take(c.chunk).cloned().collect();
+            let predicted: Vec<Vec<f32>> = predicted.into_iter().take(recorded.len()).collect();
+            chunks[slot].push((predicted, recorded));
+        }
+        eprint!("\repisode {}/{n}", index + 1);
+    }
+    eprintln!();
+    let rows: Vec<FitRow> =
+        args.frames.iter().zip(&chunks).filter(|(_, c)| !c.is_empty()).map(|(&f, c)| fit_row(f, c)).collect();
+    if rows.is_empty() {
+        bail!("{}: no episode reaches any of the frames {:?}", args.dataset.display(), args.frames);
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!("mean |predicted − recorded| over each chunk, action units (rad), left / right arm");
+    println!("{:>6} {:>9} {:>17} {:>17}", "frame", "episodes", "policy", "blind (mean chunk)");
+    for r in &rows {
+        println!(
+            "{:>6} {:>9} {:>8.4} / {:<7.4} {:>8.4} / {:<7.4}",
+            r.frame, r.episodes, r.policy[0], r.policy[1], r.blind[0], r.blind[1]
+        );
+    }
+    Ok(())
+}
+
+/// The errors at one frame: the policy's, and the mean recorded chunk's.
+fn fit_row(frame: usize, chunks: &[ChunkPair]) -> FitRow {
+    let dim = chunks[0].1[0].len();
+    let longest = chunks.iter().map(|(_, r)| r.len()).max().unwrap_or(0);
+    // The mean recorded action at each step of the chunk, over the episodes that reach it.
+    let mut mean = vec![vec![0f64; dim]; longest];
+    let mut count = vec![0usize; longest];
+    for (_, recorded) in chunks {
+        for (k, a) in recorded.iter().enumerate() {
+            count[k] += 1;
+            for (m, v) in mean[k].iter_mut().zip(a) {
+                *m += *v as f64;
+            }
+        }
+    }
+    for (m, n) in mean.iter_mut().zip(&count) {
+        m.iter_mut().for_each(|v| *v /= *n as f64);
+    }
+    let half = dim / 2;
+    let (mut policy_per_dim, mut blind_per_dim, mut cells) = (vec![0f64; dim], vec![0f64; dim], 0usize);
+    for (predicted, recorded) in chunks {
+        for (k, (p, r)) in predicted.iter().zip(recorded).enumerate() {
+            for j in 0..dim {
+                policy_per_dim[j] += (p[j] - r[j]).abs() as f64;
+                blind_per_dim[j] += (mean[k][j] - r[j] as f64).abs();
+            }
+            cells += 1;
+        }
+    }
+    policy_per_dim.iter_mut().chain(blind_per_dim.iter_mut()).for_each(|v| *v /= cells.max(1) as f64);
+    let arms =
+        |v: &[f64]| [v[..half].iter().sum::<f64>() / half as f64, v[half..].iter().sum::<f64>() / (dim - half) as f64];
+    FitRow {
+        frame,
+        episodes: chunks.len(),
+        policy: arms(&policy_per_dim),
+        blind: arms(&blind_per_dim),
+        policy_per_dim,
+        blind_per_dim,
+    }
+}
+
+/// N(0, 1) noise from `seed`, the same first rows whatever the batch.
+fn seeded_noise(seed: u64, b: usize, chunk: usize, dim: usize, dev: &candle_core::Device) -> anyhow::Result<Noise> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    // Box–Muller.
+    let mut normal = || {
+        let (u, v): (f64, f64) = (rng.random_range(f64::EPSILON..1.0), rng.random());
+        ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+    };
+    let one: Vec<f32> = (0..chunk * dim).map(|_| normal()).collect();
+    let all: Vec<f32> = (0..b).flat_map(|_| one.iter().copied()).collect();
+    let actions = Tensor::from_vec(all, (b, chunk, dim), dev).context("noise")?;
+    Ok(Noise { actions: Some(actions), tokens: None })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_blind_baseline_is_the_error_of_the_mean_chunk() {
+        // Two episodes, one step, two joints (one per arm): recorded 0 and 2.
+        let chunks = vec![(vec![vec![0.0, 1.0]], vec![vec![0.0, 0.0]]), (vec![vec![2.0, 1.0]], vec![vec![2.0, 2.0]])];
+        let r = fit_row(0, &chunks);
+        assert_eq!(r.episodes, 2);
+        // Left arm: exact; right arm: always 1 off. The mean (1, 1) is 1 off on both.
+        assert_eq!(r.policy, [0.0, 1.0]);
+        assert_eq!(r.blind, [1.0, 1.0]);
+    }
+}
