@@ -121,6 +121,32 @@ fn a_trained_policy_predicts_resumes_and_drives_the_followers() {
         .fold(0f32, f32::max);
     assert!(d < 1e-4, "unidirectional attention: imagine's actions equal predict's ({d})");
 
+    // `policy fit` against the one recorded episode: its mean chunk is that
+    // episode's own, so the blind column is exactly 0 and the policy's is not.
+    let dataset = setup.file("dataset");
+    let fit = |frames: &str| {
+        Command::new(bin())
+            .args(["policy", "fit", "--checkpoint", ckpt.to_str().unwrap(), "--dataset", dataset.to_str().unwrap()])
+            .args(["--frames", frames, "--json"])
+            .output()
+            .unwrap()
+    };
+    let o = fit("0,5");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    for r in rows {
+        assert_eq!(r["episodes"], 1, "{r}");
+        let values = |k: &str| r[k].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+        assert!(values("blind").iter().all(|&v| v == 0.0), "{r}");
+        assert_eq!(values("policy_per_dim").len(), dim, "{r}");
+        assert!(values("policy").iter().all(|&v| v.is_finite() && v > 0.0), "{r}");
+    }
+    let o = fit("100000");
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no episode reaches any of the frames [100000]"), "{}", stderr(&o));
+
     // A run in policy mode, e-stopped and resumed by the operator: chunks
     // arrive, the e-stop reaches both followers, the report has the latency.
     let (report, control) = (setup.file("run.json"), setup.file("control.txt"));
