@@ -7,8 +7,9 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Subcommand;
+use foresight_drivers::camera::convert::{mjpeg_to_rgb, yuyv_to_rgb};
 use foresight_drivers::camera::v4l2;
-use foresight_drivers::camera::{TestPattern, VideoInput, VideoSource};
+use foresight_drivers::camera::{TestPattern, V4l2Capture, V4l2PixelFormat, VideoInput, VideoSource};
 use foresight_runtime::setup::{CameraDriver, Setup};
 
 #[derive(Subcommand, Debug)]
@@ -108,6 +109,23 @@ fn preview(setup_path: &Path, camera: &str, frames: usize, out: &Path) -> anyhow
             Box::new(move |buf, _| match source.next_into(buf)? {
                 Some(_) => Ok(()),
                 None => bail!("the source ended"),
+            })
+        }
+        CameraDriver::V4l2 => {
+            let req = crate::nodes::camera::v4l2_request(&setup, spec);
+            let mut device = V4l2Capture::open(camera, &req)?;
+            println!("camera `{camera}`: {} ({}), {device:?}", req.device.display(), device.card);
+            let (wu, hu) = (w as usize, h as usize);
+            Box::new(move |buf, _| {
+                let (format, stride) = (device.format, device.stride as usize);
+                let converted = device.read_frame(std::time::Duration::from_secs(2), |raw| match format {
+                    V4l2PixelFormat::Mjpeg => mjpeg_to_rgb(raw.data, wu, hu, buf),
+                    V4l2PixelFormat::Yuyv => yuyv_to_rgb(raw.data, wu, hu, stride, buf),
+                })?;
+                match converted {
+                    Some(r) => Ok(r?),
+                    None => bail!("no frame within 2 s"),
+                }
             })
         }
     };

@@ -213,6 +213,52 @@ fn unplug_run(test: &str, recorder: &str) -> (serde_json::Value, foresight_data:
     (read_json(&report), foresight_data::v3::Dataset::open(&dir).unwrap(), log)
 }
 
+fn v4l2_setup(test: &str, camera: &str) -> TestSetup {
+    TestSetup::from_asset("standin.toml", test, |t| {
+        t.replacen("driver = \"test-pattern\"\nwidth = 640\nheight = 480\nfps = 30", camera, 1)
+    })
+}
+
+#[test]
+fn a_v4l2_camera_that_is_not_there_or_misconfigured_is_one_line_before_anything_starts() {
+    let cases = [
+        (
+            "driver = \"v4l2\"\nsource = \"/dev/v4l/by-id/usb-no-such-camera-video-index0\"",
+            "camera `top`: no device `/dev/v4l/by-id/usb-no-such-camera-video-index0` (is it plugged in? `foresight camera list`",
+        ),
+        ("driver = \"v4l2\"", "camera `top`: a v4l2 camera needs `source`"),
+        (
+            "driver = \"v4l2\"\nsource = \"/dev/null\"\ninput_format = \"v4l2\"",
+            "`input_format` and `input_options` are FFmpeg's (driver = \"video\"); a v4l2 camera takes `pixel_format`",
+        ),
+        ("driver = \"test-pattern\"\npixel_format = \"yuyv\"", "`pixel_format` and `controls` are for driver = \"v4l2\""),
+    ];
+    for (i, (camera, want)) in cases.into_iter().enumerate() {
+        let setup = v4l2_setup(&format!("v4l2-missing-{i}"), camera);
+        let out = wait_output(setup.spawn(&["--duration", "2"]), Duration::from_secs(30));
+        let log = String::from_utf8_lossy(&out.stderr).into_owned();
+        let last = log.lines().last().unwrap_or("");
+        assert_eq!(out.status.code(), Some(2), "{log}");
+        assert!(last.starts_with("error: ") && last.contains(want), "{camera}: {log}");
+        assert!(last.contains("setup.toml:"), "names the camera's line: {log}");
+        assert!(setup.processes().is_empty(), "nothing started: {:?}", setup.processes());
+    }
+    // Something that is there but not a camera: the node says so.
+    let setup = v4l2_setup("v4l2-not-a-camera", "driver = \"v4l2\"\nsource = \"/dev/null\"");
+    let out = Command::new(bin())
+        .args(["camera", "preview", "--setup", setup.path.to_str().unwrap(), "--camera", "top", "--frames", "1"])
+        .args(["--out", setup.file("preview").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("camera `top`: cannot open `/dev/null`: ")
+            && err.contains("not a V4L2 device"),
+        "{err}"
+    );
+}
+
 #[test]
 fn camera_preview_saves_a_setups_camera_alone_and_camera_list_answers() {
     let setup = video_setup("camera-preview", "clip.mp4", "");

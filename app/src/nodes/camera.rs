@@ -6,15 +6,20 @@
 //! with the times carried on) and publishes a live source's frames as they
 //! arrive; each frame's capture time is when it was due (a file) or read (live).
 //! Paced sources tick on the machine's clock grid ([`Ticker::aligned`]), so
-//! a setup's cameras at one rate capture at the same instants.
+//! a setup's cameras at one rate capture at the same instants. A V4L2
+//! webcam's frames carry the driver's capture time and are decoded straight
+//! into the slice; a corrupt one is dropped and counted.
 
 use std::time::Duration;
 
-use foresight_drivers::camera::{TestPattern, VideoInput, VideoSource};
+use foresight_drivers::camera::convert::{mjpeg_to_rgb, yuyv_to_rgb};
+use foresight_drivers::camera::{
+    CameraError, TestPattern, V4l2Capture, V4l2PixelFormat, V4l2Request, VideoInput, VideoSource,
+};
 use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::{now_ns, Ticker};
 use foresight_runtime::msg::{FrameHeader, PixelFormat};
-use foresight_runtime::setup::{CameraDriver, CameraSpec, Setup};
+use foresight_runtime::setup::{CameraDriver, CameraSpec, Setup, V4l2Format};
 
 use crate::signals;
 
@@ -22,6 +27,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
     match spec.driver {
         CameraDriver::TestPattern => run_pattern(bus, spec),
         CameraDriver::Video => run_video(bus, setup, spec),
+        CameraDriver::V4l2 => run_v4l2(bus, setup, spec),
     }
 }
 
@@ -108,7 +114,7 @@ fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> 
                     _ => format!("{} stopped after {frames} frames", input.source),
                 };
                 drop(source);
-                match reopen(name, &input, spec, &why) {
+                match reopen(name, &why, || VideoSource::open(name, &input, spec.width, spec.height)) {
                     Some(s) => {
                         source = s;
                         continue;
@@ -146,13 +152,13 @@ fn run_video(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> 
 /// A live source that was lost: tries it again every half second until it
 /// answers (Some) or the run stops (None). The stream stalls meanwhile, and
 /// the console reports the stall; the node stays up, so nothing restarts.
-fn reopen(name: &str, input: &VideoInput, spec: &CameraSpec, why: &str) -> Option<VideoSource> {
+fn reopen<T>(name: &str, why: &str, open: impl Fn() -> Result<T, CameraError>) -> Option<T> {
     tracing::warn!("camera `{name}`: lost ({why}); opening it again every 0.5 s");
     let lost = std::time::Instant::now();
     let mut last_said = lost;
     while !signals::stop_requested() {
         std::thread::sleep(Duration::from_millis(500));
-        match VideoSource::open(name, input, spec.width, spec.height) {
+        match open() {
             Ok(s) => {
                 tracing::info!("camera `{name}`: back after {:.1} s", lost.elapsed().as_secs_f64());
                 return Some(s);
@@ -165,4 +171,77 @@ fn reopen(name: &str, input: &VideoInput, spec: &CameraSpec, why: &str) -> Optio
         }
     }
     None
+}
+
+pub fn v4l2_request(setup: &Setup, spec: &CameraSpec) -> V4l2Request {
+    V4l2Request {
+        device: setup.camera_source(spec).expect("checked by the setup").into(),
+        format: match spec.pixel_format.unwrap_or_default() {
+            V4l2Format::Mjpeg => V4l2PixelFormat::Mjpeg,
+            V4l2Format::Yuyv => V4l2PixelFormat::Yuyv,
+        },
+        width: spec.width,
+        height: spec.height,
+        fps: spec.fps,
+        controls: spec.controls.clone(),
+    }
+}
+
+fn run_v4l2(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
+    let name = spec.name.get_ref();
+    let req = v4l2_request(setup, spec);
+    let mut camera = V4l2Capture::open(name, &req)?;
+    let (w, h) = (spec.width as usize, spec.height as usize);
+    let len = w * h * 3;
+    let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), len)?;
+    tracing::info!("camera `{name}` up: {} ({}), {camera:?}", req.device.display(), camera.card);
+    let (mut published, mut corrupt, mut driver_dropped) = (0u64, 0u64, 0u64);
+    let mut last_sequence: Option<u32> = None;
+    let mut last_warned: Option<std::time::Instant> = None;
+    while !signals::stop_requested() {
+        let (format, stride) = (camera.format, camera.stride as usize);
+        let got = camera.read_frame(Duration::from_millis(500), |raw| {
+            let read_ns = now_ns();
+            if let Some(prev) = last_sequence {
+                driver_dropped += u64::from(raw.sequence.wrapping_sub(prev).saturating_sub(1));
+            }
+            last_sequence = Some(raw.sequence);
+            if raw.corrupted {
+                return Ok(Err("the driver marked it corrupted".to_string()));
+            }
+            let mut header = FrameHeader::new(spec.width, spec.height, PixelFormat::Rgb8);
+            // The driver's capture time, unless it cannot be one on this clock.
+            header.header.timestamp_ns =
+                raw.timestamp_ns.filter(|&t| t <= read_ns && read_ns - t < 1_000_000_000).unwrap_or(read_ns);
+            let sent = out.try_publish_with(header, len, |buf| match format {
+                V4l2PixelFormat::Mjpeg => mjpeg_to_rgb(raw.data, w, h, buf),
+                V4l2PixelFormat::Yuyv => yuyv_to_rgb(raw.data, w, h, stride, buf),
+            });
+            sent.map(|r| r.map_err(|e| e.to_string()))
+        });
+        match got {
+            Ok(None) => {} // Nothing within 0.5 s: the console sees the stall.
+            Ok(Some(Ok(Ok(())))) => published += 1,
+            Ok(Some(Ok(Err(why)))) => {
+                corrupt += 1;
+                if last_warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(5)) {
+                    tracing::warn!("camera `{name}`: frame dropped ({why}); {corrupt} so far");
+                    last_warned = Some(std::time::Instant::now());
+                }
+            }
+            Ok(Some(Err(bus))) => return Err(bus.into()),
+            Err(e) => {
+                drop(camera);
+                last_sequence = None;
+                match reopen(name, &e.to_string(), || V4l2Capture::open(name, &req)) {
+                    Some(c) => camera = c,
+                    None => break,
+                }
+            }
+        }
+    }
+    tracing::info!(
+        "camera `{name}`: {published} frames published, {corrupt} dropped as corrupt, {driver_dropped} dropped by the driver"
+    );
+    Ok(())
 }

@@ -4,7 +4,7 @@
 //! setup (`--record`, `--policy`) arrives as options of `foresight node`.
 
 mod arm;
-mod camera;
+pub mod camera;
 pub mod can;
 mod leader;
 pub mod policy;

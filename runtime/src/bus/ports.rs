@@ -64,7 +64,23 @@ pub struct SlicePublisher<H: Message + Default> {
 impl<H: Message + Default> SlicePublisher<H> {
     /// Loans `len` bytes of shared memory, lets `fill` write them in place
     /// and sends them with `header`.
-    pub fn publish_with(&mut self, mut header: H, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<(), BusError> {
+    pub fn publish_with(&mut self, header: H, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<(), BusError> {
+        self.try_publish_with(header, len, |b| {
+            fill(b);
+            Ok::<(), std::convert::Infallible>(())
+        })?
+        .map_err(|never| match never {})
+    }
+
+    /// As [`publish_with`](Self::publish_with), for a `fill` that can fail
+    /// (a corrupt camera frame): on `Err` nothing is sent and the loan goes
+    /// back. The outer error is the bus's, the inner one `fill`'s.
+    pub fn try_publish_with<E>(
+        &mut self,
+        mut header: H,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]) -> Result<(), E>,
+    ) -> Result<Result<(), E>, BusError> {
         let mut sample =
             self.port.loan_slice_uninit(len).map_err(|e| service_error("cannot loan on", &self.service, e))?;
         {
@@ -73,7 +89,9 @@ impl<H: Message + Default> SlicePublisher<H> {
             // holds initialised bytes (zero pages or an earlier sample); `fill`
             // is expected to overwrite all of them.
             let bytes = unsafe { core::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len()) };
-            fill(bytes);
+            if let Err(e) = fill(bytes) {
+                return Ok(Err(e));
+            }
         }
         stamp(header.header_mut(), &mut self.sequence);
         *sample.user_header_mut() = header;
@@ -81,7 +99,7 @@ impl<H: Message + Default> SlicePublisher<H> {
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| service_error("cannot send on", &self.service, e))?;
         let _ = self.wake.notify();
-        Ok(())
+        Ok(Ok(()))
     }
 
     pub fn service(&self) -> &str {

@@ -92,8 +92,34 @@ impl Setup {
                 let msg = format!("camera `{}`: width and height must be 1–8192 and fps positive", c.name.get_ref());
                 return Err(self.error_at(text, &c.name, msg));
             }
+            let n = c.name.get_ref();
+            let native = c.driver == CameraDriver::V4l2;
+            if !native && (c.pixel_format.is_some() || !c.controls.is_empty()) {
+                let msg = format!("camera `{n}`: `pixel_format` and `controls` are for driver = \"v4l2\"");
+                return Err(self.error_at(text, &c.name, msg));
+            }
+            if native {
+                if c.source.is_none() {
+                    let msg = format!(
+                        "camera `{n}`: a v4l2 camera needs `source`, its device (`foresight camera list` shows them)"
+                    );
+                    return Err(self.error_at(text, &c.name, msg));
+                }
+                if c.input_format.is_some() || !c.input_options.is_empty() {
+                    let msg = format!(
+                        "camera `{n}`: `input_format` and `input_options` are FFmpeg's (driver = \"video\"); a v4l2 camera takes `pixel_format`, width, height and fps"
+                    );
+                    return Err(self.error_at(text, &c.name, msg));
+                }
+                let device = self.camera_source(c).expect("a source");
+                if !std::path::Path::new(&device).exists() {
+                    let msg = format!(
+                        "camera `{n}`: no device `{device}` (is it plugged in? `foresight camera list` shows the cameras there are)"
+                    );
+                    return Err(self.error_at(text, &c.name, msg));
+                }
+            }
             if c.driver == CameraDriver::Video {
-                let n = c.name.get_ref();
                 let Some(source) = &c.source else {
                     let msg = format!(
                         "camera `{n}`: a video camera needs `source` (a file, a URL, or a device with `input_format`)"

@@ -191,6 +191,20 @@ pub enum CameraDriver {
     /// Any FFmpeg input through PyAV: a file (looped, at its own rate), a
     /// stream URL, or a capture device with `input_format`.
     Video,
+    /// A V4L2 (UVC) webcam read natively: the driver's capture timestamps,
+    /// MJPEG or YUYV decoded into the frame slice.
+    V4l2,
+}
+
+/// What a `v4l2` camera streams.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum V4l2Format {
+    /// Compressed: what UVC webcams give at 640×480 and above at 30 fps over USB 2.
+    #[default]
+    Mjpeg,
+    /// Uncompressed 4:2:2.
+    Yuyv,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -204,9 +218,18 @@ pub struct CameraSpec {
     pub height: u32,
     #[serde(default = "default_fps")]
     pub fps: f64,
-    /// `video`: a file (relative to the setup file), a URL, or a device.
+    /// `video`: a file (relative to the setup file), a URL, or a device;
+    /// `v4l2`: the device (`/dev/v4l/by-id/…` stays the same across reboots).
     #[serde(default)]
     pub source: Option<String>,
+    /// `v4l2`: `mjpeg` (default) or `yuyv`.
+    #[serde(default)]
+    pub pixel_format: Option<V4l2Format>,
+    /// `v4l2`: controls by `v4l2-ctl --list-ctrls`'s names, e.g.
+    /// `{ auto_exposure = 1, exposure_time_absolute = 157 }` (automatic
+    /// modes are set first).
+    #[serde(default)]
+    pub controls: std::collections::BTreeMap<String, i64>,
     /// `video`: FFmpeg's input format (`v4l2`, `lavfi`, …); absent: guessed.
     #[serde(default)]
     pub input_format: Option<String>,
