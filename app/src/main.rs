@@ -91,6 +91,18 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Camera frames: YUYV and MJPEG conversion at 640×480 and 1280×720, and
+    /// four video cameras at 30 fps with the recorder on (drops, CPU per camera).
+    Camera {
+        #[arg(long)]
+        json: bool,
+        /// Conversions timed per format and size.
+        #[arg(long, default_value_t = 200)]
+        runs: usize,
+        /// Length of the four-camera run (0: skip it).
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+    },
     /// Publish→receive latency of camera-sized slices: iceoryx2 vs a Unix socket.
     Bus {
         #[arg(long)]
@@ -267,6 +279,9 @@ fn main() -> ExitCode {
                     opts.receivers = receiver;
                 }
                 bench::bus::run(&opts).map(|()| ExitCode::SUCCESS)
+            }
+            BenchCommand::Camera { json, runs, seconds } => {
+                bench::camera::run(json, runs, seconds).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Sim { json, steps } => bench::sim::run(json, steps).map(|()| ExitCode::SUCCESS),
             BenchCommand::Servo { json, round_trips } => {

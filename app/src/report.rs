@@ -66,6 +66,10 @@ pub struct NodeReport {
     pub exit: String,
     /// Every earlier end, oldest first.
     pub history: Vec<String>,
+    /// User + system CPU seconds over all its processes (sampled each second).
+    pub cpu_s: f64,
+    /// The same per second since it first started: 1.0 is one core busy.
+    pub cpu_cores: f64,
 }
 
 #[derive(Debug, Default, Serialize)]

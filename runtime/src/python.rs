@@ -16,6 +16,11 @@ fn venv() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv")))
 }
 
+/// That environment's interpreter, for work done in a child process.
+pub fn venv_python() -> PathBuf {
+    venv().join("bin").join("python")
+}
+
 fn site_packages() -> Vec<PathBuf> {
     let lib = venv().join("lib");
     let Ok(entries) = std::fs::read_dir(&lib) else {

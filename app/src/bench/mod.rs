@@ -2,6 +2,7 @@
 //! targets are stated against.
 
 pub mod bus;
+pub mod camera;
 pub mod control;
 pub mod policy;
 pub mod record;

@@ -2,6 +2,7 @@
 //! left, starts one process per node, supervises them, and runs the console
 //! (headless) until the duration ends, a signal arrives or a node is lost.
 
+mod cpu;
 pub mod lock;
 mod supervisor;
 

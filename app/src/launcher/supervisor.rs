@@ -20,6 +20,7 @@ use nix::unistd::{getppid, Pid};
 
 use foresight_ui::NodeStatus;
 
+use super::cpu::CpuMeter;
 use crate::report::NodeReport;
 use crate::shared::{Shared, SupervisorEvent};
 use crate::signals;
@@ -88,6 +89,7 @@ struct Node {
     history: Vec<String>,
     log_tail: Arc<Mutex<VecDeque<String>>>,
     forwarders: Vec<std::thread::JoinHandle<()>>,
+    cpu: CpuMeter,
 }
 
 impl Node {
@@ -132,6 +134,7 @@ impl Supervisor {
                 history: Vec::new(),
                 log_tail: Arc::new(Mutex::new(VecDeque::new())),
                 forwarders: Vec::new(),
+                cpu: CpuMeter::default(),
             })
             .collect();
         Ok(Self {
@@ -249,12 +252,16 @@ impl Supervisor {
             };
             let status = match child.try_wait() {
                 Ok(Some(status)) => status,
-                Ok(None) => continue,
+                Ok(None) => {
+                    node.cpu.sample(child.id(), false);
+                    continue;
+                }
                 Err(e) => return Some(Outcome::NodeLost(format!("cannot wait for node `{}`: {e}", node.spec.name))),
             };
             let at_ns = now_ns();
             let uptime = node.started.elapsed();
             node.child = None;
+            node.cpu.process_ended();
             for t in node.forwarders.drain(..) {
                 let _ = t.join();
             }
@@ -314,8 +321,9 @@ impl Supervisor {
 
     /// SIGTERM to every node, SIGKILL to any still alive after `grace`.
     pub fn stop_all(&mut self, grace: Duration) {
-        for node in &self.nodes {
+        for node in &mut self.nodes {
             if let Some(child) = &node.child {
+                node.cpu.sample(child.id(), true);
                 let _ = nix_signal::kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
             }
         }
@@ -366,6 +374,8 @@ impl Supervisor {
                         restarts: n.restarts.total(),
                         exit: n.exit.clone(),
                         history: n.history.clone(),
+                        cpu_s: n.cpu.seconds(),
+                        cpu_cores: n.cpu.cores(),
                     },
                 )
             })

@@ -1,0 +1,215 @@
+//! `foresight bench camera`: what a camera frame costs on the way to the
+//! bus. Conversion (YUYV and MJPEG into RGB, as `driver = "v4l2"` does into
+//! the loaned slice) at 640×480 and 1280×720, and a whole run with four
+//! `video` cameras at 30 fps and the recorder on: frames dropped, and the
+//! CPU each camera node used (from the run's report).
+//!
+//! Inputs are made with PyAV: a frame of the test pattern with noise
+//! (webcam-like detail, so the JPEG is webcam-sized), MJPEG at FFmpeg's
+//! quality scale 4, and a 640×480 30 fps clip for the run.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use foresight_drivers::camera::convert::{mjpeg_to_rgb, yuyv_to_rgb};
+use serde::Serialize;
+
+#[derive(Debug, Serialize)]
+struct Conversion {
+    format: &'static str,
+    width: usize,
+    height: usize,
+    input_bytes: usize,
+    p50_ms: f64,
+    p99_ms: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct CameraRun {
+    cameras: usize,
+    fps: f64,
+    seconds: f64,
+    frames_published: Vec<u64>,
+    /// Sequence gaps the recorder (a subscriber) saw per camera.
+    dropped: Vec<u64>,
+    /// Frames the recorder missed per camera.
+    recorder_missed: Vec<u64>,
+    /// CPU per camera node, cores (1.0 = one core busy).
+    cpu_cores: Vec<f64>,
+    ok: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct CameraBench {
+    cpu: String,
+    conversions: Vec<Conversion>,
+    run: Option<CameraRun>,
+}
+
+const INPUTS: &str = r#"
+import sys, fractions, av, numpy as np
+out = sys.argv[1]
+rng = np.random.default_rng(0)
+def picture(w, h, k=0):
+    x = np.linspace(0, 1, w)[None, :, None]; y = np.linspace(0, 1, h)[:, None, None]
+    img = np.concatenate([x * 255 + 0 * y, y * 255 + 0 * x, ((x + y + k / 30) % 1) * 255], 2)
+    img += rng.normal(0, 6, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+for w, h in [(640, 480), (1280, 720)]:
+    f = av.VideoFrame.from_ndarray(picture(w, h), format="rgb24")
+    y = f.reformat(format="yuyv422"); p = y.planes[0]
+    open(f"{out}/{w}x{h}.yuyv", "wb").write(b"".join(bytes(p)[r * p.line_size : r * p.line_size + 2 * w] for r in range(h)))
+    enc = av.CodecContext.create("mjpeg", "w"); enc.width, enc.height, enc.pix_fmt = w, h, "yuvj422p"
+    enc.time_base = fractions.Fraction(1, 30); enc.options = {"qscale": "4"}; enc.flags |= av.codec.context.Flags.qscale
+    j = f.reformat(format="yuvj422p"); j.pts = 0
+    open(f"{out}/{w}x{h}.jpg", "wb").write(b"".join(bytes(p) for p in enc.encode(j)) + b"".join(bytes(p) for p in enc.encode(None)))
+c = av.open(f"{out}/clip.mp4", "w"); s = c.add_stream("libx264", rate=30); s.width, s.height, s.pix_fmt = 640, 480, "yuv420p"
+s.options = {"crf": "23", "preset": "veryfast"}
+for k in range(150):
+    for p in s.encode(av.VideoFrame.from_ndarray(picture(640, 480, k), format="rgb24")): c.mux(p)
+for p in s.encode(): c.mux(p)
+c.close()
+"#;
+
+pub fn run(json: bool, runs: usize, seconds: f64) -> Result<()> {
+    let dir = std::env::temp_dir().join(format!("foresight-bench-camera-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let python = foresight_runtime::python::venv_python();
+    let out = Command::new(&python)
+        .args(["-c", INPUTS])
+        .arg(&dir)
+        .output()
+        .with_context(|| format!("{}", python.display()))?;
+    if !out.status.success() {
+        bail!("making the inputs with PyAV: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let mut conversions = Vec::new();
+    for (w, h) in [(640usize, 480usize), (1280, 720)] {
+        let mut rgb = vec![0u8; w * h * 3];
+        let yuyv = std::fs::read(dir.join(format!("{w}x{h}.yuyv")))?;
+        let jpeg = std::fs::read(dir.join(format!("{w}x{h}.jpg")))?;
+        let t = time(runs, || yuyv_to_rgb(&yuyv, w, h, w * 2, &mut rgb).map_err(anyhow::Error::from))?;
+        conversions.push(Conversion {
+            format: "yuyv",
+            width: w,
+            height: h,
+            input_bytes: yuyv.len(),
+            p50_ms: t.0,
+            p99_ms: t.1,
+        });
+        let t = time(runs, || mjpeg_to_rgb(&jpeg, w, h, &mut rgb).map_err(anyhow::Error::from))?;
+        conversions.push(Conversion {
+            format: "mjpeg",
+            width: w,
+            height: h,
+            input_bytes: jpeg.len(),
+            p50_ms: t.0,
+            p99_ms: t.1,
+        });
+    }
+    let run = if seconds > 0.0 { Some(four_cameras(&dir, seconds)?) } else { None };
+    let result = CameraBench { cpu: crate::bench::policy::cpu_model(), conversions, run };
+    let _ = std::fs::remove_dir_all(&dir);
+    if json {
+        println!("{}", serde_json::to_string_pretty(&result)?);
+        return Ok(());
+    }
+    println!("camera frames on {}", result.cpu);
+    for c in &result.conversions {
+        println!(
+            "  {:>5} {}×{} → RGB: p50 {:.2} ms, p99 {:.2} ms ({} KB in)",
+            c.format,
+            c.width,
+            c.height,
+            c.p50_ms,
+            c.p99_ms,
+            c.input_bytes / 1024
+        );
+    }
+    if let Some(r) = &result.run {
+        println!(
+            "  {} video cameras at {} fps, recording, {} s: {}",
+            r.cameras,
+            r.fps,
+            r.seconds,
+            if r.ok { "ok" } else { "the run reported failures" }
+        );
+        for k in 0..r.cameras {
+            println!(
+                "    cam{k}: {} frames, {} dropped, {} missed by the recorder, CPU {:.0} % of a core",
+                r.frames_published[k],
+                r.dropped[k],
+                r.recorder_missed[k],
+                100.0 * r.cpu_cores[k]
+            );
+        }
+    }
+    Ok(())
+}
+
+/// (p50, p99) in ms over `runs` calls, after a warm-up call.
+fn time(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
+    f()?;
+    let mut ms = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let t = Instant::now();
+        f()?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+    Ok((at(0.5), at(0.99)))
+}
+
+fn four_cameras(dir: &Path, seconds: f64) -> Result<CameraRun> {
+    let cameras = 4;
+    let mut setup = String::from("name = \"bench-camera\"\ncontrol_hz = 50\n");
+    for k in 0..cameras {
+        setup += &format!(
+            "\n[[camera]]\nname = \"cam{k}\"\ndriver = \"video\"\nsource = \"clip.mp4\"\nwidth = 640\nheight = 480\nfps = 30\n"
+        );
+    }
+    setup += "\n[recorder]\nfps = 30\nepisode_s = 600\n";
+    let setup_path = dir.join("setup.toml");
+    std::fs::write(&setup_path, setup)?;
+    let report = dir.join("report.json");
+    let data: PathBuf = dir.join("data");
+    let exe = std::env::current_exe()?;
+    let out = Command::new(exe)
+        .args(["run", "--headless", "--setup"])
+        .arg(&setup_path)
+        .args(["--duration", &seconds.to_string(), "--record"])
+        .arg(&data)
+        .arg("--report")
+        .arg(&report)
+        .output()?;
+    let text = std::fs::read_to_string(&report)
+        .with_context(|| format!("the run wrote no report: {}", String::from_utf8_lossy(&out.stderr)))?;
+    let r: serde_json::Value = serde_json::from_str(&text)?;
+    let per = |f: &dyn Fn(&str) -> Option<serde_json::Value>| -> Vec<serde_json::Value> {
+        (0..cameras).map(|k| f(&format!("cam{k}")).unwrap_or(serde_json::Value::Null)).collect()
+    };
+    let stream = |name: &str, key: &str| {
+        r["streams"]
+            .as_object()?
+            .iter()
+            .find(|(k, _)| k.contains(name) && k.contains("frame"))
+            .map(|(_, v)| v[key].clone())
+    };
+    let u = |v: Vec<serde_json::Value>| v.iter().map(|x| x.as_u64().unwrap_or(0)).collect::<Vec<_>>();
+    Ok(CameraRun {
+        cameras,
+        fps: 30.0,
+        seconds,
+        frames_published: u(per(&|n| stream(n, "messages"))),
+        dropped: u(per(&|n| stream(n, "drops"))),
+        recorder_missed: u(per(&|n| r["recording"]["missed_frames"].get(n).cloned())),
+        cpu_cores: per(&|n| r["nodes"][n]["cpu_cores"].as_f64().map(Into::into))
+            .iter()
+            .map(|v| v.as_f64().unwrap_or(0.0))
+            .collect(),
+        ok: r["ok"].as_bool().unwrap_or(false),
+    })
+}
