@@ -1,9 +1,10 @@
-//! GroupNorm with one group over each frame of `[B, T, C, H, W]` on its own
-//! (the tokenizer's `CausalNormalize`), optionally followed by SiLU, as one
-//! op forward and one backward. Composed of tensor ops, the pair makes about
-//! eight passes over the activations forward and twenty backward, each with
-//! its own allocation; fused, whole-frame tokenizer training runs a fifth
-//! faster.
+//! GroupNorm as one op forward and one backward: with one group over each
+//! frame of `[B, T, C, H, W]` on its own (the tokenizer's `CausalNormalize`,
+//! optionally followed by SiLU), or with G groups over `[B, C, H, W]` (the
+//! policy backbone's, trained from scratch). Composed of tensor ops, the
+//! pair makes about eight passes over the activations forward and twenty
+//! backward, each with its own allocation; fused, whole-frame tokenizer
+//! training runs a fifth faster.
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -11,6 +12,21 @@ use rayon::prelude::*;
 use super::blas::OutPtr;
 
 const EPS: f64 = 1e-6;
+
+/// GroupNorm of `x` `[B, C, H, W]` with `groups` groups, eps `eps`, then the
+/// per-channel `weight` and `bias`. The fused op (with its gradient) for f32
+/// on the CPU; candle-nn's elsewhere.
+pub fn group_norm(x: &Tensor, groups: usize, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let on_cpu = [x, weight, bias].iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
+    if !on_cpu || groups == 0 || !c.is_multiple_of(groups) || weight.dims() != [c] || bias.dims() != [c] {
+        let gn = candle_nn::GroupNorm::new(weight.clone(), bias.clone(), c, groups, eps)?;
+        return candle_core::Module::forward(&gn, x);
+    }
+    let rows = x.contiguous()?.reshape((b * groups, c / groups, h * w))?;
+    let y = rows.apply_op3(&weight.contiguous()?, &bias.contiguous()?, FusedNorm { silu: false, eps })?;
+    y.reshape((b, c, h, w))
+}
 
 /// `x` `[B, T, C, H, W]` normalised per frame (eps 1e-6), scaled by `weight`
 /// and shifted by `bias` per channel, then SiLU when `silu`. The fused op
@@ -23,7 +39,7 @@ pub fn frame_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, silu: bool) -> Res
         return if silu { y.silu() } else { Ok(y) };
     }
     let rows = x.contiguous()?.reshape((b * t, c, h * w))?;
-    let y = rows.apply_op3(&weight.contiguous()?, &bias.contiguous()?, FusedNorm { silu })?;
+    let y = rows.apply_op3(&weight.contiguous()?, &bias.contiguous()?, FusedNorm { silu, eps: EPS })?;
     y.reshape((b, t, c, h, w))
 }
 
@@ -40,7 +56,8 @@ fn composed(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     y.reshape((b, t, c, h, w))
 }
 
-/// `[R, C, N]` rows of frames, contiguous: what both ops read.
+/// `[R, C, N]` rows of frames (or groups), contiguous: what both ops read.
+/// The affine has `groups · C` channels: row `r` takes its `(r mod groups)`-th run of `C`.
 struct Rows<'a> {
     x: &'a [f32],
     r: usize,
@@ -61,7 +78,7 @@ impl<'a> Rows<'a> {
     }
 
     /// Each frame's mean and `1 / sqrt(var + eps)`, from f64 sums.
-    fn stats(&self) -> Vec<(f32, f32)> {
+    fn stats(&self, eps: f64) -> Vec<(f32, f32)> {
         let sums: Vec<(f64, f64)> = (0..self.r * self.c)
             .into_par_iter()
             .map(|i| {
@@ -91,7 +108,7 @@ impl<'a> Rows<'a> {
                 let (s, q) = row.iter().fold((0.0, 0.0), |(a, b), (s, q)| (a + s, b + q));
                 let mean = s / count;
                 let var = (q / count - mean * mean).max(0.0);
-                (mean as f32, (1.0 / (var + EPS).sqrt()) as f32)
+                (mean as f32, (1.0 / (var + eps).sqrt()) as f32)
             })
             .collect()
     }
@@ -103,6 +120,16 @@ fn sigmoid(a: f32) -> f32 {
 
 struct FusedNorm {
     silu: bool,
+    eps: f64,
+}
+
+/// The affine's channel count, a whole number of rows' channels.
+fn affine_len(l: &Layout, c: usize, op: &str) -> Result<usize> {
+    let len = l.shape().elem_count();
+    if len == 0 || !len.is_multiple_of(c) {
+        candle_core::bail!("{op}: {len} affine values for rows of {c} channels");
+    }
+    Ok(len)
 }
 
 impl CustomOp3 for FusedNorm {
@@ -120,14 +147,17 @@ impl CustomOp3 for FusedNorm {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let x = Rows::of(s1, l1, "causal-norm")?;
-        let gamma = &s2.as_slice::<f32>()?[l2.start_offset()..][..x.c];
-        let beta = &s3.as_slice::<f32>()?[l3.start_offset()..][..x.c];
-        let stats = x.stats();
+        let channels = affine_len(l2, x.c, "causal-norm")?;
+        let gamma = &s2.as_slice::<f32>()?[l2.start_offset()..][..channels];
+        let beta = &s3.as_slice::<f32>()?[l3.start_offset()..][..channels];
+        let groups = channels / x.c;
+        let stats = x.stats(self.eps);
         let mut out = vec![0f32; x.r * x.c * x.n];
         out.par_chunks_mut(x.n).enumerate().for_each(|(i, y)| {
             let (row, ch) = (i / x.c, i % x.c);
+            let a = (row % groups) * x.c + ch;
             let (mean, inv) = stats[row];
-            let (scale, shift) = (inv * gamma[ch], beta[ch] - mean * inv * gamma[ch]);
+            let (scale, shift) = (inv * gamma[a], beta[a] - mean * inv * gamma[a]);
             for (y, &v) in y.iter_mut().zip(x.channel(row, ch)) {
                 let a = v * scale + shift;
                 *y = if self.silu { a * sigmoid(a) } else { a };
@@ -146,10 +176,11 @@ impl CustomOp3 for FusedNorm {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (r, c, n) = x.dims3()?;
         let affine = Tensor::cat(&[weight, bias], 0)?;
-        let all = x.apply_op3_no_bwd(&grad.contiguous()?, &affine, &FusedNormGrad { silu: self.silu })?;
-        let size = r * c * n;
+        let grad_op = FusedNormGrad { silu: self.silu, eps: self.eps };
+        let all = x.apply_op3_no_bwd(&grad.contiguous()?, &affine, &grad_op)?;
+        let (size, channels) = (r * c * n, weight.elem_count());
         let dx = all.narrow(0, 0, size)?.reshape((r, c, n))?;
-        Ok((Some(dx), Some(all.narrow(0, size, c)?), Some(all.narrow(0, size + c, c)?)))
+        Ok((Some(dx), Some(all.narrow(0, size, channels)?), Some(all.narrow(0, size + channels, channels)?)))
     }
 }
 
@@ -157,9 +188,10 @@ impl CustomOp3 for FusedNorm {
 /// and `dy` the incoming gradient through the SiLU,
 /// `dγ = Σ dy·x̂`, `dβ = Σ dy` and, per frame of `N` values,
 /// `dx = inv · (γ·dy − mean(γ·dy) − x̂ · mean(γ·dy·x̂))`.
-/// Returns `[dx (R·C·N), dγ (C), dβ (C)]` flat.
+/// Returns `[dx (R·C·N), dγ (groups·C), dβ (groups·C)]` flat.
 struct FusedNormGrad {
     silu: bool,
+    eps: f64,
 }
 
 impl FusedNormGrad {
@@ -191,20 +223,23 @@ impl CustomOp3 for FusedNormGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let x = Rows::of(s1, l1, "causal-norm-grad")?;
         let g = Rows::of(s2, l2, "causal-norm-grad")?;
-        let affine = &s3.as_slice::<f32>()?[l3.start_offset()..][..2 * x.c];
-        let (gamma, beta) = affine.split_at(x.c);
         let (r, c, n) = (x.r, x.c, x.n);
-        let stats = x.stats();
+        let channels = affine_len(l3, 2 * c, "causal-norm-grad")? / 2;
+        let affine = &s3.as_slice::<f32>()?[l3.start_offset()..][..2 * channels];
+        let (gamma, beta) = affine.split_at(channels);
+        let groups = channels / c;
+        let stats = x.stats(self.eps);
         // Per (frame, channel): Σ dy·x̂ and Σ dy, in f64.
         let sums: Vec<(f64, f64)> = (0..r * c)
             .into_par_iter()
             .map(|i| {
                 let (row, ch) = (i / c, i % c);
+                let a = (row % groups) * c + ch;
                 let (mean, inv) = stats[row];
                 let (mut dyx, mut dy) = (0f64, 0f64);
                 for (&v, &gv) in x.channel(row, ch).iter().zip(g.channel(row, ch)) {
                     let xh = (v - mean) * inv;
-                    let d = self.through_silu(gv, gamma[ch] * xh + beta[ch]);
+                    let d = self.through_silu(gv, gamma[a] * xh + beta[a]);
                     dyx += (d * xh) as f64;
                     dy += d as f64;
                 }
@@ -215,8 +250,10 @@ impl CustomOp3 for FusedNormGrad {
         // Per frame: mean(γ·dy) and mean(γ·dy·x̂).
         let frame_means: Vec<(f32, f32)> = sums
             .chunks(c)
-            .map(|row| {
-                let (a, b) = row
+            .enumerate()
+            .map(|(row, sums)| {
+                let gamma = &gamma[(row % groups) * c..][..c];
+                let (a, b) = sums
                     .iter()
                     .zip(gamma)
                     .fold((0.0, 0.0), |(a, b), ((dyx, dy), &gm)| (a + gm as f64 * dy, b + gm as f64 * dyx));
@@ -224,26 +261,29 @@ impl CustomOp3 for FusedNormGrad {
             })
             .collect();
         let size = r * c * n;
-        let mut out = vec![0f32; size + 2 * c];
+        let mut out = vec![0f32; size + 2 * channels];
         let dx = OutPtr(out.as_mut_ptr());
         (0..r * c).into_par_iter().for_each(|i| {
             let dx = &dx;
             let (row, ch) = (i / c, i % c);
+            let a = (row % groups) * c + ch;
             let ((mean, inv), (m_dy, m_dyx)) = (stats[row], frame_means[row]);
             // SAFETY: (frame, channel) `i` writes only its own N values.
             let out = unsafe { std::slice::from_raw_parts_mut(dx.0.add(i * n), n) };
             for ((o, &v), &gv) in out.iter_mut().zip(x.channel(row, ch)).zip(g.channel(row, ch)) {
                 let xh = (v - mean) * inv;
-                let d = self.through_silu(gv, gamma[ch] * xh + beta[ch]);
-                *o = inv * (gamma[ch] * d - m_dy - xh * m_dyx);
+                let d = self.through_silu(gv, gamma[a] * xh + beta[a]);
+                *o = inv * (gamma[a] * d - m_dy - xh * m_dyx);
             }
         });
-        for ch in 0..c {
-            let (dyx, dy) = (0..r).fold((0.0, 0.0), |(a, b), row| (a + sums[row * c + ch].0, b + sums[row * c + ch].1));
-            out[size + ch] = dyx as f32;
-            out[size + c + ch] = dy as f32;
+        for (row, sums) in sums.chunks(c).enumerate() {
+            for (ch, (dyx, dy)) in sums.iter().enumerate() {
+                let a = (row % groups) * c + ch;
+                out[size + a] += *dyx as f32;
+                out[size + channels + a] += *dy as f32;
+            }
         }
-        Ok((CpuStorage::F32(out), Shape::from(size + 2 * c)))
+        Ok((CpuStorage::F32(out), Shape::from(size + 2 * channels)))
     }
 }
 
@@ -276,6 +316,30 @@ mod tests {
                 assert_eq!(a.dims(), v.dims());
                 let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
                 assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "silu {silu}: {}", max_diff(a, b));
+            }
+        }
+    }
+
+    #[test]
+    fn fused_group_norm_and_its_gradients_match_candle_nn() {
+        let dev = Device::Cpu;
+        let var = |t: Tensor| Var::from_tensor(&t).unwrap();
+        let x = var((Tensor::randn(0f32, 3f32, (3, 8, 5, 7), &dev).unwrap() + 1.5).unwrap());
+        let weight = var(Tensor::randn(1f32, 0.5f32, 8, &dev).unwrap());
+        let bias = var(Tensor::randn(0f32, 0.5f32, 8, &dev).unwrap());
+        let probe = Tensor::randn(0f32, 1f32, (3, 8, 5, 7), &dev).unwrap();
+        for groups in [1, 2, 4] {
+            let ours = group_norm(x.as_tensor(), groups, weight.as_tensor(), bias.as_tensor(), 1e-5).unwrap();
+            let gn = candle_nn::GroupNorm::new(weight.as_tensor().clone(), bias.as_tensor().clone(), 8, groups, 1e-5);
+            let theirs = candle_core::Module::forward(&gn.unwrap(), x.as_tensor()).unwrap();
+            assert!(max_diff(&ours, &theirs) < 1e-5, "{groups} groups: {}", max_diff(&ours, &theirs));
+            let g1 = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (&theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &weight, &bias] {
+                let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
+                assert_eq!(a.dims(), v.dims());
+                let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+                assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "{groups} groups: {}", max_diff(a, b));
             }
         }
     }

@@ -19,7 +19,7 @@ use candle_core::{Result, Tensor, D};
 
 pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, RowBias};
 pub use conv::conv2d;
-pub use frame_norm::frame_norm;
+pub use frame_norm::{frame_norm, group_norm};
 pub use layer_norm::{layer_norm, residual_layer_norm};
 
 /// Whether no gradient flows through any of `ts`.

@@ -4,7 +4,7 @@
 //! paper, or GroupNorm for training from scratch ([`BackboneNorm`]).
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, ModuleT, Result, Shape, Tensor};
-use candle_nn::{GroupNorm, Init, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 
 use super::config::BackboneNorm;
@@ -71,7 +71,11 @@ impl ConvBn {
                 mean: bn.get_with_hints(c_out, "running_mean", Init::Const(0.0))?,
                 var: bn.get_with_hints(c_out, "running_var", Init::Const(1.0))?,
             },
-            BackboneNorm::GroupNorm => Norm::Group(candle_nn::group_norm(groups(c_out), c_out, BN_EPS, bn)?),
+            BackboneNorm::GroupNorm => Norm::Group(GroupNorm {
+                weight: bn.get_with_hints(c_out, "weight", Init::Const(1.0))?,
+                bias: bn.get_with_hints(c_out, "bias", Init::Const(0.0))?,
+                groups: groups(c_out),
+            }),
         };
         Ok(Self { weight, norm, stride, padding: k / 2 })
     }
@@ -94,6 +98,20 @@ impl ConvBn {
                 padding,
             }),
         }
+    }
+}
+
+/// GroupNorm with a per-channel affine, through the fused kernel.
+#[derive(Debug, Clone)]
+struct GroupNorm {
+    weight: Tensor,
+    bias: Tensor,
+    groups: usize,
+}
+
+impl Module for GroupNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        crate::kernels::group_norm(x, self.groups, &self.weight, &self.bias, BN_EPS)
     }
 }
 
