@@ -154,6 +154,9 @@ enum BenchCommand {
     Policy {
         #[arg(long, default_value = "aloha")]
         preset: String,
+        /// A policy configuration (a recipe, a checkpoint's config.json) instead of --preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
         #[arg(long)]
         json: bool,
         /// Timed runs of predict (imagine: half, re-run encoder: a third).
@@ -161,8 +164,9 @@ enum BenchCommand {
         runs: usize,
         #[arg(long, default_value_t = 30)]
         train_steps: usize,
-        #[arg(long, default_value_t = 2)]
-        train_batch: usize,
+        /// Batch of the training measurement (default: the configuration's, at most 8; 2 at 480×640).
+        #[arg(long)]
+        train_batch: Option<usize>,
         /// Also time the same network and algorithm in PyTorch with this
         /// Python (torch and torchvision installed; scripts/bench-pytorch.sh
         /// makes one) and print the ratios.
@@ -290,9 +294,16 @@ fn main() -> ExitCode {
             BenchCommand::Record { json, seconds, cameras, preset } => {
                 bench::record::run(json, seconds, cameras, &preset).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::Policy { preset, json, runs, train_steps, train_batch, compare_pytorch } => {
-                let o =
-                    bench::policy::PolicyBenchOptions { preset, compare_pytorch, json, runs, train_steps, train_batch };
+            BenchCommand::Policy { preset, config, json, runs, train_steps, train_batch, compare_pytorch } => {
+                let o = bench::policy::PolicyBenchOptions {
+                    preset,
+                    config,
+                    compare_pytorch,
+                    json,
+                    runs,
+                    train_steps,
+                    train_batch,
+                };
                 bench::policy::run(&o).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Tokenizer { config, checkpoint, json, runs, train_steps } => {

@@ -12,7 +12,7 @@ use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use foresight_core::policy::model::ImaginationModel;
-use foresight_core::policy::train::{Trainer, TrainingEpisode};
+use foresight_core::policy::train::{EpisodeTokens, Trainer, TrainingEpisode};
 use foresight_core::policy::{Noise, NormStats, Observation, Policy, PolicyConfig};
 use serde_json::json;
 
@@ -57,18 +57,30 @@ pub(crate) fn time_ms(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) ->
     Ok(json!({ "p50": pick(0.5), "p90": pick(0.9), "runs": runs }))
 }
 
+/// Optimiser steps per second; with the video-token loss when the config
+/// has one (its targets random, as the images are flat).
 fn train_rate(c: &PolicyConfig, steps: usize, dev: &Device) -> anyhow::Result<f64> {
     let frames = 40;
     let image = vec![128u8; c.image_height * c.image_width * 3];
+    let video = c.train.token_loss_weight > 0.0;
+    let tokens = video.then(|| EpisodeTokens {
+        codes: (0..frames)
+            .map(|t| (0..c.video_tokens() * c.token_dim()).map(|i| ((i + t) % 7) as f32 / 7.0).collect())
+            .collect(),
+        valid: vec![vec![true; c.latent_frames()]; frames],
+    });
     let episode = TrainingEpisode {
         states: (0..frames).map(|t| vec![t as f32 * 0.01; c.state_dim]).collect(),
         actions: (0..frames).map(|t| vec![t as f32 * 0.01; c.action_dim]).collect(),
         images: c.cameras.iter().map(|_| vec![image.clone(); frames]).collect(),
-        tokens: None,
+        tokens,
     };
-    let mut cfg = c.clone();
-    cfg.train.token_loss_weight = 0.0;
-    let mut trainer = Trainer::new(cfg, stats(c), dev, 0)?;
+    let mut s = stats(c);
+    if video {
+        s.token_min = Some(vec![0.0; c.token_dim()]);
+        s.token_max = Some(vec![1.0; c.token_dim()]);
+    }
+    let mut trainer = Trainer::new(c.clone(), s, dev, 0)?;
     let episodes = [episode];
     let b = trainer.sample_batch(&episodes)?;
     trainer.train_step(&b)?;
@@ -82,20 +94,31 @@ fn train_rate(c: &PolicyConfig, steps: usize, dev: &Device) -> anyhow::Result<f6
 
 pub struct PolicyBenchOptions {
     pub preset: String,
+    /// A policy configuration (a recipe, a checkpoint's config.json) instead of the preset.
+    pub config: Option<PathBuf>,
     /// A Python with torch and torchvision: time `core/scripts/bench_pytorch.py` too.
     pub compare_pytorch: Option<PathBuf>,
     pub json: bool,
     pub runs: usize,
     pub train_steps: usize,
-    /// Batch of the full-size training measurement (the preset's 32 takes minutes per step on a CPU).
-    pub train_batch: usize,
+    /// Batch of the training measurement; default: the configuration's up
+    /// to 8, and 2 at 480×640 (the aloha preset's 32 takes minutes per step on a CPU).
+    pub train_batch: Option<usize>,
 }
 
 pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
     let dev = crate::nodes::policy::device();
-    let c = PolicyConfig::preset(&o.preset).ok_or_else(|| {
-        anyhow::anyhow!("unknown preset `{}` (known: {})", o.preset, PolicyConfig::PRESETS.join(", "))
-    })?;
+    let c = match &o.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+            let c: PolicyConfig = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+            c.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            c
+        }
+        None => PolicyConfig::preset(&o.preset).ok_or_else(|| {
+            anyhow::anyhow!("unknown preset `{}` (known: {})", o.preset, PolicyConfig::PRESETS.join(", "))
+        })?,
+    };
     let p = policy(&c, &dev)?;
     let obs = observation(&c, &dev)?;
     let noise = Noise::default();
@@ -124,8 +147,11 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
     let tiny = PolicyConfig::preset("tiny").expect("preset");
     let tiny_rate = train_rate(&tiny, o.train_steps.max(10), &dev)?;
     let mut full = c.clone();
-    full.train.batch_size = o.train_batch;
-    let full_rate = train_rate(&full, o.train_steps.clamp(1, 3), &dev)?;
+    // A full-size step takes seconds: a few of them, at batch 2, are enough.
+    let large = c.image_height * c.image_width >= 480 * 640;
+    full.train.batch_size = o.train_batch.unwrap_or(if large { 2 } else { c.train.batch_size.min(8) });
+    let full_steps = if large { o.train_steps.clamp(1, 3) } else { o.train_steps.max(1) };
+    let full_rate = train_rate(&full, full_steps, &dev)?;
     let p50 = |v: &serde_json::Value| v["p50"].as_f64().unwrap_or(f64::NAN);
     let mut out = json!({
         "preset": c.preset,
@@ -141,18 +167,21 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         "speedup_vs_recompute": p50(&recompute) / p50(&predict),
         "speedup_vs_imagine": p50(&imagine) / p50(&predict),
         "train_steps_per_s": { "tiny": tiny_rate, c.preset.clone(): full_rate },
-        "train_batch": { "tiny": tiny.train.batch_size, c.preset.clone(): o.train_batch },
+        "train_batch": { "tiny": tiny.train.batch_size, c.preset.clone(): full.train.batch_size },
     });
     if let Some(python) = &o.compare_pytorch {
         say("PyTorch, the same network and algorithm (core/scripts/bench_pytorch.py)");
         let threads = candle_core::utils::get_num_threads();
-        let torch = pytorch(python, &c, o.runs, threads)?;
+        let torch = pytorch(python, &full, o.runs, threads, full_steps)?;
         let ratio = |key: &str| p50(&torch[key]) / p50(&out[key]);
+        let torch_train = torch["train"]["steps_per_s"].as_f64().unwrap_or(f64::NAN);
+        let train_ratio = full_rate / torch_train;
         let ratios = json!({
             "encode": ratio("encode_ms"),
             "predict": ratio("predict_ms"),
             "predict_imported": ratio("predict_imported_ms"),
             "imagine": ratio("imagine_ms"),
+            "train_steps_per_s": train_ratio,
         });
         if !o.json {
             eprintln!(
@@ -172,6 +201,10 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
             ] {
                 eprintln!("| {name} | {:.0} ms | {:.0} ms | {:.2}× |", p50(&out[key]), p50(&torch[key]), ratio(key));
             }
+            eprintln!(
+                "| training, batch {} | {full_rate:.2} steps/s | {torch_train:.2} steps/s | {train_ratio:.2}× |",
+                full.train.batch_size
+            );
         }
         out["pytorch"] = torch;
         out["pytorch_over_foresight"] = ratios;
@@ -193,7 +226,13 @@ pub(crate) fn cpu_model() -> String {
 
 /// The PyTorch reference (`core/scripts/bench_pytorch.py`, built into the
 /// binary so it runs from anywhere) on `config`, with `python`.
-fn pytorch(python: &Path, config: &PolicyConfig, runs: usize, threads: usize) -> anyhow::Result<serde_json::Value> {
+fn pytorch(
+    python: &Path,
+    config: &PolicyConfig,
+    runs: usize,
+    threads: usize,
+    train_steps: usize,
+) -> anyhow::Result<serde_json::Value> {
     const SCRIPT: &str = include_str!("../../../core/scripts/bench_pytorch.py");
     let dir = std::env::temp_dir().join(format!("foresight-bench-pytorch-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
@@ -205,6 +244,7 @@ fn pytorch(python: &Path, config: &PolicyConfig, runs: usize, threads: usize) ->
         .arg(&script)
         .args(["--config".as_ref(), config_file.as_os_str()])
         .args(["--runs", &runs.to_string(), "--threads", &threads.to_string(), "--json"])
+        .args(["--train-steps", &train_steps.to_string(), "--train-batch", &config.train.batch_size.to_string()])
         .output()
         .with_context(|| {
             format!("{}: cannot run it (scripts/bench-pytorch.sh makes a Python with torch)", python.display())
