@@ -23,6 +23,7 @@ use crate::nodes::policy::device;
 
 #[derive(Args)]
 pub struct FitArgs {
+    /// The policy checkpoint directory.
     #[arg(long)]
     checkpoint: PathBuf,
     /// A LeRobotDataset v3.0 directory or a directory of ACT/ALOHA HDF5 episodes.
@@ -65,6 +66,7 @@ pub fn run(args: &FitArgs) -> anyhow::Result<()> {
     let source = crate::policy_tools::open_dataset(&args.dataset)?;
     foresight_data::video::preload()?;
     let n = args.episodes.unwrap_or(usize::MAX).min(source.episodes());
+    let progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
     // Per frame: every episode's (predicted, recorded) chunk, padded rows dropped.
     let mut chunks: Vec<Vec<ChunkPair>> = vec![Vec::new(); args.frames.len()];
     for index in 0..n {
@@ -102,9 +104,13 @@ pub fn run(args: &FitArgs) -> anyhow::Result<()> {
             let predicted: Vec<Vec<f32>> = predicted.into_iter().take(recorded.len()).collect();
             chunks[slot].push((predicted, recorded));
         }
-        eprint!("\repisode {}/{n}", index + 1);
+        if progress {
+            eprint!("\repisode {}/{n}", index + 1);
+        }
     }
-    eprintln!();
+    if progress {
+        eprintln!();
+    }
     let rows: Vec<FitRow> =
         args.frames.iter().zip(&chunks).filter(|(_, c)| !c.is_empty()).map(|(&f, c)| fit_row(f, c)).collect();
     if rows.is_empty() {
