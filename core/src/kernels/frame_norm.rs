@@ -293,6 +293,19 @@ mod tests {
     use crate::testing::max_diff;
     use candle_core::{Device, Var};
 
+    /// The outputs agree, and so do the gradients of `Σ out·probe` for each of `vars`.
+    fn assert_same(ours: &Tensor, theirs: &Tensor, probe: &Tensor, vars: &[&Var], what: &str) {
+        assert!(max_diff(ours, theirs) < 1e-5, "{what}: {}", max_diff(ours, theirs));
+        let g1 = (ours * probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * probe).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in vars {
+            let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
+            assert_eq!(a.dims(), v.dims());
+            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "{what}: {}", max_diff(a, b));
+        }
+    }
+
     #[test]
     fn fused_norm_and_its_gradients_match_the_composed_ops() {
         let dev = Device::Cpu;
@@ -308,15 +321,7 @@ mod tests {
             if silu {
                 theirs = theirs.silu().unwrap();
             }
-            assert!(max_diff(&ours, &theirs) < 1e-5, "silu {silu}: {}", max_diff(&ours, &theirs));
-            let g1 = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (&theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&x, &weight, &bias] {
-                let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
-                assert_eq!(a.dims(), v.dims());
-                let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-                assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "silu {silu}: {}", max_diff(a, b));
-            }
+            assert_same(&ours, &theirs, &probe, &[&x, &weight, &bias], &format!("silu {silu}"));
         }
     }
 
@@ -332,15 +337,7 @@ mod tests {
             let ours = group_norm(x.as_tensor(), groups, weight.as_tensor(), bias.as_tensor(), 1e-5).unwrap();
             let gn = candle_nn::GroupNorm::new(weight.as_tensor().clone(), bias.as_tensor().clone(), 8, groups, 1e-5);
             let theirs = candle_core::Module::forward(&gn.unwrap(), x.as_tensor()).unwrap();
-            assert!(max_diff(&ours, &theirs) < 1e-5, "{groups} groups: {}", max_diff(&ours, &theirs));
-            let g1 = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (&theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-            for v in [&x, &weight, &bias] {
-                let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
-                assert_eq!(a.dims(), v.dims());
-                let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-                assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "{groups} groups: {}", max_diff(a, b));
-            }
+            assert_same(&ours, &theirs, &probe, &[&x, &weight, &bias], &format!("{groups} groups"));
         }
     }
 }
