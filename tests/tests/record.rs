@@ -262,3 +262,23 @@ echo $? > "$4/rc"
     let info = read_json(&out.join("info.json"));
     assert_eq!(info["episodes"].as_u64().unwrap() as usize, saved, "{info:#}");
 }
+
+/// A dataset's rows are the followers' state and action: a setup with
+/// cameras only cannot be recorded, and says so before anything starts
+/// (it used to run, then lose the episode at the save).
+#[test]
+fn recording_a_setup_without_arms_is_refused_at_once() {
+    let setup = TestSetup::from_asset("standin.toml", "record-no-arms", |t| {
+        t.split("# Joint order").next().expect("the stand-in setup").to_string()
+    });
+    let data = setup.file("data");
+    let out =
+        wait_output(setup.spawn(&["--duration", "3", "--record", data.to_str().unwrap()]), Duration::from_secs(30));
+    let log = stderr(&out);
+    assert!(!out.status.success(), "{log}");
+    assert!(
+        log.contains("has no follower arms; a LeRobot dataset's rows are the followers' state and action"),
+        "{log}"
+    );
+    assert!(setup.processes().is_empty(), "nothing started: {:?}", setup.processes());
+}

@@ -1,13 +1,15 @@
 //! `foresight bench camera`: what a camera frame costs on the way to the
 //! bus. Conversion (YUYV and MJPEG into RGB, as `driver = "v4l2"` does into
 //! the loaned slice) at 640×480 and 1280×720, and a whole run with four
-//! `video` cameras at 30 fps and the recorder on: frames dropped, and the
-//! CPU each camera node used (from the run's report).
+//! `video` cameras at 30 fps, two stand-in arm pairs in teleop and the
+//! recorder on: frames dropped, and the CPU each camera node used (from the
+//! run's report).
 //!
 //! Inputs are made with PyAV: a frame of the test pattern with noise
 //! (webcam-like detail, so the JPEG is webcam-sized), MJPEG at FFmpeg's
 //! quality scale 4, and a 640×480 30 fps clip for the run.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -32,9 +34,9 @@ struct CameraRun {
     fps: f64,
     seconds: f64,
     frames_published: Vec<u64>,
-    /// Sequence gaps the recorder (a subscriber) saw per camera.
+    /// Sequence gaps the console (a subscriber) saw per camera.
     dropped: Vec<u64>,
-    /// Frames the recorder missed per camera.
+    /// Frames the recorder missed per camera (its own log's count).
     recorder_missed: Vec<u64>,
     /// CPU per camera node, cores (1.0 = one core busy).
     cpu_cores: Vec<f64>,
@@ -165,7 +167,14 @@ fn time(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
 
 fn four_cameras(dir: &Path, seconds: f64) -> Result<CameraRun> {
     let cameras = 4;
-    let mut setup = String::from("name = \"bench-camera\"\ncontrol_hz = 50\n");
+    // Two stand-in followers driven by scripted leaders: what a recording's rows need beside the cameras.
+    let mut setup = String::from("name = \"bench-camera\"\ncontrol_hz = 30\n");
+    for side in ["left", "right"] {
+        let limits = "lower = [-3.14, -1.85, -1.76, -3.14, -1.87, -3.14, 0.0]\nupper = [3.14, 1.26, 1.61, 3.14, 2.23, 3.14, 1.0]";
+        setup += &format!(
+            "\n[[arm]]\nname = \"{side}\"\ndriver = \"standin\"\n{limits}\nmax_step = 0.1\n\n[[leader]]\nname = \"leader-{side}\"\ndriver = \"waves\"\n{limits}\nperiod_s = 6.0\namplitude = 0.3\n\n[[teleop]]\nleader = \"leader-{side}\"\nfollower = \"{side}\"\n"
+        );
+    }
     for k in 0..cameras {
         setup += &format!(
             "\n[[camera]]\nname = \"cam{k}\"\ndriver = \"video\"\nsource = \"clip.mp4\"\nwidth = 640\nheight = 480\nfps = 30\n"
@@ -205,11 +214,42 @@ fn four_cameras(dir: &Path, seconds: f64) -> Result<CameraRun> {
         seconds,
         frames_published: u(per(&|n| stream(n, "messages"))),
         dropped: u(per(&|n| stream(n, "drops"))),
-        recorder_missed: u(per(&|n| r["recording"]["missed_frames"].get(n).cloned())),
+        recorder_missed: recorder_missed(&String::from_utf8_lossy(&out.stderr), cameras)?,
         cpu_cores: per(&|n| r["nodes"][n]["cpu_cores"].as_f64().map(Into::into))
             .iter()
             .map(|v| v.as_f64().unwrap_or(0.0))
             .collect(),
         ok: r["ok"].as_bool().unwrap_or(false),
     })
+}
+
+/// The recorder's last word: "… frames it missed per camera: cam0 0, cam1 2".
+fn recorder_missed(log: &str, cameras: usize) -> Result<Vec<u64>> {
+    let key = "frames it missed per camera: ";
+    let Some(line) = log.lines().rev().find_map(|l| l.split_once(key).map(|(_, rest)| rest)) else {
+        bail!("the run's recorder did not say what it missed:\n{log}");
+    };
+    let counts: BTreeMap<&str, u64> = line
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .split(", ")
+        .filter_map(|part| part.trim().rsplit_once(' '))
+        .filter_map(|(name, n)| Some((name, n.parse().ok()?)))
+        .collect();
+    (0..cameras)
+        .map(|k| {
+            counts.get(format!("cam{k}").as_str()).copied().with_context(|| format!("no count for cam{k}: {line}"))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_recorders_count_is_read_per_camera() {
+        let log = "[recorder] INFO recorder stopped: 1 episodes saved in this run; frames it missed per camera: cam0 0, cam1 3; sim steps recorded without their own frame: 0";
+        assert_eq!(super::recorder_missed(log, 2).unwrap(), vec![0, 3]);
+        assert!(super::recorder_missed("nothing", 1).is_err());
+    }
 }

@@ -92,6 +92,12 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::report::EvalReport>) -> anyh
         );
     }
     if let Some(dir) = &args.record {
+        if setup.joint_names().is_empty() {
+            anyhow::bail!(
+                "--record: {} has no follower arms; a LeRobot dataset's rows are the followers' state and action, beside the cameras",
+                args.setup.display()
+            );
+        }
         let dir = std::path::absolute(dir).with_context(|| format!("--record {}", dir.display()))?;
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
         setup.record = Some(foresight_runtime::setup::RecordOptions { dir, episodes: args.episodes });
@@ -174,6 +180,7 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::report::EvalReport>) -> anyh
     if let Some(f) = outcome.failure() {
         failures.insert(0, f);
     }
+    failures.extend(sup.stop_failures());
     let window = match window {
         Some(Ok(w)) => Some(w),
         Some(Err(e)) => {

@@ -90,6 +90,8 @@ struct Node {
     log_tail: Arc<Mutex<VecDeque<String>>>,
     forwarders: Vec<std::thread::JoinHandle<()>>,
     cpu: CpuMeter,
+    /// Running when the run stopped (so how it then ended is the stop's doing).
+    asked_to_stop: bool,
 }
 
 impl Node {
@@ -135,6 +137,7 @@ impl Supervisor {
                 log_tail: Arc::new(Mutex::new(VecDeque::new())),
                 forwarders: Vec::new(),
                 cpu: CpuMeter::default(),
+                asked_to_stop: false,
             })
             .collect();
         Ok(Self {
@@ -323,6 +326,7 @@ impl Supervisor {
     pub fn stop_all(&mut self, grace: Duration) {
         for node in &mut self.nodes {
             if let Some(child) = &node.child {
+                node.asked_to_stop = true;
                 node.cpu.sample(child.id(), true);
                 let _ = nix_signal::kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
             }
@@ -361,6 +365,20 @@ impl Supervisor {
                 let _ = t.join();
             }
         }
+    }
+
+    /// Nodes that failed as they stopped (a recorder that could not save its
+    /// last episode): each with its last log line. Run after `stop_all`.
+    pub fn stop_failures(&self) -> Vec<String> {
+        self.nodes
+            .iter()
+            .filter(|n| n.asked_to_stop && n.exit != "stopped")
+            .map(|n| {
+                let tail = n.log_tail.lock().expect("log tail");
+                let last = tail.back().map(String::as_str).unwrap_or("no output");
+                format!("node `{}` ({}) {} as the run stopped: {last}", n.spec.name, n.spec.kind.as_str(), n.exit)
+            })
+            .collect()
     }
 
     pub fn reports(&self) -> BTreeMap<String, NodeReport> {
