@@ -7,9 +7,8 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Subcommand;
-use foresight_drivers::camera::convert::{mjpeg_to_rgb, yuyv_to_rgb};
 use foresight_drivers::camera::v4l2;
-use foresight_drivers::camera::{TestPattern, V4l2Capture, V4l2PixelFormat, VideoInput, VideoSource};
+use foresight_drivers::camera::{TestPattern, V4l2Capture, VideoInput, VideoSource};
 use foresight_runtime::setup::{CameraDriver, Setup};
 
 #[derive(Subcommand, Debug)]
@@ -115,13 +114,8 @@ fn preview(setup_path: &Path, camera: &str, frames: usize, out: &Path) -> anyhow
             let req = crate::nodes::camera::v4l2_request(&setup, spec);
             let mut device = V4l2Capture::open(camera, &req)?;
             println!("camera `{camera}`: {} ({}), {device:?}", req.device.display(), device.card);
-            let (wu, hu) = (w as usize, h as usize);
             Box::new(move |buf, _| {
-                let (format, stride) = (device.format, device.stride as usize);
-                let converted = device.read_frame(std::time::Duration::from_secs(2), |raw| match format {
-                    V4l2PixelFormat::Mjpeg => mjpeg_to_rgb(raw.data, wu, hu, buf),
-                    V4l2PixelFormat::Yuyv => yuyv_to_rgb(raw.data, wu, hu, stride, buf),
-                })?;
+                let converted = device.read_frame(std::time::Duration::from_secs(2), |raw| raw.to_rgb(buf))?;
                 match converted {
                     Some(r) => Ok(r?),
                     None => bail!("no frame within 2 s"),

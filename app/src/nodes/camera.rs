@@ -12,7 +12,6 @@
 
 use std::time::Duration;
 
-use foresight_drivers::camera::convert::{mjpeg_to_rgb, yuyv_to_rgb};
 use foresight_drivers::camera::{
     CameraError, TestPattern, V4l2Capture, V4l2PixelFormat, V4l2Request, VideoInput, VideoSource,
 };
@@ -191,15 +190,13 @@ fn run_v4l2(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
     let name = spec.name.get_ref();
     let req = v4l2_request(setup, spec);
     let mut camera = V4l2Capture::open(name, &req)?;
-    let (w, h) = (spec.width as usize, spec.height as usize);
-    let len = w * h * 3;
+    let len = spec.width as usize * spec.height as usize * 3;
     let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), len)?;
     tracing::info!("camera `{name}` up: {} ({}), {camera:?}", req.device.display(), camera.card);
     let (mut published, mut corrupt, mut driver_dropped) = (0u64, 0u64, 0u64);
     let mut last_sequence: Option<u32> = None;
     let mut last_warned: Option<std::time::Instant> = None;
     while !signals::stop_requested() {
-        let (format, stride) = (camera.format, camera.stride as usize);
         let got = camera.read_frame(Duration::from_millis(500), |raw| {
             let read_ns = now_ns();
             if let Some(prev) = last_sequence {
@@ -213,10 +210,7 @@ fn run_v4l2(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
             // The driver's capture time, unless it cannot be one on this clock.
             header.header.timestamp_ns =
                 raw.timestamp_ns.filter(|&t| t <= read_ns && read_ns - t < 1_000_000_000).unwrap_or(read_ns);
-            let sent = out.try_publish_with(header, len, |buf| match format {
-                V4l2PixelFormat::Mjpeg => mjpeg_to_rgb(raw.data, w, h, buf),
-                V4l2PixelFormat::Yuyv => yuyv_to_rgb(raw.data, w, h, stride, buf),
-            });
+            let sent = out.try_publish_with(header, len, |buf| raw.to_rgb(buf));
             sent.map(|r| r.map_err(|e| e.to_string()))
         });
         match got {

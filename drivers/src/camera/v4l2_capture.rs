@@ -15,6 +15,7 @@ use std::time::Duration;
 use linuxvideo::format::{PixFormat, PixelFormat};
 use linuxvideo::Fract;
 
+use super::convert::{mjpeg_to_rgb, yuyv_to_rgb, ConvertError};
 use super::v4l2::{probe, WantedMode};
 use super::CameraError;
 
@@ -63,6 +64,20 @@ pub struct RawFrame<'a> {
     pub sequence: u32,
     /// The driver marked the buffer as corrupted.
     pub corrupted: bool,
+    format: V4l2PixelFormat,
+    width: usize,
+    height: usize,
+    stride: usize,
+}
+
+impl RawFrame<'_> {
+    /// The frame as packed RGB into `rgb` (the loaned slice).
+    pub fn to_rgb(&self, rgb: &mut [u8]) -> Result<(), ConvertError> {
+        match self.format {
+            V4l2PixelFormat::Mjpeg => mjpeg_to_rgb(self.data, self.width, self.height, rgb),
+            V4l2PixelFormat::Yuyv => yuyv_to_rgb(self.data, self.width, self.height, self.stride, rgb),
+        }
+    }
 }
 
 /// An open, streaming V4L2 capture device.
@@ -222,8 +237,16 @@ impl V4l2Capture {
         let monotonic = buf.flags & raw::BUF_FLAG_TIMESTAMP_MASK == raw::BUF_FLAG_TIMESTAMP_MONOTONIC;
         let timestamp_ns =
             monotonic.then(|| buf.timestamp.tv_sec as u64 * 1_000_000_000 + buf.timestamp.tv_usec as u64 * 1_000);
-        let out =
-            f(RawFrame { data, timestamp_ns, sequence: buf.sequence, corrupted: buf.flags & raw::BUF_FLAG_ERROR != 0 });
+        let out = f(RawFrame {
+            data,
+            timestamp_ns,
+            sequence: buf.sequence,
+            corrupted: buf.flags & raw::BUF_FLAG_ERROR != 0,
+            format: self.format,
+            width: self.width as usize,
+            height: self.height as usize,
+            stride: self.stride as usize,
+        });
         raw::ioctl(fd, raw::VIDIOC_QBUF, &mut buf).map_err(|e| read_err(gone_hint(&e)))?;
         Ok(Some(out))
     }
