@@ -277,11 +277,7 @@ impl Console {
             estop_at_ns: None,
             policy,
         };
-        let first = match &console.setup.policy {
-            Some(p) if p.start => Mode::Policy,
-            _ if console.pairs.is_empty() => Mode::Hold,
-            _ => Mode::Teleop,
-        };
+        let first = console.setup.initial_mode();
         console.set_mode(first, "run started")?;
         Ok(console)
     }

@@ -12,7 +12,10 @@
 //!
 //! In policy mode a lockstep sim takes no idle steps: simulated time waits
 //! for the policy's next command, so inference time never shows in the
-//! task's outcome. After a reset the new episode's first observation is
+//! task's outcome. Nor does an episode take one before its first command:
+//! an idle step is a wall-clock matter, and one taken while a policy was
+//! still loading (or its mode still on the way) made an evaluation's
+//! actions depend on the machine's load. After a reset the new episode's first observation is
 //! published at once; after an episode's last step the sim takes no more
 //! until the next episode begins, and commands meant for the old one are
 //! dropped.
@@ -87,7 +90,9 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
     let (mut started, mut episode_start_ns, mut physics_steps, mut last_step_ns) = (false, now_ns(), 0u64, 0u64);
     // The simulation's own clock: one control period per step.
     let mut sim_ns = 0u64;
-    let mut mode = Mode::Hold;
+    // The mode the console announces first, known before the announcement arrives.
+    let mut mode = setup.initial_mode();
+    gates.iter_mut().for_each(|g| g.on_mode(mode));
     // Arms that have been commanded, and those with a command not yet stepped on.
     let (mut commanded, mut waiting) = ([false; 2], [false; 2]);
     // A reset's first observation is still to be published.
@@ -146,9 +151,10 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
             waiting = [false; 2];
         }
         // Lockstep without fresh commands: show a reset, take an idle step
-        // once the watchdog period has passed, or (policy mode) wait.
+        // once the watchdog period has passed (in an episode already
+        // commanded), or (policy mode) wait.
         let idle = !spec.realtime && !fresh;
-        let step = !idle || (!show_reset && mode != Mode::Policy && now >= last_step_ns + watchdog_ns);
+        let step = !idle || (!show_reset && started && mode != Mode::Policy && now >= last_step_ns + watchdog_ns);
         if idle && !step && !show_reset {
             continue;
         }

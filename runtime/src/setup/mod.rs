@@ -328,6 +328,19 @@ impl Setup {
 
     /// One name per follower joint, `<arm>_<joint>` (`left_waist`, …,
     /// `left_gripper`) for known robots, `<arm>_q<j>` otherwise.
+    /// The control mode a run starts in: policy when the setup's policy
+    /// starts, teleop when there are pairs to teleoperate, else hold. The
+    /// console announces it; a lockstep sim starts in it too, so that none
+    /// of its first steps depends on when the announcement arrives.
+    pub fn initial_mode(&self) -> crate::msg::Mode {
+        use crate::msg::Mode;
+        match &self.policy {
+            Some(p) if p.start => Mode::Policy,
+            _ if self.teleop.is_empty() => Mode::Hold,
+            _ => Mode::Teleop,
+        }
+    }
+
     pub fn joint_names(&self) -> Vec<String> {
         let mut names = Vec::new();
         for f in self.followers() {
