@@ -12,10 +12,8 @@
 //!
 //! In policy mode a lockstep sim takes no idle steps: simulated time waits
 //! for the policy's next command, so inference time never shows in the
-//! task's outcome. Nor does an episode take one before its first command:
-//! an idle step is a wall-clock matter, and one taken while a policy was
-//! still loading (or its mode still on the way) made an evaluation's
-//! actions depend on the machine's load. After a reset the new episode's first observation is
+//! task's outcome. The sim starts in the mode the console announces first,
+//! so no idle step is taken while that announcement is on its way. After a reset the new episode's first observation is
 //! published at once; after an episode's last step the sim takes no more
 //! until the next episode begins, and commands meant for the old one are
 //! dropped.
@@ -151,10 +149,9 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
             waiting = [false; 2];
         }
         // Lockstep without fresh commands: show a reset, take an idle step
-        // once the watchdog period has passed (in an episode already
-        // commanded), or (policy mode) wait.
+        // once the watchdog period has passed, or (policy mode) wait.
         let idle = !spec.realtime && !fresh;
-        let step = !idle || (!show_reset && started && mode != Mode::Policy && now >= last_step_ns + watchdog_ns);
+        let step = !idle || (!show_reset && mode != Mode::Policy && now >= last_step_ns + watchdog_ns);
         if idle && !step && !show_reset {
             continue;
         }
