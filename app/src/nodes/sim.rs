@@ -13,10 +13,10 @@
 //! In policy mode a lockstep sim takes no idle steps: simulated time waits
 //! for the policy's next command, so inference time never shows in the
 //! task's outcome. The sim starts in the mode the console announces first,
-//! so no idle step is taken while that announcement is on its way. After a reset the new episode's first observation is
-//! published at once; after an episode's last step the sim takes no more
-//! until the next episode begins, and commands meant for the old one are
-//! dropped.
+//! so no idle step is taken while that announcement is on its way. After a
+//! reset the new episode's first observation is published at once; after an
+//! episode's last step the sim takes no more until the next episode begins,
+//! and commands meant for the old one are dropped.
 
 use foresight_drivers::sim::{JointWorld, EPISODE_STEPS, JOINTS, MAX_REWARD};
 use foresight_drivers::{JointLimits, SafetyGate};

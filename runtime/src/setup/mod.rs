@@ -326,8 +326,6 @@ impl Setup {
         }
     }
 
-    /// One name per follower joint, `<arm>_<joint>` (`left_waist`, …,
-    /// `left_gripper`) for known robots, `<arm>_q<j>` otherwise.
     /// The control mode a run starts in: policy when the setup's policy
     /// starts, teleop when there are pairs to teleoperate, else hold. The
     /// console announces it; a lockstep sim starts in it too, so that none
@@ -341,6 +339,8 @@ impl Setup {
         }
     }
 
+    /// One name per follower joint, `<arm>_<joint>` (`left_waist`, …,
+    /// `left_gripper`) for known robots, `<arm>_q<j>` otherwise.
     pub fn joint_names(&self) -> Vec<String> {
         let mut names = Vec::new();
         for f in self.followers() {
