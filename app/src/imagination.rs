@@ -6,7 +6,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use candle_core::Tensor;
-use foresight_core::policy::preprocess::{resize_rgb, shifted_chw};
+use foresight_core::policy::preprocess::resize_rgb;
 use foresight_core::policy::{Noise, Observation, Policy};
 use foresight_core::tokenizer::imagine::{check_compatible, current_codes, imagined_frames};
 use foresight_core::tokenizer::metrics::psnr_from_mse;
@@ -35,9 +35,7 @@ pub fn replay(log: &RrdLog, e: &Episode, policy_dir: &Path, tokenizer_dir: &Path
     let mut psnrs = Vec::new();
     for t in (0..e.len()).step_by(every) {
         let mut images = Vec::new();
-        for name in &c.cameras {
-            shifted_chw(&resized(name, t)?, h, w, 0, 0, &mut images);
-        }
+        crate::policy_tools::push_episode_images(c, e, t, &mut images)?;
         let obs = Observation {
             images: Tensor::from_vec(images, (1, c.cameras.len(), 3, h, w), &dev)?,
             qpos: Tensor::from_slice(&e.states[t], (1, c.state_dim), &dev)?,

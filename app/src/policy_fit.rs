@@ -15,11 +15,11 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use candle_core::Tensor;
 use clap::Args;
-use foresight_core::policy::preprocess::{resize_rgb, shifted_chw};
 use foresight_core::policy::{Noise, Observation, Policy};
 use serde::Serialize;
 
 use crate::nodes::policy::device;
+use crate::policy_tools::push_episode_images;
 
 #[derive(Args)]
 pub struct FitArgs {
@@ -78,14 +78,7 @@ pub fn run(args: &FitArgs) -> anyhow::Result<()> {
             if t >= ep.len() {
                 continue;
             }
-            for name in &c.cameras {
-                let Some(cam) = ep.images.iter().find(|cam| &cam.camera == name) else {
-                    bail!("{}: episode {index} has no camera `{name}`", args.dataset.display());
-                };
-                let (h, w) = (cam.height as usize, cam.width as usize);
-                let frame = resize_rgb(&cam.frames[t], h, w, c.image_height, c.image_width);
-                shifted_chw(&frame, c.image_height, c.image_width, 0, 0, &mut images);
-            }
+            push_episode_images(&c, &ep, t, &mut images).with_context(|| format!("{}", args.dataset.display()))?;
             qpos.extend_from_slice(&ep.states[t]);
             used.push((slot, t));
         }

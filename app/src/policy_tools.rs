@@ -9,7 +9,7 @@ use anyhow::{bail, Context};
 use candle_core::{DType, Tensor};
 use clap::{Args, Subcommand};
 use foresight_core::policy::checkpoint::{self, TrainingData};
-use foresight_core::policy::preprocess::resize_rgb;
+use foresight_core::policy::preprocess::{resize_rgb, shifted_chw};
 use foresight_core::policy::train::{EpisodeTokens, Trainer, TrainingEpisode};
 use foresight_core::policy::{Noise, NormStats, Observation, Policy, PolicyConfig};
 use foresight_data::EpisodeSource;
@@ -128,6 +128,26 @@ pub fn predict(checkpoint: &Path, input: &Path, output: &Path, imagine: bool) ->
     }
     candle_core::safetensors::save(&out, output).with_context(|| format!("{}", output.display()))?;
     eprintln!("wrote {} ({:.0} ms)", output.display(), started.elapsed().as_secs_f64() * 1e3);
+    Ok(())
+}
+
+/// Appends the policy's input for frame `t` of a recorded episode: each of
+/// the config's cameras resized to its size, as CHW floats in [0, 1] with no
+/// shift (as the policy node feeds it).
+pub(crate) fn push_episode_images(
+    c: &PolicyConfig,
+    e: &foresight_data::Episode,
+    t: usize,
+    out: &mut Vec<f32>,
+) -> anyhow::Result<()> {
+    for name in &c.cameras {
+        let Some(cam) = e.images.iter().find(|cam| &cam.camera == name) else {
+            let have: Vec<&str> = e.images.iter().map(|c| c.camera.as_str()).collect();
+            bail!("episode {} has no camera `{name}` (it has: {})", e.index, have.join(", "));
+        };
+        let frame = resize_rgb(&cam.frames[t], cam.height as usize, cam.width as usize, c.image_height, c.image_width);
+        shifted_chw(&frame, c.image_height, c.image_width, 0, 0, out);
+    }
     Ok(())
 }
 
