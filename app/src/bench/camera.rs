@@ -197,29 +197,28 @@ fn four_cameras(dir: &Path, seconds: f64) -> Result<CameraRun> {
     let text = std::fs::read_to_string(&report)
         .with_context(|| format!("the run wrote no report: {}", String::from_utf8_lossy(&out.stderr)))?;
     let r: serde_json::Value = serde_json::from_str(&text)?;
-    let per = |f: &dyn Fn(&str) -> Option<serde_json::Value>| -> Vec<serde_json::Value> {
-        (0..cameras).map(|k| f(&format!("cam{k}")).unwrap_or(serde_json::Value::Null)).collect()
+    let names: Vec<String> = (0..cameras).map(|k| format!("cam{k}")).collect();
+    // A figure the report lacks is an error, not a zero.
+    let stream = |name: &str, key: &str| -> Result<u64> {
+        let streams = r["streams"].as_object().context("the report has no streams")?;
+        let suffix = format!("/camera/{name}/frame");
+        let (_, s) =
+            streams.iter().find(|(k, _)| k.ends_with(&suffix)).with_context(|| format!("no stream {suffix}"))?;
+        s[key].as_u64().with_context(|| format!("stream {suffix} has no `{key}`"))
     };
-    let stream = |name: &str, key: &str| {
-        r["streams"]
-            .as_object()?
-            .iter()
-            .find(|(k, _)| k.contains(name) && k.contains("frame"))
-            .map(|(_, v)| v[key].clone())
-    };
-    let u = |v: Vec<serde_json::Value>| v.iter().map(|x| x.as_u64().unwrap_or(0)).collect::<Vec<_>>();
+    let each = |key: &str| names.iter().map(|n| stream(n, key)).collect::<Result<Vec<_>>>();
     Ok(CameraRun {
         cameras,
         fps: 30.0,
         seconds,
-        frames_published: u(per(&|n| stream(n, "messages"))),
-        dropped: u(per(&|n| stream(n, "drops"))),
+        frames_published: each("messages")?,
+        dropped: each("drops")?,
         recorder_missed: recorder_missed(&String::from_utf8_lossy(&out.stderr), cameras)?,
-        cpu_cores: per(&|n| r["nodes"][n]["cpu_cores"].as_f64().map(Into::into))
+        cpu_cores: names
             .iter()
-            .map(|v| v.as_f64().unwrap_or(0.0))
-            .collect(),
-        ok: r["ok"].as_bool().unwrap_or(false),
+            .map(|n| r["nodes"][n]["cpu_cores"].as_f64().with_context(|| format!("node {n} has no cpu_cores")))
+            .collect::<Result<_>>()?,
+        ok: r["ok"].as_bool().context("the report has no `ok`")?,
     })
 }
 
