@@ -168,15 +168,11 @@ fn eval_once(setup: &TestSetup, report: &str) -> serde_json::Value {
     read_json(&report)
 }
 
-// Flaky under load (about one run in four in CI on 2 cores): a busy run
-// sometimes executes other actions, always the same other ones (digest
-// 12dd3a4bfcd1be70 against 281fac94b1249404 for seed 7), with a `follower
-// holds: right` event in its report. The sim now starts in the console's
-// first mode, which removed one cause (idle steps while the announcement was
-// on its way); another wall-clock dependency remains. Run it with
-// `cargo test -p foresight-e2e --test eval -- --ignored`.
+// It once failed about one run in four on 2 cores: the run's first sim step
+// could fall between the policy's left and right commands (the right arm
+// held, `follower holds: right` in the report). The sim now waits for every
+// arm the mode's commander drives.
 #[test]
-#[ignore = "a remaining wall-clock dependency in lockstep evaluation; see the comment above"]
 fn the_same_seed_gives_the_same_actions_however_busy_the_machine() {
     let _serial = serial();
     let setup = TestSetup::from_asset("sim-transfer-cube.toml", "eval-det", small_camera);

@@ -3,9 +3,9 @@
 //! task's reward come out after every 20 ms control step.
 //!
 //! `realtime = true` steps on the wall clock. Otherwise a step is taken as
-//! soon as a fresh command has arrived for every arm that is commanded at
-//! all (so a scripted leader and the sim run in
-//! lockstep, as fast as the CPU allows), or, without any, an idle step every
+//! soon as a fresh command has arrived for every arm the mode's commander
+//! drives (so a scripted leader and the sim run in lockstep, as fast as the
+//! CPU allows), or, without any, an idle step every
 //! `watchdog_periods` control periods. In lockstep the safety gates run on
 //! the simulation's clock, so a slow render never looks like a silent leader
 //! while a leader that really stops still trips the watchdog.
@@ -91,7 +91,9 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
     // The mode the console announces first, known before the announcement arrives.
     let mut mode = setup.initial_mode();
     gates.iter_mut().for_each(|g| g.on_mode(mode));
-    // Arms that have been commanded, and those with a command not yet stepped on.
+    // Arms the mode's commander drives, arms seen commanded in this mode,
+    // and those with a command not yet stepped on.
+    let mut awaited = awaited_arms(setup, arms, mode);
     let (mut commanded, mut waiting) = ([false; 2], [false; 2]);
     // A reset's first observation is still to be published.
     let mut show_reset = false;
@@ -127,6 +129,9 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         }
         while let Some(m) = modes.try_recv()? {
             gates.iter_mut().for_each(|g| g.on_mode(m.mode));
+            if m.mode != mode {
+                (awaited, commanded) = (awaited_arms(setup, arms, m.mode), [false; 2]);
+            }
             mode = m.mode;
         }
         let over = !spec.realtime && status.episode != u32::MAX && status.step as usize > EPISODE_STEPS;
@@ -144,7 +149,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
         // One step per command to every arm that is commanded at all: the two
         // arms' commands are published one after the other, and a step between
         // them would take one arm's new target with the other's old one.
-        let fresh = waiting.iter().any(|w| *w) && (0..2).all(|i| waiting[i] || !commanded[i]);
+        let fresh = waiting.iter().any(|w| *w) && (0..2).all(|i| waiting[i] || !(awaited[i] || commanded[i]));
         if fresh || spec.realtime {
             waiting = [false; 2];
         }
@@ -209,6 +214,20 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &SimSpec) -> anyhow::Result<()> {
     }
     tracing::info!("sim `{}` stopped", spec.name.get_ref());
     Ok(())
+}
+
+/// The arms a lockstep step waits for in `mode`: all the policy's followers,
+/// or those with a teleop leader. Waiting only for arms already seen
+/// commanded would let a run's first step fall between its first two
+/// commands, with one arm's target and the other arm held, depending on
+/// when the sim woke.
+fn awaited_arms(setup: &Setup, arms: [&str; 2], mode: Mode) -> [bool; 2] {
+    let followers = setup.followers();
+    arms.map(|arm| match mode {
+        Mode::Policy => setup.policy.is_some() && followers.iter().any(|f| f.name == arm),
+        Mode::Teleop => setup.teleop.iter().any(|p| p.follower.get_ref() == arm),
+        _ => false,
+    })
 }
 
 /// Drops every queued command.
