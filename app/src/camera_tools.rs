@@ -1,5 +1,5 @@
-//! `foresight camera list` (every V4L2 capture device and its modes, with a
-//! `[[camera]]` to paste) and `foresight camera preview` (one camera of a
+//! `foresight camera list` (every V4L2 capture device and its modes, and
+//! every RealSense by serial, each with a `[[camera]]` to paste) and `foresight camera preview` (one camera of a
 //! setup alone: a few frames to PNG, its mode and its measured rate).
 
 use std::path::{Path, PathBuf};
@@ -7,19 +7,20 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Subcommand;
-use foresight_drivers::camera::v4l2;
-use foresight_drivers::camera::{TestPattern, V4l2Capture, VideoInput, VideoSource};
+use foresight_drivers::camera::{realsense, v4l2};
+use foresight_drivers::camera::{RealsenseCamera, RealsenseRead, TestPattern, V4l2Capture, VideoInput, VideoSource};
 use foresight_runtime::setup::{CameraDriver, Setup};
 
 #[derive(Subcommand, Debug)]
 pub enum CameraCommand {
-    /// Every V4L2 capture device: formats, sizes and rates, and a
-    /// `[[camera]]` for each (RealSense colour streams are V4L2 devices too).
+    /// Every V4L2 capture device (formats, sizes and rates) and every
+    /// RealSense (serial, colour modes), with a `[[camera]]` for each.
     List {
         #[arg(long)]
         json: bool,
     },
-    /// Opens one camera of a setup alone and saves a few frames as PNG.
+    /// Opens one camera of a setup alone and saves a few frames as PNG
+    /// (a RealSense's depth too, as 16-bit PNG in millimetres).
     Preview {
         #[arg(long)]
         setup: PathBuf,
@@ -41,9 +42,19 @@ pub fn run(command: &CameraCommand) -> anyhow::Result<()> {
 }
 
 fn list(json: bool) -> anyhow::Result<()> {
-    let (devices, problems) = v4l2::list();
+    let (devices, mut problems) = v4l2::list();
+    let realsense = realsense::list().unwrap_or_else(|e| {
+        problems.push(format!("RealSense: pyrealsense2 could not be loaded ({e})"));
+        Vec::new()
+    });
     if json {
-        let out = serde_json::json!({ "v4l2": devices, "problems": problems });
+        let rs: Vec<_> = realsense
+            .iter()
+            .map(|d| {
+                serde_json::json!({ "serial": d.serial, "name": d.name, "firmware": d.firmware, "usb": d.usb, "modes": d.modes })
+            })
+            .collect();
+        let out = serde_json::json!({ "v4l2": devices, "realsense": rs, "problems": problems });
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
@@ -60,10 +71,37 @@ fn list(json: bool) -> anyhow::Result<()> {
         }
         println!("\n{}", indent(&d.suggested_camera(&format!("cam{k}"))));
     }
+    if realsense.is_empty() {
+        println!("no RealSense connected");
+    }
+    for (k, d) in realsense.iter().enumerate() {
+        println!("RealSense {} ({}, firmware {}, USB {})", d.serial, d.name, d.firmware, d.usb);
+        println!("  colour: {}", d.modes.join(" "));
+        // The first 640×480 mode at 30 fps if it has one, as the paper's policy sees.
+        let (w, h, fps) = d
+            .modes
+            .iter()
+            .filter_map(|m| parse_mode(m))
+            .find(|&(w, h, f)| (w, h, f) == (640, 480, 30))
+            .or_else(|| d.modes.first().and_then(|m| parse_mode(m)))
+            .unwrap_or((640, 480, 30));
+        let suggested = format!(
+            "[[camera]]\nname = \"rs{k}\"\ndriver = \"realsense\"\nserial = \"{}\"\nwidth = {w}\nheight = {h}\nfps = {fps}\ndepth = false\n",
+            d.serial
+        );
+        println!("\n{}", indent(&suggested));
+    }
     for p in &problems {
         println!("could not ask: {p}");
     }
     Ok(())
+}
+
+/// `WxH@fps` → (w, h, fps).
+fn parse_mode(m: &str) -> Option<(u32, u32, u32)> {
+    let (size, fps) = m.split_once('@')?;
+    let (w, h) = size.split_once('x')?;
+    Some((w.parse().ok()?, h.parse().ok()?, fps.parse().ok()?))
 }
 
 fn indent(text: &str) -> String {
@@ -120,6 +158,26 @@ fn preview(setup_path: &Path, camera: &str, frames: usize, out: &Path) -> anyhow
                     Some(r) => Ok(r?),
                     None => bail!("no frame within 2 s"),
                 }
+            })
+        }
+        CameraDriver::Realsense => {
+            let req = crate::nodes::camera::realsense_request(&setup, spec);
+            let mut device = RealsenseCamera::open(camera, &req)?;
+            println!("camera `{camera}`: {} {}, {w}×{h} at {} fps", device.model, device.serial, spec.fps);
+            let mut depth = vec![0u8; device.depth_len()];
+            let (out, camera) = (out.to_path_buf(), camera.to_string());
+            Box::new(move |buf, k| match device.read_into(2000, buf, &mut depth)? {
+                RealsenseRead::Frame(f) if f.has_depth => {
+                    // Depth as a 16-bit grey PNG, one level per millimetre.
+                    let path = out.join(format!("{camera}_depth-{k}.png"));
+                    image::save_buffer(&path, &depth, w, h, image::ExtendedColorType::L16)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                    println!("  {}", path.display());
+                    Ok(())
+                }
+                RealsenseRead::Frame(_) => Ok(()),
+                RealsenseRead::Nothing => bail!("no frame within 2 s"),
+                RealsenseRead::Ended => bail!("the recording ended"),
             })
         }
     };

@@ -48,6 +48,19 @@ impl RrdLog {
         Ok(())
     }
 
+    /// A depth frame (u16 mm, little endian), rate-limited like images.
+    pub fn depth(&mut self, stream: &str, t_ns: u64, width: u32, height: u32, mm: &[u8]) -> anyhow::Result<()> {
+        let last = self.last_image_ns.get(stream).copied();
+        if last.is_some_and(|l| t_ns < l.saturating_add(self.image_period_ns)) {
+            return Ok(());
+        }
+        self.last_image_ns.insert(stream.to_string(), t_ns);
+        self.at(t_ns);
+        let image = rerun::DepthImage::from_gray16(mm.to_vec(), [width, height]).with_meter(1000.0);
+        self.rec.log(format!("cameras/{stream}"), &image)?;
+        Ok(())
+    }
+
     /// The policy's imagined future frames (RGB, back to back), side by side
     /// in one strip at the observation's time under `policy/imagined`, and
     /// each frame at the time it imagines under `policy/imagined_frame`.

@@ -151,6 +151,8 @@ pub enum PixelFormat {
     Rgb8 = 1,
     /// 1 byte per pixel.
     Gray8 = 2,
+    /// 2 bytes per pixel, little-endian u16: depth in millimetres (0: none).
+    Depth16 = 3,
 }
 
 impl PixelFormat {
@@ -158,6 +160,7 @@ impl PixelFormat {
         match self {
             PixelFormat::Rgb8 => 3,
             PixelFormat::Gray8 => 1,
+            PixelFormat::Depth16 => 2,
         }
     }
 }

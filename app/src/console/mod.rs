@@ -12,7 +12,7 @@ use anyhow::Context;
 use foresight_drivers::JointLimits;
 use foresight_runtime::bus::{topic, Bus, Publisher, SliceSubscriber, Subscriber, WakeListener};
 use foresight_runtime::clock::now_ns;
-use foresight_runtime::msg::{ArmCommand, ArmState, ControlMode, FrameHeader, Mode};
+use foresight_runtime::msg::{ArmCommand, ArmState, ControlMode, FrameHeader, Mode, PixelFormat};
 use foresight_runtime::setup::{GripperMap, Setup};
 
 use crate::episodes::{Episodes, TaskReport};
@@ -197,7 +197,8 @@ impl Console {
         let mut cameras = Vec::new();
         let rates: Vec<(String, f64)> = setup.cameras().iter().map(|c| (c.name.clone(), c.fps)).collect();
         let camera_sync = camera_sync::CameraSync::new(&rates);
-        for c in setup.cameras() {
+        // Depth streams are watched (rate, stalls, drops) after the colour ones.
+        for c in setup.cameras().into_iter().chain(setup.depth_streams()) {
             cameras.push(Camera {
                 frames: bus.slice_subscriber(&topic::camera_frame(&c.name))?,
                 name: c.name,
@@ -420,11 +421,16 @@ impl Console {
                     .cameras
                     .as_ref()
                     .is_none_or(|c| c.iter().any(|n| n.get_ref() == &self.cameras[i].name));
+                let depth = h.format == PixelFormat::Depth16;
                 if let (Some(rrd), true) = (&mut self.rrd, logged) {
-                    rrd.image(&self.cameras[i].name, h.header.timestamp_ns, h.width, h.height, frame.bytes())?;
+                    let (name, t) = (&self.cameras[i].name, h.header.timestamp_ns);
+                    match depth {
+                        true => rrd.depth(name, t, h.width, h.height, frame.bytes())?,
+                        false => rrd.image(name, t, h.width, h.height, frame.bytes())?,
+                    }
                 }
                 drop(frame);
-                if let Some(sync) = &mut self.camera_sync {
+                if let (Some(sync), false) = (&mut self.camera_sync, depth) {
                     sync.frame(i, h.header.timestamp_ns, now_ns());
                 }
                 let node = self.cameras[i].node.clone();

@@ -71,9 +71,47 @@ fn preflight(setup: &Setup) -> anyhow::Result<()> {
     for c in &setup.camera {
         let bytes = FrameHeader::new(c.width, c.height, foresight_runtime::PixelFormat::Rgb8).payload_len();
         total += Qos::FRAMES.publisher_bytes(bytes);
+        if c.depth {
+            let bytes = FrameHeader::new(c.width, c.height, foresight_runtime::PixelFormat::Depth16).payload_len();
+            total += Qos::FRAMES.publisher_bytes(bytes);
+        }
     }
     bus::check_shm_room(&format!("setup `{}` ({} cameras)", setup.name(), setup.camera.len()), total)?;
+    check_realsense_serials(setup)?;
     std::env::current_exe().context("cannot find the foresight executable to start nodes")?;
+    Ok(())
+}
+
+/// Each RealSense named by serial is connected and offers the setup's mode:
+/// one line before anything starts, with what is there instead.
+fn check_realsense_serials(setup: &Setup) -> anyhow::Result<()> {
+    use foresight_runtime::setup::CameraDriver;
+    let wanted: Vec<_> =
+        setup.camera.iter().filter(|c| c.driver == CameraDriver::Realsense && c.serial.is_some()).collect();
+    if wanted.is_empty() {
+        return Ok(());
+    }
+    let at = setup.path.display();
+    let connected = foresight_drivers::camera::realsense::list()
+        .map_err(|e| anyhow::anyhow!("{at}: a realsense camera needs pyrealsense2, which could not be loaded: {e}"))?;
+    for c in wanted {
+        let (n, serial) = (c.name.get_ref(), c.serial.as_deref().expect("filtered"));
+        let Some(device) = connected.iter().find(|d| d.serial == serial) else {
+            let have: Vec<&str> = connected.iter().map(|d| d.serial.as_str()).collect();
+            let have = if have.is_empty() { "none".to_string() } else { have.join(", ") };
+            anyhow::bail!(
+                "{at}: camera `{n}`: no RealSense with serial {serial} is connected (connected: {have}; `foresight camera list` shows them)"
+            );
+        };
+        let mode = format!("{}x{}@{}", c.width, c.height, c.fps);
+        if !device.modes.contains(&mode) {
+            anyhow::bail!(
+                "{at}: camera `{n}`: RealSense {serial} ({}) has no colour mode {mode} (it has: {})",
+                device.name,
+                device.modes.join(" ")
+            );
+        }
+    }
     Ok(())
 }
 

@@ -8,12 +8,15 @@
 //! Paced sources tick on the machine's clock grid ([`Ticker::aligned`]), so
 //! a setup's cameras at one rate capture at the same instants. A V4L2
 //! webcam's frames carry the driver's capture time and are decoded straight
-//! into the slice; a corrupt one is dropped and counted.
+//! into the slice; a corrupt one is dropped and counted. A RealSense's
+//! colour (and aligned depth, on `<name>_depth`) carry the device's capture
+//! time where it stamps frames on the host's clock.
 
 use std::time::Duration;
 
 use foresight_drivers::camera::{
-    CameraError, TestPattern, V4l2Capture, V4l2PixelFormat, V4l2Request, VideoInput, VideoSource,
+    CameraError, RealsenseCamera, RealsenseRead, RealsenseRequest, TestPattern, V4l2Capture, V4l2PixelFormat,
+    V4l2Request, VideoInput, VideoSource,
 };
 use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::{now_ns, Ticker};
@@ -27,6 +30,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
         CameraDriver::TestPattern => run_pattern(bus, spec),
         CameraDriver::Video => run_video(bus, setup, spec),
         CameraDriver::V4l2 => run_v4l2(bus, setup, spec),
+        CameraDriver::Realsense => run_realsense(bus, setup, spec),
     }
 }
 
@@ -237,5 +241,82 @@ fn run_v4l2(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
     tracing::info!(
         "camera `{name}`: {published} frames published, {corrupt} dropped as corrupt, {driver_dropped} dropped by the driver"
     );
+    Ok(())
+}
+
+pub fn realsense_request(setup: &Setup, spec: &CameraSpec) -> RealsenseRequest {
+    RealsenseRequest {
+        serial: spec.serial.clone(),
+        recording: spec.source.as_ref().and(setup.camera_source(spec)),
+        width: spec.width,
+        height: spec.height,
+        fps: spec.fps,
+        depth: spec.depth,
+        looped: spec.looped,
+    }
+}
+
+fn run_realsense(bus: &Bus, setup: &Setup, spec: &CameraSpec) -> anyhow::Result<()> {
+    let name = spec.name.get_ref();
+    let req = realsense_request(setup, spec);
+    let mut camera = RealsenseCamera::open(name, &req)?;
+    let (mut rgb, mut depth) = (vec![0u8; camera.rgb_len()], vec![0u8; camera.depth_len()]);
+    let mut out = bus.slice_publisher::<FrameHeader>(&topic::camera_frame(name), rgb.len())?;
+    let mut depth_out = match req.depth {
+        true => Some(bus.slice_publisher::<FrameHeader>(&topic::camera_frame(&format!("{name}_depth")), depth.len())?),
+        false => None,
+    };
+    tracing::info!(
+        "camera `{name}` up: {} {} ({}×{} at {} fps{})",
+        camera.model,
+        camera.serial,
+        spec.width,
+        spec.height,
+        spec.fps,
+        if req.depth { ", depth aligned as `_depth`" } else { "" }
+    );
+    let (mut published, mut device_dropped, mut last_number) = (0u64, 0u64, None::<u64>);
+    while !signals::stop_requested() {
+        let frame = match camera.read_into(500, &mut rgb, &mut depth) {
+            Ok(RealsenseRead::Frame(f)) => f,
+            Ok(RealsenseRead::Nothing) => continue, // The console sees the stall.
+            Ok(RealsenseRead::Ended) => {
+                tracing::info!("camera `{name}`: the recording ended after {published} frames");
+                while !signals::stop_requested() {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                break;
+            }
+            Err(e) => {
+                drop(camera);
+                last_number = None;
+                match reopen(name, &e.to_string(), || RealsenseCamera::open(name, &req)) {
+                    Some(c) => {
+                        camera = c;
+                        continue;
+                    }
+                    None => break,
+                }
+            }
+        };
+        let read_ns = now_ns();
+        if let Some(prev) = last_number {
+            device_dropped += frame.number.saturating_sub(prev).saturating_sub(1);
+        }
+        last_number = Some(frame.number);
+        // The device's capture time on the host clock, unless it gives none or an odd one.
+        let age_ns = frame.age_s.filter(|a| (0.0..1.0).contains(a)).map_or(0, |a| (a * 1e9) as u64);
+        let stamp = read_ns - age_ns;
+        let mut header = FrameHeader::new(spec.width, spec.height, PixelFormat::Rgb8);
+        header.header.timestamp_ns = stamp;
+        out.publish_with(header, rgb.len(), |buf| buf.copy_from_slice(&rgb))?;
+        if let (Some(d), true) = (depth_out.as_mut(), frame.has_depth) {
+            let mut header = FrameHeader::new(spec.width, spec.height, PixelFormat::Depth16);
+            header.header.timestamp_ns = stamp;
+            d.publish_with(header, depth.len(), |buf| buf.copy_from_slice(&depth))?;
+        }
+        published += 1;
+    }
+    tracing::info!("camera `{name}`: {published} frames published, {device_dropped} dropped by the device");
     Ok(())
 }

@@ -119,6 +119,38 @@ impl Setup {
                     return Err(self.error_at(text, &c.name, msg));
                 }
             }
+            let realsense = c.driver == CameraDriver::Realsense;
+            if !realsense && (c.serial.is_some() || c.depth) {
+                let msg = format!("camera `{n}`: `serial` and `depth` are for driver = \"realsense\"");
+                return Err(self.error_at(text, &c.name, msg));
+            }
+            if realsense {
+                if c.serial.is_some() == c.source.is_some() {
+                    let msg = format!(
+                        "camera `{n}`: a realsense camera needs `serial` (its serial number: `foresight camera list`) or `source` (a librealsense recording), not both"
+                    );
+                    return Err(self.error_at(text, &c.name, msg));
+                }
+                if c.input_format.is_some() || !c.input_options.is_empty() {
+                    let msg =
+                        format!("camera `{n}`: `input_format` and `input_options` are FFmpeg's (driver = \"video\")");
+                    return Err(self.error_at(text, &c.name, msg));
+                }
+                if let Some(path) = c.source.as_ref().and(self.camera_source(c)) {
+                    if !std::path::Path::new(&path).is_file() {
+                        let msg = format!(
+                            "camera `{n}`: recording `{path}` is not a file (relative paths start at the setup file)"
+                        );
+                        return Err(self.error_at(text, &c.name, msg));
+                    }
+                }
+                let depth_name = format!("{n}_depth");
+                if c.depth && self.camera.iter().any(|o| o.name.get_ref() == &depth_name) {
+                    let msg =
+                        format!("camera `{n}`: its depth stream is `{depth_name}`, which another camera is named");
+                    return Err(self.error_at(text, &c.name, msg));
+                }
+            }
             if c.driver == CameraDriver::Video {
                 let Some(source) = &c.source else {
                     let msg = format!(
@@ -162,7 +194,7 @@ impl Setup {
         self.check_recorder(text)?;
         self.check_policy()?;
         if let Some(cams) = &self.rrd.cameras {
-            let known: Vec<String> = self.cameras().into_iter().map(|c| c.name).collect();
+            let known: Vec<String> = self.cameras().into_iter().chain(self.depth_streams()).map(|c| c.name).collect();
             for c in cams {
                 if !known.contains(c.get_ref()) {
                     let msg = format!(

@@ -378,6 +378,22 @@ impl Setup {
     }
 
     /// Every camera stream with the node that publishes it.
+    /// Depth streams (`<camera>_depth`, u16 mm aligned to the colour
+    /// frame): watched like cameras, not recorded nor shown.
+    pub fn depth_streams(&self) -> Vec<CameraStream> {
+        self.camera
+            .iter()
+            .filter(|c| c.depth)
+            .map(|c| CameraStream {
+                name: format!("{}_depth", c.name.get_ref()),
+                node: c.name.get_ref().clone(),
+                width: c.width,
+                height: c.height,
+                fps: c.fps,
+            })
+            .collect()
+    }
+
     pub fn cameras(&self) -> Vec<CameraStream> {
         let mut v: Vec<CameraStream> = self
             .camera

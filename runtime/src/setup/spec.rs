@@ -194,6 +194,10 @@ pub enum CameraDriver {
     /// A V4L2 (UVC) webcam read natively: the driver's capture timestamps,
     /// MJPEG or YUYV decoded into the frame slice.
     V4l2,
+    /// An Intel RealSense through pyrealsense2, by `serial` (or a
+    /// librealsense recording as `source`): colour, and with `depth = true`
+    /// depth aligned to it on `<name>_depth`.
+    Realsense,
 }
 
 /// What a `v4l2` camera streams.
@@ -219,9 +223,17 @@ pub struct CameraSpec {
     #[serde(default = "default_fps")]
     pub fps: f64,
     /// `video`: a file (relative to the setup file), a URL, or a device;
-    /// `v4l2`: the device (`/dev/v4l/by-id/…` stays the same across reboots).
+    /// `v4l2`: the device (`/dev/v4l/by-id/…` stays the same across reboots);
+    /// `realsense`: a librealsense recording (`.db3`, `.bag`) played as the device.
     #[serde(default)]
     pub source: Option<String>,
+    /// `realsense`: the device's serial number (`foresight camera list`).
+    #[serde(default)]
+    pub serial: Option<String>,
+    /// `realsense`: also publish depth aligned to colour (u16 mm) as the
+    /// stream `<name>_depth`.
+    #[serde(default)]
+    pub depth: bool,
     /// `v4l2`: `mjpeg` (default) or `yuyv`.
     #[serde(default)]
     pub pixel_format: Option<V4l2Format>,
@@ -236,7 +248,8 @@ pub struct CameraSpec {
     /// `video`: FFmpeg input options (`video_size = "640x480"`, `framerate = "30"`, …).
     #[serde(default)]
     pub input_options: std::collections::BTreeMap<String, String>,
-    /// `video`: start a file over at its end (else the camera stops there).
+    /// `video`, `realsense`: start a file or recording over at its end (else
+    /// the camera stops there).
     #[serde(default = "default_true")]
     pub looped: bool,
     #[serde(default)]

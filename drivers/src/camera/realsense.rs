@@ -1,0 +1,191 @@
+//! `driver = "realsense"`: an Intel RealSense through `pyrealsense2` — the
+//! colour stream as RGB, and depth aligned to it (millimetres, u16) when
+//! asked — from a device by serial number, or from a librealsense
+//! recording (`.db3`, `.bag`) played back at its own rate as the device.
+//! A recording makes the driver testable, and replays a session, on a
+//! machine without the camera.
+
+use foresight_runtime::python;
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+
+use super::CameraError;
+
+const BRIDGE: &std::ffi::CStr = pyo3::ffi::c_str!(include_str!("../../python/foresight_realsense.py"));
+
+/// Which RealSense, and what it streams.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RealsenseRequest {
+    /// The device's serial number (`foresight camera list` shows them).
+    pub serial: Option<String>,
+    /// A recording played as the device, instead of a serial.
+    pub recording: Option<String>,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    /// Depth aligned to colour, as a second frame of the same size.
+    pub depth: bool,
+    /// A recording starts over at its end.
+    pub looped: bool,
+}
+
+impl RealsenseRequest {
+    fn what(&self) -> String {
+        match (&self.recording, &self.serial) {
+            (Some(r), _) => r.clone(),
+            (None, Some(s)) => format!("RealSense {s}"),
+            (None, None) => "RealSense".into(),
+        }
+    }
+}
+
+/// One frame set read.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RealsenseFrame {
+    /// How long before the read the frame was captured, s, where the device
+    /// stamps frames on the host's clock (global or system time).
+    pub age_s: Option<f64>,
+    /// The device's frame counter.
+    pub number: u64,
+    /// A depth frame came with it (written into the depth buffer).
+    pub has_depth: bool,
+}
+
+/// What a read gave.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RealsenseRead {
+    Frame(RealsenseFrame),
+    /// Nothing within the timeout.
+    Nothing,
+    /// A recording that does not loop has ended.
+    Ended,
+}
+
+/// A connected RealSense, as `camera list` shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RealsenseDevice {
+    pub serial: String,
+    pub name: String,
+    pub firmware: String,
+    pub usb: String,
+    /// Colour modes, `WxH@fps`.
+    pub modes: Vec<String>,
+}
+
+pub struct RealsenseCamera {
+    camera: String,
+    what: String,
+    object: Py<PyAny>,
+    width: u32,
+    height: u32,
+    pub serial: String,
+    pub model: String,
+}
+
+/// Every connected RealSense; an error when pyrealsense2 cannot be loaded.
+pub fn list() -> Result<Vec<RealsenseDevice>, String> {
+    Python::attach(|py| {
+        let module = python::bridge(py, c"foresight_realsense", c"foresight_realsense.py", BRIDGE)
+            .map_err(|e| python::describe(py, &e))?;
+        let found: Vec<(String, String, String, String, Vec<String>)> =
+            module.call_method0("list_devices").and_then(|l| l.extract()).map_err(|e| python::describe(py, &e))?;
+        Ok(found
+            .into_iter()
+            .map(|(serial, name, firmware, usb, modes)| RealsenseDevice { serial, name, firmware, usb, modes })
+            .collect())
+    })
+}
+
+impl RealsenseCamera {
+    pub fn open(camera: &str, req: &RealsenseRequest) -> Result<Self, CameraError> {
+        let what = req.what();
+        let open_err =
+            |message: String| CameraError::Open { camera: camera.to_string(), source_name: what.clone(), message };
+        Python::attach(|py| {
+            let module = python::bridge(py, c"foresight_realsense", c"foresight_realsense.py", BRIDGE)
+                .map_err(|e| open_err(python::describe(py, &e)))?;
+            let args = (
+                req.serial.as_deref(),
+                req.recording.as_deref(),
+                req.width,
+                req.height,
+                req.fps,
+                req.depth,
+                req.looped,
+            );
+            let object =
+                module.getattr("Camera").and_then(|c| c.call1(args)).map_err(|e| open_err(python::describe(py, &e)))?;
+            let (serial, model): (String, String) = object
+                .call_method0("describe")
+                .and_then(|d| d.extract())
+                .map_err(|e| open_err(python::describe(py, &e)))?;
+            Ok(Self {
+                camera: camera.to_string(),
+                what: what.clone(),
+                object: object.unbind(),
+                width: req.width,
+                height: req.height,
+                serial,
+                model,
+            })
+        })
+    }
+
+    pub fn rgb_len(&self) -> usize {
+        (self.width * self.height * 3) as usize
+    }
+
+    pub fn depth_len(&self) -> usize {
+        (self.width * self.height * 2) as usize
+    }
+
+    /// The next frame set: colour into `rgb`, aligned depth into `depth`.
+    pub fn read_into(
+        &mut self,
+        timeout_ms: u32,
+        rgb: &mut [u8],
+        depth: &mut [u8],
+    ) -> Result<RealsenseRead, CameraError> {
+        let read_err = |message: String| CameraError::Read {
+            camera: self.camera.clone(),
+            source_name: self.what.clone(),
+            message,
+        };
+        Python::attach(|py| {
+            let r = self
+                .object
+                .bind(py)
+                .call_method1("read", (timeout_ms,))
+                .map_err(|e| read_err(python::describe(py, &e)))?;
+            if r.is_none() {
+                return Ok(RealsenseRead::Nothing);
+            }
+            if r.extract::<String>().is_ok() {
+                return Ok(RealsenseRead::Ended);
+            }
+            let (colour, z, age_s, number): (Bound<'_, PyBytes>, Option<Bound<'_, PyBytes>>, Option<f64>, u64) =
+                r.extract().map_err(|e| read_err(python::describe(py, &e)))?;
+            copy_exact(colour.as_bytes(), rgb).map_err(read_err)?;
+            if let Some(z) = &z {
+                copy_exact(z.as_bytes(), depth).map_err(read_err)?;
+            }
+            Ok(RealsenseRead::Frame(RealsenseFrame { age_s, number, has_depth: z.is_some() }))
+        })
+    }
+}
+
+fn copy_exact(from: &[u8], to: &mut [u8]) -> Result<(), String> {
+    if from.len() != to.len() {
+        return Err(format!("a frame of {} bytes, expected {}", from.len(), to.len()));
+    }
+    to.copy_from_slice(from);
+    Ok(())
+}
+
+impl Drop for RealsenseCamera {
+    fn drop(&mut self) {
+        Python::attach(|py| {
+            let _ = self.object.bind(py).call_method0("close");
+        });
+    }
+}
