@@ -95,22 +95,9 @@ fn check_realsense_serials(setup: &Setup) -> anyhow::Result<()> {
     let connected = foresight_drivers::camera::realsense::list()
         .map_err(|e| anyhow::anyhow!("{at}: a realsense camera needs pyrealsense2, which could not be loaded: {e}"))?;
     for c in wanted {
-        let (n, serial) = (c.name.get_ref(), c.serial.as_deref().expect("filtered"));
-        let Some(device) = connected.iter().find(|d| d.serial == serial) else {
-            let have: Vec<&str> = connected.iter().map(|d| d.serial.as_str()).collect();
-            let have = if have.is_empty() { "none".to_string() } else { have.join(", ") };
-            anyhow::bail!(
-                "{at}: camera `{n}`: no RealSense with serial {serial} is connected (connected: {have}; `foresight camera list` shows them)"
-            );
-        };
-        let mode = format!("{}x{}@{}", c.width, c.height, c.fps);
-        if !device.modes.contains(&mode) {
-            anyhow::bail!(
-                "{at}: camera `{n}`: RealSense {serial} ({}) has no colour mode {mode} (it has: {})",
-                device.name,
-                device.modes.join(" ")
-            );
-        }
+        let serial = c.serial.as_deref().expect("filtered");
+        foresight_drivers::camera::realsense::find(&connected, serial, c.width, c.height, c.fps)
+            .map_err(|e| anyhow::anyhow!("{at}: camera `{}`: {e}", c.name.get_ref()))?;
     }
     Ok(())
 }

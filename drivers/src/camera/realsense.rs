@@ -96,6 +96,33 @@ pub fn list() -> Result<Vec<RealsenseDevice>, String> {
     })
 }
 
+/// The connected device of `serial` if it offers colour at `w`×`h`@`fps`;
+/// else what is there instead, in words.
+pub fn find<'a>(
+    devices: &'a [RealsenseDevice],
+    serial: &str,
+    w: u32,
+    h: u32,
+    fps: f64,
+) -> Result<&'a RealsenseDevice, String> {
+    let Some(device) = devices.iter().find(|d| d.serial == serial) else {
+        let have: Vec<&str> = devices.iter().map(|d| d.serial.as_str()).collect();
+        let have = if have.is_empty() { "none".to_string() } else { have.join(", ") };
+        return Err(format!(
+            "no RealSense with serial {serial} is connected (connected: {have}; `foresight camera list` shows them)"
+        ));
+    };
+    let mode = format!("{w}x{h}@{fps}");
+    if !device.modes.contains(&mode) {
+        return Err(format!(
+            "RealSense {serial} ({}) has no colour mode {mode} (it has: {})",
+            device.name,
+            device.modes.join(" ")
+        ));
+    }
+    Ok(device)
+}
+
 impl RealsenseCamera {
     pub fn open(camera: &str, req: &RealsenseRequest) -> Result<Self, CameraError> {
         let what = req.what();
@@ -187,5 +214,31 @@ impl Drop for RealsenseCamera {
         Python::attach(|py| {
             let _ = self.object.bind(py).call_method0("close");
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn d435(serial: &str) -> RealsenseDevice {
+        RealsenseDevice {
+            serial: serial.into(),
+            name: "Intel RealSense D435".into(),
+            firmware: "5.16.0.1".into(),
+            usb: "3.2".into(),
+            modes: vec!["640x480@30".into(), "1280x720@15".into()],
+        }
+    }
+
+    #[test]
+    fn a_serial_and_mode_are_found_or_what_is_there_is_said() {
+        let devices = [d435("111"), d435("222")];
+        assert_eq!(find(&devices, "222", 640, 480, 30.0).unwrap().serial, "222");
+        let missing = find(&devices, "333", 640, 480, 30.0).unwrap_err();
+        assert!(missing.contains("no RealSense with serial 333 is connected (connected: 111, 222;"), "{missing}");
+        assert!(find(&[], "333", 640, 480, 30.0).unwrap_err().contains("(connected: none;"));
+        let mode = find(&devices, "111", 1280, 720, 30.0).unwrap_err();
+        assert!(mode.contains("has no colour mode 1280x720@30 (it has: 640x480@30 1280x720@15)"), "{mode}");
     }
 }
