@@ -44,7 +44,9 @@ pub fn show(ui: &mut egui::Ui, model: &Model, frames: &FrameTimer) {
         ui.label("service");
         ui.label("Hz");
         ui.label("drops");
-        ui.label("latency p50");
+        // Measured where the window reads (once per window frame), so it is
+        // how old what is on screen is; the bus's own latency is in the report.
+        ui.label("age p50").on_hover_text("publish → read by this window; the run's report has the bus latency");
         ui.end_row();
         for (name, s) in &model.streams {
             // Service names carry the setup prefix; the topic is what people know.
