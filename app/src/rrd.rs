@@ -38,27 +38,30 @@ impl RrdLog {
 
     /// A camera frame, at most `image_hz` per camera (raw RGB is large).
     pub fn image(&mut self, camera: &str, t_ns: u64, width: u32, height: u32, rgb: &[u8]) -> anyhow::Result<()> {
-        let last = self.last_image_ns.get(camera).copied();
-        if last.is_some_and(|l| t_ns < l.saturating_add(self.image_period_ns)) {
-            return Ok(());
+        if self.image_due(camera, t_ns) {
+            self.rec.log(format!("cameras/{camera}"), &rerun::Image::from_rgb24(rgb.to_vec(), [width, height]))?;
         }
-        self.last_image_ns.insert(camera.to_string(), t_ns);
-        self.at(t_ns);
-        self.rec.log(format!("cameras/{camera}"), &rerun::Image::from_rgb24(rgb.to_vec(), [width, height]))?;
         Ok(())
     }
 
-    /// A depth frame (u16 mm, little endian), rate-limited like images.
+    /// A depth frame (u16 mm, little endian), at most `image_hz` per stream.
     pub fn depth(&mut self, stream: &str, t_ns: u64, width: u32, height: u32, mm: &[u8]) -> anyhow::Result<()> {
+        if self.image_due(stream, t_ns) {
+            let image = rerun::DepthImage::from_gray16(mm.to_vec(), [width, height]).with_meter(1000.0);
+            self.rec.log(format!("cameras/{stream}"), &image)?;
+        }
+        Ok(())
+    }
+
+    /// Whether `stream`'s frame at `t_ns` is logged; if so, the clock is set to it.
+    fn image_due(&mut self, stream: &str, t_ns: u64) -> bool {
         let last = self.last_image_ns.get(stream).copied();
         if last.is_some_and(|l| t_ns < l.saturating_add(self.image_period_ns)) {
-            return Ok(());
+            return false;
         }
         self.last_image_ns.insert(stream.to_string(), t_ns);
         self.at(t_ns);
-        let image = rerun::DepthImage::from_gray16(mm.to_vec(), [width, height]).with_meter(1000.0);
-        self.rec.log(format!("cameras/{stream}"), &image)?;
-        Ok(())
+        true
     }
 
     /// The policy's imagined future frames (RGB, back to back), side by side
