@@ -44,7 +44,7 @@ pub fn run(command: &CameraCommand) -> anyhow::Result<()> {
 fn list(json: bool) -> anyhow::Result<()> {
     let (devices, mut problems) = v4l2::list();
     let realsense = realsense::list().unwrap_or_else(|e| {
-        problems.push(format!("RealSense: pyrealsense2 could not be loaded ({e})"));
+        problems.push(format!("RealSense: {e}"));
         Vec::new()
     });
     if json {

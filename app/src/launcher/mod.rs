@@ -93,7 +93,7 @@ fn check_realsense_serials(setup: &Setup) -> anyhow::Result<()> {
     }
     let at = setup.path.display();
     let connected = foresight_drivers::camera::realsense::list()
-        .map_err(|e| anyhow::anyhow!("{at}: a realsense camera needs pyrealsense2, which could not be loaded: {e}"))?;
+        .map_err(|e| anyhow::anyhow!("{at}: a realsense camera needs pyrealsense2: {e}"))?;
     for c in wanted {
         let serial = c.serial.as_deref().expect("filtered");
         foresight_drivers::camera::realsense::find(&connected, serial, c.width, c.height, c.fps)

@@ -82,13 +82,28 @@ pub struct RealsenseCamera {
     pub model: String,
 }
 
-/// Every connected RealSense; an error when pyrealsense2 cannot be loaded.
-pub fn list() -> Result<Vec<RealsenseDevice>, String> {
+/// Why a RealSense named in a setup cannot be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RealsenseError {
+    #[error("pyrealsense2 could not be loaded: {0}")]
+    Unavailable(String),
+    #[error(
+        "no RealSense with serial {serial} is connected (connected: {}; `foresight camera list` shows them)",
+        if connected.is_empty() { "none".to_string() } else { connected.join(", ") }
+    )]
+    NotConnected { serial: String, connected: Vec<String> },
+    #[error("RealSense {serial} ({model}) has no colour mode {mode} (it has: {})", modes.join(" "))]
+    NoMode { serial: String, model: String, mode: String, modes: Vec<String> },
+}
+
+/// Every connected RealSense.
+pub fn list() -> Result<Vec<RealsenseDevice>, RealsenseError> {
     Python::attach(|py| {
-        let module = python::bridge(py, c"foresight_realsense", c"foresight_realsense.py", BRIDGE)
-            .map_err(|e| python::describe(py, &e))?;
+        let unavailable = |e: PyErr| RealsenseError::Unavailable(python::describe(py, &e));
+        let module =
+            python::bridge(py, c"foresight_realsense", c"foresight_realsense.py", BRIDGE).map_err(unavailable)?;
         let found: Vec<(String, String, String, String, Vec<String>)> =
-            module.call_method0("list_devices").and_then(|l| l.extract()).map_err(|e| python::describe(py, &e))?;
+            module.call_method0("list_devices").and_then(|l| l.extract()).map_err(unavailable)?;
         Ok(found
             .into_iter()
             .map(|(serial, name, firmware, usb, modes)| RealsenseDevice { serial, name, firmware, usb, modes })
@@ -96,29 +111,22 @@ pub fn list() -> Result<Vec<RealsenseDevice>, String> {
     })
 }
 
-/// The connected device of `serial` if it offers colour at `w`×`h`@`fps`;
-/// else what is there instead, in words.
+/// The connected device of `serial` if it offers colour at `w`×`h`@`fps`.
 pub fn find<'a>(
     devices: &'a [RealsenseDevice],
     serial: &str,
     w: u32,
     h: u32,
     fps: f64,
-) -> Result<&'a RealsenseDevice, String> {
+) -> Result<&'a RealsenseDevice, RealsenseError> {
     let Some(device) = devices.iter().find(|d| d.serial == serial) else {
-        let have: Vec<&str> = devices.iter().map(|d| d.serial.as_str()).collect();
-        let have = if have.is_empty() { "none".to_string() } else { have.join(", ") };
-        return Err(format!(
-            "no RealSense with serial {serial} is connected (connected: {have}; `foresight camera list` shows them)"
-        ));
+        let connected = devices.iter().map(|d| d.serial.clone()).collect();
+        return Err(RealsenseError::NotConnected { serial: serial.into(), connected });
     };
     let mode = format!("{w}x{h}@{fps}");
     if !device.modes.contains(&mode) {
-        return Err(format!(
-            "RealSense {serial} ({}) has no colour mode {mode} (it has: {})",
-            device.name,
-            device.modes.join(" ")
-        ));
+        let (serial, model, modes) = (serial.into(), device.name.clone(), device.modes.clone());
+        return Err(RealsenseError::NoMode { serial, model, mode, modes });
     }
     Ok(device)
 }
@@ -192,21 +200,22 @@ impl RealsenseCamera {
             }
             let (colour, z, age_s, number): (Bound<'_, PyBytes>, Option<Bound<'_, PyBytes>>, Option<f64>, u64) =
                 r.extract().map_err(|e| read_err(python::describe(py, &e)))?;
-            copy_exact(colour.as_bytes(), rgb).map_err(read_err)?;
+            copy_exact(colour.as_bytes(), rgb).ok_or_else(|| read_err(size_error(colour.as_bytes(), rgb)))?;
             if let Some(z) = &z {
-                copy_exact(z.as_bytes(), depth).map_err(read_err)?;
+                copy_exact(z.as_bytes(), depth).ok_or_else(|| read_err(size_error(z.as_bytes(), depth)))?;
             }
             Ok(RealsenseRead::Frame(RealsenseFrame { age_s, number, has_depth: z.is_some() }))
         })
     }
 }
 
-fn copy_exact(from: &[u8], to: &mut [u8]) -> Result<(), String> {
-    if from.len() != to.len() {
-        return Err(format!("a frame of {} bytes, expected {}", from.len(), to.len()));
-    }
-    to.copy_from_slice(from);
-    Ok(())
+/// Copies a frame that has exactly the expected size; None otherwise.
+fn copy_exact(from: &[u8], to: &mut [u8]) -> Option<()> {
+    (from.len() == to.len()).then(|| to.copy_from_slice(from))
+}
+
+fn size_error(got: &[u8], want: &[u8]) -> String {
+    format!("a frame of {} bytes, expected {}", got.len(), want.len())
 }
 
 impl Drop for RealsenseCamera {
@@ -235,10 +244,10 @@ mod tests {
     fn a_serial_and_mode_are_found_or_what_is_there_is_said() {
         let devices = [d435("111"), d435("222")];
         assert_eq!(find(&devices, "222", 640, 480, 30.0).unwrap().serial, "222");
-        let missing = find(&devices, "333", 640, 480, 30.0).unwrap_err();
+        let missing = find(&devices, "333", 640, 480, 30.0).unwrap_err().to_string();
         assert!(missing.contains("no RealSense with serial 333 is connected (connected: 111, 222;"), "{missing}");
-        assert!(find(&[], "333", 640, 480, 30.0).unwrap_err().contains("(connected: none;"));
-        let mode = find(&devices, "111", 1280, 720, 30.0).unwrap_err();
+        assert!(find(&[], "333", 640, 480, 30.0).unwrap_err().to_string().contains("(connected: none;"));
+        let mode = find(&devices, "111", 1280, 720, 30.0).unwrap_err().to_string();
         assert!(mode.contains("has no colour mode 1280x720@30 (it has: 640x480@30 1280x720@15)"), "{mode}");
     }
 }
