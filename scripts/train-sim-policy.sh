@@ -135,7 +135,9 @@ if want policy; then
       log "$RUN" "warm start from assets/policy/sim-cube at step $step"
     fi
     [ "$step" -ge "$POLICY_STEPS" ] && break
-    next=$((step + EVAL_EVERY))
+    # The next multiple of EVAL_EVERY: a run resumed from a checkpoint between
+    # rounds (saved every checkpoint_every steps) keeps its rounds where they were.
+    next=$(((step / EVAL_EVERY + 1) * EVAL_EVERY))
     [ "$next" -gt "$POLICY_STEPS" ] && next=$POLICY_STEPS
     # One learning-rate schedule over all POLICY_STEPS; each round stops at the next evaluation.
     if [ ${#init[@]} -gt 0 ]; then
