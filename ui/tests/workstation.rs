@@ -290,6 +290,15 @@ fn the_imagination_view_shows_an_imagination_above_what_then_happened() {
     }
     h.get_by_label("+0.08 s: 24.5 dB (19.0)");
     h.get_by_label("+0.24 s: … dB (15.0)");
+    // The compared frames grow into the room under the strip (they are what
+    // shows whether the cube was imagined), up to the strip's size, and stay
+    // on screen: this 800-px window needs no scrolling to see them.
+    let strip = h.get_by_label("imagined frame 0").rect().height();
+    for row in ["compared/imagined", "compared/real"] {
+        let r = h.get_by_label(&format!("{row} frame 0")).rect();
+        assert!(r.height() > 100.0 && r.height() <= strip + 0.5, "{row}: {} px high, the strip {strip}", r.height());
+        assert!(r.bottom() < 800.0, "{row} ends at {} px, below the window", r.bottom());
+    }
 
     let mut model = busy_model();
     model.policy.as_mut().unwrap().compared = None;

@@ -13,6 +13,10 @@ use crate::model::{ChunkView, Compared, ImaginedFrames, Model};
 
 const CURSOR: Color32 = Color32::from_rgb(250, 220, 60);
 const EXECUTED: Color32 = Color32::from_rgba_premultiplied(90, 90, 90, 60);
+/// The tallest an imagined frame is drawn, px.
+const STRIP_HEIGHT: f32 = 140.0;
+/// The smallest a compared frame is drawn, px.
+const COMPARED_MIN_HEIGHT: f32 = 95.0;
 
 /// `cursor`: seconds after the chunk's observation, shared by plot and strip.
 pub fn show(ui: &mut egui::Ui, model: &Model, textures: &mut Textures, cursor: &mut Option<f64>) {
@@ -79,8 +83,15 @@ fn compared_rows(ui: &mut egui::Ui, c: &Compared, textures: &mut Textures) {
             }
         }
     }
-    let spacing = ui.spacing().item_spacing.x;
-    let cell = egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, 95.0);
+    // Both rows as large as the strip above where the visible height allows
+    // it (the cube is a few pixels of the frame), never below a readable size.
+    let spacing = ui.spacing().item_spacing;
+    let label = ui.text_style_height(&egui::TextStyle::Small) + 2.0 * spacing.y;
+    let room = (ui.clip_rect().bottom() - ui.cursor().top() - label) / 2.0 - spacing.y;
+    let cell = egui::vec2(
+        (ui.available_width() - spacing.x * (n as f32 - 1.0)) / n as f32,
+        room.clamp(COMPARED_MIN_HEIGHT, STRIP_HEIGHT),
+    );
     let size = fit(c.real.width, c.real.height, cell);
     ui.horizontal(|ui| {
         for i in 0..n {
@@ -214,7 +225,7 @@ fn frame_strip(
     ui.label("imagined future frames");
     let highlighted = cursor.and_then(|t| frames.frame_at(t));
     let spacing = ui.spacing().item_spacing.x;
-    let cell = egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, 140.0);
+    let cell = egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, STRIP_HEIGHT);
     let size = fit(frames.width, frames.height, cell);
     let mut hovered = None;
     ui.horizontal(|ui| {
