@@ -33,7 +33,9 @@ TOKENIZER_CONFIG=${TOKENIZER_CONFIG:-assets/tokenizer/recipes/sim-cube.json}
 TOKENIZER_STEPS=${TOKENIZER_STEPS:-2500}
 POLICY_STEPS=${POLICY_STEPS:-20000}
 EVAL_EVERY=${EVAL_EVERY:-2000}
-EVAL_EPISODES=${EVAL_EPISODES:-10}
+# 20, not 10: the shipped checkpoint won its rounds at 3 of 10 and scored
+# 2 of 50 on fresh seeds; 10 episodes are too few to rank rounds on.
+EVAL_EPISODES=${EVAL_EPISODES:-20}
 SHIP_EPISODES=${SHIP_EPISODES:-50}
 STAGES=${STAGES:-record tokenizer tokens policy}
 RUN=policy
