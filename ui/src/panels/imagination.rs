@@ -70,29 +70,14 @@ fn compared_rows(ui: &mut egui::Ui, c: &Compared, textures: &mut Textures) {
     if n == 0 {
         return;
     }
-    for (row, frames) in [("compared/imagined", &c.imagined), ("compared/real", &c.real)] {
-        for (i, rgb) in frames.frames.iter().enumerate().take(n) {
-            let key = format!("{row}/{i}");
-            if textures.version(&key) != Some(frames.version) && rgb.len() == frames.width * frames.height * 3 {
-                textures.upload(
-                    ui.ctx(),
-                    &key,
-                    frames.version,
-                    egui::ColorImage::from_rgb([frames.width, frames.height], rgb),
-                );
-            }
-        }
-    }
+    upload_frames(ui, textures, "compared/imagined", &c.imagined, n);
+    upload_frames(ui, textures, "compared/real", &c.real, n);
     // Both rows as large as the strip above where the visible height allows
     // it (the cube is a few pixels of the frame), never below a readable size.
-    let spacing = ui.spacing().item_spacing;
-    let label = ui.text_style_height(&egui::TextStyle::Small) + 2.0 * spacing.y;
-    let room = (ui.clip_rect().bottom() - ui.cursor().top() - label) / 2.0 - spacing.y;
-    let cell = egui::vec2(
-        (ui.available_width() - spacing.x * (n as f32 - 1.0)) / n as f32,
-        room.clamp(COMPARED_MIN_HEIGHT, STRIP_HEIGHT),
-    );
-    let size = fit(c.real.width, c.real.height, cell);
+    let gap = ui.spacing().item_spacing.y;
+    let label = ui.text_style_height(&egui::TextStyle::Small) + 2.0 * gap;
+    let room = (ui.clip_rect().bottom() - ui.cursor().top() - label) / 2.0 - gap;
+    let size = fit(c.real.width, c.real.height, cell(ui, n, room.clamp(COMPARED_MIN_HEIGHT, STRIP_HEIGHT)));
     ui.horizontal(|ui| {
         for i in 0..n {
             ui.vertical(|ui| {
@@ -215,18 +200,10 @@ fn frame_strip(
         missing(ui, "the policy sent an empty imagination");
         return None;
     }
-    for (i, rgb) in frames.frames.iter().enumerate() {
-        let key = format!("imagined/{i}");
-        if textures.version(&key) != Some(frames.version) && rgb.len() == frames.width * frames.height * 3 {
-            let image = egui::ColorImage::from_rgb([frames.width, frames.height], rgb);
-            textures.upload(ui.ctx(), &key, frames.version, image);
-        }
-    }
+    upload_frames(ui, textures, "imagined", frames, n);
     ui.label("imagined future frames");
     let highlighted = cursor.and_then(|t| frames.frame_at(t));
-    let spacing = ui.spacing().item_spacing.x;
-    let cell = egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, STRIP_HEIGHT);
-    let size = fit(frames.width, frames.height, cell);
+    let size = fit(frames.width, frames.height, cell(ui, n, STRIP_HEIGHT));
     let mut hovered = None;
     ui.horizontal(|ui| {
         for i in 0..n {
@@ -253,4 +230,22 @@ fn frame_strip(
         }
     });
     hovered
+}
+
+/// Uploads the first `n` of `frames` as textures `{prefix}/{i}`, each only
+/// when its content changed (and only if it has the size it says).
+fn upload_frames(ui: &egui::Ui, textures: &mut Textures, prefix: &str, frames: &ImaginedFrames, n: usize) {
+    for (i, rgb) in frames.frames.iter().enumerate().take(n) {
+        let key = format!("{prefix}/{i}");
+        if textures.version(&key) != Some(frames.version) && rgb.len() == frames.width * frames.height * 3 {
+            let image = egui::ColorImage::from_rgb([frames.width, frames.height], rgb);
+            textures.upload(ui.ctx(), &key, frames.version, image);
+        }
+    }
+}
+
+/// One of `n` cells side by side across the width, `height` high.
+fn cell(ui: &egui::Ui, n: usize, height: f32) -> egui::Vec2 {
+    let spacing = ui.spacing().item_spacing.x;
+    egui::vec2((ui.available_width() - spacing * (n as f32 - 1.0)) / n as f32, height)
 }
