@@ -40,6 +40,15 @@ impl<T: Message> Publisher<T> {
         Ok(())
     }
 
+    /// Sends `msg` with the header it carries: a bridge passes on another
+    /// host's sequence numbers and times (already in this host's clock), so
+    /// gaps and ages downstream are the whole trip's.
+    pub fn relay(&mut self, msg: T) -> Result<(), BusError> {
+        self.port.send_copy(msg).map_err(|e| service_error("cannot send on", &self.service, e))?;
+        let _ = self.wake.notify();
+        Ok(())
+    }
+
     pub fn service(&self) -> &str {
         &self.service
     }
@@ -77,9 +86,34 @@ impl<H: Message + Default> SlicePublisher<H> {
     /// back. The outer error is the bus's, the inner one `fill`'s.
     pub fn try_publish_with<E>(
         &mut self,
+        header: H,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]) -> Result<(), E>,
+    ) -> Result<Result<(), E>, BusError> {
+        self.send(header, len, fill, false)
+    }
+
+    /// As [`publish_with`](Self::publish_with), keeping `header` as it is
+    /// (see [`Publisher::relay`]).
+    pub fn relay_with(&mut self, header: H, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<(), BusError> {
+        self.send(
+            header,
+            len,
+            |b| {
+                fill(b);
+                Ok::<(), std::convert::Infallible>(())
+            },
+            true,
+        )?
+        .map_err(|never| match never {})
+    }
+
+    fn send<E>(
+        &mut self,
         mut header: H,
         len: usize,
         fill: impl FnOnce(&mut [u8]) -> Result<(), E>,
+        relayed: bool,
     ) -> Result<Result<(), E>, BusError> {
         let mut sample =
             self.port.loan_slice_uninit(len).map_err(|e| service_error("cannot loan on", &self.service, e))?;
@@ -93,7 +127,9 @@ impl<H: Message + Default> SlicePublisher<H> {
                 return Ok(Err(e));
             }
         }
-        stamp(header.header_mut(), &mut self.sequence);
+        if !relayed {
+            stamp(header.header_mut(), &mut self.sequence);
+        }
         *sample.user_header_mut() = header;
         // SAFETY: see above; every byte is initialised.
         let sample = unsafe { sample.assume_init() };

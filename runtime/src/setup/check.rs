@@ -22,7 +22,7 @@ fn defined(names: Vec<String>) -> String {
 }
 
 impl Setup {
-    fn error_at<T>(&self, text: &str, at: &Spanned<T>, message: String) -> SetupError {
+    pub(super) fn error_at<T>(&self, text: &str, at: &Spanned<T>, message: String) -> SetupError {
         SetupError { path: self.path.clone(), line: Some(line_col(text, at.span().start)), message }
     }
 
@@ -32,6 +32,7 @@ impl Setup {
 
     pub(super) fn check(&self, text: &str) -> Result<(), SetupError> {
         self.check_names(text)?;
+        self.check_bridges(text)?;
         if !(self.control_hz > 0.0 && self.control_hz <= 2000.0) {
             return Err(self.error(format!("control_hz = {} must be in (0, 2000]", self.control_hz)));
         }
@@ -413,6 +414,7 @@ impl Setup {
             names.extend(sim.arms.iter());
             names.extend(sim.camera.iter().map(|c| &c.name));
         }
+        names.extend(self.bridge.iter().map(|b| &b.name));
         for n in &names {
             if !valid_name(n.get_ref()) {
                 let msg = format!(

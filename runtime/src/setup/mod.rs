@@ -10,11 +10,14 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use toml::Spanned;
 
+mod bridge;
 mod buses;
 mod check;
 mod spec;
 
+pub use bridge::*;
 pub use buses::*;
+use spec::default_restart_window_s;
 pub use spec::*;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -52,6 +55,17 @@ pub struct Setup {
     /// The policy that drives the followers in policy mode, if any.
     #[serde(default)]
     pub policy: Option<PolicySpec>,
+    /// Links to other hosts (Zenoh).
+    #[serde(default)]
+    pub bridge: Vec<BridgeSpec>,
+    /// This host serves another host's world: the arms, leaders, cameras,
+    /// sim, pairs and control rate of that setup file (relative to this
+    /// one), whose nodes run there, not here.
+    #[serde(default)]
+    pub world: Option<Spanned<PathBuf>>,
+    /// What `world` brought in, once read.
+    #[serde(skip)]
+    pub served: Option<ServedWorld>,
     /// Set by `foresight run --record`; the recorder node only runs then.
     #[serde(skip)]
     pub record: Option<RecordOptions>,
@@ -81,11 +95,19 @@ pub enum NodeKind {
     Sim,
     Recorder,
     Policy,
+    Bridge,
 }
 
 impl NodeKind {
-    pub const ALL: [NodeKind; 6] =
-        [NodeKind::Arm, NodeKind::Leader, NodeKind::Camera, NodeKind::Sim, NodeKind::Recorder, NodeKind::Policy];
+    pub const ALL: [NodeKind; 7] = [
+        NodeKind::Arm,
+        NodeKind::Leader,
+        NodeKind::Camera,
+        NodeKind::Sim,
+        NodeKind::Recorder,
+        NodeKind::Policy,
+        NodeKind::Bridge,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -95,6 +117,7 @@ impl NodeKind {
             NodeKind::Sim => "sim",
             NodeKind::Recorder => "recorder",
             NodeKind::Policy => "policy",
+            NodeKind::Bridge => "bridge",
         }
     }
 
@@ -163,9 +186,56 @@ impl Setup {
             message: e.message().trim().to_string(),
         })?;
         setup.path = path.to_owned();
+        setup.take_world(text)?;
         setup.fill_robot_defaults();
         setup.check(text)?;
         Ok(setup)
+    }
+
+    /// `world = FILE`: the world's arms, leaders, cameras, sim and pairs
+    /// come from FILE; this file may not define its own.
+    fn take_world(&mut self, text: &str) -> Result<(), SetupError> {
+        let Some(world) = self.world.clone() else {
+            return Ok(());
+        };
+        let at = |message: String| SetupError {
+            path: self.path.clone(),
+            line: Some(line_col(text, world.span().start)),
+            message,
+        };
+        if !(self.arm.is_empty() && self.leader.is_empty() && self.camera.is_empty() && self.sim.is_none()) {
+            return Err(at("a setup with `world` takes its arms, leaders, cameras and sim from there; \
+                           remove them from this file"
+                .into()));
+        }
+        let path = self.relative(world.get_ref());
+        let w = Setup::load(&path).map_err(|e| at(format!("world: {e}")))?;
+        if w.world.is_some() {
+            return Err(at(format!("world {} itself serves another world", path.display())));
+        }
+        self.control_hz = w.control_hz;
+        self.arm = w.arm;
+        self.leader = w.leader;
+        self.camera = w.camera;
+        self.sim = w.sim;
+        self.teleop = w.teleop;
+        self.served = Some(ServedWorld { name: w.name.into_inner(), path });
+        Ok(())
+    }
+
+    /// `p` resolved against this file's directory.
+    pub fn relative(&self, p: &Path) -> PathBuf {
+        self.path.parent().unwrap_or(Path::new(".")).join(p)
+    }
+
+    /// The world's name: the served setup's, else this one's.
+    pub fn world_name(&self) -> &str {
+        self.served.as_ref().map_or(self.name(), |w| w.name.as_str())
+    }
+
+    /// Whether the world's arms and cameras run on another host.
+    pub fn serves_remote_world(&self) -> bool {
+        self.served.is_some()
     }
 
     /// Arms of a known robot get its limits when the file gives none.
@@ -241,20 +311,24 @@ impl Setup {
             restart_window_s,
         };
         let mut v = Vec::new();
-        for c in &self.camera {
+        let local = !self.serves_remote_world();
+        for c in self.camera.iter().filter(|_| local) {
             v.push(node(c.name.get_ref(), NodeKind::Camera, c.restart, c.max_restarts, c.restart_window_s));
         }
-        for a in &self.arm {
+        for a in self.arm.iter().filter(|_| local) {
             v.push(node(a.name.get_ref(), NodeKind::Arm, a.restart, a.max_restarts, a.restart_window_s));
         }
-        if let Some(s) = &self.sim {
+        if let Some(s) = self.sim.as_ref().filter(|_| local) {
             v.push(node(s.name.get_ref(), NodeKind::Sim, s.restart, s.max_restarts, s.restart_window_s));
         }
-        for l in &self.leader {
+        for l in self.leader.iter().filter(|_| local) {
             v.push(node(l.name.get_ref(), NodeKind::Leader, l.restart, l.max_restarts, l.restart_window_s));
         }
         if let Some(p) = &self.policy {
             v.push(node("policy", NodeKind::Policy, p.restart, p.max_restarts, p.restart_window_s));
+        }
+        for b in &self.bridge {
+            v.push(node(b.name.get_ref(), NodeKind::Bridge, b.restart, b.max_restarts, b.restart_window_s));
         }
         if self.record.is_some() {
             let r = &self.recorder;

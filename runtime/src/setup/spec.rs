@@ -23,7 +23,7 @@ fn default_max_restarts() -> u32 {
 }
 
 /// The window `max_restarts` counts over, s.
-fn default_restart_window_s() -> f64 {
+pub(super) fn default_restart_window_s() -> f64 {
     60.0
 }
 

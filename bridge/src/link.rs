@@ -1,0 +1,199 @@
+//! Whether the peer is there, who it is, and how far its clock is from
+//! ours. Each bridge answers pings on `<prefix>/@bridge/ping` and pings its
+//! peer there ten times a second; an answer within `timeout` keeps the link
+//! up. Pings and answers are signed with the access key, so a peer with
+//! another key is refused by name instead of silently ignored.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use foresight_runtime::clock::now_ns;
+use zenoh::query::Query;
+use zenoh::sample::Locality;
+use zenoh::Wait;
+
+use crate::auth::{AccessKey, AuthError};
+use crate::clock::{ClockOffset, Exchange};
+
+const PING_PERIOD: Duration = Duration::from_millis(100);
+
+/// The link as the node sees it.
+#[derive(Debug, Clone, Default)]
+pub struct LinkState {
+    pub up: bool,
+    /// The peer bridge's name, once it answered.
+    pub peer: String,
+    /// Peer clock minus ours, ns.
+    pub offset_ns: i64,
+    pub rtt_ns: Option<u64>,
+    /// Why the peer is refused (another access key), if it is.
+    pub refused: Option<String>,
+    /// Round trips seen, µs (for the report).
+    pub rtts_us: Vec<f64>,
+}
+
+struct Shared {
+    state: LinkState,
+    offset: ClockOffset,
+    last_answer: Option<Instant>,
+    stop: bool,
+}
+
+/// The ping answerer and the pinger of one bridge.
+pub struct Link {
+    shared: Arc<Mutex<Shared>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    _queryable: zenoh::query::Queryable<()>,
+    /// Added to this host's clock in what it sends (tests stand in a second host with it).
+    pub skew_ns: i64,
+}
+
+fn ping_key(prefix: &str) -> String {
+    format!("{prefix}/@bridge/ping")
+}
+
+/// A clock reading with the test skew added.
+fn skewed(skew_ns: i64) -> u64 {
+    (now_ns() as i64 + skew_ns).max(0) as u64
+}
+
+impl Link {
+    pub fn start(
+        session: &zenoh::Session,
+        prefix: &str,
+        name: &str,
+        key: AccessKey,
+        timeout: Duration,
+        skew_ns: i64,
+    ) -> zenoh::Result<Link> {
+        let shared = Arc::new(Mutex::new(Shared {
+            state: LinkState::default(),
+            offset: ClockOffset::default(),
+            last_answer: None,
+            stop: false,
+        }));
+        let answer_key = key.clone();
+        let me = name.to_string();
+        let queryable = session
+            .declare_queryable(ping_key(prefix))
+            .allowed_origin(Locality::Remote)
+            .callback(move |q: Query| answer(&q, &answer_key, &me, skew_ns))
+            .wait()?;
+        let (s, session, key_expr) = (shared.clone(), session.clone(), ping_key(prefix));
+        let thread = std::thread::Builder::new()
+            .name("bridge-ping".into())
+            .spawn(move || ping_loop(&session, &key_expr, &key, timeout, &s))
+            .expect("spawn the ping thread");
+        Ok(Link { shared, thread: Some(thread), _queryable: queryable, skew_ns })
+    }
+
+    pub fn state(&self) -> LinkState {
+        let s = self.shared.lock().expect("link state");
+        let mut state = s.state.clone();
+        state.rtts_us.clear();
+        state
+    }
+
+    /// Every round trip so far, µs.
+    pub fn round_trips_us(&self) -> Vec<f64> {
+        self.shared.lock().expect("link state").state.rtts_us.clone()
+    }
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        self.shared.lock().expect("link state").stop = true;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Answers a ping: our clock on arrival and our name, signed.
+fn answer(q: &Query, key: &AccessKey, me: &str, skew_ns: i64) {
+    let t1 = skewed(skew_ns);
+    let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+    let reply = match key.verify(&payload) {
+        Ok(ping) if ping.len() == 8 => {
+            let mut b = ping.to_vec();
+            b.extend_from_slice(&t1.to_le_bytes());
+            b.extend_from_slice(me.as_bytes());
+            q.reply(q.key_expr().clone(), key.sign(b)).wait()
+        }
+        Ok(_) => q.reply_err("a malformed ping").wait(),
+        Err(e) => {
+            tracing::warn!("refused a ping: {e}");
+            q.reply_err(format!("refused: {}", refusal_seen_by_peer(&e))).wait()
+        }
+    };
+    if let Err(e) = reply {
+        tracing::debug!("could not answer a ping: {e}");
+    }
+}
+
+/// What the pinging side is told when we refuse its ping.
+fn refusal_seen_by_peer(e: &AuthError) -> &'static str {
+    match e {
+        AuthError::WrongKey => "the peer holds a different access key",
+        AuthError::Unsigned => "the peer requires an access key and this bridge has none",
+        AuthError::UnexpectedSignature => "this bridge uses an access key and the peer has none",
+    }
+}
+
+fn ping_loop(session: &zenoh::Session, key_expr: &str, key: &AccessKey, timeout: Duration, shared: &Mutex<Shared>) {
+    loop {
+        let started = Instant::now();
+        if shared.lock().expect("link state").stop {
+            return;
+        }
+        let t0 = now_ns();
+        let sent = session
+            .get(key_expr)
+            .payload(key.sign(t0.to_le_bytes().to_vec()))
+            .allowed_destination(Locality::Remote)
+            .timeout(timeout)
+            .wait();
+        let mut answered = None;
+        let mut refused = None;
+        if let Ok(replies) = sent {
+            while let Ok(reply) = replies.recv() {
+                let t3 = now_ns();
+                match reply.result() {
+                    Ok(sample) => match key.verify(&sample.payload().to_bytes()) {
+                        Ok(b) if b.len() >= 16 && b[..8] == t0.to_le_bytes() => {
+                            let t1 = u64::from_le_bytes(b[8..16].try_into().expect("8 bytes"));
+                            let peer = String::from_utf8_lossy(&b[16..]).into_owned();
+                            answered = Some((Exchange::new(t0, t1, t3), peer));
+                        }
+                        Ok(_) => refused = Some("the peer answers pings in another format".to_string()),
+                        Err(e) => refused = Some(e.to_string()),
+                    },
+                    Err(e) => refused = Some(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+                }
+            }
+        }
+        {
+            let mut s = shared.lock().expect("link state");
+            match answered {
+                Some((exchange, peer)) => {
+                    s.offset.add(exchange);
+                    s.last_answer = Some(Instant::now());
+                    s.state.peer = peer;
+                    s.state.refused = None;
+                    s.state.rtt_ns = Some(exchange.rtt_ns);
+                    s.state.offset_ns = s.offset.offset_ns();
+                    if s.state.rtts_us.len() < 100_000 {
+                        s.state.rtts_us.push(exchange.rtt_ns as f64 / 1e3);
+                    }
+                }
+                None => s.state.refused = refused,
+            }
+            s.state.up = s.state.refused.is_none() && s.last_answer.is_some_and(|t| t.elapsed() < timeout);
+            if !s.state.up {
+                // A peer that comes back may be another host, or rebooted: measure afresh.
+                s.offset.clear();
+            }
+        }
+        std::thread::sleep(PING_PERIOD.saturating_sub(started.elapsed()));
+    }
+}
