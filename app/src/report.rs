@@ -37,6 +37,9 @@ pub struct Report {
     /// With two cameras or more: how far apart in time their frames are.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub camera_sync: Option<crate::console::CameraSyncReport>,
+    /// Links to other hosts, by bridge name.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub bridges: BTreeMap<String, BridgeReport>,
     /// The window's frame timer, when the run had a window.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub window: Option<foresight_ui::WindowSummary>,
@@ -122,6 +125,29 @@ pub struct SeedSpan {
     pub count: usize,
     pub min: u32,
     pub max: u32,
+}
+
+/// The run report's `bridges` section: one link to another host.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BridgeReport {
+    /// The peer bridge's name.
+    pub peer: String,
+    pub up_at_end: bool,
+    /// Times the link went down.
+    pub downs: u32,
+    /// Ping round trips (a few a second).
+    pub round_trip_us: LatencySummary,
+    pub pings: u64,
+    /// The peer's clock minus ours, as last measured.
+    pub clock_offset_ms: f64,
+    pub samples_out: u64,
+    pub samples_in: u64,
+    pub bytes_out: u64,
+    pub bytes_in: u64,
+    /// Commands and chunks older than `max_age_ms` on arrival, never executed.
+    pub stale_dropped: u64,
+    /// Samples without the access key's signature.
+    pub rejected: u64,
 }
 
 /// The run report's `policy` section.

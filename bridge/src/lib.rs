@@ -9,5 +9,6 @@ pub mod auth;
 pub mod clock;
 pub mod codec;
 pub mod link;
+pub mod routes;
 pub mod session;
 pub mod wire;

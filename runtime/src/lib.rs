@@ -7,6 +7,7 @@
 // `!(x > 0.0)` is how validation rejects NaN as well as non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod bridge_status;
 pub mod bus;
 pub mod chunk_scheduler;
 pub mod clock;

@@ -5,6 +5,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub use crate::bridge_status::BridgeStatus;
+
 /// Joints an arm message can carry (ALOHA has 7 per arm, Piper 7, OpenArm 8).
 pub const MAX_JOINTS: usize = 16;
 /// Longest action chunk (ALOHA uses 100).

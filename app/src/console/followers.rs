@@ -10,6 +10,12 @@ use crate::operator::{Command, Request};
 impl Console {
     pub(super) fn on_operator(&mut self, request: Request) -> anyhow::Result<()> {
         let now = now_ns();
+        if self.serving {
+            let world = self.setup.world_name().to_string();
+            let detail = format!("{:?}: this host serves `{world}`; its operator commands there", request.command);
+            self.event(now, "ignored", "", &detail);
+            return Ok(());
+        }
         match request.command {
             Command::EStop => {
                 if self.mode != Mode::EStop {
@@ -53,9 +59,9 @@ impl Console {
                 } else if self.operator.estop_file_present() {
                     let file = self.operator.estop_file().display().to_string();
                     self.event(now, "policy refused", "", &format!("remove {file} first"));
-                } else if !self.down.is_empty() {
-                    let down: Vec<&str> = self.down.iter().map(|s| s.as_str()).collect();
-                    self.event(now, "policy refused", "", &format!("nodes down: {}", down.join(", ")));
+                } else if !self.down.is_empty() || !self.links_down.is_empty() {
+                    let down: Vec<&str> = self.down.iter().chain(&self.links_down).map(|s| s.as_str()).collect();
+                    self.event(now, "policy refused", "", &format!("down: {}", down.join(", ")));
                 } else if self.mode != Mode::Policy {
                     self.operator_hold = false;
                     self.estop_at_ns = None;

@@ -24,6 +24,7 @@ use foresight_core::policy::imagination::ImaginationReport;
 use policy::PolicyWatch;
 
 mod followers;
+mod links;
 mod policy;
 pub mod recording;
 
@@ -52,6 +53,7 @@ pub struct ConsoleSummary {
     pub recording: Option<RecordingReport>,
     pub imagination: Option<ImaginationReport>,
     pub camera_sync: Option<CameraSyncReport>,
+    pub bridges: BTreeMap<String, crate::report::BridgeReport>,
     pub events: Vec<Event>,
     pub failures: Vec<String>,
 }
@@ -128,6 +130,12 @@ struct Console {
     estop_at_ns: Option<u64>,
     /// The policy's chunks, when the run has one.
     policy: Option<PolicyWatch>,
+    /// Links to other hosts.
+    links: Vec<links::LinkWatch>,
+    /// Links that are down: the policy behind them cannot be resumed.
+    links_down: BTreeSet<String>,
+    /// This host serves another host's world: it watches, it does not command.
+    serving: bool,
     /// Declared last: dropped after every port made from it.
     _bus: Bus,
 }
@@ -163,6 +171,9 @@ pub fn spawn(
 impl Console {
     fn new(setup: Setup, shared: Arc<Shared>, mut opts: ConsoleOptions) -> anyhow::Result<Self> {
         let bus = Bus::open(setup.name(), "console")?;
+        // A host serving another's world watches what crosses the link; the
+        // world's own console (over there) pairs, commands and checks.
+        let serving = setup.serves_remote_world();
         let mut followers = Vec::new();
         for f in setup.followers() {
             // A calibrated CAN arm reports in calibrated units, within its calibrated limits.
@@ -186,7 +197,7 @@ impl Console {
             });
         }
         let mut leaders = Vec::new();
-        for l in setup.leader_arms() {
+        for l in setup.leader_arms().into_iter().filter(|_| !serving) {
             leaders.push(Leader {
                 states: bus.subscriber(&topic::arm_state(&l.name))?,
                 latest: None,
@@ -207,7 +218,7 @@ impl Console {
         }
         // With a recording, the recorder counts the episodes; the sim plays on.
         let sim_episodes = if setup.record.is_some() { None } else { opts.episodes };
-        let episodes = match &setup.sim {
+        let episodes = match setup.sim.as_ref().filter(|_| !serving) {
             Some(sim) => Some(Episodes::new(&bus, sim, setup.control_hz, sim_episodes)?),
             None => None,
         };
@@ -218,6 +229,7 @@ impl Console {
         let pairs = setup
             .teleop
             .iter()
+            .filter(|_| !serving)
             .map(|p| {
                 let leader = leaders.iter().position(|l| &l.name == p.leader.get_ref()).expect("checked by Setup");
                 let follower =
@@ -244,6 +256,8 @@ impl Console {
             Some(_) => Some(PolicyWatch::new(&bus, &setup)?),
             None => None,
         };
+        let links =
+            setup.bridge.iter().map(|b| links::LinkWatch::new(&bus, b.name.get_ref())).collect::<Result<_, _>>()?;
         let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
         let wake = bus.wake_listener()?;
         let control = std::mem::replace(&mut opts.control, Control::None);
@@ -277,6 +291,9 @@ impl Console {
             operator_hold: false,
             estop_at_ns: None,
             policy,
+            links,
+            links_down: BTreeSet::new(),
+            serving,
         };
         let first = console.setup.initial_mode();
         console.set_mode(first, "run started")?;
@@ -306,6 +323,10 @@ impl Console {
     }
 
     fn set_mode(&mut self, mode: Mode, reason: &str) -> anyhow::Result<()> {
+        if self.serving {
+            // The world's console decides the mode; its messages arrive over the bridge.
+            return Ok(());
+        }
         self.mode = mode;
         self.mode_out.publish(ControlMode::new(mode, reason))?;
         if let (Mode::Policy, Some(p)) = (mode, self.policy.as_mut()) {
@@ -332,6 +353,7 @@ impl Console {
                 self.on_operator(request)?;
             }
             self.poll_streams()?;
+            self.poll_links()?;
             self.maybe_resume()?;
             self.poll_episodes()?;
             self.poll_recording()?;

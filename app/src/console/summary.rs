@@ -22,7 +22,8 @@ impl Console {
         for f in self.followers.iter().filter(|f| f.fault_reported) {
             failures.push(format!("arm `{}` ended the run with a device fault (see its log)", f.name));
         }
-        for (st, is_camera, node) in all {
+        // Across a link, the world's own console checks tracking and drops.
+        for (st, is_camera, node) in all.into_iter().map(|(st, c, n)| (st, c && !self.serving, n)) {
             let down = self.downtime.get(&node).cloned().unwrap_or_default();
             let excused = |a: u64, b: u64| down.iter().any(|&(d, u)| d <= b && u >= a);
             if st.messages == 0 {
@@ -96,7 +97,9 @@ impl Console {
         }
         let imagination = self.policy.as_ref().and_then(|p| p.imagination());
         let camera_sync = self.camera_sync.as_ref().map(|c| c.report());
+        let bridges = self.links.iter().map(|l| (l.name.clone(), l.report())).collect();
         Ok(ConsoleSummary {
+            bridges,
             camera_sync,
             task,
             policy,

@@ -88,7 +88,8 @@ fn check_realsense_serials(setup: &Setup) -> anyhow::Result<()> {
     use foresight_runtime::setup::CameraDriver;
     let wanted: Vec<_> =
         setup.camera.iter().filter(|c| c.driver == CameraDriver::Realsense && c.serial.is_some()).collect();
-    if wanted.is_empty() {
+    // A host serving another's world has none of its cameras.
+    if wanted.is_empty() || setup.serves_remote_world() {
         return Ok(());
     }
     let at = setup.path.display();
@@ -239,6 +240,7 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::report::EvalReport>) -> anyh
         task: summary.task,
         policy: summary.policy,
         camera_sync: summary.camera_sync,
+        bridges: summary.bridges,
         recording: summary.recording.map(|mut r| {
             // What is on disk, which includes the episode the recorder
             // saves while it stops (after the console has reported).
@@ -305,6 +307,21 @@ fn print_summary(r: &Report) {
         eprintln!(
             "  {name:<44} {:>6} msgs {:>7.1} Hz  drops {:<3} latency p50 {:>6.0} µs  p99 {:>6.0} µs",
             s.messages, s.rate_hz, s.drops, s.latency_us.p50, s.latency_us.p99
+        );
+    }
+    for (name, b) in &r.bridges {
+        eprintln!(
+            "  bridge {name} to `{}`: round trip p50 {:.2} ms, p99 {:.2} ms; clock offset {:+.3} ms; \
+             out {:.1} MB, in {:.1} MB; {} stale, {} rejected, {} link loss(es)",
+            b.peer,
+            b.round_trip_us.p50 / 1e3,
+            b.round_trip_us.p99 / 1e3,
+            b.clock_offset_ms,
+            b.bytes_out as f64 / 1e6,
+            b.bytes_in as f64 / 1e6,
+            b.stale_dropped,
+            b.rejected,
+            b.downs
         );
     }
     if let Some(c) = &r.camera_sync {

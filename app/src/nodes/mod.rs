@@ -4,6 +4,7 @@
 //! setup (`--record`, `--policy`) arrives as options of `foresight node`.
 
 mod arm;
+mod bridge;
 pub mod camera;
 pub mod can;
 mod leader;
@@ -52,13 +53,14 @@ pub struct NodeArgs {
 #[derive(Debug, Clone, Copy)]
 pub struct Kind(pub NodeKind);
 
-const KINDS: [Kind; 6] = [
+const KINDS: [Kind; 7] = [
     Kind(NodeKind::Arm),
     Kind(NodeKind::Leader),
     Kind(NodeKind::Camera),
     Kind(NodeKind::Sim),
     Kind(NodeKind::Recorder),
     Kind(NodeKind::Policy),
+    Kind(NodeKind::Bridge),
 ];
 
 impl ValueEnum for Kind {
@@ -99,6 +101,14 @@ pub fn run(args: &NodeArgs) -> anyhow::Result<()> {
         }
         NodeKind::Recorder => recorder::run(&bus, &setup, &recorder::Options::from_args(args)?),
         NodeKind::Policy => policy::run(&bus, &setup, args.checkpoint.as_deref(), args.tokenizer.as_deref()),
+        NodeKind::Bridge => {
+            let spec = setup
+                .bridge
+                .iter()
+                .find(|b| b.name.get_ref() == name)
+                .with_context(|| format!("{}: no [[bridge]] named `{name}`", setup.path.display()))?;
+            bridge::run(&bus, &setup, spec)
+        }
         NodeKind::Camera => {
             let spec = setup
                 .camera(name)

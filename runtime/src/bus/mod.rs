@@ -38,6 +38,9 @@ pub mod topic {
     pub fn camera_frame(camera: &str) -> String {
         format!("camera/{camera}/frame")
     }
+    pub fn bridge_status(bridge: &str) -> String {
+        format!("bridge/{bridge}/status")
+    }
     pub const POLICY_CHUNK: &str = "policy/chunk";
     pub const POLICY_IMAGINATION: &str = "policy/imagination";
     /// The real frames at the imagined times, once they happened (same header as the imagination's).

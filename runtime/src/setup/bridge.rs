@@ -149,13 +149,16 @@ impl BridgeSpec {
     /// The concrete topics `patterns` name in `setup` (`arm/*/state` over
     /// every arm, `camera/*/frame` over every camera stream).
     pub fn topics(setup: &Setup, patterns: &[Spanned<String>]) -> Vec<String> {
-        let mut arms: Vec<String> = setup.followers().into_iter().map(|f| f.name).collect();
+        let followers: Vec<String> = setup.followers().into_iter().map(|f| f.name).collect();
+        let mut arms = followers.clone();
         arms.extend(setup.leader_arms().into_iter().map(|l| l.name));
         let cameras: Vec<String> = setup.cameras().into_iter().chain(setup.depth_streams()).map(|c| c.name).collect();
         let mut out = Vec::new();
         for p in patterns {
             let p = p.get_ref();
             let names = match (p.split_once("/*/"), p.split('/').next()) {
+                // Only followers take commands.
+                (Some((_, "command")), Some("arm")) => &followers,
                 (Some(_), Some("arm")) => &arms,
                 (Some(_), Some("camera")) => &cameras,
                 _ => {

@@ -212,6 +212,25 @@ impl Setup {
 
     fn check_policy(&self) -> Result<(), SetupError> {
         let Some(p) = &self.policy else { return Ok(()) };
+        match &p.remote {
+            None if p.checkpoint.as_os_str().is_empty() => {
+                return Err(self
+                    .error("[policy] needs `checkpoint` (or `remote = BRIDGE` for a policy on another host)".into()))
+            }
+            Some(b) => {
+                let Some(bridge) = self.bridge.iter().find(|x| x.name.get_ref() == b) else {
+                    return Err(
+                        self.error(format!("policy.remote names bridge `{b}`, but no [[bridge]] has that name"))
+                    );
+                };
+                if !super::BridgeSpec::topics(self, &bridge.import).iter().any(|t| t == "policy/chunk") {
+                    return Err(self.error(format!(
+                        "policy.remote: bridge `{b}` does not import `policy/chunk`, so the remote policy's chunks never arrive"
+                    )));
+                }
+            }
+            None => {}
+        }
         if !(p.imagine_hz >= 0.0) || !p.imagine_hz.is_finite() {
             return Err(
                 self.error(format!("policy.imagine_hz: {} is not a rate (0 turns imagination off)", p.imagine_hz))

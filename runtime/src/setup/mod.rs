@@ -256,13 +256,13 @@ impl Setup {
 
     /// The policy checkpoint directory, resolved against this file.
     pub fn policy_checkpoint(&self) -> Option<PathBuf> {
-        let p = self.policy.as_ref()?;
+        let p = self.policy.as_ref().filter(|p| p.remote.is_none())?;
         Some(self.path.parent().unwrap_or(Path::new(".")).join(&p.checkpoint))
     }
 
     /// The tokenizer that decodes the policy's imagined codes, if any.
     pub fn policy_tokenizer(&self) -> Option<PathBuf> {
-        let p = self.policy.as_ref()?;
+        let p = self.policy.as_ref().filter(|p| p.remote.is_none())?;
         match &p.tokenizer {
             Some(t) => Some(self.path.parent().unwrap_or(Path::new(".")).join(t)),
             None => Some(self.policy_checkpoint()?.join("tokenizer")).filter(|d| d.is_dir()),
@@ -324,7 +324,7 @@ impl Setup {
         for l in self.leader.iter().filter(|_| local) {
             v.push(node(l.name.get_ref(), NodeKind::Leader, l.restart, l.max_restarts, l.restart_window_s));
         }
-        if let Some(p) = &self.policy {
+        if let Some(p) = self.policy.as_ref().filter(|p| p.remote.is_none()) {
             v.push(node("policy", NodeKind::Policy, p.restart, p.max_restarts, p.restart_window_s));
         }
         for b in &self.bridge {

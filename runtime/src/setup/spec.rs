@@ -490,7 +490,14 @@ pub struct RecordOptions {
 #[serde(deny_unknown_fields)]
 pub struct PolicySpec {
     /// Checkpoint directory (relative to the setup file); see `foresight_core::policy::checkpoint`.
+    /// Not needed with `remote`.
+    #[serde(default)]
     pub checkpoint: PathBuf,
+    /// The policy runs on another host, reached through this `[[bridge]]`:
+    /// no policy node starts here; its chunks and imagined frames arrive
+    /// over the bridge, and a lost link holds the followers.
+    #[serde(default)]
+    pub remote: Option<String>,
     /// Start the run in policy mode instead of teleop.
     #[serde(default)]
     pub start: bool,
@@ -540,6 +547,7 @@ impl PolicySpec {
     pub fn new(checkpoint: PathBuf) -> Self {
         Self {
             checkpoint,
+            remote: None,
             start: false,
             imagine_hz: default_imagine_hz(),
             prefetch_actions: None,

@@ -1,0 +1,137 @@
+//! The console's view of each bridge: link up and down, the round trip and
+//! the clock offset, for the event log, the hold on a lost link and the
+//! report.
+
+use foresight_runtime::bus::{topic, Bus, Subscriber};
+use foresight_runtime::msg::{BridgeStatus, Mode};
+use foresight_runtime::stats::{percentile, LatencySummary};
+
+use super::Console;
+use crate::report::BridgeReport;
+
+pub struct LinkWatch {
+    pub name: String,
+    statuses: Subscriber<BridgeStatus>,
+    up: bool,
+    refused: bool,
+    downs: u32,
+    latest: Option<BridgeStatus>,
+    rtts_us: Vec<f64>,
+}
+
+/// What changed on a link since the last poll.
+enum News {
+    Up(BridgeStatus),
+    Down(BridgeStatus),
+    Refused(BridgeStatus),
+}
+
+impl LinkWatch {
+    pub fn new(bus: &Bus, name: &str) -> anyhow::Result<Self> {
+        Ok(LinkWatch {
+            name: name.to_string(),
+            statuses: bus.subscriber(&topic::bridge_status(name))?,
+            up: false,
+            refused: false,
+            downs: 0,
+            latest: None,
+            rtts_us: Vec::new(),
+        })
+    }
+
+    fn poll(&mut self) -> anyhow::Result<Vec<News>> {
+        let mut news = Vec::new();
+        while let Some(s) = self.statuses.try_recv()? {
+            let up = s.up != 0;
+            if up && s.rtt_us > 0 {
+                self.rtts_us.push(s.rtt_us as f64);
+            }
+            if up != self.up {
+                self.up = up;
+                if !up {
+                    self.downs += 1;
+                }
+                news.push(if up { News::Up(s) } else { News::Down(s) });
+            }
+            let refused = s.refused != 0;
+            if refused && !self.refused {
+                news.push(News::Refused(s));
+            }
+            self.refused = refused;
+            self.latest = Some(s);
+        }
+        Ok(news)
+    }
+
+    pub fn report(&self) -> BridgeReport {
+        let mut rtts = self.rtts_us.clone();
+        rtts.sort_by(f64::total_cmp);
+        let s = self.latest;
+        BridgeReport {
+            peer: s.map(|s| s.peer().to_string()).unwrap_or_default(),
+            up_at_end: self.up,
+            downs: self.downs,
+            round_trip_us: LatencySummary {
+                p50: percentile(&rtts, 0.5),
+                p99: percentile(&rtts, 0.99),
+                max: rtts.last().copied().unwrap_or(0.0),
+            },
+            pings: rtts.len() as u64,
+            clock_offset_ms: s.map_or(0.0, |s| s.offset_ns as f64 / 1e6),
+            samples_out: s.map_or(0, |s| s.sent),
+            samples_in: s.map_or(0, |s| s.received),
+            bytes_out: s.map_or(0, |s| s.bytes_out),
+            bytes_in: s.map_or(0, |s| s.bytes_in),
+            stale_dropped: s.map_or(0, |s| s.stale),
+            rejected: s.map_or(0, |s| s.rejected),
+        }
+    }
+}
+
+/// The name a lost link goes by in the console's list of what is down.
+fn down_name(bridge: &str) -> String {
+    format!("link `{bridge}`")
+}
+
+impl Console {
+    /// A lost link is a dead node for the policy behind it: the followers
+    /// hold, and only the operator resumes, once the link is back.
+    pub(super) fn poll_links(&mut self) -> anyhow::Result<()> {
+        for i in 0..self.links.len() {
+            let name = self.links[i].name.clone();
+            for n in self.links[i].poll()? {
+                match n {
+                    News::Up(s) => {
+                        let detail = format!(
+                            "to `{}`, round trip {:.2} ms, its clock {:+.3} s from ours",
+                            s.peer(),
+                            s.rtt_us as f64 / 1e3,
+                            s.offset_ns as f64 / 1e9
+                        );
+                        self.event(s.header.timestamp_ns, "link up", &name, &detail);
+                        if self.links_down.remove(&down_name(&name)) && self.mode == Mode::Hold {
+                            self.event(s.header.timestamp_ns, "waiting", "", "the operator resumes the policy (`p`)");
+                        }
+                    }
+                    News::Down(s) => {
+                        let detail = format!("`{}`: {}", s.peer(), s.why());
+                        self.event(s.header.timestamp_ns, "link down", &name, &detail);
+                        self.links_down.insert(down_name(&name));
+                        if self.mode == Mode::Policy && !self.serving {
+                            self.set_mode(Mode::Hold, &format!("link `{name}` lost: {}", s.why()))?;
+                        }
+                    }
+                    News::Refused(s) => {
+                        let msg = format!("bridge `{name}` was refused by its peer: {}", s.why());
+                        self.event(s.header.timestamp_ns, "link refused", &name, s.why());
+                        if !self.failures.contains(&msg) {
+                            self.failures.push(msg);
+                            self.shared.finish();
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}

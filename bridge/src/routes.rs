@@ -1,0 +1,394 @@
+//! One route per carried topic: off this host's bus onto Zenoh (export), or
+//! off Zenoh onto this host's bus (import).
+//!
+//! - Frames and imagined frames: newest only. The exporter reads the latest
+//!   sample, Zenoh drops instead of queueing under congestion, and the
+//!   importer keeps one sample.
+//! - Everything else: every message, in order, reliably (Zenoh blocks).
+//! - Imported arm commands and action chunks older than `max_age_ms`
+//!   (measured in this host's clock, after the offset) are dropped.
+//! - Nothing is imported that lacks the access key's signature.
+
+use foresight_runtime::bus::{Bus, BusError, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
+use foresight_runtime::msg::{
+    ActionChunk, ArmCommand, ArmState, ControlMode, Episode, FrameHeader, ImaginationScore, ImaginedHeader, Message,
+    SimStatus,
+};
+use foresight_runtime::setup::FrameCodec;
+use zenoh::handlers::{FifoChannelHandler, RingChannel, RingChannelHandler};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::Sample;
+use zenoh::Wait;
+
+use crate::auth::AccessKey;
+use crate::codec::{self, CodecError};
+use crate::link::LinkState;
+use crate::wire::{self, Body, Retime, WireError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RouteError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("`{topic}`: {source}")]
+    Codec { topic: String, source: CodecError },
+    #[error("`{topic}`: cannot {what} on Zenoh: {detail}")]
+    Zenoh { topic: String, what: &'static str, detail: String },
+}
+
+/// What the routes have moved, for the status and the report.
+#[derive(Debug, Default, Clone)]
+pub struct Counters {
+    pub sent: u64,
+    pub received: u64,
+    pub bytes_out: u64,
+    pub bytes_in: u64,
+    pub stale: u64,
+    pub rejected: u64,
+    /// Why the last sample was rejected.
+    pub last_rejection: Option<String>,
+}
+
+/// What one pump of the routes needs to know.
+pub struct Pump<'a> {
+    pub bus: &'a Bus,
+    pub key: &'a AccessKey,
+    pub link: &'a LinkState,
+    /// This host's test skew (added to every time it sends).
+    pub skew_ns: i64,
+    pub now_ns: u64,
+    pub max_age_ns: u64,
+    pub counters: &'a mut Counters,
+}
+
+pub trait Route {
+    fn topic(&self) -> &str;
+    fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError>;
+    /// The link came (back) up: state-like topics send their last value again.
+    fn link_up(&mut self, _p: &mut Pump) -> Result<(), RouteError> {
+        Ok(())
+    }
+}
+
+/// How a topic's samples travel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Carriage {
+    /// Newest only.
+    Latest,
+    /// Every one, in order; `max_age` drops the ones that arrive too late.
+    Every { max_age: bool, resend_on_up: bool },
+}
+
+fn zenoh_err<'t>(topic: &'t str, what: &'static str) -> impl Fn(zenoh::Error) -> RouteError + 't {
+    move |e| RouteError::Zenoh { topic: topic.to_string(), what, detail: e.to_string() }
+}
+
+fn publisher(
+    session: &zenoh::Session,
+    key: String,
+    carriage: Carriage,
+) -> Result<zenoh::pubsub::Publisher<'static>, RouteError> {
+    let (congestion, priority) = match carriage {
+        Carriage::Latest => (CongestionControl::Drop, Priority::DataHigh),
+        Carriage::Every { .. } => (CongestionControl::Block, Priority::InteractiveHigh),
+    };
+    let topic = key.clone();
+    session
+        .declare_publisher(key)
+        .congestion_control(congestion)
+        .priority(priority)
+        .express(true)
+        .wait()
+        .map_err(zenoh_err(&topic, "declare a publisher"))
+}
+
+fn put(
+    zpub: &zenoh::pubsub::Publisher<'static>,
+    topic: &str,
+    bytes: Vec<u8>,
+    c: &mut Counters,
+) -> Result<(), RouteError> {
+    c.sent += 1;
+    c.bytes_out += bytes.len() as u64;
+    zpub.put(bytes).wait().map_err(zenoh_err(topic, "put"))
+}
+
+/// A fixed-size message topic off the bus onto Zenoh.
+pub struct ExportMessages<T: Message + Retime> {
+    topic: String,
+    sub: Subscriber<T>,
+    zpub: zenoh::pubsub::Publisher<'static>,
+    resend_on_up: bool,
+    last: Option<Vec<u8>>,
+}
+
+impl<T: Message + Retime> Route for ExportMessages<T> {
+    fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError> {
+        while let Some(mut m) = self.sub.try_recv()? {
+            m.retime(-p.skew_ns);
+            let bytes = p.key.sign(wire::encode(Body::Message, &m, &[]));
+            if self.resend_on_up {
+                self.last = Some(bytes.clone());
+            }
+            put(&self.zpub, &self.topic, bytes, p.counters)?;
+        }
+        Ok(())
+    }
+
+    fn link_up(&mut self, p: &mut Pump) -> Result<(), RouteError> {
+        if let Some(b) = self.last.clone() {
+            put(&self.zpub, &self.topic, b, p.counters)?;
+        }
+        Ok(())
+    }
+}
+
+/// A slice topic (frames) off the bus onto Zenoh, newest only.
+pub struct ExportSlices<H: Message + Default + Retime> {
+    topic: String,
+    sub: SliceSubscriber<H>,
+    zpub: zenoh::pubsub::Publisher<'static>,
+    encode: Box<dyn Fn(&H, &[u8]) -> Result<Vec<u8>, CodecError>>,
+}
+
+impl<H: Message + Default + Retime> Route for ExportSlices<H> {
+    fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError> {
+        let Some(sample) = self.sub.latest()? else {
+            return Ok(());
+        };
+        let mut header = *sample.header();
+        header.retime(-p.skew_ns);
+        let bytes = (self.encode)(&header, sample.bytes())
+            .map_err(|source| RouteError::Codec { topic: self.topic.clone(), source })?;
+        drop(sample);
+        put(&self.zpub, &self.topic, p.key.sign(bytes), p.counters)
+    }
+}
+
+/// The signed, decodable bytes of an arriving sample, or `None` (counted).
+fn accept(sample: &Sample, p: &mut Pump) -> Option<Vec<u8>> {
+    let bytes = sample.payload().to_bytes();
+    p.counters.received += 1;
+    p.counters.bytes_in += bytes.len() as u64;
+    // The signature, not the ping, decides: a sample may land just before
+    // this side's first ping answer.
+    match p.key.verify(&bytes) {
+        Ok(b) => Some(b.to_vec()),
+        Err(e) => {
+            p.counters.rejected += 1;
+            p.counters.last_rejection = Some(e.to_string());
+            None
+        }
+    }
+}
+
+fn reject(p: &mut Pump, topic: &str, e: impl std::fmt::Display) {
+    p.counters.rejected += 1;
+    p.counters.last_rejection = Some(format!("`{topic}`: {e}"));
+}
+
+/// A fixed-size message topic off Zenoh onto the bus.
+pub struct ImportMessages<T: Message + Retime> {
+    topic: String,
+    zsub: zenoh::pubsub::Subscriber<FifoChannelHandler<Sample>>,
+    out: Publisher<T>,
+    max_age: bool,
+}
+
+impl<T: Message + Retime> Route for ImportMessages<T> {
+    fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError> {
+        while let Ok(Some(sample)) = self.zsub.try_recv() {
+            let Some(bytes) = accept(&sample, p) else { continue };
+            let mut m: T = match wire::decode_message(&bytes) {
+                Ok(m) => m,
+                Err(e) => {
+                    reject(p, &self.topic, e);
+                    continue;
+                }
+            };
+            // A command's age needs the clock offset: none is executed before it is measured.
+            if self.max_age && !p.link.up {
+                p.counters.stale += 1;
+                continue;
+            }
+            m.retime(p.link.offset_ns);
+            let age_ns = p.now_ns.saturating_sub(m.header().timestamp_ns);
+            if self.max_age && age_ns > p.max_age_ns {
+                tracing::debug!("`{}`: dropped a message {:.1} ms old", self.topic, age_ns as f64 / 1e6);
+                p.counters.stale += 1;
+                continue;
+            }
+            self.out.relay(m)?;
+        }
+        Ok(())
+    }
+}
+
+/// A slice topic off Zenoh onto the bus, newest only. The bus publisher is
+/// made on the first sample, at its size (the other host knows it).
+pub struct ImportSlices<H: Message + Default + Retime> {
+    topic: String,
+    zsub: zenoh::pubsub::Subscriber<RingChannelHandler<Sample>>,
+    out: Option<SlicePublisher<H>>,
+    decode: fn(&[u8]) -> Result<(H, Vec<u8>), CodecError>,
+}
+
+impl<H: Message + Default + Retime> Route for ImportSlices<H> {
+    fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError> {
+        let Ok(Some(sample)) = self.zsub.try_recv() else {
+            return Ok(());
+        };
+        let Some(bytes) = accept(&sample, p) else {
+            return Ok(());
+        };
+        let (mut header, payload) = match (self.decode)(&bytes) {
+            Ok(d) => d,
+            Err(e) => {
+                reject(p, &self.topic, e);
+                return Ok(());
+            }
+        };
+        header.retime(p.link.offset_ns);
+        if self.out.is_none() {
+            self.out = Some(p.bus.slice_publisher(&self.topic, payload.len())?);
+        }
+        let out = self.out.as_mut().expect("made above");
+        out.relay_with(header, payload.len(), |b| b.copy_from_slice(&payload))?;
+        Ok(())
+    }
+}
+
+fn decode_raw<H: Copy>(bytes: &[u8]) -> Result<(H, Vec<u8>), CodecError> {
+    let (body, header, payload) = wire::decode::<H>(bytes)?;
+    match body {
+        Body::Raw => Ok((header, payload.to_vec())),
+        other => Err(WireError::Unexpected(other, Body::Raw).into()),
+    }
+}
+
+/// How the routes are made: the session, the key prefix, the frame codec.
+pub struct RouteMaker<'a> {
+    pub bus: &'a Bus,
+    pub session: &'a zenoh::Session,
+    pub prefix: &'a str,
+    pub codec: FrameCodec,
+    pub jpeg_quality: u8,
+}
+
+/// What a topic carries, by its name.
+fn carriage(topic: &str) -> Carriage {
+    let parts: Vec<&str> = topic.split('/').collect();
+    match parts.as_slice() {
+        ["camera", _, "frame"] | ["policy", "imagination"] | ["policy", "imagination_real"] => Carriage::Latest,
+        ["arm", _, "command"] => Carriage::Every { max_age: true, resend_on_up: false },
+        ["control", "mode"] => Carriage::Every { max_age: false, resend_on_up: true },
+        _ => Carriage::Every { max_age: false, resend_on_up: false },
+    }
+}
+
+impl RouteMaker<'_> {
+    fn key(&self, topic: &str) -> String {
+        format!("{}/{topic}", self.prefix)
+    }
+
+    fn export_messages<T: Message + Retime>(&self, topic: &str) -> Result<Box<dyn Route>, RouteError> {
+        let c = carriage(topic);
+        Ok(Box::new(ExportMessages::<T> {
+            topic: topic.to_string(),
+            sub: self.bus.subscriber(topic)?,
+            zpub: publisher(self.session, self.key(topic), c)?,
+            resend_on_up: matches!(c, Carriage::Every { resend_on_up: true, .. }),
+            last: None,
+        }))
+    }
+
+    fn import_messages<T: Message + Retime>(&self, topic: &str) -> Result<Box<dyn Route>, RouteError> {
+        let zsub = self.session.declare_subscriber(self.key(topic)).wait().map_err(zenoh_err(topic, "subscribe"))?;
+        Ok(Box::new(ImportMessages::<T> {
+            topic: topic.to_string(),
+            zsub,
+            out: self.bus.publisher(topic)?,
+            max_age: matches!(carriage(topic), Carriage::Every { max_age: true, .. }),
+        }))
+    }
+
+    fn import_slices<H: Message + Default + Retime>(
+        &self,
+        topic: &str,
+        decode: fn(&[u8]) -> Result<(H, Vec<u8>), CodecError>,
+    ) -> Result<Box<dyn Route>, RouteError> {
+        let zsub = self
+            .session
+            .declare_subscriber(self.key(topic))
+            .with(RingChannel::new(1))
+            .wait()
+            .map_err(zenoh_err(topic, "subscribe"))?;
+        Ok(Box::new(ImportSlices::<H> { topic: topic.to_string(), zsub, out: None, decode }))
+    }
+
+    /// The route that sends `topic` to the peer.
+    pub fn export(&self, topic: &str) -> Result<Box<dyn Route>, RouteError> {
+        let parts: Vec<&str> = topic.split('/').collect();
+        match parts.as_slice() {
+            ["camera", _, "frame"] => {
+                let (codec, quality) = (self.codec, self.jpeg_quality);
+                Ok(Box::new(ExportSlices::<FrameHeader> {
+                    topic: topic.to_string(),
+                    sub: self.bus.slice_subscriber(topic)?,
+                    zpub: publisher(self.session, self.key(topic), Carriage::Latest)?,
+                    encode: Box::new(move |h, b| codec::encode_frame(h, b, codec, quality)),
+                }))
+            }
+            ["policy", "imagination"] | ["policy", "imagination_real"] => {
+                Ok(Box::new(ExportSlices::<ImaginedHeader> {
+                    topic: topic.to_string(),
+                    sub: self.bus.slice_subscriber(topic)?,
+                    zpub: publisher(self.session, self.key(topic), Carriage::Latest)?,
+                    encode: Box::new(|h, b| Ok(wire::encode(Body::Raw, h, b))),
+                }))
+            }
+            ["arm", _, "state"] => self.export_messages::<ArmState>(topic),
+            ["arm", _, "command"] => self.export_messages::<ArmCommand>(topic),
+            ["policy", "chunk"] => self.export_messages::<ActionChunk>(topic),
+            ["policy", "imagination_score"] => self.export_messages::<ImaginationScore>(topic),
+            ["control", "mode"] => self.export_messages::<ControlMode>(topic),
+            ["sim", "status"] => self.export_messages::<SimStatus>(topic),
+            ["sim", "episode"] => self.export_messages::<Episode>(topic),
+            _ => unreachable!("the setup check allows only bridgeable topics, not `{topic}`"),
+        }
+    }
+
+    /// The route that takes `topic` from the peer.
+    pub fn import(&self, topic: &str) -> Result<Box<dyn Route>, RouteError> {
+        let parts: Vec<&str> = topic.split('/').collect();
+        match parts.as_slice() {
+            ["camera", _, "frame"] => self.import_slices::<FrameHeader>(topic, codec::decode_frame),
+            ["policy", "imagination"] | ["policy", "imagination_real"] => {
+                self.import_slices::<ImaginedHeader>(topic, decode_raw::<ImaginedHeader>)
+            }
+            ["arm", _, "state"] => self.import_messages::<ArmState>(topic),
+            ["arm", _, "command"] => self.import_messages::<ArmCommand>(topic),
+            ["policy", "chunk"] => self.import_messages::<ActionChunk>(topic),
+            ["policy", "imagination_score"] => self.import_messages::<ImaginationScore>(topic),
+            ["control", "mode"] => self.import_messages::<ControlMode>(topic),
+            ["sim", "status"] => self.import_messages::<SimStatus>(topic),
+            ["sim", "episode"] => self.import_messages::<Episode>(topic),
+            _ => unreachable!("the setup check allows only bridgeable topics, not `{topic}`"),
+        }
+    }
+}
