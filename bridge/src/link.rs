@@ -123,7 +123,7 @@ fn answer(q: &Query, key: &AccessKey, me: &str, skew_ns: i64) {
         Ok(_) => q.reply_err("a malformed ping").wait(),
         Err(e) => {
             tracing::warn!("refused a ping: {e}");
-            q.reply_err(format!("refused: {}", refusal_seen_by_peer(&e))).wait()
+            q.reply_err(refusal_seen_by_peer(&e)).wait()
         }
     };
     if let Err(e) = reply {
@@ -136,7 +136,7 @@ fn refusal_seen_by_peer(e: &AuthError) -> &'static str {
     match e {
         AuthError::WrongKey => "the peer holds a different access key",
         AuthError::Unsigned => "the peer requires an access key and this bridge has none",
-        AuthError::UnexpectedSignature => "this bridge uses an access key and the peer has none",
+        AuthError::UnexpectedSignature => "the peer has no access key and this bridge uses one",
     }
 }
 

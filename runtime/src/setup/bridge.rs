@@ -86,7 +86,7 @@ pub struct BridgeSpec {
     pub link_timeout_ms: f64,
     #[serde(default)]
     pub restart: Restart,
-    #[serde(default)]
+    #[serde(default = "super::default_max_restarts")]
     pub max_restarts: u32,
     #[serde(default = "super::default_restart_window_s")]
     pub restart_window_s: f64,

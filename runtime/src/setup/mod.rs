@@ -17,8 +17,8 @@ mod spec;
 
 pub use bridge::*;
 pub use buses::*;
-use spec::default_restart_window_s;
 pub use spec::*;
+use spec::{default_max_restarts, default_restart_window_s};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -18,7 +18,7 @@ pub enum Restart {
     Never,
 }
 
-fn default_max_restarts() -> u32 {
+pub(super) fn default_max_restarts() -> u32 {
     3
 }
 
