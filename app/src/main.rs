@@ -103,6 +103,16 @@ enum BenchCommand {
         #[arg(long, default_value_t = 30.0)]
         seconds: f64,
     },
+    /// Crossing to another host over Zenoh (localhost TCP): 480×640 frames raw
+    /// and JPEG, action chunks, observation → chunk round trips, and what
+    /// their bytes take on a LAN and on Wi-Fi.
+    Bridge {
+        #[arg(long)]
+        json: bool,
+        /// Seconds per stream.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
     /// Publish→receive latency of camera-sized slices: iceoryx2 vs a Unix socket.
     Bus {
         #[arg(long)]
@@ -224,7 +234,8 @@ enum BenchCommand {
 
 fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_env("FORESIGHT_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        // Zenoh's own info lines (its id, every address it listens on) drown the bridge's.
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -284,6 +295,7 @@ fn main() -> ExitCode {
                 }
                 bench::bus::run(&opts).map(|()| ExitCode::SUCCESS)
             }
+            BenchCommand::Bridge { json, seconds } => bench::bridge::run(json, seconds).map(|()| ExitCode::SUCCESS),
             BenchCommand::Camera { json, runs, seconds } => {
                 bench::camera::run(json, runs, seconds).map(|()| ExitCode::SUCCESS)
             }

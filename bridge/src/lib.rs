@@ -12,3 +12,6 @@ pub mod link;
 pub mod routes;
 pub mod session;
 pub mod wire;
+
+/// The Zenoh this crate is built on, for tools that measure it.
+pub use zenoh;

@@ -33,6 +33,8 @@ pub fn config(setup: &Setup, spec: &BridgeSpec) -> Result<zenoh::Config, Session
     let mut settings: Vec<(&'static str, String)> = vec![
         ("mode", json_string(if spec.mode == BridgeMode::Client { "client" } else { "peer" })),
         ("scouting/multicast/enabled", "false".into()),
+        // Open returns at once: the peer is named, there is nothing to scout.
+        ("open/return_conditions/connect_scouted", "false".into()),
         ("listen/endpoints", json_list(&spec.listen)),
         ("connect/endpoints", json_list(&spec.connect)),
     ];

@@ -1,6 +1,7 @@
 //! `foresight bench …`: measurements of this machine that the project's
 //! targets are stated against.
 
+pub mod bridge;
 pub mod bus;
 pub mod camera;
 pub mod control;

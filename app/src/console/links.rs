@@ -131,7 +131,27 @@ impl Console {
                     }
                 }
             }
+            self.show_remote_policy(i);
         }
         Ok(())
+    }
+
+    /// The remote policy as a row of the window's node table, like a local node.
+    fn show_remote_policy(&self, i: usize) {
+        let l = &self.links[i];
+        let behind = self.setup.policy.as_ref().and_then(|p| p.remote.as_deref()) == Some(l.name.as_str());
+        let Some(s) = l.latest.filter(|_| behind) else { return };
+        let detail = match l.up {
+            true => format!("at `{}`, round trip {:.1} ms", s.peer(), s.rtt_us as f64 / 1e3),
+            false => s.why().to_string(),
+        };
+        self.shared.set_node(foresight_ui::NodeStatus {
+            name: "policy".into(),
+            kind: format!("remote, via {}", l.name),
+            running: l.up,
+            restarts: l.downs,
+            exit: Some(detail.clone()),
+            last_lines: if l.up { Vec::new() } else { vec![detail] },
+        });
     }
 }
