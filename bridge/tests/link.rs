@@ -74,3 +74,87 @@ fn a_peer_with_another_key_is_refused_by_reason() {
     let s = wait_for(&no_key, |s| s.refused.is_some());
     assert!(s.refused.as_deref().unwrap().contains("requires an access key"), "{s:?}");
 }
+
+/// A CA and a certificate for `localhost` signed by it, made with openssl.
+fn certificates(dir: &std::path::Path, ca: &str) {
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .expect("openssl (Debian: openssl)");
+        assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    run(&[
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        &format!("{ca}.key"),
+        "-out",
+        &format!("{ca}.pem"),
+        "-days",
+        "1",
+        "-subj",
+        &format!("/CN={ca}"),
+    ]);
+    std::fs::write(dir.join("san.ext"), "subjectAltName=DNS:localhost\n").unwrap();
+    run(&["req", "-newkey", "rsa:2048", "-nodes", "-keyout", "host.key", "-out", "host.csr", "-subj", "/CN=localhost"]);
+    run(&[
+        "x509",
+        "-req",
+        "-in",
+        "host.csr",
+        "-CA",
+        &format!("{ca}.pem"),
+        "-CAkey",
+        &format!("{ca}.key"),
+        "-CAcreateserial",
+        "-out",
+        "host.pem",
+        "-days",
+        "1",
+        "-extfile",
+        "san.ext",
+    ]);
+}
+
+fn tls_setup(dir: &std::path::Path, name: &str, endpoint: &str, listen: bool) -> foresight_runtime::setup::Setup {
+    let side = if listen { "listen" } else { "connect" };
+    let text = format!(
+        "name = \"{name}\"\n[[bridge]]\nname = \"b\"\n{side} = [\"{endpoint}\"]\nexport = [\"control/mode\"]\n\
+         tls = {{ root_ca = \"ca.pem\", cert = \"host.pem\", key = \"host.key\" }}\n"
+    );
+    foresight_runtime::setup::Setup::parse(&text, &dir.join(format!("{name}.toml"))).unwrap()
+}
+
+#[test]
+fn a_mutual_tls_link_comes_up_and_a_stranger_cannot_join() {
+    let base = std::env::temp_dir().join(format!("foresight-tls-{}", std::process::id()));
+    let (ours, theirs) = (base.join("ours"), base.join("theirs"));
+    for (d, ca) in [(&ours, "ca"), (&theirs, "ca")] {
+        std::fs::create_dir_all(d).unwrap();
+        certificates(d, ca);
+    }
+    let endpoint = format!("tls/localhost:{}", free_port());
+    let host = tls_setup(&ours, "host", &endpoint, true);
+    let ws = tls_setup(&ours, "ws", &endpoint, false);
+    let a = foresight_bridge::session::open(&host, &host.bridge[0]).unwrap();
+    let b = foresight_bridge::session::open(&ws, &ws.bridge[0]).unwrap();
+    let key = || AccessKey::new(Some("k"));
+    let timeout = Duration::from_millis(500);
+    let _l = Link::start(&a, "foresight/tls", "host", key(), timeout, 0).unwrap();
+    let seen = wait_for(&Link::start(&b, "foresight/tls", "ws", key(), timeout, 0).unwrap(), |s| s.up);
+    assert_eq!(seen.peer, "host");
+    // Same names, another CA: the TLS handshake fails, so no ping is ever answered.
+    let stranger = tls_setup(&theirs, "ws2", &endpoint, false);
+    let c = foresight_bridge::session::open(&stranger, &stranger.bridge[0]).unwrap();
+    let outsider = Link::start(&c, "foresight/tls", "ws2", key(), timeout, 0).unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let s = outsider.state();
+    assert!(!s.up && s.peer.is_empty(), "{s:?}");
+    drop((a, b, c));
+    let _ = std::fs::remove_dir_all(&base);
+}
