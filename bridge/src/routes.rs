@@ -146,12 +146,17 @@ impl<T: Message + Retime> Route for ExportMessages<T> {
     }
 }
 
+/// A slice's header and bytes into one sample.
+type Encode<H> = Box<dyn Fn(&H, &[u8]) -> Result<Vec<u8>, CodecError>>;
+/// One sample back into a slice's header and bytes.
+type Decode<H> = fn(&[u8]) -> Result<(H, Vec<u8>), CodecError>;
+
 /// A slice topic (frames) off the bus onto Zenoh, newest only.
 pub struct ExportSlices<H: Message + Default + Retime> {
     topic: String,
     sub: SliceSubscriber<H>,
     zpub: zenoh::pubsub::Publisher<'static>,
-    encode: Box<dyn Fn(&H, &[u8]) -> Result<Vec<u8>, CodecError>>,
+    encode: Encode<H>,
 }
 
 impl<H: Message + Default + Retime> Route for ExportSlices<H> {
@@ -241,7 +246,7 @@ pub struct ImportSlices<H: Message + Default + Retime> {
     topic: String,
     zsub: zenoh::pubsub::Subscriber<RingChannelHandler<Sample>>,
     out: Option<SlicePublisher<H>>,
-    decode: fn(&[u8]) -> Result<(H, Vec<u8>), CodecError>,
+    decode: Decode<H>,
 }
 
 impl<H: Message + Default + Retime> Route for ImportSlices<H> {
@@ -330,7 +335,7 @@ impl RouteMaker<'_> {
     fn import_slices<H: Message + Default + Retime>(
         &self,
         topic: &str,
-        decode: fn(&[u8]) -> Result<(H, Vec<u8>), CodecError>,
+        decode: Decode<H>,
     ) -> Result<Box<dyn Route>, RouteError> {
         let zsub = self
             .session

@@ -179,7 +179,7 @@ fn chunks(a: &zenoh::Session, b: &zenoh::Session, n: usize, key: &AccessKey) -> 
         .declare_subscriber(topic)
         .callback(move |s| {
             let bytes = s.payload().to_bytes();
-            if let Ok(c) = k.verify(&bytes).map_err(|e| e.to_string()).and_then(|b| decode_chunk(b)) {
+            if let Ok(c) = k.verify(&bytes).map_err(|e| e.to_string()).and_then(decode_chunk) {
                 sink.lock().unwrap().push((c.header.timestamp_ns, now_ns()));
             }
         })
@@ -236,7 +236,7 @@ fn observation_to_chunk(a: &zenoh::Session, b: &zenoh::Session, n: usize, key: &
         .declare_subscriber(back)
         .callback(move |s| {
             let bytes = s.payload().to_bytes();
-            if let Ok(c) = k.verify(&bytes).map_err(|e| e.to_string()).and_then(|b| decode_chunk(b)) {
+            if let Ok(c) = k.verify(&bytes).map_err(|e| e.to_string()).and_then(decode_chunk) {
                 sink.lock().unwrap().push((c.header.timestamp_ns, now_ns()));
             }
         })

@@ -177,7 +177,8 @@ impl Console {
         let mut followers = Vec::new();
         for f in setup.followers() {
             // A calibrated CAN arm reports in calibrated units, within its calibrated limits.
-            let limits = match setup.arm(&f.name).filter(|a| a.can.is_some()) {
+            // (Its calibration files live on the world's host, not on one serving it.)
+            let limits = match setup.arm(&f.name).filter(|a| a.can.is_some() && !serving) {
                 Some(a) => {
                     crate::nodes::can::calibration(&setup, crate::nodes::can::arm_id(a), &a.lower, &a.upper)?.limits()
                 }
