@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use foresight_runtime::clock::now_ns;
-use zenoh::query::Query;
+use zenoh::query::{ConsolidationMode, Query, QueryTarget};
 use zenoh::sample::Locality;
 use zenoh::Wait;
 
@@ -151,6 +151,9 @@ fn ping_loop(session: &zenoh::Session, key_expr: &str, key: &AccessKey, timeout:
             .get(key_expr)
             .payload(key.sign(t0.to_le_bytes().to_vec()))
             .allowed_destination(Locality::Remote)
+            // Every answerer, each answer: a second peer for one world must be seen.
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
             .timeout(timeout)
             .wait();
         let mut answered = None;
@@ -163,6 +166,12 @@ fn ping_loop(session: &zenoh::Session, key_expr: &str, key: &AccessKey, timeout:
                         Ok(b) if b.len() >= 16 && b[..8] == t0.to_le_bytes() => {
                             let t1 = u64::from_le_bytes(b[8..16].try_into().expect("8 bytes"));
                             let peer = String::from_utf8_lossy(&b[16..]).into_owned();
+                            if let Some((_, other)) = answered.as_ref().filter(|(_, p)| *p != peer) {
+                                // Two policies for one world would both drive its arms.
+                                refused = Some(format!(
+                                    "two bridges answer under {key_expr}: `{other}` and `{peer}`; one world takes one peer"
+                                ));
+                            }
                             answered = Some((Exchange::new(t0, t1, t3), peer));
                         }
                         Ok(_) => refused = Some("the peer answers pings in another format".to_string()),
@@ -174,7 +183,7 @@ fn ping_loop(session: &zenoh::Session, key_expr: &str, key: &AccessKey, timeout:
         }
         {
             let mut s = shared.lock().expect("link state");
-            match answered {
+            match answered.filter(|_| refused.is_none()) {
                 Some((exchange, peer)) => {
                     s.offset.add(exchange);
                     s.last_answer = Some(Instant::now());

@@ -158,3 +158,44 @@ fn a_mutual_tls_link_comes_up_and_a_stranger_cannot_join() {
     drop((a, b, c));
     let _ = std::fs::remove_dir_all(&base);
 }
+
+fn client(connect: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{connect}\"]")).unwrap();
+    zenoh::open(c).wait().unwrap()
+}
+
+#[test]
+fn one_mesh_serves_several_workstations_each_under_its_own_prefix() {
+    // Everyone meets at one listening peer; the key prefixes keep the pairs apart.
+    let port = free_port();
+    let hub = session(Some(port), None);
+    let (other, ws_b) = (session(None, Some(port)), client(port));
+    let key = || AccessKey::new(Some("k"));
+    let t = Duration::from_millis(500);
+    let _host_a = Link::start(&hub, "foresight/ws-a", "host-for-a", key(), t, 0).unwrap();
+    let _host_b = Link::start(&other, "foresight/ws-b", "host-for-b", key(), t, 0).unwrap();
+    let ws_a = Link::start(&other, "foresight/ws-a", "ws-a", key(), t, 0).unwrap();
+    let ws_b = Link::start(&ws_b, "foresight/ws-b", "ws-b", key(), t, 0).unwrap();
+    assert_eq!(wait_for(&ws_a, |s| s.up).peer, "host-for-a");
+    assert_eq!(wait_for(&ws_b, |s| s.up).peer, "host-for-b");
+    // Some seconds on, each still hears only its own host.
+    std::thread::sleep(Duration::from_secs(1));
+    assert_eq!(ws_a.state().peer, "host-for-a");
+    assert_eq!(ws_b.state().peer, "host-for-b");
+}
+
+#[test]
+fn two_peers_answering_for_one_world_are_refused() {
+    let port = free_port();
+    let (a, b, c) = (session(Some(port), None), session(None, Some(port)), session(None, Some(port)));
+    let key = || AccessKey::new(None);
+    let t = Duration::from_millis(400);
+    let _one = Link::start(&a, "foresight/w", "host-1", key(), t, 0).unwrap();
+    let _two = Link::start(&b, "foresight/w", "host-2", key(), t, 0).unwrap();
+    let ws = Link::start(&c, "foresight/w", "ws", key(), t, 0).unwrap();
+    let s = wait_for(&ws, |s| s.refused.as_deref().is_some_and(|r| r.contains("two bridges answer")));
+    assert!(!s.up, "{s:?}");
+}
