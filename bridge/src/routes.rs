@@ -44,6 +44,8 @@ pub struct Counters {
     pub bytes_in: u64,
     pub stale: u64,
     pub rejected: u64,
+    /// When the last arm command was published here (this host's clock), ns.
+    pub last_command_ns: Option<u64>,
     /// Why the last sample was rejected.
     pub last_rejection: Option<String>,
 }
@@ -235,6 +237,9 @@ impl<T: Message + Retime> Route for ImportMessages<T> {
                 continue;
             }
             self.out.relay(m)?;
+            if self.max_age {
+                p.counters.last_command_ns = Some(p.now_ns);
+            }
         }
         Ok(())
     }

@@ -16,7 +16,8 @@ pub struct BridgeStatus {
     pub refused: u32,
     /// Latest ping round trip, µs (0 before the first).
     pub rtt_us: u32,
-    pub _pad: u32,
+    /// Since the last arm command arrived over the link, ms (`u32::MAX`: none yet).
+    pub quiet_ms: u32,
     /// The peer's clock minus ours, ns.
     pub offset_ns: i64,
     /// Samples and bytes put on the link and taken off it.
@@ -50,7 +51,7 @@ impl BridgeStatus {
             up: up as u32,
             refused: 0,
             rtt_us: 0,
-            _pad: 0,
+            quiet_ms: u32::MAX,
             offset_ns: 0,
             sent: 0,
             received: 0,

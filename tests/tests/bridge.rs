@@ -170,3 +170,48 @@ fn a_wrong_access_key_is_refused_with_a_clear_line() {
     // The wrong key drove nothing: the host's policy never ran a chunk on the followers.
     assert!(!log.contains("episode succeeded"));
 }
+
+#[test]
+fn a_remote_policy_that_hangs_is_held_with_the_reason() {
+    let _serial = serial();
+    let s = split("bridge-hang", |t| t);
+    let control = s.ws.file("control.txt");
+    std::fs::write(&control, "11 policy\n").unwrap();
+    let host = s.host.spawn(&["--duration", "120"]);
+    let ws_report = s.ws.file("report.json");
+    let started = Instant::now();
+    let ws = s.ws.spawn(&[
+        "--episodes",
+        "1",
+        "--control",
+        control.to_str().unwrap(),
+        "--report",
+        ws_report.to_str().unwrap(),
+    ]);
+    std::thread::sleep(Duration::from_secs(5));
+    let policy = s.host.node_pid("policy").expect("the host's policy runs");
+    // SAFETY: plain kill(2): the policy stops answering, its process and the link stay.
+    unsafe { libc::kill(policy, libc::SIGSTOP) };
+    let stopped_s = started.elapsed().as_secs_f64();
+    std::thread::sleep(Duration::from_secs(4));
+    // SAFETY: as above.
+    unsafe { libc::kill(policy, libc::SIGCONT) };
+    let out = wait_output(ws, Duration::from_secs(150));
+    stop(&host);
+    let host_out = wait_output(host, Duration::from_secs(30));
+    assert!(out.status.success(), "{}\nhost:\n{}", stderr(&out), stderr(&host_out));
+    let r = read_json(&ws_report);
+    let ev = events(&r);
+    let quiet = ev.iter().find(|(_, w, _)| w == "remote policy quiet").unwrap_or_else(|| panic!("{ev:?}"));
+    let hold = ev.iter().find(|(t, w, _)| w == "mode hold" && *t >= quiet.0).unwrap_or_else(|| panic!("{ev:?}"));
+    assert!(
+        hold.2.contains("the remote policy sent no command") && hold.2.contains("link `to-policy-host` up"),
+        "{hold:?}"
+    );
+    // Quiet for the timeout (2 s), seen at the next status (0.1 s).
+    assert!(quiet.0 > stopped_s + 1.9 && quiet.0 < stopped_s + 3.0, "{quiet:?}, stopped at {stopped_s:.1} s");
+    assert!(!ev.iter().any(|(_, w, _)| w == "link down"), "the link itself stayed up: {ev:?}");
+    let resumed = ev.iter().find(|(t, w, _)| w == "mode policy" && *t > hold.0).unwrap_or_else(|| panic!("{ev:?}"));
+    assert!(resumed.0 >= 10.9, "only the operator resumes: {resumed:?}");
+    assert_eq!(r["task"]["episodes"], 1);
+}

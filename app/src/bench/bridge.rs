@@ -174,17 +174,7 @@ fn frames(a: &zenoh::Session, b: &zenoh::Session, codec: FrameCodec, seconds: f6
 fn chunks(a: &zenoh::Session, b: &zenoh::Session, n: usize, key: &AccessKey) -> Result<Stream> {
     let topic = "bench/chunk";
     let arrivals: Arrivals = Arc::default();
-    let (sink, k) = (arrivals.clone(), key.clone());
-    let _sub = b
-        .declare_subscriber(topic)
-        .callback(move |s| {
-            let bytes = s.payload().to_bytes();
-            if let Ok(c) = k.verify(&bytes).map_err(|e| e.to_string()).and_then(decode_chunk) {
-                sink.lock().unwrap().push((c.header.timestamp_ns, now_ns()));
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let _sub = chunk_arrivals(b, topic, &arrivals, key)?;
     let zpub = a.declare_publisher(topic).express(true).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
     std::thread::sleep(Duration::from_millis(300));
     let rate = 50.0;
@@ -205,6 +195,25 @@ fn chunks(a: &zenoh::Session, b: &zenoh::Session, n: usize, key: &AccessKey) -> 
 
 fn decode_chunk(b: &[u8]) -> Result<ActionChunk, String> {
     wire::decode_message::<ActionChunk>(b).map_err(|e| e.to_string())
+}
+
+/// Records (the chunk's timestamp, its arrival) for every signed chunk on `topic`.
+fn chunk_arrivals(
+    on: &zenoh::Session,
+    topic: &'static str,
+    arrivals: &Arrivals,
+    key: &AccessKey,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    let (sink, k) = (arrivals.clone(), key.clone());
+    on.declare_subscriber(topic)
+        .callback(move |s| {
+            let bytes = s.payload().to_bytes();
+            if let Ok(c) = k.verify(&bytes).map_err(|e| e.to_string()).and_then(decode_chunk) {
+                sink.lock().unwrap().push((c.header.timestamp_ns, now_ns()));
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 fn latencies(arrivals: &Arrivals) -> Vec<f64> {
@@ -231,17 +240,7 @@ fn observation_to_chunk(a: &zenoh::Session, b: &zenoh::Session, n: usize, key: &
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (sink, k) = (arrivals.clone(), key.clone());
-    let _near = a
-        .declare_subscriber(back)
-        .callback(move |s| {
-            let bytes = s.payload().to_bytes();
-            if let Ok(c) = k.verify(&bytes).map_err(|e| e.to_string()).and_then(decode_chunk) {
-                sink.lock().unwrap().push((c.header.timestamp_ns, now_ns()));
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let _near = chunk_arrivals(a, back, &arrivals, key)?;
     let zpub = a.declare_publisher(there).express(true).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
     std::thread::sleep(Duration::from_millis(300));
     let rate = 10.0;

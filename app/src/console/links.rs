@@ -17,6 +17,9 @@ pub struct LinkWatch {
     downs: u32,
     latest: Option<BridgeStatus>,
     rtts_us: Vec<f64>,
+    /// A command arrived since policy mode began: from now on, silence means a hung policy.
+    heard: bool,
+    quiet_timeout_ms: f64,
 }
 
 /// What changed on a link since the last poll.
@@ -24,12 +27,16 @@ enum News {
     Up(BridgeStatus),
     Down(BridgeStatus),
     Refused(BridgeStatus),
+    /// Policy mode, link up, and no command for `quiet_timeout_ms`.
+    Quiet(BridgeStatus),
 }
 
 impl LinkWatch {
-    pub fn new(bus: &Bus, name: &str) -> anyhow::Result<Self> {
+    pub fn new(bus: &Bus, name: &str, quiet_timeout_ms: f64) -> anyhow::Result<Self> {
         Ok(LinkWatch {
             name: name.to_string(),
+            heard: false,
+            quiet_timeout_ms,
             statuses: bus.subscriber(&topic::bridge_status(name))?,
             up: false,
             refused: false,
@@ -39,9 +46,15 @@ impl LinkWatch {
         })
     }
 
-    fn poll(&mut self) -> anyhow::Result<Vec<News>> {
+    fn poll(&mut self, policy_mode: bool) -> anyhow::Result<Vec<News>> {
         let mut news = Vec::new();
         while let Some(s) = self.statuses.try_recv()? {
+            // Status comes ten times a second: a command within two periods is "just now".
+            self.heard = policy_mode && (self.heard || s.quiet_ms < 200);
+            if self.heard && s.up != 0 && f64::from(s.quiet_ms) > self.quiet_timeout_ms {
+                self.heard = false;
+                news.push(News::Quiet(s));
+            }
             let up = s.up != 0;
             if up && s.rtt_us > 0 {
                 self.rtts_us.push(s.rtt_us as f64);
@@ -99,7 +112,8 @@ impl Console {
     pub(super) fn poll_links(&mut self) -> anyhow::Result<()> {
         for i in 0..self.links.len() {
             let name = self.links[i].name.clone();
-            for n in self.links[i].poll()? {
+            let policy_mode = self.mode == Mode::Policy;
+            for n in self.links[i].poll(policy_mode)? {
                 match n {
                     News::Up(s) => {
                         let detail = format!(
@@ -119,6 +133,13 @@ impl Console {
                         self.links_down.insert(down_name(&name));
                         if self.mode == Mode::Policy && !self.serving {
                             self.set_mode(Mode::Hold, &format!("link `{name}` lost: {}", s.why()))?;
+                        }
+                    }
+                    News::Quiet(s) => {
+                        let why = format!("the remote policy sent no command for {:.1} s", f64::from(s.quiet_ms) / 1e3);
+                        self.event(s.header.timestamp_ns, "remote policy quiet", &name, &why);
+                        if self.mode == Mode::Policy && !self.serving {
+                            self.set_mode(Mode::Hold, &format!("{why} (link `{name}` up)"))?;
                         }
                     }
                     News::Refused(s) => {

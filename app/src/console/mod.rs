@@ -257,8 +257,11 @@ impl Console {
             Some(_) => Some(PolicyWatch::new(&bus, &setup)?),
             None => None,
         };
-        let links =
-            setup.bridge.iter().map(|b| links::LinkWatch::new(&bus, b.name.get_ref())).collect::<Result<_, _>>()?;
+        let links = setup
+            .bridge
+            .iter()
+            .map(|b| links::LinkWatch::new(&bus, b.name.get_ref(), b.quiet_timeout_ms))
+            .collect::<Result<_, _>>()?;
         let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
         let wake = bus.wake_listener()?;
         let control = std::mem::replace(&mut opts.control, Control::None);

@@ -142,5 +142,7 @@ fn status(state: &LinkState, c: &Counters, spec: &BridgeSpec) -> BridgeStatus {
     s.bytes_in = c.bytes_in;
     s.stale = c.stale;
     s.rejected = c.rejected;
+    s.quiet_ms =
+        c.last_command_ns.map_or(u32::MAX, |t| (now_ns().saturating_sub(t) / 1_000_000).min(u32::MAX as u64) as u32);
     s
 }

@@ -84,6 +84,10 @@ pub struct BridgeSpec {
     /// No answer from the peer for this long: the link is down, ms.
     #[serde(default = "default_link_timeout_ms")]
     pub link_timeout_ms: f64,
+    /// In policy mode, with the link up, no arm command from the peer for
+    /// this long: the remote policy is taken for hung and the followers hold, ms.
+    #[serde(default = "default_quiet_timeout_ms")]
+    pub quiet_timeout_ms: f64,
     #[serde(default)]
     pub restart: Restart,
     #[serde(default = "super::default_max_restarts")]
@@ -102,6 +106,10 @@ fn default_max_age_ms() -> f64 {
 
 fn default_link_timeout_ms() -> f64 {
     500.0
+}
+
+fn default_quiet_timeout_ms() -> f64 {
+    2000.0
 }
 
 /// Every topic a bridge may carry, as patterns over the setup's names.
@@ -241,13 +249,14 @@ impl Setup {
                     format!("bridge `{name}`: jpeg_quality = {} must be in 1–100", b.jpeg_quality),
                 ));
             }
-            if !(b.max_age_ms > 0.0 && b.link_timeout_ms >= 50.0) {
+            if !(b.max_age_ms > 0.0 && b.link_timeout_ms >= 50.0 && b.quiet_timeout_ms >= b.link_timeout_ms) {
                 return Err(self.error_at(
                     text,
                     &b.name,
                     format!(
-                        "bridge `{name}`: max_age_ms = {} must be > 0 and link_timeout_ms = {} at least 50",
-                        b.max_age_ms, b.link_timeout_ms
+                        "bridge `{name}`: max_age_ms = {} must be > 0, link_timeout_ms = {} at least 50 \
+                         and quiet_timeout_ms = {} at least link_timeout_ms",
+                        b.max_age_ms, b.link_timeout_ms, b.quiet_timeout_ms
                     ),
                 ));
             }
