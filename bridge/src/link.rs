@@ -28,6 +28,8 @@ pub struct LinkState {
     pub rtt_ns: Option<u64>,
     /// Why the peer is refused (another access key), if it is.
     pub refused: Option<String>,
+    /// The peer said goodbye (its run stopped), and why.
+    pub closed: Option<String>,
     /// Round trips seen, µs (for the report).
     pub rtts_us: Vec<f64>,
 }
@@ -36,6 +38,8 @@ struct Shared {
     state: LinkState,
     offset: ClockOffset,
     last_answer: Option<Instant>,
+    /// The peer that said goodbye, and when: its answers still in flight do not count.
+    bye: Option<(String, Instant)>,
     stop: bool,
 }
 
@@ -44,12 +48,21 @@ pub struct Link {
     shared: Arc<Mutex<Shared>>,
     thread: Option<std::thread::JoinHandle<()>>,
     _queryable: zenoh::query::Queryable<()>,
+    _goodbyes: zenoh::pubsub::Subscriber<()>,
+    session: zenoh::Session,
+    bye_key: String,
+    key: AccessKey,
+    name: String,
     /// Added to this host's clock in what it sends (tests stand in a second host with it).
     pub skew_ns: i64,
 }
 
 fn ping_key(prefix: &str) -> String {
     format!("{prefix}/@bridge/ping")
+}
+
+fn bye_key(prefix: &str) -> String {
+    format!("{prefix}/@bridge/bye")
 }
 
 /// A clock reading with the test skew added.
@@ -70,6 +83,7 @@ impl Link {
             state: LinkState::default(),
             offset: ClockOffset::default(),
             last_answer: None,
+            bye: None,
             stop: false,
         }));
         let answer_key = key.clone();
@@ -79,12 +93,46 @@ impl Link {
             .allowed_origin(Locality::Remote)
             .callback(move |q: Query| answer(&q, &answer_key, &me, skew_ns))
             .wait()?;
-        let (s, session, key_expr) = (shared.clone(), session.clone(), ping_key(prefix));
+        let (s, bye) = (shared.clone(), key.clone());
+        let goodbyes = session
+            .declare_subscriber(bye_key(prefix))
+            .allowed_origin(Locality::Remote)
+            .callback(move |sample| {
+                let Ok(b) = bye.verify(&sample.payload().to_bytes()).map(<[u8]>::to_vec) else { return };
+                let text = String::from_utf8_lossy(&b).into_owned();
+                let (peer, why) = text.split_once('\n').unwrap_or((&text, ""));
+                let mut s = s.lock().expect("link state");
+                s.last_answer = None;
+                s.state.up = false;
+                s.state.closed = Some(format!("`{peer}` closed the link: {why}"));
+                s.bye = Some((peer.to_string(), Instant::now()));
+            })
+            .wait()?;
+        let (s, ping_session, key_expr, ping_auth) = (shared.clone(), session.clone(), ping_key(prefix), key.clone());
         let thread = std::thread::Builder::new()
             .name("bridge-ping".into())
-            .spawn(move || ping_loop(&session, &key_expr, &key, timeout, &s))
+            .spawn(move || ping_loop(&ping_session, &key_expr, &ping_auth, timeout, &s))
             .expect("spawn the ping thread");
-        Ok(Link { shared, thread: Some(thread), _queryable: queryable, skew_ns })
+        Ok(Link {
+            shared,
+            thread: Some(thread),
+            _queryable: queryable,
+            _goodbyes: goodbyes,
+            session: session.clone(),
+            bye_key: bye_key(prefix),
+            key,
+            name: name.to_string(),
+            skew_ns,
+        })
+    }
+
+    /// Tells the peer this side is going, and why, so that it need not wait
+    /// out the link timeout to know.
+    pub fn close(&self, why: &str) {
+        let bytes = self.key.sign(format!("{}\n{why}", self.name).into_bytes());
+        if let Err(e) = self.session.put(&self.bye_key, bytes).wait() {
+            tracing::debug!("could not say goodbye: {e}");
+        }
     }
 
     pub fn state(&self) -> LinkState {
@@ -183,8 +231,11 @@ fn ping_loop(session: &zenoh::Session, key_expr: &str, key: &AccessKey, timeout:
         }
         {
             let mut s = shared.lock().expect("link state");
+            let said_bye = |peer: &str| s.bye.as_ref().is_some_and(|(p, at)| p == peer && at.elapsed() < timeout);
+            let answered = answered.filter(|(_, peer)| !said_bye(peer));
             match answered.filter(|_| refused.is_none()) {
                 Some((exchange, peer)) => {
+                    s.state.closed = None;
                     s.offset.add(exchange);
                     s.last_answer = Some(Instant::now());
                     s.state.peer = peer;

@@ -199,3 +199,23 @@ fn two_peers_answering_for_one_world_are_refused() {
     let s = wait_for(&ws, |s| s.refused.as_deref().is_some_and(|r| r.contains("two bridges answer")));
     assert!(!s.up, "{s:?}");
 }
+
+#[test]
+fn a_peer_that_closes_says_so_and_the_link_is_down_at_once() {
+    let port = free_port();
+    let (a, b) = (session(Some(port), None), session(None, Some(port)));
+    let key = || AccessKey::new(Some("k"));
+    // A long timeout: only the goodbye can bring the link down this fast.
+    let t = Duration::from_secs(5);
+    let host = Link::start(&a, "foresight/bye", "host", key(), t, 0).unwrap();
+    let ws = Link::start(&b, "foresight/bye", "ws", key(), t, 0).unwrap();
+    wait_for(&ws, |s| s.up);
+    host.close("its run stopped");
+    let closed = Instant::now();
+    let s = wait_for(&ws, |s| !s.up);
+    assert!(closed.elapsed() < Duration::from_millis(500), "{:?}", closed.elapsed());
+    assert_eq!(s.closed.as_deref(), Some("`host` closed the link: its run stopped"));
+    // Its answers still in flight do not bring the link back up.
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(!ws.state().up);
+}

@@ -128,7 +128,10 @@ impl Console {
                         }
                     }
                     News::Down(s) => {
-                        let detail = format!("`{}`: {}", s.peer(), s.why());
+                        let detail = match s.why().contains(s.peer()) {
+                            true => s.why().to_string(),
+                            false => format!("`{}`: {}", s.peer(), s.why()),
+                        };
                         self.event(s.header.timestamp_ns, "link down", &name, &detail);
                         self.links_down.insert(down_name(&name));
                         if self.mode == Mode::Policy && !self.serving {

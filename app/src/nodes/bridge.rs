@@ -80,11 +80,14 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
                 r.link_up(&mut pump)?;
             }
         } else if !state.up && was.up {
-            tracing::warn!(
-                "bridge `{name}`: link down: `{}` did not answer for {:.0} ms",
-                was.peer,
-                spec.link_timeout_ms
-            );
+            match &state.closed {
+                Some(why) => tracing::warn!("bridge `{name}`: link down: {why}"),
+                None => tracing::warn!(
+                    "bridge `{name}`: link down: `{}` did not answer for {:.0} ms",
+                    was.peer,
+                    spec.link_timeout_ms
+                ),
+            }
         }
         if state.refused.is_some() && state.refused != was.refused {
             tracing::error!("bridge `{name}`: refused by its peer: {}", state.refused.as_deref().unwrap_or(""));
@@ -106,6 +109,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         }
         was = state;
     }
+    link.close("its run stopped");
     let rtts = link.round_trips_us();
     let mut sorted = rtts.clone();
     sorted.sort_by(f64::total_cmp);
@@ -128,6 +132,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
 fn status(state: &LinkState, c: &Counters, spec: &BridgeSpec) -> BridgeStatus {
     let why = match (&state.refused, state.up) {
         (Some(r), _) => r.clone(),
+        (None, false) if state.closed.is_some() => state.closed.clone().unwrap_or_default(),
         (None, true) => String::new(),
         (None, false) if state.peer.is_empty() => "no peer has answered yet".into(),
         (None, false) => format!("no answer for {:.0} ms", spec.link_timeout_ms),
