@@ -91,7 +91,10 @@ impl Link {
         let queryable = session
             .declare_queryable(ping_key(prefix))
             .allowed_origin(Locality::Remote)
-            .callback(move |q: Query| answer(&q, &answer_key, &me, skew_ns))
+            .callback({
+                let warned = Mutex::new(String::new());
+                move |q: Query| answer(&q, &answer_key, &me, skew_ns, &warned)
+            })
             .wait()?;
         let (s, bye) = (shared.clone(), key.clone());
         let goodbyes = session
@@ -158,7 +161,7 @@ impl Drop for Link {
 }
 
 /// Answers a ping: our clock on arrival and our name, signed.
-fn answer(q: &Query, key: &AccessKey, me: &str, skew_ns: i64) {
+fn answer(q: &Query, key: &AccessKey, me: &str, skew_ns: i64, warned: &Mutex<String>) {
     let t1 = skewed(skew_ns);
     let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let reply = match key.verify(&payload) {
@@ -170,7 +173,12 @@ fn answer(q: &Query, key: &AccessKey, me: &str, skew_ns: i64) {
         }
         Ok(_) => q.reply_err("a malformed ping").wait(),
         Err(e) => {
-            tracing::warn!("refused a ping: {e}");
+            // Once per reason, not ten times a second.
+            let mut last = warned.lock().expect("warned");
+            if *last != e.to_string() {
+                *last = e.to_string();
+                tracing::warn!("refused a ping: {e}");
+            }
             q.reply_err(refusal_seen_by_peer(&e)).wait()
         }
     };

@@ -311,9 +311,9 @@ fn print_summary(r: &Report) {
     }
     for (name, b) in &r.bridges {
         eprintln!(
-            "  bridge {name} to `{}`: round trip p50 {:.2} ms, p99 {:.2} ms; clock offset {:+.3} ms; \
+            "  bridge {name} to {}: round trip p50 {:.2} ms, p99 {:.2} ms; clock offset {:+.3} ms; \
              out {:.1} MB, in {:.1} MB; {} stale, {} rejected, {} link loss(es)",
-            b.peer,
+            if b.peer.is_empty() { "no peer (none answered)".to_string() } else { format!("`{}`", b.peer) },
             b.round_trip_us.p50 / 1e3,
             b.round_trip_us.p99 / 1e3,
             b.clock_offset_ms,

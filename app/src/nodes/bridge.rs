@@ -62,6 +62,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
     let max_age_ns = (spec.max_age_ms * 1e6) as u64;
     let mut was = LinkState::default();
     let mut reported_rejections = 0;
+    let mut last_rejection_report = Instant::now() - Duration::from_secs(1);
     let mut last_status = Instant::now() - STATUS_PERIOD;
     while !signals::stop_requested() {
         // Local messages wake us; Zenoh's arrivals wait at most this long.
@@ -95,7 +96,9 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         for r in &mut routes {
             r.pump(&mut pump)?;
         }
-        if counters.rejected > reported_rejections {
+        // At most once a second: a peer with the wrong key sends all the time.
+        if counters.rejected > reported_rejections && last_rejection_report.elapsed() >= Duration::from_secs(1) {
+            last_rejection_report = Instant::now();
             tracing::error!(
                 "bridge `{name}`: dropped {} sample(s) from the link: {}",
                 counters.rejected - reported_rejections,
