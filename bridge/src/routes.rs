@@ -5,8 +5,9 @@
 //!   sample, Zenoh drops instead of queueing under congestion, and the
 //!   importer keeps one sample.
 //! - Everything else: every message, in order, reliably (Zenoh blocks).
-//! - Imported arm commands and action chunks older than `max_age_ms`
-//!   (measured in this host's clock, after the offset) are dropped.
+//! - Imported arm commands older than `max_age_ms` (measured in this
+//!   host's clock, after the offset) are dropped; so are those that arrive
+//!   outside policy mode on the side that owns the mode.
 //! - Nothing is imported that lacks the access key's signature.
 
 use foresight_runtime::bus::{Bus, BusError, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
@@ -43,6 +44,8 @@ pub struct Counters {
     pub bytes_out: u64,
     pub bytes_in: u64,
     pub stale: u64,
+    /// Commands that arrived while this side's mode was not policy.
+    pub outside_policy: u64,
     pub rejected: u64,
     /// When the last arm command was published here (this host's clock), ns.
     pub last_command_ns: Option<u64>,
@@ -59,6 +62,9 @@ pub struct Pump<'a> {
     pub skew_ns: i64,
     pub now_ns: u64,
     pub max_age_ns: u64,
+    /// Imported arm commands reach the arms (this side owns the mode and it
+    /// is policy, or the mode is not this side's to say).
+    pub commands_allowed: bool,
     pub counters: &'a mut Counters,
 }
 
@@ -224,6 +230,11 @@ impl<T: Message + Retime> Route for ImportMessages<T> {
                     continue;
                 }
             };
+            // After a hold, commands still on the way must not move the arms again.
+            if self.max_age && !p.commands_allowed {
+                p.counters.outside_policy += 1;
+                continue;
+            }
             // A command's age needs the clock offset: none is executed before it is measured.
             if self.max_age && !p.link.up {
                 p.counters.stale += 1;

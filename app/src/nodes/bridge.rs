@@ -12,7 +12,7 @@ use foresight_bridge::routes::{Counters, Pump, Route, RouteMaker};
 use foresight_bridge::session;
 use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::now_ns;
-use foresight_runtime::msg::BridgeStatus;
+use foresight_runtime::msg::{BridgeStatus, ControlMode, Mode};
 use foresight_runtime::setup::{BridgeSpec, Setup};
 use foresight_runtime::stats;
 
@@ -56,6 +56,12 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         list(&routes[exported..])
     );
 
+    // The side that sends the mode owns it: commands from the peer reach its arms only in policy mode.
+    let mut modes = match BridgeSpec::topics(setup, &spec.export).iter().any(|t| t == topic::CONTROL_MODE) {
+        true => Some(bus.subscriber::<ControlMode>(topic::CONTROL_MODE)?),
+        false => None,
+    };
+    let mut mode = None;
     let mut status_out = bus.publisher::<BridgeStatus>(&topic::bridge_status(name))?;
     let wake = bus.wake_listener()?;
     let mut counters = Counters::default();
@@ -68,8 +74,21 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         // Local messages wake us; Zenoh's arrivals wait at most this long.
         wake.wait(Duration::from_millis(1));
         let state = link.state();
-        let mut pump =
-            Pump { bus, key: &key, link: &state, skew_ns, now_ns: now_ns(), max_age_ns, counters: &mut counters };
+        if let Some(m) = modes.as_mut() {
+            while let Some(c) = m.try_recv()? {
+                mode = Some(c.mode);
+            }
+        }
+        let mut pump = Pump {
+            bus,
+            key: &key,
+            link: &state,
+            skew_ns,
+            now_ns: now_ns(),
+            max_age_ns,
+            commands_allowed: modes.is_none() || mode == Some(Mode::Policy),
+            counters: &mut counters,
+        };
         if state.up && !was.up {
             tracing::info!(
                 "bridge `{name}`: link up to `{}` (round trip {:.1} ms, its clock {:+.3} s from ours)",
@@ -117,13 +136,15 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
     let mut sorted = rtts.clone();
     sorted.sort_by(f64::total_cmp);
     tracing::info!(
-        "bridge `{name}`: sent {} samples ({:.1} MB), received {} ({:.1} MB), {} stale, {} rejected; \
+        "bridge `{name}`: sent {} samples ({:.1} MB), received {} ({:.1} MB), {} stale, \
+         {} commands outside policy mode, {} rejected; \
          ping round trip p50 {:.2} ms, p99 {:.2} ms over {} pings",
         counters.sent,
         counters.bytes_out as f64 / 1e6,
         counters.received,
         counters.bytes_in as f64 / 1e6,
         counters.stale,
+        counters.outside_policy,
         counters.rejected,
         stats::percentile(&sorted, 0.5) / 1e3,
         stats::percentile(&sorted, 0.99) / 1e3,
