@@ -10,10 +10,11 @@ cd "$(dirname "$0")/.."
 # (Mesa's lavapipe) and the X11 libraries winit loads for the window; Xvfb
 # for the window's tests on machines without a screen; OpenBLAS, which the
 # policy and the tokenizer open at run time for their CPU matrix products;
-# libusb, which pyrealsense2 loads for RealSense cameras.
+# libusb, which pyrealsense2 loads for RealSense cameras; openssl, with
+# which the bridge's TLS test makes its certificates.
 packages=(pkg-config ca-certificates python3-venv libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
   libvulkan1 mesa-vulkan-drivers libx11-6 libxcursor1 libxrandr2 libxi6 libxkbcommon-x11-0 xvfb xauth
-  libopenblas0-pthread libusb-1.0-0)
+  libopenblas0-pthread libusb-1.0-0 openssl)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
