@@ -133,6 +133,8 @@ pub fn run_with(args: &RunArgs, eval: Option<crate::report::EvalReport>) -> anyh
         let spec = setup.policy.get_or_insert_with(|| foresight_runtime::setup::PolicySpec::new(dir.clone()));
         spec.checkpoint = dir;
         spec.start = true;
+        // `--policy DIR` runs that checkpoint here, even where the setup's policy is remote.
+        spec.remote = None;
         if let Some(t) = &args.tokenizer {
             spec.tokenizer = Some(std::path::absolute(t).with_context(|| format!("--tokenizer {}", t.display()))?);
         }
