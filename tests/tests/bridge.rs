@@ -30,6 +30,24 @@ fn split(test: &str, edit_ws: impl FnOnce(String) -> String) -> Split {
     Split { ws, host }
 }
 
+/// The policy host, then one workstation episode with an operator's
+/// control script; returns both runs, when the workstation started and
+/// where its report goes.
+fn one_episode_with_control(
+    s: &Split,
+    script: &str,
+    host_env: &[(&str, &str)],
+) -> (Child, Child, Instant, std::path::PathBuf) {
+    let control = s.ws.file("control.txt");
+    std::fs::write(&control, script).unwrap();
+    let host = s.host.spawn_env(&["--duration", "120"], host_env);
+    let report = s.ws.file("report.json");
+    let started = Instant::now();
+    let ws =
+        s.ws.spawn(&["--episodes", "1", "--control", control.to_str().unwrap(), "--report", report.to_str().unwrap()]);
+    (host, ws, started, report)
+}
+
 fn stop(child: &Child) {
     // SAFETY: plain kill(2): SIGTERM asks the run to stop and write its report.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
@@ -99,21 +117,10 @@ fn the_remote_policy_drives_the_sim_as_the_local_one_does() {
 fn a_lost_link_holds_the_followers_until_the_operator_resumes() {
     let _serial = serial();
     let s = split("bridge-cut", |t| t);
-    let control = s.ws.file("control.txt");
-    std::fs::write(&control, "9 policy\n").unwrap();
     // The policy host's clock reads 5 s behind: without the measured offset
     // every command it sends would look 5 s old and be dropped.
-    let host = s.host.spawn_env(&["--duration", "120"], &[("FORESIGHT_BRIDGE_CLOCK_SKEW_NS", "-5000000000")]);
-    let ws_report = s.ws.file("report.json");
-    let started = Instant::now();
-    let ws = s.ws.spawn(&[
-        "--episodes",
-        "1",
-        "--control",
-        control.to_str().unwrap(),
-        "--report",
-        ws_report.to_str().unwrap(),
-    ]);
+    let (host, ws, started, ws_report) =
+        one_episode_with_control(&s, "9 policy\n", &[("FORESIGHT_BRIDGE_CLOCK_SKEW_NS", "-5000000000")]);
     std::thread::sleep(Duration::from_secs(5));
     let bridge = s.host.node_pid("to-workstation").expect("the host's bridge runs");
     // SAFETY: plain kill(2): the policy host's bridge dies; its launcher restarts it.
@@ -175,19 +182,7 @@ fn a_wrong_access_key_is_refused_with_a_clear_line() {
 fn a_remote_policy_that_hangs_is_held_with_the_reason() {
     let _serial = serial();
     let s = split("bridge-hang", |t| t);
-    let control = s.ws.file("control.txt");
-    std::fs::write(&control, "11 policy\n").unwrap();
-    let host = s.host.spawn(&["--duration", "120"]);
-    let ws_report = s.ws.file("report.json");
-    let started = Instant::now();
-    let ws = s.ws.spawn(&[
-        "--episodes",
-        "1",
-        "--control",
-        control.to_str().unwrap(),
-        "--report",
-        ws_report.to_str().unwrap(),
-    ]);
+    let (host, ws, started, ws_report) = one_episode_with_control(&s, "11 policy\n", &[]);
     std::thread::sleep(Duration::from_secs(5));
     let policy = s.host.node_pid("policy").expect("the host's policy runs");
     // SAFETY: plain kill(2): the policy stops answering, its process and the link stay.
