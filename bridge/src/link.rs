@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use foresight_runtime::clock::now_ns;
+use foresight_runtime::stats::LatencySamples;
 use zenoh::query::{ConsolidationMode, Query, QueryTarget};
 use zenoh::sample::Locality;
 use zenoh::Wait;
@@ -30,12 +31,13 @@ pub struct LinkState {
     pub refused: Option<String>,
     /// The peer said goodbye (its run stopped), and why.
     pub closed: Option<String>,
-    /// Round trips seen, µs (for the report).
-    pub rtts_us: Vec<f64>,
 }
 
 struct Shared {
     state: LinkState,
+    /// Every round trip, µs (bounded; for the node's summary), kept out of
+    /// `state`, which the node copies every loop.
+    round_trips: LatencySamples,
     offset: ClockOffset,
     last_answer: Option<Instant>,
     /// The peer that said goodbye, and when: its answers still in flight do not count.
@@ -81,6 +83,7 @@ impl Link {
     ) -> zenoh::Result<Link> {
         let shared = Arc::new(Mutex::new(Shared {
             state: LinkState::default(),
+            round_trips: LatencySamples::default(),
             offset: ClockOffset::default(),
             last_answer: None,
             bye: None,
@@ -139,15 +142,12 @@ impl Link {
     }
 
     pub fn state(&self) -> LinkState {
-        let s = self.shared.lock().expect("link state");
-        let mut state = s.state.clone();
-        state.rtts_us.clear();
-        state
+        self.shared.lock().expect("link state").state.clone()
     }
 
     /// Every round trip so far, µs.
-    pub fn round_trips_us(&self) -> Vec<f64> {
-        self.shared.lock().expect("link state").state.rtts_us.clone()
+    pub fn round_trips(&self) -> LatencySamples {
+        self.shared.lock().expect("link state").round_trips.clone()
     }
 }
 
@@ -250,9 +250,7 @@ fn ping_loop(session: &zenoh::Session, key_expr: &str, key: &AccessKey, timeout:
                     s.state.refused = None;
                     s.state.rtt_ns = Some(exchange.rtt_ns);
                     s.state.offset_ns = s.offset.offset_ns();
-                    if s.state.rtts_us.len() < 100_000 {
-                        s.state.rtts_us.push(exchange.rtt_ns as f64 / 1e3);
-                    }
+                    s.round_trips.record_us(exchange.rtt_ns as f64 / 1e3);
                 }
                 None => s.state.refused = refused,
             }

@@ -4,7 +4,7 @@
 
 use foresight_runtime::bus::{topic, Bus, Subscriber};
 use foresight_runtime::msg::{BridgeStatus, Mode};
-use foresight_runtime::stats::{percentile, LatencySummary};
+use foresight_runtime::stats::LatencySamples;
 
 use super::Console;
 use crate::report::BridgeReport;
@@ -12,11 +12,9 @@ use crate::report::BridgeReport;
 pub struct LinkWatch {
     pub name: String,
     statuses: Subscriber<BridgeStatus>,
-    up: bool,
-    refused: bool,
     downs: u32,
     latest: Option<BridgeStatus>,
-    rtts_us: Vec<f64>,
+    round_trips_us: LatencySamples,
     /// A command arrived since policy mode began: from now on, silence means a hung policy.
     heard: bool,
     quiet_timeout_ms: f64,
@@ -38,11 +36,9 @@ impl LinkWatch {
             heard: false,
             quiet_timeout_ms,
             statuses: bus.subscriber(&topic::bridge_status(name))?,
-            up: false,
-            refused: false,
             downs: 0,
             latest: None,
-            rtts_us: Vec::new(),
+            round_trips_us: LatencySamples::default(),
         })
     }
 
@@ -57,39 +53,35 @@ impl LinkWatch {
             }
             let up = s.up != 0;
             if up && s.rtt_us > 0 {
-                self.rtts_us.push(s.rtt_us as f64);
+                self.round_trips_us.record_us(s.rtt_us as f64);
             }
-            if up != self.up {
-                self.up = up;
+            if up != self.up() {
                 if !up {
                     self.downs += 1;
                 }
                 news.push(if up { News::Up(s) } else { News::Down(s) });
             }
-            let refused = s.refused != 0;
-            if refused && !self.refused {
+            if s.refused != 0 && self.latest.is_none_or(|l| l.refused == 0) {
                 news.push(News::Refused(s));
             }
-            self.refused = refused;
             self.latest = Some(s);
         }
         Ok(news)
     }
 
+    /// Whether the link was up at the last status.
+    fn up(&self) -> bool {
+        self.latest.is_some_and(|s| s.up != 0)
+    }
+
     pub fn report(&self) -> BridgeReport {
-        let mut rtts = self.rtts_us.clone();
-        rtts.sort_by(f64::total_cmp);
         let s = self.latest;
         BridgeReport {
             peer: s.map(|s| s.peer().to_string()).unwrap_or_default(),
-            up_at_end: self.up,
+            up_at_end: self.up(),
             downs: self.downs,
-            round_trip_us: LatencySummary {
-                p50: percentile(&rtts, 0.5),
-                p99: percentile(&rtts, 0.99),
-                max: rtts.last().copied().unwrap_or(0.0),
-            },
-            pings: rtts.len() as u64,
+            round_trip_us: self.round_trips_us.summary(),
+            pings: self.round_trips_us.len(),
             clock_offset_ms: s.map_or(0.0, |s| s.offset_ns as f64 / 1e6),
             samples_out: s.map_or(0, |s| s.sent),
             samples_in: s.map_or(0, |s| s.received),
@@ -165,17 +157,17 @@ impl Console {
         let l = &self.links[i];
         let behind = self.setup.policy.as_ref().and_then(|p| p.remote.as_deref()) == Some(l.name.as_str());
         let Some(s) = l.latest.filter(|_| behind) else { return };
-        let detail = match l.up {
+        let detail = match l.up() {
             true => format!("at `{}`, round trip {:.1} ms", s.peer(), s.rtt_us as f64 / 1e3),
             false => s.why().to_string(),
         };
         self.shared.set_node(foresight_ui::NodeStatus {
             name: "policy".into(),
             kind: format!("remote, via {}", l.name),
-            running: l.up,
+            running: l.up(),
             restarts: l.downs,
             exit: Some(detail.clone()),
-            last_lines: if l.up { Vec::new() } else { vec![detail] },
+            last_lines: if l.up() { Vec::new() } else { vec![detail] },
         });
     }
 }

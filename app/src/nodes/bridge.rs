@@ -14,7 +14,6 @@ use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::now_ns;
 use foresight_runtime::msg::{BridgeStatus, ControlMode, Mode};
 use foresight_runtime::setup::{BridgeSpec, Setup};
-use foresight_runtime::stats;
 
 use crate::signals;
 
@@ -40,9 +39,10 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("bridge `{name}`: cannot answer pings on {prefix}: {e}"))?;
     let maker =
         RouteMaker { bus, session: &zenoh, prefix: &prefix, codec: spec.frames, jpeg_quality: spec.jpeg_quality };
+    let exports = BridgeSpec::topics(setup, &spec.export);
     let mut routes: Vec<Box<dyn Route>> = Vec::new();
-    for t in BridgeSpec::topics(setup, &spec.export) {
-        routes.push(maker.export(&t)?);
+    for t in &exports {
+        routes.push(maker.export(t)?);
     }
     let exported = routes.len();
     for t in BridgeSpec::topics(setup, &spec.import) {
@@ -57,7 +57,7 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
     );
 
     // The side that sends the mode owns it: commands from the peer reach its arms only in policy mode.
-    let mut modes = match BridgeSpec::topics(setup, &spec.export).iter().any(|t| t == topic::CONTROL_MODE) {
+    let mut modes = match exports.iter().any(|t| t == topic::CONTROL_MODE) {
         true => Some(bus.subscriber::<ControlMode>(topic::CONTROL_MODE)?),
         false => None,
     };
@@ -132,9 +132,8 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         was = state;
     }
     link.close("its run stopped");
-    let rtts = link.round_trips_us();
-    let mut sorted = rtts.clone();
-    sorted.sort_by(f64::total_cmp);
+    let round_trips = link.round_trips();
+    let rtt = round_trips.summary();
     tracing::info!(
         "bridge `{name}`: sent {} samples ({:.1} MB), received {} ({:.1} MB), {} stale, \
          {} commands outside policy mode, {} rejected; \
@@ -146,20 +145,20 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         counters.stale,
         counters.outside_policy,
         counters.rejected,
-        stats::percentile(&sorted, 0.5) / 1e3,
-        stats::percentile(&sorted, 0.99) / 1e3,
-        sorted.len()
+        rtt.p50 / 1e3,
+        rtt.p99 / 1e3,
+        round_trips.len()
     );
     Ok(())
 }
 
 fn status(state: &LinkState, c: &Counters, spec: &BridgeSpec) -> BridgeStatus {
-    let why = match (&state.refused, state.up) {
-        (Some(r), _) => r.clone(),
-        (None, false) if state.closed.is_some() => state.closed.clone().unwrap_or_default(),
-        (None, true) => String::new(),
-        (None, false) if state.peer.is_empty() => "no peer has answered yet".into(),
-        (None, false) => format!("no answer for {:.0} ms", spec.link_timeout_ms),
+    let why = match (&state.refused, &state.closed, state.up) {
+        (Some(r), _, _) => r.clone(),
+        (None, _, true) => String::new(),
+        (None, Some(c), false) => c.clone(),
+        (None, None, false) if state.peer.is_empty() => "no peer has answered yet".into(),
+        (None, None, false) => format!("no answer for {:.0} ms", spec.link_timeout_ms),
     };
     let mut s = BridgeStatus::new(state.up, &state.peer, &why);
     s.refused = state.refused.is_some() as u32;
