@@ -34,10 +34,7 @@ impl<T: Message> Publisher<T> {
     /// timestamp, when the caller left it 0).
     pub fn publish(&mut self, mut msg: T) -> Result<(), BusError> {
         stamp(msg.header_mut(), &mut self.sequence);
-        self.port.send_copy(msg).map_err(|e| service_error("cannot send on", &self.service, e))?;
-        // A missed wake-up only delays a reader until its timeout.
-        let _ = self.wake.notify();
-        Ok(())
+        self.relay(msg)
     }
 
     /// Sends `msg` with the header it carries: a bridge passes on another
@@ -45,6 +42,7 @@ impl<T: Message> Publisher<T> {
     /// gaps and ages downstream are the whole trip's.
     pub fn relay(&mut self, msg: T) -> Result<(), BusError> {
         self.port.send_copy(msg).map_err(|e| service_error("cannot send on", &self.service, e))?;
+        // A missed wake-up only delays a reader until its timeout.
         let _ = self.wake.notify();
         Ok(())
     }

@@ -223,7 +223,8 @@ impl Setup {
                         self.error(format!("policy.remote names bridge `{b}`, but no [[bridge]] has that name"))
                     );
                 };
-                if !super::BridgeSpec::topics(self, &bridge.import).iter().any(|t| t == "policy/chunk") {
+                if !super::BridgeSpec::topics(self, &bridge.import).iter().any(|t| t == crate::bus::topic::POLICY_CHUNK)
+                {
                     return Err(self.error(format!(
                         "policy.remote: bridge `{b}` does not import `policy/chunk`, so the remote policy's chunks never arrive"
                     )));

@@ -257,14 +257,14 @@ impl Setup {
     /// The policy checkpoint directory, resolved against this file.
     pub fn policy_checkpoint(&self) -> Option<PathBuf> {
         let p = self.policy.as_ref().filter(|p| p.remote.is_none())?;
-        Some(self.path.parent().unwrap_or(Path::new(".")).join(&p.checkpoint))
+        Some(self.relative(&p.checkpoint))
     }
 
     /// The tokenizer that decodes the policy's imagined codes, if any.
     pub fn policy_tokenizer(&self) -> Option<PathBuf> {
         let p = self.policy.as_ref().filter(|p| p.remote.is_none())?;
         match &p.tokenizer {
-            Some(t) => Some(self.path.parent().unwrap_or(Path::new(".")).join(t)),
+            Some(t) => Some(self.relative(t)),
             None => Some(self.policy_checkpoint()?.join("tokenizer")).filter(|d| d.is_dir()),
         }
     }
@@ -276,7 +276,7 @@ impl Setup {
         if c.input_format.is_some() || source.contains("://") {
             return Some(source.clone());
         }
-        Some(self.path.parent().unwrap_or(Path::new(".")).join(source).display().to_string())
+        Some(self.relative(Path::new(source)).display().to_string())
     }
 
     /// Where calibration files are read and written:
@@ -287,7 +287,7 @@ impl Setup {
             return PathBuf::from(dir);
         }
         if let Some(dir) = &self.calibration_dir {
-            return self.path.parent().unwrap_or(Path::new(".")).join(dir);
+            return self.relative(dir);
         }
         let config = std::env::var_os("XDG_CONFIG_HOME")
             .map(PathBuf::from)
