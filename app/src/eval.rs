@@ -49,6 +49,10 @@ pub struct EvalArgs {
     /// Imaginations per simulated second (0: none); default: the setup's `[policy]`, else 0.5.
     #[arg(long)]
     pub imagine_hz: Option<f64>,
+    /// The decoder's products in this precision (f32, or bf16 on CPUs with
+    /// AVX512-BF16); default: the checkpoint's own.
+    #[arg(long)]
+    pub precision: Option<foresight_core::policy::Precision>,
 }
 
 /// The evaluation seeds `first..first + n` that the checkpoint trained on;
@@ -94,7 +98,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         anyhow::bail!("--temporal-ensemble {k}: the weights' exponent is 0 or more (ACT uses 0.01)");
     }
     let policy = std::path::absolute(&args.policy).with_context(|| format!("--policy {}", args.policy.display()))?;
-    foresight_core::policy::checkpoint::read_config(&policy).with_context(|| format!("policy {}", policy.display()))?;
+    let config = foresight_core::policy::checkpoint::read_config(&policy)
+        .with_context(|| format!("policy {}", policy.display()))?;
+    // What the policy node will compute in on this machine.
+    let precision = args.precision.unwrap_or(config.precision).effective();
     let training_seeds = check_seeds_unseen(&policy, args.seed, args.episodes)?;
     let text = std::fs::read_to_string(&args.setup)
         .with_context(|| format!("cannot read the setup file {}", args.setup.display()))?;
@@ -122,6 +129,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         execution: spec.execution().describe(),
         lockstep: true,
         imagine_hz: spec.imagine_hz,
+        precision: precision.name().to_string(),
         training_seeds,
     };
     tracing::info!(
@@ -189,6 +197,9 @@ fn eval_setup(text: &str, path: &Path, name: &str, policy: &Path, args: &EvalArg
     }
     if let Some(n) = args.execute_actions {
         p.insert("execute_actions".into(), (n as i64).into());
+    }
+    if let Some(precision) = args.precision {
+        p.insert("precision".into(), precision.name().into());
     }
     t.insert("policy".into(), p.into());
     Ok(t)

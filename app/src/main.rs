@@ -26,6 +26,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use foresight_core::policy::Precision;
 
 #[derive(Parser)]
 #[command(name = "foresight", version, about = "A workstation for bimanual robot arms: teleop, recording, policies")]
@@ -182,6 +183,10 @@ enum BenchCommand {
         /// makes one) and print the ratios.
         #[arg(long, value_name = "PYTHON")]
         compare_pytorch: Option<PathBuf>,
+        /// Also time predict, imported predict and imagine with the
+        /// decoder's products in this precision (bf16: AVX512-BF16), beside f32.
+        #[arg(long)]
+        precision: Option<Precision>,
     },
     /// Video tokenizer: encode/decode latency of 9 frames at 480×640 and
     /// 240×320, training steps per second.
@@ -306,11 +311,21 @@ fn main() -> ExitCode {
             BenchCommand::Record { json, seconds, cameras, preset } => {
                 bench::record::run(json, seconds, cameras, &preset).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::Policy { preset, config, json, runs, train_steps, train_batch, compare_pytorch } => {
+            BenchCommand::Policy {
+                preset,
+                config,
+                json,
+                runs,
+                train_steps,
+                train_batch,
+                compare_pytorch,
+                precision,
+            } => {
                 let o = bench::policy::PolicyBenchOptions {
                     preset,
                     config,
                     compare_pytorch,
+                    precision,
                     json,
                     runs,
                     train_steps,

@@ -114,6 +114,8 @@ pub struct EvalReport {
     /// Simulated time waits for every command: the score does not depend on the CPU.
     pub lockstep: bool,
     pub imagine_hz: f64,
+    /// What the decoder's products ran in here: "f32" or "bf16".
+    pub precision: String,
     /// The sim seeds of the checkpoint's demonstrations (its
     /// `training_data.json`), none of which is evaluated; None: it does not say.
     pub training_seeds: Option<SeedSpan>,

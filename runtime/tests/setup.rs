@@ -204,3 +204,12 @@ MIT
         .unwrap_err();
     assert!(e.contains("`mit` is for Piper followers"), "{e}");
 }
+
+#[test]
+fn the_policy_precision_is_f32_or_bf16() {
+    let with = |p: &str| parse(&format!("{SIM}\n[policy]\ncheckpoint = \"p\"\n{p}\n"));
+    assert_eq!(with("precision = \"bf16\"").unwrap().policy.unwrap().precision.as_deref(), Some("bf16"));
+    assert_eq!(with("").unwrap().policy.unwrap().precision, None);
+    let e = with("precision = \"int4\"").unwrap_err();
+    assert!(e.contains("policy.precision: `int4` is not one of f32, bf16"), "{e}");
+}

@@ -136,6 +136,7 @@ fn eval_plays_fresh_episodes_on_its_own_seeds_and_the_followers_get_the_chunks()
     assert_eq!((e["first_seed"].as_u64(), e["last_seed"].as_u64()), (Some(100_000), Some(100_001)), "{e:#}");
     assert_eq!(e["lockstep"], true);
     assert_eq!(e["execution"], "open loop, whole chunks");
+    assert_eq!(e["precision"], "f32", "the checkpoint names none: {e:#}");
     let t = &r["task"];
     assert_eq!(t["episodes"], 2, "{t:#}");
     for (i, ep) in t["results"].as_array().unwrap().iter().enumerate() {

@@ -3,6 +3,7 @@
 //! public implementation's way), an imported checkpoint's predict
 //! (`decoder_output_layer = 0`), and training steps per second.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -13,7 +14,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use foresight_core::policy::model::ImaginationModel;
 use foresight_core::policy::train::{EpisodeTokens, Trainer, TrainingEpisode};
-use foresight_core::policy::{Noise, NormStats, Observation, Policy, PolicyConfig};
+use foresight_core::policy::{Noise, NormStats, Observation, Policy, PolicyConfig, Precision};
 use serde_json::json;
 
 fn stats(c: &PolicyConfig) -> NormStats {
@@ -27,14 +28,25 @@ fn stats(c: &PolicyConfig) -> NormStats {
     }
 }
 
-fn policy(c: &PolicyConfig, dev: &Device) -> anyhow::Result<Policy> {
-    // Random weights (initialised through a VarMap), then plain tensors:
+/// Random weights for `c` (initialised through a VarMap), as plain tensors:
+/// inference must not build a gradient graph.
+fn random_weights(c: &PolicyConfig, dev: &Device) -> anyhow::Result<HashMap<String, Tensor>> {
     let varmap = VarMap::new();
     ImaginationModel::new(c, VarBuilder::from_varmap(&varmap, DType::F32, dev))?;
-    // Plain tensors: inference must not build a gradient graph.
     let tensors = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
-    let model = ImaginationModel::new(c, VarBuilder::from_tensors(tensors, DType::F32, dev))?;
-    Ok(Policy::new(model, stats(c))?)
+    Ok(tensors)
+}
+
+/// The policy of `c` on `weights`, its decoder's products in `precision`.
+fn policy(
+    c: &PolicyConfig,
+    weights: &HashMap<String, Tensor>,
+    precision: Precision,
+    dev: &Device,
+) -> anyhow::Result<Policy> {
+    let c = PolicyConfig { precision, ..c.clone() };
+    let model = ImaginationModel::new(&c, VarBuilder::from_tensors(weights.clone(), DType::F32, dev))?;
+    Ok(Policy::new(model, stats(&c))?)
 }
 
 fn observation(c: &PolicyConfig, dev: &Device) -> anyhow::Result<Observation> {
@@ -98,6 +110,9 @@ pub struct PolicyBenchOptions {
     pub config: Option<PathBuf>,
     /// A Python with torch and torchvision: time `core/scripts/bench_pytorch.py` too.
     pub compare_pytorch: Option<PathBuf>,
+    /// Also time predict, imported predict and imagine with the decoder's
+    /// products in this precision, on the same weights, beside f32.
+    pub precision: Option<Precision>,
     pub json: bool,
     pub runs: usize,
     pub train_steps: usize,
@@ -119,7 +134,8 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
             anyhow::anyhow!("unknown preset `{}` (known: {})", o.preset, PolicyConfig::PRESETS.join(", "))
         })?,
     };
-    let p = policy(&c, &dev)?;
+    let weights = random_weights(&c, &dev)?;
+    let p = policy(&c, &weights, Precision::F32, &dev)?;
     let obs = observation(&c, &dev)?;
     let noise = Noise::default();
     let say = |what: &str| {
@@ -136,13 +152,17 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
     say("predict, encoder re-run every step");
     let recompute =
         time_ms(o.runs.div_ceil(3), || p.predict_recomputing_encoder(&obs, &noise).map(drop).map_err(Into::into))?;
-    drop(p);
     let mut imported = c.clone();
     imported.decoder_output_layer = Some(0);
     say("predict, imported checkpoint (decoder_output_layer = 0)");
-    let pi = policy(&imported, &dev)?;
+    let pi = policy(&imported, &weights, Precision::F32, &dev)?;
     let predict_imported = time_ms(o.runs, || pi.predict(&obs, &noise).map(drop).map_err(Into::into))?;
     drop(pi);
+    let reduced = match o.precision.filter(|&r| r != Precision::F32) {
+        Some(r) => Some(reduced_precision(o, &c, &weights, r, &p, &obs, &say)?),
+        None => None,
+    };
+    drop(p);
     say("training");
     let tiny = PolicyConfig::preset("tiny").expect("preset");
     let tiny_rate = train_rate(&tiny, o.train_steps.max(10), &dev)?;
@@ -169,6 +189,9 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         "train_steps_per_s": { "tiny": tiny_rate, c.preset.clone(): full_rate },
         "train_batch": { "tiny": tiny.train.batch_size, c.preset.clone(): full.train.batch_size },
     });
+    if let Some((name, figures)) = &reduced {
+        out[name.as_str()] = figures.clone();
+    }
     if let Some(python) = &o.compare_pytorch {
         say("PyTorch, the same network and algorithm (core/scripts/bench_pytorch.py)");
         let threads = candle_core::utils::get_num_threads();
@@ -201,13 +224,33 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
             ] {
                 eprintln!("| {name} | {:.0} ms | {:.0} ms | {:.2}× |", p50(&out[key]), p50(&torch[key]), ratio(key));
             }
+            if let Some((precision, figures)) = &reduced {
+                for (name, key) in
+                    [("predict", "predict_ms"), ("imported predict", "predict_imported_ms"), ("imagine", "imagine_ms")]
+                {
+                    let (ours, theirs) = (p50(&figures[key]), p50(&torch[key]));
+                    eprintln!(
+                        "| {name}, {precision} decoder | {ours:.0} ms | {theirs:.0} ms (f32) | {:.2}× |",
+                        theirs / ours
+                    );
+                }
+            }
             eprintln!(
                 "| training, batch {} | {full_rate:.2} steps/s | {torch_train:.2} steps/s | {train_ratio:.2}× |",
                 full.train.batch_size
             );
         }
+        if let Some((precision, figures)) = &reduced {
+            let mut r = ratios;
+            for key in ["predict_ms", "predict_imported_ms", "imagine_ms"] {
+                r[format!("{precision}_{}", key.trim_end_matches("_ms"))] =
+                    json!(p50(&torch[key]) / p50(&figures[key]));
+            }
+            out["pytorch_over_foresight"] = r;
+        } else {
+            out["pytorch_over_foresight"] = ratios;
+        }
         out["pytorch"] = torch;
-        out["pytorch_over_foresight"] = ratios;
     }
     if o.json {
         println!("{}", serde_json::to_string(&out)?);
@@ -215,6 +258,48 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
     Ok(())
+}
+
+/// predict, imported predict and imagine with the decoder in `precision`,
+/// on the f32 policy's weights, and how far its normalised actions are from
+/// the f32 policy's (`f32`) on the same observation and noise.
+fn reduced_precision(
+    o: &PolicyBenchOptions,
+    c: &PolicyConfig,
+    weights: &HashMap<String, Tensor>,
+    precision: Precision,
+    f32: &Policy,
+    obs: &Observation,
+    say: &dyn Fn(&str),
+) -> anyhow::Result<(String, serde_json::Value)> {
+    let dev = f32.device().clone();
+    let name = precision.name();
+    let p = policy(c, weights, precision, &dev)?;
+    let ran = p.model.precision;
+    if ran != precision {
+        anyhow::bail!("--precision {name}: this CPU cannot compute in it (no AVX512-BF16); {} would run", ran.name());
+    }
+    let noise = Noise { actions: Some(Tensor::randn(0f32, 1f32, (1, c.chunk, c.action_dim), &dev)?), tokens: None };
+    let (a, b) = (f32.predict(obs, &noise)?, p.predict(obs, &noise)?);
+    let max_diff = (a.actions_normalized - b.actions_normalized)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    say(&format!("predict, {name} decoder"));
+    let predict = time_ms(o.runs, || p.predict(obs, &Noise::default()).map(drop).map_err(Into::into))?;
+    say(&format!("imagine, {name} decoder"));
+    let imagine = time_ms(o.runs.div_ceil(2), || p.imagine(obs, &Noise::default()).map(drop).map_err(Into::into))?;
+    drop(p);
+    let imported = PolicyConfig { decoder_output_layer: Some(0), ..c.clone() };
+    say(&format!("predict, imported checkpoint, {name} decoder"));
+    let pi = policy(&imported, weights, precision, &dev)?;
+    let predict_imported = time_ms(o.runs, || pi.predict(obs, &Noise::default()).map(drop).map_err(Into::into))?;
+    Ok((
+        name.to_string(),
+        json!({
+            "predict_ms": predict,
+            "predict_imported_ms": predict_imported,
+            "imagine_ms": imagine,
+            "max_abs_action_diff_vs_f32": max_diff,
+        }),
+    ))
 }
 
 /// The CPU's model name, for saying which CPU a figure came from.

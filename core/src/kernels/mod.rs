@@ -17,7 +17,7 @@ mod layer_norm;
 
 use candle_core::{Result, Tensor, D};
 
-pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, RowBias};
+pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, Precision, RowBias};
 pub use conv::conv2d;
 pub use frame_norm::{frame_norm, group_norm};
 pub use layer_norm::{layer_norm, residual_layer_norm};

@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::kernels::Precision;
 use crate::weights::FieldError;
 
 /// Self-attention mask of the joint action + video decoder (POLICY.md).
@@ -75,6 +76,14 @@ pub struct PolicyConfig {
     pub video: VideoTokens,
     pub diffusion: Diffusion,
     pub train: Training,
+    /// Inference: the number format of the decoder's products (`f32`, or
+    /// `bf16` on CPUs with AVX512-BF16). Absent: f32.
+    #[serde(default, skip_serializing_if = "is_f32")]
+    pub precision: Precision,
+}
+
+fn is_f32(p: &Precision) -> bool {
+    *p == Precision::F32
 }
 
 /// Future video tokens (from the tokenizer issue): frames `t+stride … t+predict_frames`.
@@ -158,6 +167,7 @@ impl PolicyConfig {
                 shift_pad: (15, 20),
                 checkpoint_every: 5_000,
             },
+            precision: Precision::F32,
         };
         Some(match name {
             "aloha" => aloha,

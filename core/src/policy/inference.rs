@@ -7,7 +7,7 @@ use std::path::Path;
 use candle_core::{Device, Result, Tensor};
 
 use super::checkpoint::{self, CheckpointError};
-use super::config::{AttentionMask, PolicyConfig};
+use super::config::{AttentionMask, PolicyConfig, Precision};
 use super::diffusion::{Ddim, NoiseSchedule};
 use super::masks;
 use super::model::{EncodedObservation, FrozenModel, ImaginationModel, StepToken};
@@ -57,9 +57,31 @@ impl Policy {
         Ok(Self { config, stats, model, ddim, step_tokens })
     }
 
-    /// Loads a checkpoint directory (see [`checkpoint`]).
+    /// Loads a checkpoint directory (see [`checkpoint`]), its products in
+    /// the precision its `config.json` names (f32 when it names none).
     pub fn load(dir: &Path, device: &Device) -> std::result::Result<Self, CheckpointError> {
-        let config = checkpoint::read_config(dir)?;
+        Self::load_in(dir, device, None)
+    }
+
+    /// As [`Self::load`], in `precision` instead of the checkpoint's when
+    /// given. Where this CPU cannot compute in it, f32 runs (with a warning);
+    /// `self.model.precision` says which ran.
+    pub fn load_in(
+        dir: &Path,
+        device: &Device,
+        precision: Option<Precision>,
+    ) -> std::result::Result<Self, CheckpointError> {
+        let mut config = checkpoint::read_config(dir)?;
+        if let Some(p) = precision {
+            config.precision = p;
+        }
+        if config.precision.effective() != config.precision {
+            tracing::warn!(
+                "{}: {} products asked for, but this CPU has no AVX512-BF16; running f32",
+                dir.display(),
+                config.precision.name()
+            );
+        }
         let stats = checkpoint::read_stats(dir, &config)?;
         let path = dir.join(checkpoint::WEIGHTS);
         let tensors = checkpoint::read_tensors(&path, device)?;

@@ -20,7 +20,7 @@ pub mod train;
 pub mod transformer;
 
 pub use checkpoint::CheckpointError;
-pub use config::{AttentionMask, BackboneNorm, PolicyConfig};
+pub use config::{AttentionMask, BackboneNorm, PolicyConfig, Precision};
 pub use inference::{Noise, Observation, Policy, Prediction};
 pub use stats::NormStats;
 pub use train::{Trainer, TrainingEpisode};

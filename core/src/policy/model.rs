@@ -15,6 +15,7 @@ use super::config::PolicyConfig;
 use super::nn::{linear, LayerNorm, Linear, Mlp, Pointwise};
 use super::positions;
 use super::transformer::{DecoderLayer, EncoderLayer, FrozenDecoderLayer, FrozenEncoderLayer, KeyValues};
+use crate::kernels::Precision;
 
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
@@ -219,14 +220,26 @@ impl ImaginationModel {
     /// The inference model: BatchNorm folded into the backbone's
     /// convolutions, the transformer's weights packed and its positions'
     /// share of the projections precomputed, for the memory and for both
-    /// query sets. For weights that no longer change.
+    /// query sets. For weights that no longer change. The decoder's products
+    /// run in `config.precision` where this CPU computes in it
+    /// ([`Precision::effective`]). The backbone and the encoder stay f32:
+    /// they run once per chunk, the decoder ten times, and the encoder is
+    /// where bf16 costs accuracy (on the shipped `sim-cube` policy, max |Δ|
+    /// of the normalised actions against f32 was 1.3e-2 with the encoder's
+    /// products in bf16 and 3.9e-3 with the decoder's).
     pub fn freeze(self) -> Result<FrozenModel> {
         let e = &self.embeddings;
         let (memory, query_sets) = ([e.memory_positions()?], e.query_position_sets()?);
+        let precision = self.config.precision.effective();
         Ok(FrozenModel {
             backbone: self.backbone.freeze()?,
-            encoder: self.encoder.into_iter().map(|l| l.freeze(&memory[0])).collect::<Result<_>>()?,
-            decoder: self.decoder.into_iter().map(|l| l.freeze(&query_sets, &memory)).collect::<Result<_>>()?,
+            encoder: self.encoder.into_iter().map(|l| l.freeze(&memory[0], Precision::F32)).collect::<Result<_>>()?,
+            decoder: self
+                .decoder
+                .into_iter()
+                .map(|l| l.freeze(&query_sets, &memory, precision))
+                .collect::<Result<_>>()?,
+            precision,
             config: self.config,
             embeddings: self.embeddings,
         })
@@ -280,6 +293,9 @@ impl ImaginationModel {
 #[derive(Debug, Clone)]
 pub struct FrozenModel {
     pub config: PolicyConfig,
+    /// What the decoder's products run in (`config.precision`, or f32 where
+    /// this CPU cannot compute in it).
+    pub precision: Precision,
     embeddings: Embeddings,
     backbone: FrozenResNet18,
     encoder: Vec<FrozenEncoderLayer>,

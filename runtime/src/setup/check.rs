@@ -245,6 +245,9 @@ impl Setup {
         if let Some(k) = p.temporal_ensemble.filter(|k| !(*k >= 0.0) || !k.is_finite()) {
             return Err(self.error(format!("policy.temporal_ensemble: {k} is not a weight exponent (ACT uses 0.01)")));
         }
+        if let Some(precision) = p.precision.as_deref().filter(|p| !matches!(*p, "f32" | "bf16")) {
+            return Err(self.error(format!("policy.precision: `{precision}` is not one of f32, bf16")));
+        }
         if p.execute_actions.is_some() && p.temporal_ensemble.is_some() {
             return Err(self.error(
                 "policy: execute_actions (open loop) and temporal_ensemble (a chunk every step) exclude each other"

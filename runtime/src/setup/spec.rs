@@ -517,6 +517,10 @@ pub struct PolicySpec {
     /// first (ACT: k = 0.01).
     #[serde(default)]
     pub temporal_ensemble: Option<f64>,
+    /// Number format of the decoder's products at inference, `"f32"` or
+    /// `"bf16"` (CPUs with AVX512-BF16); absent: the checkpoint's own.
+    #[serde(default)]
+    pub precision: Option<String>,
     /// Tokenizer checkpoint that decodes the imagined codes into frames
     /// (relative to the setup file); absent: `<checkpoint>/tokenizer` if it exists.
     #[serde(default)]
@@ -553,6 +557,7 @@ impl PolicySpec {
             prefetch_actions: None,
             execute_actions: None,
             temporal_ensemble: None,
+            precision: None,
             tokenizer: None,
             restart: Restart::default(),
             max_restarts: 0,

@@ -70,10 +70,18 @@ struct Arm {
 pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Option<&Path>) -> anyhow::Result<()> {
     let dir = checkpoint_dir(setup, checkpoint)?;
     let device = device();
-    let policy = Policy::load(&dir, &device).with_context(|| format!("policy checkpoint {}", dir.display()))?;
-    let config = policy.config.clone();
     // The node reads the setup file; `--policy DIR` alone leaves it without [policy].
     let spec = setup.policy.clone().unwrap_or_else(|| PolicySpec::new(dir.clone()));
+    let precision = spec
+        .precision
+        .as_deref()
+        .map(str::parse)
+        .transpose()
+        .map_err(|e: String| anyhow::anyhow!("policy.precision: {e}"))?;
+    let policy =
+        Policy::load_in(&dir, &device, precision).with_context(|| format!("policy checkpoint {}", dir.display()))?;
+    tracing::info!("policy: decoder products in {}", policy.model.precision.name());
+    let config = policy.config.clone();
 
     let mut cameras: Vec<SliceSubscriber<FrameHeader>> = Vec::new();
     let known: Vec<String> = setup.cameras().into_iter().map(|c| c.name).collect();

@@ -17,8 +17,10 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 mod affine;
+mod bf16;
 mod packed;
 pub use affine::{linear, linear_relu, with_bias, Bias};
+pub use bf16::Precision;
 pub use packed::{PackedWeight, RowBias};
 
 pub(crate) const ROW_MAJOR: c_int = 101;

@@ -15,6 +15,7 @@ use std::sync::Arc;
 use candle_core::{DType, Result, Storage, Tensor};
 use rayon::prelude::*;
 
+use super::bf16::{self, Precision};
 use super::OutPtr;
 
 /// Output columns per panel (two 8-lane registers).
@@ -25,12 +26,19 @@ const ROWS: usize = 6;
 /// all row blocks pass over it.
 const K_RUN: usize = 512;
 
-/// A `[out, in]` weight as 16-column panels.
+/// A `[out, in]` weight as 16-column f32 panels, or as the bfloat16
+/// panels of [`bf16`].
 #[derive(Debug, Clone)]
 pub struct PackedWeight {
-    panels: Arc<Vec<f32>>,
+    panels: Panels,
     out: usize,
     inner: usize,
+}
+
+#[derive(Debug, Clone)]
+enum Panels {
+    F32(Arc<Vec<f32>>),
+    Bf16(Arc<Vec<u16>>),
 }
 
 /// What is added to each output row.
@@ -47,11 +55,21 @@ impl PackedWeight {
     /// `w` `[out, in]` packed, or `None` where this kernel cannot run (no
     /// AVX2/FMA, not an f32 CPU tensor): callers keep the BLAS path then.
     pub fn new(w: &Tensor) -> Result<Option<Self>> {
+        Self::with_precision(w, Precision::F32)
+    }
+
+    /// `w` packed for products in `precision` where this CPU computes in it,
+    /// else in f32 ([`Precision::effective`]); `None` as for [`Self::new`].
+    pub fn with_precision(w: &Tensor, precision: Precision) -> Result<Option<Self>> {
         if !avx2_fma() || !w.device().is_cpu() || w.dtype() != DType::F32 || w.rank() != 2 {
             return Ok(None);
         }
         let (out, inner) = w.dims2()?;
         let w = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        if precision.effective() == Precision::Bf16 {
+            let panels = Panels::Bf16(Arc::new(bf16::pack_weight(&w, out, inner)));
+            return Ok(Some(Self { panels, out, inner }));
+        }
         let mut panels = vec![0f32; out.div_ceil(PANEL) * inner * PANEL];
         for (p, panel) in panels.chunks_exact_mut(inner * PANEL).enumerate() {
             for j in 0..PANEL.min(out - p * PANEL) {
@@ -61,7 +79,15 @@ impl PackedWeight {
                 }
             }
         }
-        Ok(Some(Self { panels: Arc::new(panels), out, inner }))
+        Ok(Some(Self { panels: Panels::F32(Arc::new(panels)), out, inner }))
+    }
+
+    /// The precision its products run in.
+    pub fn precision(&self) -> Precision {
+        match self.panels {
+            Panels::F32(_) => Precision::F32,
+            Panels::Bf16(_) => Precision::Bf16,
+        }
     }
 
     /// `x` `[…, in]` → `[…, out]`, `relu` applied when asked.
@@ -92,10 +118,19 @@ impl PackedWeight {
         let (b_storage, b_layout) = bias.storage_and_layout();
         let x_rows = cpu_slice(&x_storage, x_layout.start_offset(), m * k)?;
         let bias = cpu_slice(&b_storage, b_layout.start_offset(), period * n)?;
-        let blocks = pack_rows(x_rows, m, k);
         // The bias is where the products accumulate into.
         let mut out = Vec::with_capacity(m * n);
         (0..m).for_each(|row| out.extend_from_slice(&bias[(row % period) * n..][..n]));
+        let mut shape = x.dims().to_vec();
+        shape[r - 1] = n;
+        let weights = match &self.panels {
+            Panels::F32(panels) => panels,
+            Panels::Bf16(panels) => {
+                bf16::accumulate(panels, x_rows, m, k, n, &mut out, relu)?;
+                return Tensor::from_vec(out, shape, x.device());
+            }
+        };
+        let blocks = pack_rows(x_rows, m, k);
         let c = OutPtr(out.as_mut_ptr());
         let panels = n.div_ceil(PANEL);
         let threads = rayon::current_num_threads().min(panels).max(1);
@@ -105,7 +140,7 @@ impl PackedWeight {
                 let cols = PANEL.min(n - p * PANEL);
                 // SAFETY: this task alone writes columns `p·16 ..` of every row.
                 let column = |row: usize| unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * PANEL), cols) };
-                let panel = &self.panels[p * k * PANEL..][..k * PANEL];
+                let panel = &weights[p * k * PANEL..][..k * PANEL];
                 // SAFETY: this panel's columns of all `m` rows lie inside
                 // `out`; only this task writes them.
                 unsafe { panel_product(&blocks, panel, m, k, c.0.add(p * PANEL), n, cols) };
@@ -114,8 +149,6 @@ impl PackedWeight {
                 }
             }
         });
-        let mut shape = x.dims().to_vec();
-        shape[r - 1] = n;
         Tensor::from_vec(out, shape, x.device())
     }
 }
@@ -279,5 +312,24 @@ mod tests {
         assert!(e.contains("[2, 5]") && e.contains("[8, 4]"), "{e}");
         assert!(packed.forward(&r(&[2, 4]), RowBias::Vector(&r(&[7])), false).is_err());
         assert!(packed.forward(&r(&[3, 4]), RowBias::PerPosition(&r(&[2, 8])), false).is_err());
+    }
+
+    #[test]
+    fn bf16_panels_where_the_cpu_has_them_else_f32() {
+        let dev = Device::Cpu;
+        let r = |s: &[usize]| Tensor::randn(0f32, 1f32, s, &dev).unwrap();
+        let (x, w, b) = (r(&[2, 30, 300]), r(&[40, 300]), r(&[40]));
+        let Some(packed) = PackedWeight::with_precision(&w, Precision::Bf16).unwrap() else {
+            return; // no AVX2/FMA: the BLAS path runs instead.
+        };
+        assert_eq!(packed.precision(), Precision::Bf16.effective());
+        let got = packed.forward(&x, RowBias::Vector(&b), true).unwrap();
+        let want = x.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap().relu().unwrap();
+        let d = max_diff(&got, &want);
+        match packed.precision() {
+            // Operands rounded to 8 significant bits: off, but not by much.
+            Precision::Bf16 => assert!(d > 0.0 && d < 0.5, "{d}"),
+            Precision::F32 => assert!(d < 1e-5 * 300.0, "{d}"),
+        }
     }
 }

@@ -7,11 +7,14 @@
 //! then come from one product with a per-position bias. Position sets are
 //! told apart by their length (the action queries alone; with the video
 //! queries; the memory).
+//!
+//! The packed products run in the [`Precision`] a layer is frozen in; the
+//! attention itself, the norms and the position biases stay f32.
 
 use candle_core::{Result, Tensor};
 
 use super::{DecoderLayer, EncoderLayer, FeedForward, KeyValues, MultiHeadAttention};
-use crate::kernels::{self, blas, PackedWeight, RowBias};
+use crate::kernels::{self, blas, PackedWeight, Precision, RowBias};
 use crate::policy::nn::Linear;
 
 fn vector(l: &Linear) -> RowBias<'_> {
@@ -33,10 +36,10 @@ pub enum FrozenEncoderLayer {
 }
 
 impl EncoderLayer {
-    /// The layer for inputs at positions `pos` `[L, d]`.
-    pub fn freeze(self, pos: &Tensor) -> Result<FrozenEncoderLayer> {
-        let self_attn = PackedSelfAttention::new(&self.self_attn, std::slice::from_ref(pos))?;
-        Ok(match (self_attn, PackedFeedForward::new(&self.ff)?) {
+    /// The layer for inputs at positions `pos` `[L, d]`, its products in `precision`.
+    pub fn freeze(self, pos: &Tensor, precision: Precision) -> Result<FrozenEncoderLayer> {
+        let self_attn = PackedSelfAttention::new(&self.self_attn, std::slice::from_ref(pos), precision)?;
+        Ok(match (self_attn, PackedFeedForward::new(&self.ff, precision)?) {
             (Some(self_attn), Some(ff)) => FrozenEncoderLayer::Packed { layer: self, self_attn, ff },
             _ => FrozenEncoderLayer::Eval(self),
         })
@@ -74,12 +77,18 @@ pub enum FrozenDecoderLayer {
 
 impl DecoderLayer {
     /// The layer for queries at each of `query_sets` and a memory at each of
-    /// `memory_sets` (`[L, d]` positions, told apart by their length L).
-    pub fn freeze(self, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<FrozenDecoderLayer> {
+    /// `memory_sets` (`[L, d]` positions, told apart by their length L),
+    /// its products in `precision`.
+    pub fn freeze(
+        self,
+        query_sets: &[Tensor],
+        memory_sets: &[Tensor],
+        precision: Precision,
+    ) -> Result<FrozenDecoderLayer> {
         let parts = (
-            PackedSelfAttention::new(&self.self_attn, query_sets)?,
-            PackedCrossAttention::new(&self.cross_attn, query_sets, memory_sets)?,
-            PackedFeedForward::new(&self.ff)?,
+            PackedSelfAttention::new(&self.self_attn, query_sets, precision)?,
+            PackedCrossAttention::new(&self.cross_attn, query_sets, memory_sets, precision)?,
+            PackedFeedForward::new(&self.ff, precision)?,
         );
         Ok(match parts {
             (Some(self_attn), Some(cross_attn), Some(ff)) => {
@@ -142,10 +151,10 @@ pub struct PackedSelfAttention {
 }
 
 impl PackedSelfAttention {
-    fn new(a: &MultiHeadAttention, position_sets: &[Tensor]) -> Result<Option<Self>> {
+    fn new(a: &MultiHeadAttention, position_sets: &[Tensor], precision: Precision) -> Result<Option<Self>> {
         let d = a.d();
-        let (Some(in_proj), Some(out_proj)) =
-            (PackedWeight::new(&Tensor::cat(&[&a.wqk, &a.wv], 0)?)?, PackedWeight::new(a.out_proj.weight())?)
+        let pack = |w: &Tensor| PackedWeight::with_precision(w, precision);
+        let (Some(in_proj), Some(out_proj)) = (pack(&Tensor::cat(&[&a.wqk, &a.wv], 0)?)?, pack(a.out_proj.weight())?)
         else {
             return Ok(None);
         };
@@ -185,14 +194,18 @@ pub struct PackedCrossAttention {
 }
 
 impl PackedCrossAttention {
-    fn new(a: &MultiHeadAttention, query_sets: &[Tensor], memory_sets: &[Tensor]) -> Result<Option<Self>> {
+    fn new(
+        a: &MultiHeadAttention,
+        query_sets: &[Tensor],
+        memory_sets: &[Tensor],
+        precision: Precision,
+    ) -> Result<Option<Self>> {
         let d = a.d();
+        let pack = |w: &Tensor| PackedWeight::with_precision(w, precision);
         let (wq, wk) = (a.wqk.narrow(0, 0, d)?, a.wqk.narrow(0, d, d)?);
-        let (Some(q_proj), Some(kv_proj), Some(out_proj)) = (
-            PackedWeight::new(&wq)?,
-            PackedWeight::new(&Tensor::cat(&[&wk, &a.wv], 0)?)?,
-            PackedWeight::new(a.out_proj.weight())?,
-        ) else {
+        let (Some(q_proj), Some(kv_proj), Some(out_proj)) =
+            (pack(&wq)?, pack(&Tensor::cat(&[&wk, &a.wv], 0)?)?, pack(a.out_proj.weight())?)
+        else {
             return Ok(None);
         };
         let query_biases = query_sets
@@ -237,8 +250,9 @@ pub struct PackedFeedForward {
 }
 
 impl PackedFeedForward {
-    fn new(ff: &FeedForward) -> Result<Option<Self>> {
-        match (PackedWeight::new(ff.linear1.weight())?, PackedWeight::new(ff.linear2.weight())?) {
+    fn new(ff: &FeedForward, precision: Precision) -> Result<Option<Self>> {
+        let pack = |w: &Tensor| PackedWeight::with_precision(w, precision);
+        match (pack(ff.linear1.weight())?, pack(ff.linear2.weight())?) {
             (Some(linear1), Some(linear2)) => Ok(Some(Self { linear1, linear2 })),
             _ => Ok(None),
         }

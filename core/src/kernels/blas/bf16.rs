@@ -1,0 +1,287 @@
+//! `x · wᵀ + bias` in bfloat16, for inference on CPUs with AVX512-BF16
+//! (AMD Zen 4 and later, Intel Cooper Lake and Sapphire Rapids).
+//!
+//! The weight is rounded to bfloat16 once and laid out as 32-column panels
+//! of inner-dimension pairs (`[out/32][in/2][32][2]`), the rows of `x` are
+//! rounded per call into 12-row blocks of pairs, and `vdpbf16ps` adds two
+//! products per f32 lane into a 12 × 32 tile of f32 accumulators: the sums
+//! stay f32, only the operands lose their low 16 bits. Half the bytes of
+//! the f32 panels per weight, and twice the products per instruction.
+//!
+//! Rounding is to nearest, ties to even (the `half` crate), the same for
+//! weights and inputs, so the result equals an f32 product of the rounded
+//! operands up to summation order.
+
+use candle_core::Result;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::OutPtr;
+
+/// The number format of the packed products at inference.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// IEEE single precision throughout.
+    #[default]
+    F32,
+    /// Weights and inputs of the packed products rounded to bfloat16, their
+    /// sums kept in f32. Runs where the CPU has AVX512-BF16; elsewhere the
+    /// f32 kernel runs instead ([`Precision::runs_here`]).
+    Bf16,
+}
+
+impl Precision {
+    /// Whether this CPU computes in this precision (f32: always).
+    pub fn runs_here(self) -> bool {
+        match self {
+            Self::F32 => true,
+            Self::Bf16 => avx512_bf16(),
+        }
+    }
+
+    /// What runs here when `self` is asked for.
+    pub fn effective(self) -> Self {
+        if self.runs_here() {
+            self
+        } else {
+            Self::F32
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" | "fp32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            other => Err(format!("unknown precision `{other}`: f32 or bf16")),
+        }
+    }
+}
+
+/// Output columns per panel (two 16-lane registers).
+const PANEL: usize = 32;
+/// Rows of `x` per register tile: 24 accumulators of the 32 registers.
+const ROWS: usize = 12;
+/// Inner-dimension pairs per run: a panel's run (32 KiB) stays in L1 while
+/// all row blocks pass over it.
+const PAIR_RUN: usize = 256;
+
+fn to_bf16(x: f32) -> u16 {
+    half::bf16::from_f32(x).to_bits()
+}
+
+/// Whether this CPU has AVX-512 with its BF16 dot product.
+fn avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A `[out, inner]` weight (row-major f32) as bfloat16 panels.
+pub(super) fn pack_weight(w: &[f32], out: usize, inner: usize) -> Vec<u16> {
+    let pairs = inner.div_ceil(2);
+    let mut panels = vec![0u16; out.div_ceil(PANEL) * pairs * PANEL * 2];
+    for (p, panel) in panels.chunks_exact_mut(pairs * PANEL * 2).enumerate() {
+        for j in 0..PANEL.min(out - p * PANEL) {
+            let row = &w[(p * PANEL + j) * inner..][..inner];
+            for (k, &x) in row.iter().enumerate() {
+                panel[(k / 2) * PANEL * 2 + j * 2 + k % 2] = to_bf16(x);
+            }
+        }
+    }
+    panels
+}
+
+/// Rows of `x` `[m, k]` as 12-row blocks of bfloat16 pairs `[m/12][k/2][12]`
+/// (the first of a pair in the low half), the last block padded with zeros.
+fn pack_rows(x: &[f32], m: usize, k: usize) -> Vec<u32> {
+    let pairs = k.div_ceil(2);
+    let mut blocks = vec![0u32; m.div_ceil(ROWS) * pairs * ROWS];
+    blocks.par_chunks_mut(pairs * ROWS).enumerate().for_each(|(b, block)| {
+        for i in 0..ROWS.min(m - b * ROWS) {
+            let row = &x[(b * ROWS + i) * k..][..k];
+            for (p, pair) in row.chunks(2).enumerate() {
+                let hi = pair.get(1).map_or(0, |&v| to_bf16(v));
+                block[p * ROWS + i] = u32::from(to_bf16(pair[0])) | u32::from(hi) << 16;
+            }
+        }
+    });
+    blocks
+}
+
+/// `out[i][j] += Σₖ x[i][k] · w[j][k]` over `m` rows of `n` columns, with
+/// `panels` from [`pack_weight`]; then ReLU when `relu`.
+pub(super) fn accumulate(
+    panels: &[u16],
+    x: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    out: &mut [f32],
+    relu: bool,
+) -> Result<()> {
+    if !avx512_bf16() {
+        candle_core::bail!("bf16 product: this CPU has no AVX512-BF16");
+    }
+    assert_eq!(out.len(), m * n, "bf16 product: output buffer");
+    let pairs = k.div_ceil(2);
+    let blocks = pack_rows(x, m, k);
+    let c = OutPtr(out.as_mut_ptr());
+    let count = n.div_ceil(PANEL);
+    let threads = rayon::current_num_threads().min(count).max(1);
+    (0..threads).into_par_iter().for_each(|t| {
+        let c = &c;
+        for p in count * t / threads..count * (t + 1) / threads {
+            let cols = PANEL.min(n - p * PANEL);
+            let panel = &panels[p * pairs * PANEL * 2..][..pairs * PANEL * 2];
+            for p0 in (0..pairs).step_by(PAIR_RUN) {
+                let run = PAIR_RUN.min(pairs - p0);
+                for (b, block) in blocks.chunks_exact(pairs * ROWS).enumerate() {
+                    let rows = ROWS.min(m - b * ROWS);
+                    // SAFETY: the CPU has AVX512-BF16 (checked above); this
+                    // task alone writes columns `p·32 ..` of `out`'s rows,
+                    // and the tile's `rows` × `cols` lie inside it.
+                    unsafe {
+                        let tile = c.0.add(b * ROWS * n + p * PANEL);
+                        avx512::tile_product(
+                            &block[p0 * ROWS..][..run * ROWS],
+                            &panel[p0 * PANEL * 2..][..run * PANEL * 2],
+                            tile,
+                            n,
+                            rows,
+                            cols,
+                        );
+                    }
+                }
+            }
+            if relu {
+                for row in 0..m {
+                    // SAFETY: as above, this task's columns of row `row`.
+                    let y = unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * PANEL), cols) };
+                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            }
+        }
+    });
+    Ok(())
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::{PANEL, ROWS};
+
+    /// `tile[i][j] += Σ_p rows[p][i] · panel[p][j]` (each a bf16 pair) for
+    /// the first `rows` × `cols` of a 12 × 32 tile whose rows are `ld` apart.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub(super) unsafe fn tile_product(
+        rows_p: &[u32],
+        panel_p: &[u16],
+        tile: *mut f32,
+        ld: usize,
+        rows: usize,
+        cols: usize,
+    ) {
+        let steps = rows_p.len() / ROWS;
+        debug_assert_eq!(steps * PANEL * 2, panel_p.len());
+        let mut acc = [_mm512_setzero_ps(); 2 * ROWS];
+        let (mut a, mut b) = (rows_p.as_ptr(), panel_p.as_ptr());
+        for _ in 0..steps {
+            let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.cast()));
+            let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(PANEL).cast()));
+            for i in 0..ROWS {
+                let x: __m512bh = std::mem::transmute(_mm512_set1_epi32(*a.add(i) as i32));
+                acc[2 * i] = _mm512_dpbf16_ps(acc[2 * i], x, b0);
+                acc[2 * i + 1] = _mm512_dpbf16_ps(acc[2 * i + 1], x, b1);
+            }
+            a = a.add(ROWS);
+            b = b.add(PANEL * 2);
+        }
+        let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
+        let (m0, m1) = (lanes(cols), lanes(cols.saturating_sub(16)));
+        for (i, acc) in acc.chunks_exact(2).take(rows).enumerate() {
+            let c = tile.add(i * ld);
+            _mm512_mask_storeu_ps(c, m0, _mm512_add_ps(_mm512_maskz_loadu_ps(m0, c), acc[0]));
+            if m1 != 0 {
+                let c = c.add(16);
+                _mm512_mask_storeu_ps(c, m1, _mm512_add_ps(_mm512_maskz_loadu_ps(m1, c), acc[1]));
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod avx512 {
+    pub(super) unsafe fn tile_product(_: &[u32], _: &[u16], _: *mut f32, _: usize, _: usize, _: usize) {
+        unreachable!("accumulate checks for AVX512-BF16, which only x86-64 has")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rounded(x: f32) -> f64 {
+        half::bf16::from_f32(x).to_f64()
+    }
+
+    #[test]
+    fn equals_the_product_of_the_rounded_operands() {
+        if !avx512_bf16() {
+            // Said aloud: `PackedWeight` falls back to f32 here, which
+            // `packed::tests` checks instead.
+            eprintln!("SKIPPED: this CPU has no AVX512-BF16");
+            return;
+        }
+        let mut seed = 1u64;
+        let mut next = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        // Partial panels and blocks, odd inner sizes, several pair runs.
+        for (m, k, n) in [(100, 512, 48), (7, 1031, 20), (1, 5, 16), (13, 64, 33), (50, 128, 128), (12, 1, 1)] {
+            let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
+            let w: Vec<f32> = (0..n * k).map(|_| next()).collect();
+            let bias: Vec<f32> = (0..n).map(|_| next()).collect();
+            let mut out: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
+            accumulate(&pack_weight(&w, n, k), &x, m, k, n, &mut out, false).unwrap();
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f64 =
+                        bias[j] as f64 + (0..k).map(|kk| rounded(x[i * k + kk]) * rounded(w[j * k + kk])).sum::<f64>();
+                    let got = out[i * n + j] as f64;
+                    assert!((got - want).abs() < 1e-5 * k as f64, "{m}x{k}x{n} at ({i},{j}): {got} vs {want}");
+                }
+            }
+            let mut relu = vec![0f32; m * n];
+            accumulate(&pack_weight(&w, n, k), &x, m, k, n, &mut relu, true).unwrap();
+            assert!(relu.iter().all(|&v| v >= 0.0), "{m}x{k}x{n}: ReLU");
+        }
+    }
+
+    #[test]
+    fn precision_names_parse() {
+        assert_eq!("bf16".parse::<Precision>(), Ok(Precision::Bf16));
+        assert_eq!("f32".parse::<Precision>(), Ok(Precision::F32));
+        assert!("int4".parse::<Precision>().unwrap_err().contains("f32 or bf16"));
+        assert_eq!(Precision::F32.effective(), Precision::F32);
+        assert_eq!(Precision::Bf16.effective() == Precision::Bf16, avx512_bf16());
+    }
+}
