@@ -11,6 +11,7 @@
 #   scripts/bench-pytorch.sh                 # the aloha preset, 2 threads
 #   PRESET=real RUNS=5 scripts/bench-pytorch.sh
 #   RAYON_NUM_THREADS=4 scripts/bench-pytorch.sh
+#   scripts/bench-pytorch.sh --precision bf16   # also the bf16 decoder (AVX512-BF16)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=${FORESIGHT_TORCH_VENV:-.venv-torch}

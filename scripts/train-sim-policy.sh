@@ -38,6 +38,10 @@ EVAL_EVERY=${EVAL_EVERY:-2000}
 EVAL_EPISODES=${EVAL_EPISODES:-20}
 SHIP_EPISODES=${SHIP_EPISODES:-50}
 STAGES=${STAGES:-record tokenizer tokens policy}
+# Threads of a training run: candle's many small ops gain about 3 % from a
+# second core (docs/performance.md), so a run trains on one and leaves the
+# other to a second run (ABLATION=1 beside the recipe) or an evaluation.
+TRAIN_THREADS=${TRAIN_THREADS:-1}
 RUN=policy
 [ -n "${ABLATION:-}" ] && RUN=policy-no-video
 
@@ -143,12 +147,12 @@ if want policy; then
     [ "$next" -gt "$POLICY_STEPS" ] && next=$POLICY_STEPS
     # One learning-rate schedule over all POLICY_STEPS; each round stops at the next evaluation.
     if [ ${#init[@]} -gt 0 ]; then
-      "$bin" train --dataset "$data" "${init[@]}" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
+      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" "${init[@]}" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
     elif [ "$step" -eq 0 ]; then
-      "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" \
+      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" \
         "${token_args[@]}"
     else
-      "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
+      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
     fi
     [ -z "${ABLATION:-}" ] && ln -sfn "$tok" "$ckpt/tokenizer"
     "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ckpt" --episodes "$EVAL_EPISODES" \
