@@ -271,6 +271,11 @@ fn main() -> ExitCode {
     if !matches!(cli.command, Command::Run(_) | Command::Eval(_) | Command::Node(_)) {
         signals::default_sigpipe();
     }
+    // Policy training splits each batch over the threads itself; candle's
+    // own pool of threads would make the parts take turns.
+    if matches!(cli.command, Command::Train(_) | Command::Bench { which: BenchCommand::Policy { .. } }) {
+        foresight_core::policy::replicas::single_threaded_candle();
+    }
     let result = match cli.command {
         Command::Run(args) => launcher::run(&args),
         Command::Eval(args) => eval::run(&args),

@@ -7,6 +7,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use foresight_core::policy::checkpoint::{self, CheckpointError};
 use foresight_core::policy::masks;
+use foresight_core::policy::replicas::Replicas;
 use foresight_core::policy::model::ImaginationModel;
 use foresight_core::policy::train::{Trainer, TrainingEpisode};
 use foresight_core::policy::{AttentionMask, BackboneNorm, Noise, NormStats, Observation, Policy, PolicyConfig};
@@ -431,4 +432,33 @@ fn converted_official_checkpoints_load() {
     assert_eq!(out.actions.dims(), &[1, p.config.chunk, p.config.action_dim]);
     let v = out.actions.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(v.iter().all(|x| x.is_finite()));
+}
+
+#[test]
+fn a_batch_split_over_threads_has_the_whole_batchs_loss_and_gradients() {
+    let mut c = tiny_without_tokens();
+    c.train.batch_size = 5;
+    let episodes = synthetic_episodes(&c, 2, 30);
+    let s = NormStats::from_rows(
+        episodes.iter().flat_map(|e| e.states.iter().map(|r| r.as_slice())),
+        episodes.iter().flat_map(|e| e.actions.iter().map(|r| r.as_slice())),
+    )
+    .unwrap();
+    let mut trainer = Trainer::new(c, s, &Device::Cpu, 3).unwrap();
+    let batch = trainer.sample_batch(&episodes).unwrap();
+    // No dropout, so both ways compute the same function of the weights.
+    let (whole, l1, _) = trainer.loss(&batch, false).unwrap();
+    let grads = whole.backward().unwrap();
+    let split = Replicas::new(2).unwrap().step(&batch, |part| trainer.loss(part, false)).unwrap();
+    let scalar = |t: &Tensor| t.to_scalar::<f32>().unwrap();
+    assert!((scalar(&split.loss) - scalar(&whole)).abs() < 1e-5, "{} vs {}", scalar(&split.loss), scalar(&whole));
+    assert!((split.action_l1 - l1).abs() < 1e-5);
+    let mut compared = 0;
+    for (name, w) in trainer.weights() {
+        let (Some(a), Some(b)) = (grads.get(&w), split.grads.get(&w)) else { continue };
+        let scale = a.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap().max(1e-6);
+        assert!(max_diff(a, b) <= 1e-4 * scale, "{name}: {} of {scale}", max_diff(a, b));
+        compared += 1;
+    }
+    assert!(compared > 50, "only {compared} gradients compared");
 }

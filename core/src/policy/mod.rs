@@ -15,6 +15,7 @@ pub mod nn;
 pub mod optim;
 pub mod positions;
 pub mod preprocess;
+pub mod replicas;
 pub mod stats;
 pub mod train;
 pub mod transformer;

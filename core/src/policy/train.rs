@@ -1,6 +1,7 @@
 //! Training: chunk sampling with RandomShift, the joint diffusion loss
 //! (L1 on actions + w·MSE on video tokens, padded entries zeroed), AdamW with
 //! a separate backbone learning rate, cosine schedule with warm-up, resume.
+//! A step splits its batch over the threads ([`super::replicas`]).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -19,6 +20,7 @@ use super::masks;
 use super::model::ImaginationModel;
 use super::optim::{learning_rate, AdamW};
 use super::preprocess::shifted_chw;
+use super::replicas::Replicas;
 use super::stats::NormStats;
 
 /// One episode in memory, images already at the policy's resolution.
@@ -84,6 +86,34 @@ pub struct Trainer {
     pub step: usize,
     seed: u64,
     rng: StdRng,
+    /// Where the batch is split over threads: one part per rayon thread.
+    replicas: Option<Replicas>,
+}
+
+impl Batch {
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    /// The samples `range` of this batch.
+    pub(crate) fn part(&self, range: std::ops::Range<usize>) -> Result<Batch> {
+        let narrow = |t: &Tensor| t.narrow(0, range.start, range.len());
+        Ok(Batch {
+            images: narrow(&self.images)?,
+            qpos: narrow(&self.qpos)?,
+            actions: narrow(&self.actions)?,
+            action_pad: self.action_pad[range.clone()].to_vec(),
+            tokens: self.tokens.as_ref().map(narrow).transpose()?,
+            token_valid: self.token_valid.as_ref().map(narrow).transpose()?,
+            steps: self.steps[range.clone()].to_vec(),
+            action_noise: narrow(&self.action_noise)?,
+            token_noise: self.token_noise.as_ref().map(narrow).transpose()?,
+        })
+    }
 }
 
 impl Trainer {
@@ -93,6 +123,10 @@ impl Trainer {
         let model = ImaginationModel::new(&config, crate::seeded::var_builder(&varmap, seed, DType::F32, device))?;
         let (backbone_params, main_params) = split_params(&varmap, config.backbone_norm);
         let t = &config.train;
+        let replicas = match rayon::current_num_threads() {
+            n if n > 1 && t.batch_size > 1 => Some(Replicas::new(n.min(t.batch_size))?),
+            _ => None,
+        };
         Ok(Self {
             main: AdamW::new(main_params, t.lr, t.weight_decay)?,
             backbone: AdamW::new(backbone_params, t.lr_backbone, t.weight_decay)?,
@@ -104,6 +138,7 @@ impl Trainer {
             step: 0,
             seed,
             rng: StdRng::seed_from_u64(seed),
+            replicas,
         })
     }
 
@@ -261,8 +296,17 @@ impl Trainer {
         let lr = learning_rate(t.lr, self.step, t.warmup_steps, total_steps);
         self.main.lr = lr;
         self.backbone.lr = learning_rate(t.lr_backbone, self.step, t.warmup_steps, total_steps);
-        let (loss, l1, mse) = self.loss(batch, true)?;
-        let grads = loss.backward()?;
+        let (loss, l1, mse, grads) = match &self.replicas {
+            Some(replicas) if batch.len() > 1 => {
+                let r = replicas.step(batch, |part| self.loss(part, true))?;
+                (r.loss, r.action_l1, r.token_mse, r.grads)
+            }
+            _ => {
+                let (loss, l1, mse) = self.loss(batch, true)?;
+                let grads = loss.backward()?;
+                (loss, l1, mse, grads)
+            }
+        };
         self.main.step(&grads)?;
         self.backbone.step(&grads)?;
         self.step += 1;
