@@ -38,10 +38,9 @@ EVAL_EVERY=${EVAL_EVERY:-2000}
 EVAL_EPISODES=${EVAL_EPISODES:-20}
 SHIP_EPISODES=${SHIP_EPISODES:-50}
 STAGES=${STAGES:-record tokenizer tokens policy}
-# Threads of a training run: candle's many small ops gain about 3 % from a
-# second core (docs/performance.md), so a run trains on one and leaves the
-# other to a second run (ABLATION=1 beside the recipe) or an evaluation.
-TRAIN_THREADS=${TRAIN_THREADS:-1}
+# Threads of a training run: each takes a part of the batch
+# (docs/performance.md). 1 leaves the other core to a second run.
+TRAIN_THREADS=${TRAIN_THREADS:-2}
 RUN=policy
 [ -n "${ABLATION:-}" ] && RUN=policy-no-video
 
