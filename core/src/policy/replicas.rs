@@ -126,7 +126,7 @@ mod tests {
     fn parts_cover_the_batch_evenly() {
         assert_eq!(split(8, 2), [0..4, 4..8]);
         assert_eq!(split(7, 2), [0..3, 3..7]);
-        assert_eq!(split(1, 2), [0..1]);
+        assert_eq!(split(1, 2), vec![0..1]);
         assert_eq!(split(5, 3), [0..1, 1..3, 3..5]);
     }
 }
