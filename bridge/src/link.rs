@@ -252,7 +252,11 @@ fn ping_loop(session: &zenoh::Session, key_expr: &str, key: &AccessKey, timeout:
                     s.state.offset_ns = s.offset.offset_ns();
                     s.round_trips.record_us(exchange.rtt_ns as f64 / 1e3);
                 }
-                None => s.state.refused = refused,
+                // A round nobody answered leaves a refusal standing: the
+                // peer has not changed its key by going quiet (clearing it
+                // had hidden a refusal that only the first ping received).
+                None if refused.is_some() => s.state.refused = refused,
+                None => {}
             }
             s.state.up = s.state.refused.is_none() && s.last_answer.is_some_and(|t| t.elapsed() < timeout);
             if !s.state.up {

@@ -70,6 +70,12 @@ fn a_peer_with_another_key_is_refused_by_reason() {
     let s = wait_for(&ws, |s| s.refused.is_some());
     assert!(!s.up);
     assert!(s.refused.as_deref().unwrap().contains("different access key"), "{s:?}");
+    // The refusing peer goes quiet: the refusal stands, no answer clears it.
+    drop(_host);
+    std::thread::sleep(timeout * 3);
+    let s = ws.state();
+    assert!(s.refused.as_deref().is_some_and(|r| r.contains("different access key")) && !s.up, "{s:?}");
+    let _host = Link::start(&a, "foresight/t2", "host", AccessKey::new(Some("right")), timeout, 0).unwrap();
     let no_key = Link::start(&b, "foresight/t2", "ws2", AccessKey::new(None), timeout, 0).unwrap();
     let s = wait_for(&no_key, |s| s.refused.is_some());
     assert!(s.refused.as_deref().unwrap().contains("requires an access key"), "{s:?}");
