@@ -16,7 +16,7 @@ use candle_core::Result;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::OutPtr;
+use super::packed::for_each_panel;
 
 /// The number format of the packed products at inference.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -139,42 +139,26 @@ pub(super) fn accumulate(
     if !avx512_bf16() {
         candle_core::bail!("bf16 product: this CPU has no AVX512-BF16");
     }
-    assert_eq!(out.len(), m * n, "bf16 product: output buffer");
     let pairs = k.div_ceil(2);
     let blocks = pack_rows(x, m, k);
-    let c = OutPtr(out.as_mut_ptr());
-    let count = n.div_ceil(PANEL);
-    let threads = rayon::current_num_threads().min(count).max(1);
-    (0..threads).into_par_iter().for_each(|t| {
-        let c = &c;
-        for p in count * t / threads..count * (t + 1) / threads {
-            let cols = PANEL.min(n - p * PANEL);
-            let panel = &panels[p * pairs * PANEL * 2..][..pairs * PANEL * 2];
-            for p0 in (0..pairs).step_by(PAIR_RUN) {
-                let run = PAIR_RUN.min(pairs - p0);
-                for (b, block) in blocks.chunks_exact(pairs * ROWS).enumerate() {
-                    let rows = ROWS.min(m - b * ROWS);
-                    // SAFETY: the CPU has AVX512-BF16 (checked above); this
-                    // task alone writes columns `p·32 ..` of `out`'s rows,
-                    // and the tile's `rows` × `cols` lie inside it.
-                    unsafe {
-                        let tile = c.0.add(b * ROWS * n + p * PANEL);
-                        avx512::tile_product(
-                            &block[p0 * ROWS..][..run * ROWS],
-                            &panel[p0 * PANEL * 2..][..run * PANEL * 2],
-                            tile,
-                            n,
-                            rows,
-                            cols,
-                        );
-                    }
-                }
-            }
-            if relu {
-                for row in 0..m {
-                    // SAFETY: as above, this task's columns of row `row`.
-                    let y = unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * PANEL), cols) };
-                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+    for_each_panel(out, m, n, PANEL, relu, |p, cols, c| {
+        let panel = &panels[p * pairs * PANEL * 2..][..pairs * PANEL * 2];
+        for p0 in (0..pairs).step_by(PAIR_RUN) {
+            let run = PAIR_RUN.min(pairs - p0);
+            for (b, block) in blocks.chunks_exact(pairs * ROWS).enumerate() {
+                let rows = ROWS.min(m - b * ROWS);
+                // SAFETY: the CPU has AVX512-BF16 (checked above); `c` is
+                // this panel's first column, which only this task writes,
+                // and the tile's `rows` × `cols` lie inside `out`.
+                unsafe {
+                    avx512::tile_product(
+                        &block[p0 * ROWS..][..run * ROWS],
+                        &panel[p0 * PANEL * 2..][..run * PANEL * 2],
+                        c.add(b * ROWS * n),
+                        n,
+                        rows,
+                        cols,
+                    );
                 }
             }
         }

@@ -131,26 +131,47 @@ impl PackedWeight {
             }
         };
         let blocks = pack_rows(x_rows, m, k);
-        let c = OutPtr(out.as_mut_ptr());
-        let panels = n.div_ceil(PANEL);
-        let threads = rayon::current_num_threads().min(panels).max(1);
-        (0..threads).into_par_iter().for_each(|t| {
-            let c = &c;
-            for p in panels * t / threads..panels * (t + 1) / threads {
-                let cols = PANEL.min(n - p * PANEL);
-                // SAFETY: this task alone writes columns `p·16 ..` of every row.
-                let column = |row: usize| unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * PANEL), cols) };
-                let panel = &weights[p * k * PANEL..][..k * PANEL];
-                // SAFETY: this panel's columns of all `m` rows lie inside
-                // `out`; only this task writes them.
-                unsafe { panel_product(&blocks, panel, m, k, c.0.add(p * PANEL), n, cols) };
-                if relu {
-                    (0..m).for_each(|row| column(row).iter_mut().for_each(|y| *y = y.max(0.0)));
-                }
-            }
+        for_each_panel(&mut out, m, n, PANEL, relu, |p, cols, c| {
+            let panel = &weights[p * k * PANEL..][..k * PANEL];
+            // SAFETY: `c` is this panel's first column of `out`'s `m` rows,
+            // `n` apart, which only this task writes.
+            unsafe { panel_product(&blocks, panel, m, k, c, n, cols) };
         });
         Tensor::from_vec(out, shape, x.device())
     }
+}
+
+/// `product(p, cols, c)` for each `width`-column panel `p` of the `m` × `n`
+/// row-major `out` (`c` points at the panel's first column, `cols` ≤ `width`
+/// of them), the panels split evenly over the rayon threads; then ReLU over
+/// the panel's columns when `relu`. The products of both packed kernels.
+pub(super) fn for_each_panel(
+    out: &mut [f32],
+    m: usize,
+    n: usize,
+    width: usize,
+    relu: bool,
+    product: impl Fn(usize, usize, *mut f32) + Sync,
+) {
+    assert_eq!(out.len(), m * n, "packed product: output buffer");
+    let c = OutPtr(out.as_mut_ptr());
+    let panels = n.div_ceil(width);
+    let threads = rayon::current_num_threads().min(panels).max(1);
+    (0..threads).into_par_iter().for_each(|t| {
+        let c = &c;
+        for p in panels * t / threads..panels * (t + 1) / threads {
+            let cols = width.min(n - p * width);
+            // SAFETY: panel `p`'s columns lie inside every row of `out`.
+            product(p, cols, unsafe { c.0.add(p * width) });
+            if relu {
+                for row in 0..m {
+                    // SAFETY: this task alone writes columns `p·width ..` of every row.
+                    let y = unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * width), cols) };
+                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            }
+        }
+    });
 }
 
 fn cpu_slice(storage: &Storage, start: usize, len: usize) -> Result<&[f32]> {
