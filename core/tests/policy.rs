@@ -220,17 +220,22 @@ fn tiny_without_tokens() -> PolicyConfig {
     c
 }
 
-#[test]
-fn tiny_overfits_one_fixed_batch() {
-    let mut c = tiny_without_tokens();
-    c.train.batch_size = 2;
+/// A trainer of `c` with statistics of two synthetic 30-frame episodes, and those episodes.
+fn trainer_on_synthetic_episodes(c: PolicyConfig, seed: u64) -> (Trainer, Vec<TrainingEpisode>) {
     let episodes = synthetic_episodes(&c, 2, 30);
     let s = NormStats::from_rows(
         episodes.iter().flat_map(|e| e.states.iter().map(|r| r.as_slice())),
         episodes.iter().flat_map(|e| e.actions.iter().map(|r| r.as_slice())),
     )
     .unwrap();
-    let mut trainer = Trainer::new(c.clone(), s, &Device::Cpu, 7).unwrap();
+    (Trainer::new(c, s, &Device::Cpu, seed).unwrap(), episodes)
+}
+
+#[test]
+fn tiny_overfits_one_fixed_batch() {
+    let mut c = tiny_without_tokens();
+    c.train.batch_size = 2;
+    let (mut trainer, episodes) = trainer_on_synthetic_episodes(c, 7);
     // One batch, its noise and steps fixed: the loss is a deterministic function of the weights.
     let batch = trainer.sample_batch(&episodes).unwrap();
     let initial = trainer.loss(&batch, false).unwrap().1;
@@ -438,13 +443,7 @@ fn converted_official_checkpoints_load() {
 fn a_batch_split_over_threads_has_the_whole_batchs_loss_and_gradients() {
     let mut c = tiny_without_tokens();
     c.train.batch_size = 5;
-    let episodes = synthetic_episodes(&c, 2, 30);
-    let s = NormStats::from_rows(
-        episodes.iter().flat_map(|e| e.states.iter().map(|r| r.as_slice())),
-        episodes.iter().flat_map(|e| e.actions.iter().map(|r| r.as_slice())),
-    )
-    .unwrap();
-    let mut trainer = Trainer::new(c, s, &Device::Cpu, 3).unwrap();
+    let (mut trainer, episodes) = trainer_on_synthetic_episodes(c, 3);
     let batch = trainer.sample_batch(&episodes).unwrap();
     // No dropout, so both ways compute the same function of the weights.
     let (whole, l1, _) = trainer.loss(&batch, false).unwrap();
