@@ -53,27 +53,41 @@ pub struct EvalArgs {
     /// AVX512-BF16); default: the checkpoint's own.
     #[arg(long)]
     pub precision: Option<foresight_core::policy::Precision>,
+    /// Evaluate even on seeds the checkpoint's demonstrations used: a
+    /// diagnostic (a policy that fails on its own scenes underfits), never a
+    /// score; the report counts those seeds.
+    #[arg(long)]
+    pub on_training_seeds: bool,
 }
 
-/// The evaluation seeds `first..first + n` that the checkpoint trained on;
-/// an error names them, so a score is never taken on scenes the policy saw.
-fn check_seeds_unseen(policy: &Path, first: u32, n: u32) -> anyhow::Result<Option<SeedSpan>> {
+/// The seeds of the checkpoint's demonstrations, and how many of the
+/// evaluation seeds `first..first + n` are among them. Unless `allow`, any
+/// such seed is an error that names them, so a score is never taken on
+/// scenes the policy saw.
+fn check_seeds_unseen(policy: &Path, first: u32, n: u32, allow: bool) -> anyhow::Result<(Option<SeedSpan>, u32)> {
     let data = foresight_core::policy::checkpoint::read_training_data(policy)?;
     let Some(data) = data else {
         tracing::warn!(
             "{}: no training_data.json, so the demonstrations' seeds are unknown; evaluating from seed {first} regardless",
             policy.display()
         );
-        return Ok(None);
+        return Ok((None, 0));
     };
     let eval = u64::from(first)..u64::from(first) + u64::from(n);
     let mut seen: Vec<u32> = data.sim_seeds.iter().copied().filter(|s| eval.contains(&u64::from(*s))).collect();
     seen.sort_unstable();
     seen.dedup();
-    if !seen.is_empty() {
+    if !seen.is_empty() && allow {
+        tracing::warn!(
+            "{}: {} of this evaluation's seeds were in its training data ({}): a diagnostic, not a score",
+            policy.display(),
+            seen.len(),
+            data.dataset
+        );
+    } else if !seen.is_empty() {
         let shown: Vec<String> = seen.iter().take(8).map(|s| s.to_string()).collect();
         anyhow::bail!(
-            "{}: seeds {}{} of this evaluation were in its training data ({}); pick --seed above {}",
+            "{}: seeds {}{} of this evaluation were in its training data ({}); pick --seed above {} (or --on-training-seeds, to see how well it fits them)",
             policy.display(),
             shown.join(", "),
             if seen.len() > 8 { ", …" } else { "" },
@@ -81,10 +95,11 @@ fn check_seeds_unseen(policy: &Path, first: u32, n: u32) -> anyhow::Result<Optio
             data.sim_seeds.iter().max().expect("not empty")
         );
     }
-    Ok(match (data.sim_seeds.iter().min(), data.sim_seeds.iter().max()) {
+    let span = match (data.sim_seeds.iter().min(), data.sim_seeds.iter().max()) {
         (Some(&min), Some(&max)) => Some(SeedSpan { count: data.sim_seeds.len(), min, max }),
         _ => None,
-    })
+    };
+    Ok((span, seen.len() as u32))
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
@@ -102,7 +117,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         .with_context(|| format!("policy {}", policy.display()))?;
     // What the policy node will compute in on this machine.
     let precision = args.precision.unwrap_or(config.precision).effective();
-    let training_seeds = check_seeds_unseen(&policy, args.seed, args.episodes)?;
+    let (training_seeds, seeds_in_training) =
+        check_seeds_unseen(&policy, args.seed, args.episodes, args.on_training_seeds)?;
     let text = std::fs::read_to_string(&args.setup)
         .with_context(|| format!("cannot read the setup file {}", args.setup.display()))?;
     // Parsed once as a setup, so its mistakes are reported with file:line.
@@ -131,6 +147,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         imagine_hz: spec.imagine_hz,
         precision: precision.name().to_string(),
         training_seeds,
+        seeds_in_training,
     };
     tracing::info!(
         "evaluating {} on {}: {} episodes, seeds {}–{}, {}",
@@ -203,4 +220,31 @@ fn eval_setup(text: &str, path: &Path, name: &str, policy: &Path, args: &EvalArg
     }
     t.insert("policy".into(), p.into());
     Ok(t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn checkpoint_trained_on(seeds: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("foresight-eval-seeds-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let data = format!(r#"{{"dataset": "demos", "episodes": 3, "sim_seeds": {seeds}}}"#);
+        std::fs::write(dir.join("training_data.json"), data).unwrap();
+        dir
+    }
+
+    #[test]
+    fn training_seeds_are_refused_unless_asked_for_and_then_counted() {
+        let dir = checkpoint_trained_on("[0, 7, 12]");
+        let err = check_seeds_unseen(&dir, 5, 5, false).unwrap_err().to_string();
+        assert!(err.contains("seeds 7 of this evaluation") && err.contains("--on-training-seeds"), "{err}");
+        let (span, seen) = check_seeds_unseen(&dir, 0, 10, true).unwrap();
+        assert_eq!(seen, 2);
+        let span = span.unwrap();
+        assert_eq!((span.count, span.min, span.max), (3, 0, 12));
+        let (_, seen) = check_seeds_unseen(&dir, 13, 10, false).unwrap();
+        assert_eq!(seen, 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

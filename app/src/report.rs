@@ -117,8 +117,11 @@ pub struct EvalReport {
     /// What the decoder's products ran in here: "f32" or "bf16".
     pub precision: String,
     /// The sim seeds of the checkpoint's demonstrations (its
-    /// `training_data.json`), none of which is evaluated; None: it does not say.
+    /// `training_data.json`); None: it does not say.
     pub training_seeds: Option<SeedSpan>,
+    /// How many of the evaluated seeds were among those (only with
+    /// `--on-training-seeds`, a diagnostic; otherwise 0).
+    pub seeds_in_training: u32,
 }
 
 /// A set of seeds in brief: how many, lowest, highest.

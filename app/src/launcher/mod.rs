@@ -304,6 +304,12 @@ fn print_summary(r: &Report) {
             "  policy {} (seeds {}–{}, {}): {} chunks, inference p50 {:.0} ms, p99 {:.0} ms",
             e.policy, e.first_seed, e.last_seed, e.execution, p.chunks, p.inference_ms.p50, p.inference_ms.p99
         );
+        if e.seeds_in_training > 0 {
+            eprintln!(
+                "  {} of these seeds were the policy's training scenes (--on-training-seeds): a diagnostic, not a score",
+                e.seeds_in_training
+            );
+        }
     }
     for (name, s) in &r.streams {
         eprintln!(
