@@ -9,6 +9,12 @@
 //! dataset every episode starts from the same pose, so only the image tells
 //! the episodes apart: a checkpoint no better than the blind baseline there
 //! does not see where the object is.
+//!
+//! The spread is how far each episode's predicted chunk is from the mean of
+//! the predicted chunks: how much the prediction changes with the scene. With
+//! the same sampler noise for every episode, a policy blind to its
+//! observation has spread 0 at frame 0; the recorded chunks' own spread is
+//! the blind baseline's error.
 
 use std::path::PathBuf;
 
@@ -54,6 +60,8 @@ pub struct FitRow {
     pub episodes: usize,
     pub policy: [f64; 2],
     pub blind: [f64; 2],
+    /// Mean |predicted − mean predicted chunk|: how much the prediction varies between episodes.
+    pub spread: [f64; 2],
     /// The same per action dimension.
     pub policy_per_dim: Vec<f64>,
     pub blind_per_dim: Vec<f64>,
@@ -114,46 +122,39 @@ pub fn run(args: &FitArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     println!("mean |predicted − recorded| over each chunk, action units (rad), left / right arm");
-    println!("{:>6} {:>9} {:>17} {:>17}", "frame", "episodes", "policy", "blind (mean chunk)");
+    println!("{:>6} {:>9} {:>17} {:>17} {:>17}", "frame", "episodes", "policy", "blind (mean chunk)", "policy spread");
     for r in &rows {
         println!(
-            "{:>6} {:>9} {:>8.4} / {:<7.4} {:>8.4} / {:<7.4}",
-            r.frame, r.episodes, r.policy[0], r.policy[1], r.blind[0], r.blind[1]
+            "{:>6} {:>9} {:>8.4} / {:<7.4} {:>8.4} / {:<7.4} {:>8.4} / {:<7.4}",
+            r.frame, r.episodes, r.policy[0], r.policy[1], r.blind[0], r.blind[1], r.spread[0], r.spread[1]
         );
     }
+    println!("(the recorded chunks spread as far as the blind baseline is off; a policy that sees the scene spreads as they do)");
     Ok(())
 }
 
 /// The errors at one frame: the policy's, and the mean recorded chunk's.
 fn fit_row(frame: usize, chunks: &[ChunkPair]) -> FitRow {
     let dim = chunks[0].1[0].len();
-    let longest = chunks.iter().map(|(_, r)| r.len()).max().unwrap_or(0);
-    // The mean recorded action at each step of the chunk, over the episodes that reach it.
-    let mut mean = vec![vec![0f64; dim]; longest];
-    let mut count = vec![0usize; longest];
-    for (_, recorded) in chunks {
-        for (k, a) in recorded.iter().enumerate() {
-            count[k] += 1;
-            for (m, v) in mean[k].iter_mut().zip(a) {
-                *m += *v as f64;
-            }
-        }
-    }
-    for (m, n) in mean.iter_mut().zip(&count) {
-        m.iter_mut().for_each(|v| *v /= *n as f64);
-    }
+    // The mean recorded and predicted actions at each step of the chunk.
+    let mean_recorded = mean_chunk(chunks.iter().map(|(_, r)| r.as_slice()), dim);
+    let mean_predicted = mean_chunk(chunks.iter().map(|(p, r)| &p[..r.len()]), dim);
     let half = dim / 2;
-    let (mut policy_per_dim, mut blind_per_dim, mut cells) = (vec![0f64; dim], vec![0f64; dim], 0usize);
+    let (mut policy_per_dim, mut blind_per_dim, mut spread, mut cells) =
+        (vec![0f64; dim], vec![0f64; dim], vec![0f64; dim], 0usize);
     for (predicted, recorded) in chunks {
         for (k, (p, r)) in predicted.iter().zip(recorded).enumerate() {
             for j in 0..dim {
                 policy_per_dim[j] += (p[j] - r[j]).abs() as f64;
-                blind_per_dim[j] += (mean[k][j] - r[j] as f64).abs();
+                blind_per_dim[j] += (mean_recorded[k][j] - r[j] as f64).abs();
+                spread[j] += (mean_predicted[k][j] - p[j] as f64).abs();
             }
             cells += 1;
         }
     }
-    policy_per_dim.iter_mut().chain(blind_per_dim.iter_mut()).for_each(|v| *v /= cells.max(1) as f64);
+    for v in [&mut policy_per_dim, &mut blind_per_dim, &mut spread] {
+        v.iter_mut().for_each(|v| *v /= cells.max(1) as f64);
+    }
     let arms =
         |v: &[f64]| [v[..half].iter().sum::<f64>() / half as f64, v[half..].iter().sum::<f64>() / (dim - half) as f64];
     FitRow {
@@ -161,9 +162,29 @@ fn fit_row(frame: usize, chunks: &[ChunkPair]) -> FitRow {
         episodes: chunks.len(),
         policy: arms(&policy_per_dim),
         blind: arms(&blind_per_dim),
+        spread: arms(&spread),
         policy_per_dim,
         blind_per_dim,
     }
+}
+
+/// The mean action at each step of the chunk, over the chunks that reach it.
+fn mean_chunk<'a>(chunks: impl Iterator<Item = &'a [Vec<f32>]>, dim: usize) -> Vec<Vec<f64>> {
+    let (mut sum, mut count) = (Vec::<Vec<f64>>::new(), Vec::<usize>::new());
+    for chunk in chunks {
+        for (k, a) in chunk.iter().enumerate() {
+            if k == sum.len() {
+                sum.push(vec![0.0; dim]);
+                count.push(0);
+            }
+            count[k] += 1;
+            sum[k].iter_mut().zip(a).for_each(|(s, v)| *s += *v as f64);
+        }
+    }
+    for (s, n) in sum.iter_mut().zip(&count) {
+        s.iter_mut().for_each(|v| *v /= *n as f64);
+    }
+    sum
 }
 
 /// N(0, 1) noise from `seed`, the same first rows whatever the batch.
@@ -194,5 +215,7 @@ mod tests {
         // Left arm: exact; right arm: always 1 off. The mean (1, 1) is 1 off on both.
         assert_eq!(r.policy, [0.0, 1.0]);
         assert_eq!(r.blind, [1.0, 1.0]);
+        // Predicted 0 and 2 on the left (1 from their mean), 1 and 1 on the right.
+        assert_eq!(r.spread, [1.0, 0.0]);
     }
 }
