@@ -461,3 +461,20 @@ fn a_batch_split_over_threads_has_the_whole_batchs_loss_and_gradients() {
     }
     assert!(compared > 50, "only {compared} gradients compared");
 }
+
+/// Rows of a batch's normalised joint states that are all zeros (the mean state).
+fn mean_state_rows(batch: &foresight_core::policy::train::Batch) -> usize {
+    batch.qpos.to_vec2::<f32>().unwrap().iter().filter(|r| r.iter().all(|&x| x == 0.0)).count()
+}
+
+#[test]
+fn state_dropout_replaces_a_share_of_the_states_by_the_mean() {
+    for (p, expect) in [(0.0, 0..=0), (0.5, 16..=48), (1.0, 64..=64)] {
+        let mut c = tiny_without_tokens();
+        c.train.batch_size = 64;
+        c.train.state_dropout = p;
+        let (mut trainer, episodes) = trainer_on_synthetic_episodes(c, 3);
+        let dropped = mean_state_rows(&trainer.sample_batch(&episodes).unwrap());
+        assert!(expect.contains(&dropped), "state_dropout {p}: {dropped} of 64 states dropped");
+    }
+}

@@ -121,6 +121,17 @@ pub struct Training {
     /// RandomShift padding (rows, columns) in pixels; 0 disables it.
     pub shift_pad: (usize, usize),
     pub checkpoint_every: usize,
+    /// Probability that a training sample's joint state is replaced by the
+    /// dataset's mean state (0 in the paper). Scripted demonstrations start
+    /// from one pose and the arm's own position soon tells where it is
+    /// going, so a policy can fit them while ignoring the image; without
+    /// the state it must find the object in the image.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub state_dropout: f64,
+}
+
+fn is_zero(p: &f64) -> bool {
+    *p == 0.0
 }
 
 impl PolicyConfig {
@@ -166,6 +177,7 @@ impl PolicyConfig {
                 token_loss_weight: 0.2,
                 shift_pad: (15, 20),
                 checkpoint_every: 5_000,
+                state_dropout: 0.0,
             },
             precision: Precision::F32,
         };
@@ -213,6 +225,7 @@ impl PolicyConfig {
                     token_loss_weight: 0.2,
                     shift_pad: (2, 3),
                     checkpoint_every: 100,
+                    state_dropout: 0.0,
                 };
                 c
             }
@@ -315,6 +328,9 @@ impl PolicyConfig {
                 format!("{} exceeds {}", self.action_dim, foresight_runtime::msg::MAX_ACTION_DIM),
             );
         }
+        if !(0.0..=1.0).contains(&self.train.state_dropout) {
+            return err("train.state_dropout", format!("{} is not a probability (0 to 1)", self.train.state_dropout));
+        }
         if let Some(l) = self.decoder_output_layer {
             if l >= self.decoder_layers {
                 return err("decoder_output_layer", format!("{l} but there are {} layers", self.decoder_layers));
@@ -386,5 +402,19 @@ mod tests {
         let mut c = PolicyConfig::preset("tiny").unwrap();
         c.image_width = 100;
         assert_eq!(c.validate().unwrap_err().field, "image_height");
+        let mut c = PolicyConfig::preset("tiny").unwrap();
+        c.train.state_dropout = 1.5;
+        assert_eq!(c.validate().unwrap_err().field, "train.state_dropout");
+    }
+
+    #[test]
+    fn state_dropout_is_optional_and_left_out_when_off() {
+        let c = PolicyConfig::preset("tiny").unwrap();
+        let json = serde_json::to_string(&c).unwrap();
+        assert!(!json.contains("state_dropout"), "{json}");
+        let mut v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        v["train"]["state_dropout"] = 0.3.into();
+        let back: PolicyConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back.train.state_dropout, 0.3);
     }
 }

@@ -213,7 +213,14 @@ impl Trainer {
             for camera in &episode.images {
                 shifted_chw(&camera[t], h, w, dy, dx, &mut images);
             }
-            qpos.extend(self.stats.normalize_qpos(&episode.states[t]));
+            // Drawn only when enabled, so that runs without it sample as before.
+            let drop_state = c.train.state_dropout > 0.0 && self.rng.random_bool(c.train.state_dropout.min(1.0));
+            if drop_state {
+                // The mean state, normalised.
+                qpos.extend(std::iter::repeat_n(0f32, c.state_dim));
+            } else {
+                qpos.extend(self.stats.normalize_qpos(&episode.states[t]));
+            }
             let mut pad = Vec::with_capacity(c.chunk);
             for k in 0..c.chunk {
                 match episode.actions.get(t + k) {
