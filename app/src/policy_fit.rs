@@ -14,7 +14,10 @@
 //! the predicted chunks: how much the prediction changes with the scene. With
 //! the same sampler noise for every episode, a policy blind to its
 //! observation has spread 0 at frame 0; the recorded chunks' own spread is
-//! the blind baseline's error.
+//! the blind baseline's error. `--without-state` asks what the image alone
+//! tells the policy: in closed loop a policy blind to the object drives the
+//! arm the same way in every scene, so its state carries no more news of the
+//! object than the image gave it.
 
 use std::path::PathBuf;
 
@@ -44,6 +47,10 @@ pub struct FitArgs {
     /// Seed of the sampler's initial noise (the same for every episode).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Predict from the image alone: every frame's joint state replaced by
+    /// the checkpoint's mean state (as `train.state_dropout` trains it).
+    #[arg(long)]
+    without_state: bool,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -87,7 +94,7 @@ pub fn run(args: &FitArgs) -> anyhow::Result<()> {
                 continue;
             }
             push_episode_images(&c, &ep, t, &mut images).with_context(|| format!("{}", args.dataset.display()))?;
-            qpos.extend_from_slice(&ep.states[t]);
+            qpos.extend_from_slice(if args.without_state { &policy.stats.qpos_mean } else { &ep.states[t] });
             used.push((slot, t));
         }
         if used.is_empty() {
