@@ -23,7 +23,7 @@ pub fn replay(log: &RrdLog, e: &Episode, policy_dir: &Path, tokenizer_dir: &Path
         .with_context(|| format!("tokenizer {}", tokenizer_dir.display()))?;
     let c = &policy.config;
     check_compatible(&tok, c).map_err(|m| anyhow::anyhow!("{}: {m}", tokenizer_dir.display()))?;
-    let (h, w) = (c.image_height, c.image_width);
+    let (h, w) = c.video_size();
     let camera = |name: &str| {
         e.images.iter().find(|i| i.camera == name).with_context(|| format!("the episode has no camera `{name}`"))
     };
@@ -37,7 +37,7 @@ pub fn replay(log: &RrdLog, e: &Episode, policy_dir: &Path, tokenizer_dir: &Path
         let mut images = Vec::new();
         crate::policy_tools::push_episode_images(c, e, t, &mut images)?;
         let obs = Observation {
-            images: Tensor::from_vec(images, (1, c.cameras.len(), 3, h, w), &dev)?,
+            images: Tensor::from_vec(images, (1, c.cameras.len(), 3, c.image_height, c.image_width), &dev)?,
             qpos: Tensor::from_slice(&e.states[t], (1, c.state_dim), &dev)?,
         };
         let p = policy.imagine(&obs, &Noise::default())?;

@@ -431,7 +431,7 @@ fn encode_dataset(tok: &VideoTokenizer, dataset: &Path, out: &Path, policy: &Pol
     let v = &policy.video;
     let tc = &tok.config;
     check_compatible(tok, policy).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (h, w) = (policy.image_height, policy.image_width);
+    let (h, w) = policy.video_size();
     let clip_frames = 1 + v.predict_frames / v.frame_stride;
     let latents = policy.latent_frames();
     let grid = policy.patch_grid();

@@ -210,6 +210,33 @@ fn tokenizer_trains_and_feeds_the_policy_which_imagines_frames() {
             .collect::<Vec<_>>(),
     );
     assert!(!String::from_utf8_lossy(&out.stderr).contains("without video prediction"));
+
+    // Observations at twice the video tokens' size: the same cache feeds the
+    // policy, and a replay imagines frames at the tokens' size beside real ones.
+    let mut config = read_json(&policy.join("config.json"));
+    config["image_height"] = 160.into();
+    config["image_width"] = 240.into();
+    config["video"]["frame_size"] = serde_json::json!([80, 120]);
+    let config_path = dir.join("larger-observation.json");
+    std::fs::write(&config_path, config.to_string()).unwrap();
+    let larger = dir.join("policy-larger");
+    run_ok(
+        &["train", "--dataset", DATASET, "--config", config_path.to_str().unwrap(), "--steps", "3"]
+            .into_iter()
+            .chain(["--tokens", tokens.to_str().unwrap(), "--out", larger.to_str().unwrap()])
+            .collect::<Vec<_>>(),
+    );
+    assert_eq!(read_json(&larger.join("config.json"))["video"]["frame_size"], serde_json::json!([80, 120]));
+    std::os::unix::fs::symlink(&tok, larger.join("tokenizer")).unwrap();
+    let rrd = dir.join("larger.rrd");
+    let out = run_ok(
+        &["dataset", "rrd", DATASET, "--episode", "3", "--out", rrd.to_str().unwrap()]
+            .into_iter()
+            .chain(["--policy", larger.to_str().unwrap(), "--imagine-every", "200"])
+            .collect::<Vec<_>>(),
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("mean PSNR"), "{text}");
 }
 
 #[test]

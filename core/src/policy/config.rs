@@ -98,6 +98,12 @@ pub struct VideoTokens {
     pub latent_channels: usize,
     /// Patch side over the latent grid.
     pub patch: usize,
+    /// (height, width) of the frames the video tokens are made from, when
+    /// smaller than the observation: the policy can see a small object at a
+    /// resolution its tokenizer would take four times as long to learn.
+    /// Absent: the observation's size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_size: Option<(usize, usize)>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -165,6 +171,7 @@ impl PolicyConfig {
                 spatial_compression: 8,
                 latent_channels: 6,
                 patch: 5,
+                frame_size: None,
             },
             diffusion: Diffusion { train_steps: 100, inference_steps: 10 },
             train: Training {
@@ -259,10 +266,17 @@ impl PolicyConfig {
         self.video.predict_frames / (self.video.frame_stride * self.video.temporal_compression)
     }
 
+    /// (height, width) of the video tokens' frames: the imagined frames'
+    /// size, and the size the tokenizer encodes the real future at.
+    pub fn video_size(&self) -> (usize, usize) {
+        self.video.frame_size.unwrap_or((self.image_height, self.image_width))
+    }
+
     /// Patch grid (rows, columns) of one latent frame.
     pub fn patch_grid(&self) -> (usize, usize) {
         let s = self.video.spatial_compression * self.video.patch;
-        (self.image_height / s, self.image_width / s)
+        let (h, w) = self.video_size();
+        (h / s, w / s)
     }
 
     pub fn tokens_per_latent_frame(&self) -> usize {
@@ -348,13 +362,15 @@ impl PolicyConfig {
             );
         }
         let s = v.spatial_compression * v.patch;
-        if s == 0 || !self.image_height.is_multiple_of(s) || !self.image_width.is_multiple_of(s) {
+        let (vh, vw) = self.video_size();
+        let field = if v.frame_size.is_some() { "video.frame_size" } else { "image_height" };
+        if s == 0 || !vh.is_multiple_of(s) || !vw.is_multiple_of(s) {
+            return err(field, format!("{vh}×{vw} must be multiples of spatial_compression × patch ({s})"));
+        }
+        if vh > self.image_height || vw > self.image_width {
             return err(
-                "image_height",
-                format!(
-                    "{}×{} must be multiples of spatial_compression × patch ({s})",
-                    self.image_height, self.image_width
-                ),
+                field,
+                format!("{vh}×{vw} is larger than the observation ({}×{})", self.image_height, self.image_width),
             );
         }
         if self.diffusion.inference_steps == 0
@@ -403,8 +419,23 @@ mod tests {
         c.image_width = 100;
         assert_eq!(c.validate().unwrap_err().field, "image_height");
         let mut c = PolicyConfig::preset("tiny").unwrap();
+        c.video.frame_size = Some((40, 61));
+        assert_eq!(c.validate().unwrap_err().field, "video.frame_size");
+        let mut c = PolicyConfig::preset("tiny").unwrap();
         c.train.state_dropout = 1.5;
         assert_eq!(c.validate().unwrap_err().field, "train.state_dropout");
+    }
+
+    #[test]
+    fn video_tokens_can_come_from_smaller_frames() {
+        let mut c = PolicyConfig::preset("tiny").unwrap();
+        let tokens = c.video_tokens();
+        c.image_height *= 2;
+        c.image_width *= 2;
+        c.video.frame_size = Some((80, 120));
+        c.validate().unwrap();
+        assert_eq!((c.video_size(), c.video_tokens()), ((80, 120), tokens));
+        assert_eq!(c.feature_size(), (5, 8));
     }
 
     #[test]

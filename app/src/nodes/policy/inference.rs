@@ -138,7 +138,8 @@ fn infer(policy: &Policy, tokenizer: Option<&VideoTokenizer>, r: &Request) -> an
     let imagined = match (tokenizer, &p.tokens, &r.video_frame) {
         (Some(tok), Some(tokens), Some(frame)) => {
             let started = Instant::now();
-            let current = current_codes(tok, frame, c.image_height, c.image_width)?;
+            let (h, w) = c.video_size();
+            let current = current_codes(tok, frame, h, w)?;
             let frames = imagined_frames(tok, &current, &tokens.squeeze(0)?, c.video.patch, c.patch_grid())?;
             tracing::debug!(
                 "decoded {} imagined frames in {:.0} ms",

@@ -134,7 +134,8 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
         }
     };
     let video_index = config.cameras.iter().position(|c| *c == config.video_camera).unwrap_or(0);
-    let imagined_len = 4 * config.latent_frames() * config.image_height * config.image_width * 3;
+    let (video_h, video_w) = config.video_size();
+    let imagined_len = 4 * config.latent_frames() * video_h * video_w * 3;
     let mut imagined_out: Option<SlicePublisher<ImaginedHeader>> = match tokenizer.is_some() {
         true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION, imagined_len)?),
         false => None,
@@ -221,7 +222,7 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
                 let rgb = to_policy_rgb(sample.bytes(), h, config.image_height, config.image_width);
                 if let (true, Some(r)) = (i == video_index, reality.as_mut()) {
                     let t = if lockstep { sim_step * period_ns } else { h.header.timestamp_ns };
-                    r.frame(t, &rgb, &inference.jobs)?;
+                    r.frame(t, &to_video_size(&config, &rgb), &inference.jobs)?;
                 }
                 *slot = Some(rgb);
                 frame_times[i] = h.header.timestamp_ns;
@@ -250,7 +251,7 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
             }
             if let (Some(out), Some(imagined)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
                 let refs: Vec<&[u8]> = imagined.iter().map(|f| f.as_slice()).collect();
-                publish_frames(out, &refs, t.observation_ns, stride_ns, config.image_height, config.image_width)?;
+                publish_frames(out, &refs, t.observation_ns, stride_ns, video_h, video_w)?;
                 if let (Some(r), Some(observed)) = (reality.as_mut(), answer.observed.take()) {
                     r.imagined(t.watch_t, t.observation_ns, observed, imagined.clone(), &inference.jobs)?;
                 }
@@ -313,7 +314,7 @@ fn observe(
     let token_noise = with_tokens.then(|| seeded::normal(rng, config.video_tokens() * config.token_dim(), 0.0, 1.0));
     // The frame the decoded future starts from, when there is one.
     let video_frame = match decoding && with_tokens {
-        true => frames.get(video_index).cloned().flatten(),
+        true => frames.get(video_index).and_then(|f| f.as_ref()).map(|f| to_video_size(config, f)),
         false => None,
     };
     Request { images, qpos, video_frame, action_noise, token_noise, ticket }
@@ -349,6 +350,12 @@ fn publish_chunk(
 }
 
 /// A camera frame (rows `stride` bytes apart) as packed RGB at the policy's size.
+/// An observation-sized frame at the video tokens' size (a copy when they are the same).
+fn to_video_size(config: &PolicyConfig, rgb: &[u8]) -> Vec<u8> {
+    let (h, w) = config.video_size();
+    resize_rgb(rgb, config.image_height, config.image_width, h, w)
+}
+
 fn to_policy_rgb(bytes: &[u8], h: &FrameHeader, to_h: usize, to_w: usize) -> Vec<u8> {
     let (w, rows, stride) = (h.width as usize, h.height as usize, h.stride as usize);
     let mut packed = Vec::with_capacity(w * rows * 3);

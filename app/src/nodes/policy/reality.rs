@@ -46,7 +46,7 @@ impl Reality {
             real_out: bus.slice_publisher(topic::POLICY_IMAGINATION_REAL, strip_len)?,
             score_out: bus.publisher(topic::POLICY_IMAGINATION_SCORE)?,
             stride_ns,
-            size: (c.image_height, c.image_width),
+            size: c.video_size(),
         })
     }
 
@@ -108,7 +108,8 @@ pub(super) fn reconstruct(
     c: &foresight_core::policy::PolicyConfig,
 ) -> anyhow::Result<Vec<Vec<u8>>> {
     let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
-    let clip = frames_to_tensor(&refs, c.image_height, c.image_width, tok.device())?;
+    let (h, w) = c.video_size();
+    let clip = frames_to_tensor(&refs, h, w, tok.device())?;
     let decoded = tok.decode(&tok.encode(&clip)?)?.squeeze(0)?;
     let n = decoded.dim(0)?;
     Ok(tensor_to_frames(&decoded.narrow(0, 1, n - 1)?)?)
