@@ -4,7 +4,7 @@
 #
 #   1. record   EPISODES scripted demonstrations with the recorder (LeRobotDataset v3)
 #   2. tokenizer  train the video tokenizer on all of them (whole frames)
-#   3. tokens   cache the video tokens at the policy's image size
+#   3. tokens   cache the video tokens at their size (video.frame_size)
 #   4. policy   train in rounds of EVAL_EVERY steps; after each round evaluate
 #               in the sim (lockstep, held-out seeds) and keep the best
 #   5. ship     score the best on SHIP_EPISODES held-out seeds and copy it,
@@ -31,7 +31,8 @@ EPISODES=${EPISODES:-50}
 POLICY_CONFIG=${POLICY_CONFIG:-assets/policy/recipes/sim-cube.json}
 TOKENIZER_CONFIG=${TOKENIZER_CONFIG:-assets/tokenizer/recipes/sim-cube.json}
 TOKENIZER_STEPS=${TOKENIZER_STEPS:-2500}
-POLICY_STEPS=${POLICY_STEPS:-20000}
+# The recipe's own schedule length unless POLICY_STEPS says otherwise.
+POLICY_STEPS=${POLICY_STEPS:-$(python3 -c "import json; print(json.load(open('$POLICY_CONFIG'))['train']['steps'])")}
 EVAL_EVERY=${EVAL_EVERY:-2000}
 # 20, not 10: the shipped checkpoint won its rounds at 3 of 10 and scored
 # 2 of 50 on fresh seeds; 10 episodes are too few to rank rounds on.
@@ -73,9 +74,14 @@ if want record; then
   log record done "$("$bin" dataset info "$data" | awk "NR == 1")"
 fi
 
-# 2. The tokenizer, on every episode's whole frames at the policy's size.
+# 2. The tokenizer, on every episode's whole frames at the size of the
+#    policy's video tokens (video.frame_size, else its observation's size).
 tok=$WORK/tokenizer
-size=$(python3 -c "import json; c=json.load(open('$POLICY_CONFIG')); print(f\"{c['image_height']}x{c['image_width']}\")")
+size=$(python3 -c "
+import json
+c = json.load(open('$POLICY_CONFIG'))
+h, w = c['video'].get('frame_size') or (c['image_height'], c['image_width'])
+print(f'{h}x{w}')")
 if want tokenizer; then
   if [ -n "${FROM_SHIPPED:-}" ]; then
     if [ ! -d "$tok" ]; then
