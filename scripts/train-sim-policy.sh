@@ -186,8 +186,11 @@ if want ship; then
   [ -n "${ABLATION:-}" ] && exit 0
   dest=assets/policy/sim-cube
   tdest=assets/tokenizer/sim-cube
-  rm -rf "$dest" "$tdest"
-  mkdir -p "$dest" "$tdest"
+  # The READMEs beside the artefacts are written by hand: they stay.
+  for d in "$dest" "$tdest"; do
+    mkdir -p "$d"
+    find "$d" -mindepth 1 -maxdepth 1 ! -name README.md -exec rm -rf {} +
+  done
   cp "$best"/{config.json,model.safetensors,stats.json,training.json,training_data.json} "$dest/"
   cp "$tok"/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tdest/"
   cp "$WORK/tokenizer-eval.json" "$tdest/eval.json"
