@@ -224,7 +224,7 @@ impl ImaginationModel {
     /// run in `config.precision` where this CPU computes in it
     /// ([`Precision::effective`]). The backbone and the encoder stay f32:
     /// they run once per chunk, the decoder ten times, and the encoder is
-    /// where bf16 costs accuracy (on the shipped `sim-cube` policy, max |Δ|
+    /// where bf16 costs accuracy (on the 120×160 `sim-cube` policy, max |Δ|
     /// of the normalised actions against f32 was 1.3e-2 with the encoder's
     /// products in bf16 and 3.9e-3 with the decoder's).
     pub fn freeze(self) -> Result<FrozenModel> {
