@@ -34,7 +34,7 @@ TOKENIZER_STEPS=${TOKENIZER_STEPS:-2500}
 # The recipe's own schedule length unless POLICY_STEPS says otherwise.
 POLICY_STEPS=${POLICY_STEPS:-$(python3 -c "import json; print(json.load(open('$POLICY_CONFIG'))['train']['steps'])")}
 EVAL_EVERY=${EVAL_EVERY:-2000}
-# 20, not 10: the shipped checkpoint won its rounds at 3 of 10 and scored
+# 20, not 10: the 120×160 checkpoint won its rounds at 3 of 10 and scored
 # 2 of 50 on fresh seeds; 10 episodes are too few to rank rounds on.
 EVAL_EPISODES=${EVAL_EPISODES:-20}
 SHIP_EPISODES=${SHIP_EPISODES:-50}

@@ -349,13 +349,13 @@ fn publish_chunk(
     Ok(())
 }
 
-/// A camera frame (rows `stride` bytes apart) as packed RGB at the policy's size.
 /// An observation-sized frame at the video tokens' size (a copy when they are the same).
 fn to_video_size(config: &PolicyConfig, rgb: &[u8]) -> Vec<u8> {
     let (h, w) = config.video_size();
     resize_rgb(rgb, config.image_height, config.image_width, h, w)
 }
 
+/// A camera frame (rows `stride` bytes apart) as packed RGB at the policy's size.
 fn to_policy_rgb(bytes: &[u8], h: &FrameHeader, to_h: usize, to_w: usize) -> Vec<u8> {
     let (w, rows, stride) = (h.width as usize, h.height as usize, h.stride as usize);
     let mut packed = Vec::with_capacity(w * rows * 3);
