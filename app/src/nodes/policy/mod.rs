@@ -10,6 +10,7 @@
 //! policy mode; in teleop they are only shown. A sim's new episode starts
 //! the policy afresh.
 
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -314,7 +315,7 @@ fn observe(
     let token_noise = with_tokens.then(|| seeded::normal(rng, config.video_tokens() * config.token_dim(), 0.0, 1.0));
     // The frame the decoded future starts from, when there is one.
     let video_frame = match decoding && with_tokens {
-        true => frames.get(video_index).and_then(|f| f.as_ref()).map(|f| to_video_size(config, f)),
+        true => frames.get(video_index).and_then(|f| f.as_ref()).map(|f| to_video_size(config, f).into_owned()),
         false => None,
     };
     Request { images, qpos, video_frame, action_noise, token_noise, ticket }
@@ -349,10 +350,13 @@ fn publish_chunk(
     Ok(())
 }
 
-/// An observation-sized frame at the video tokens' size (a copy when they are the same).
-fn to_video_size(config: &PolicyConfig, rgb: &[u8]) -> Vec<u8> {
+/// An observation-sized frame at the video tokens' size (borrowed when they are the same).
+fn to_video_size<'a>(config: &PolicyConfig, rgb: &'a [u8]) -> Cow<'a, [u8]> {
     let (h, w) = config.video_size();
-    resize_rgb(rgb, config.image_height, config.image_width, h, w)
+    match (h, w) == (config.image_height, config.image_width) {
+        true => Cow::Borrowed(rgb),
+        false => Cow::Owned(resize_rgb(rgb, config.image_height, config.image_width, h, w)),
+    }
 }
 
 /// A camera frame (rows `stride` bytes apart) as packed RGB at the policy's size.
