@@ -29,14 +29,31 @@ pub trait Arm {
     }
     /// Lets the arm go limp: torque off on every motor that still answers
     /// (`on_fault = "torque-off"`). Err names the motors that did not take it.
-    fn torque_off(&mut self) -> Result<(), String> {
-        Err("this arm cannot turn its torque off".into())
+    fn torque_off(&mut self) -> Result<(), TorqueError> {
+        Err(TorqueError::Unsupported)
     }
     /// Torque back on after [`Arm::torque_off`], holding where the arm is
     /// now (the goal is set to the present position first: no jump).
-    fn torque_on_here(&mut self) -> Result<(), String> {
-        Err("this arm cannot turn its torque on".into())
+    fn torque_on_here(&mut self) -> Result<(), TorqueError> {
+        Err(TorqueError::Unsupported)
     }
+}
+
+/// Why torque could not be switched off or on.
+#[derive(Debug, thiserror::Error)]
+pub enum TorqueError {
+    #[error("this arm cannot switch its torque")]
+    Unsupported,
+    /// The frames that switch every motor did not go out.
+    #[error(transparent)]
+    Can(#[from] crate::can::CanError),
+    /// Motor by motor: each motor that did not take it, and why.
+    #[error("{}", join(.0))]
+    Servo(Vec<crate::servo::BusError>),
+}
+
+fn join(errors: &[crate::servo::BusError]) -> String {
+    errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; ")
 }
 
 /// Traffic counters of an arm's bus, of whichever kind it is.
@@ -92,12 +109,12 @@ impl Arm for StandinArm {
         self.limits.clamp(&mut self.target);
     }
 
-    fn torque_off(&mut self) -> Result<(), String> {
+    fn torque_off(&mut self) -> Result<(), TorqueError> {
         self.limp = true;
         Ok(())
     }
 
-    fn torque_on_here(&mut self) -> Result<(), String> {
+    fn torque_on_here(&mut self) -> Result<(), TorqueError> {
         self.limp = false;
         self.target.clone_from(&self.position);
         Ok(())

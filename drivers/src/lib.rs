@@ -14,5 +14,5 @@ pub mod scripted;
 pub mod servo;
 pub mod sim;
 
-pub use arm::{Arm, ArmReading, StandinArm};
+pub use arm::{Arm, ArmReading, StandinArm, TorqueError};
 pub use safety::{HoldReason, JointLimits, SafetyGate};

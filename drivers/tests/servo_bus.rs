@@ -189,7 +189,7 @@ fn torque_off_reaches_every_motor_that_answers_and_torque_on_holds_where_the_arm
     assert_eq!(torque(&chain), vec![1, 1, 1]);
 
     chain.with(|c| c.motors[1].silent = true);
-    let e = arm.torque_off().unwrap_err();
+    let e = arm.torque_off().unwrap_err().to_string();
     assert!(e.contains("motor 2 did not answer"), "names the motor it could not confirm: {e}");
     let t = torque(&chain);
     assert_eq!((t[0], t[2]), (0, 0), "the others went limp: {t:?}");

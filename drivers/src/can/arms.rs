@@ -14,7 +14,7 @@ use foresight_runtime::clock::now_ns;
 
 use super::piper::{self, GripperFeedback, Message};
 use super::{BusCounters, CanBus, CanError, CanEvent, CanFrame, CanSettings, DecodeError};
-use crate::arm::{Arm, ArmReading};
+use crate::arm::{Arm, ArmReading, TorqueError};
 use crate::calibration::Calibration;
 use crate::safety::JointLimits;
 
@@ -302,14 +302,14 @@ impl Arm for PiperArm {
         Some(crate::arm::ArmBusCounters::Can(self.bus.counters().snapshot()))
     }
 
-    fn torque_off(&mut self) -> Result<(), String> {
+    fn torque_off(&mut self) -> Result<(), TorqueError> {
         let off = Message::MotorEnable(piper::MotorEnable { motor: piper::ALL_MOTORS, enable: false });
-        self.bus.send(&piper::encode(&off)).map_err(|e| e.to_string())
+        Ok(self.bus.send(&piper::encode(&off))?)
     }
 
-    fn torque_on_here(&mut self) -> Result<(), String> {
+    fn torque_on_here(&mut self) -> Result<(), TorqueError> {
         let on = Message::MotorEnable(piper::MotorEnable { motor: piper::ALL_MOTORS, enable: true });
-        self.bus.send(&piper::encode(&on)).map_err(|e| e.to_string())?;
+        self.bus.send(&piper::encode(&on))?;
         // The controller still holds the target from before: replace it with here.
         self.commands = 0;
         let here = self.cal.to_joint(&self.feedback.q);

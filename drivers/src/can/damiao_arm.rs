@@ -11,7 +11,7 @@ use super::arms::{drain, log_sparse, note_bad, FEEDBACK_TIMEOUT_NS};
 use super::damiao::{self, MotorModel};
 use super::damiao_registers;
 use super::{BusCounters, CanBus, CanError, CanEvent, CanFrame, CanSettings, DecodeError};
-use crate::arm::{Arm, ArmReading};
+use crate::arm::{Arm, ArmReading, TorqueError};
 use crate::calibration::Calibration;
 use crate::safety::JointLimits;
 
@@ -232,16 +232,16 @@ impl Arm for DamiaoArm {
         Some(crate::arm::ArmBusCounters::Can(self.bus.counters().snapshot()))
     }
 
-    fn torque_off(&mut self) -> Result<(), String> {
+    fn torque_off(&mut self) -> Result<(), TorqueError> {
         let frames: Vec<CanFrame> =
             self.joints.iter().map(|j| damiao::control_frame(j.slave_id, damiao::Control::Disable)).collect();
-        self.bus.send_all(&frames).map_err(|e| e.to_string())
+        Ok(self.bus.send_all(&frames)?)
     }
 
-    fn torque_on_here(&mut self) -> Result<(), String> {
+    fn torque_on_here(&mut self) -> Result<(), TorqueError> {
         let frames: Vec<CanFrame> =
             self.joints.iter().map(|j| damiao::control_frame(j.slave_id, damiao::Control::Enable)).collect();
-        self.bus.send_all(&frames).map_err(|e| e.to_string())?;
+        self.bus.send_all(&frames)?;
         let here = self.cal.to_joint(&self.q);
         self.command(&here);
         Ok(())

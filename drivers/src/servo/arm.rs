@@ -9,7 +9,7 @@ use std::f64::consts::TAU;
 
 use super::bus::{BusError, Field, Protocol, Reply, ServoBus};
 use super::{dynamixel, feetech};
-use crate::arm::{Arm, ArmReading};
+use crate::arm::{Arm, ArmReading, TorqueError};
 use crate::calibration::Calibration;
 use crate::safety::JointLimits;
 
@@ -241,23 +241,19 @@ impl Arm for ServoArm {
         Some(crate::arm::ArmBusCounters::Servo(self.bus.counters()))
     }
 
-    fn torque_off(&mut self) -> Result<(), String> {
+    fn torque_off(&mut self) -> Result<(), TorqueError> {
         let torque = self.bus.protocol().torque_enable();
         // Motor by motor: one that does not answer must not keep the others stiff.
-        let failed: Vec<String> = self
-            .ids
-            .clone()
-            .into_iter()
-            .filter_map(|id| self.bus.write(id, torque, 0).err().map(|e| e.to_string()))
-            .collect();
+        let failed: Vec<BusError> =
+            self.ids.clone().into_iter().filter_map(|id| self.bus.write(id, torque, 0).err()).collect();
         if failed.is_empty() {
             Ok(())
         } else {
-            Err(failed.join("; "))
+            Err(TorqueError::Servo(failed))
         }
     }
 
-    fn torque_on_here(&mut self) -> Result<(), String> {
-        self.configure_goals_and_torque().map_err(|e| e.to_string())
+    fn torque_on_here(&mut self) -> Result<(), TorqueError> {
+        self.configure_goals_and_torque().map_err(|e| TorqueError::Servo(vec![e]))
     }
 }
