@@ -10,18 +10,16 @@
 //! policy mode; in teleop they are only shown. A sim's new episode starts
 //! the policy afresh.
 
-use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{bail, Context};
 use candle_core::Device;
-use foresight_core::policy::preprocess::{resize_rgb, shifted_chw};
-use foresight_core::policy::{AttentionMask, Policy, PolicyConfig};
-use foresight_core::seeded;
+use foresight_core::policy::{Policy, PolicyConfig};
 use foresight_core::tokenizer::imagine::check_compatible;
+use foresight_core::tokenizer::VideoTokenizer;
 use foresight_drivers::sim::EPISODE_STEPS;
-use foresight_runtime::bus::{topic, Bus, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
+use foresight_runtime::bus::{topic, Bus, Publisher, SlicePublisher, SliceSubscriber, Subscriber, WakeListener};
 use foresight_runtime::chunk_scheduler::{Answered, ChunkScheduler, SchedulerSettings};
 use foresight_runtime::clock::{now_ns, Ticker};
 use foresight_runtime::msg::{
@@ -35,8 +33,10 @@ use rand::SeedableRng;
 use crate::signals;
 
 mod inference;
+mod observation;
 mod reality;
-use inference::{Answer, Done, Inference, Job, Request, Ticket};
+use inference::{Answer, Done, Inference, Job, Ticket};
+use observation::{observe, to_policy_rgb, to_video_size};
 use reality::{publish_frames, Reality};
 
 /// `given` (`foresight run --policy DIR`), else the setup's `[policy] checkpoint`.
@@ -69,10 +69,259 @@ struct Arm {
 }
 
 pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Option<&Path>) -> anyhow::Result<()> {
-    let dir = checkpoint_dir(setup, checkpoint)?;
-    let device = device();
-    // The node reads the setup file; `--policy DIR` alone leaves it without [policy].
-    let spec = setup.policy.clone().unwrap_or_else(|| PolicySpec::new(dir.clone()));
+    let mut node = PolicyNode::open(bus, setup, checkpoint, tokenizer)?;
+    while !signals::stop_requested() {
+        let now = node.wait();
+        node.step(now)?;
+    }
+    node.finish();
+    Ok(())
+}
+
+/// What the node holds between ticks.
+struct PolicyNode {
+    config: PolicyConfig,
+    /// A lockstep sim takes one step per command and waits while the policy thinks.
+    lockstep: bool,
+    period_ns: u64,
+    /// Between two imagined frames.
+    stride_ns: u64,
+    cameras: Vec<SliceSubscriber<FrameHeader>>,
+    /// The latest frame of each camera, at the policy's size, and its time.
+    frames: Vec<Option<Vec<u8>>>,
+    frame_times: Vec<u64>,
+    /// Which of `cameras` the video tokens come from.
+    video_index: usize,
+    arms: Vec<Arm>,
+    mode_in: Subscriber<ControlMode>,
+    /// A sim's status says which episode the observations belong to.
+    sim_status: Option<Subscriber<SimStatus>>,
+    chunks_out: Publisher<ActionChunk>,
+    /// Decoded imagined frames, when there is a tokenizer.
+    imagined_out: Option<SlicePublisher<ImaginedHeader>>,
+    /// What then really happened, and how the imagination compares.
+    reality: Option<Reality>,
+    inference: Inference,
+    scheduler: ChunkScheduler,
+    ticker: Ticker,
+    wake: WakeListener,
+    latency_ms: Vec<f64>,
+    /// Noise comes from a seed: the episode's in a sim, so an evaluation replays exactly.
+    rng: StdRng,
+    /// Chunks only shown (teleop, hold) draw from their own stream: when one
+    /// is asked for beside an episode's start depends on timing, and it must
+    /// not shift the executed chunks' noise.
+    shown_rng: StdRng,
+}
+
+impl PolicyNode {
+    fn open(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Option<&Path>) -> anyhow::Result<Self> {
+        let dir = checkpoint_dir(setup, checkpoint)?;
+        let device = device();
+        // The node reads the setup file; `--policy DIR` alone leaves it without [policy].
+        let spec = setup.policy.clone().unwrap_or_else(|| PolicySpec::new(dir.clone()));
+        let policy = load_policy(&dir, &spec, &device)?;
+        let config = policy.config.clone();
+        let cameras = subscribe_cameras(bus, setup, &config, &dir)?;
+        let arms = follower_arms(bus, setup, &config, &dir)?;
+        let mode_in = bus.subscriber(topic::CONTROL_MODE)?;
+        let chunks_out = bus.publisher(topic::POLICY_CHUNK)?;
+        let sim_status = match setup.sim {
+            Some(_) => Some(bus.subscriber(topic::SIM_STATUS)?),
+            None => None,
+        };
+        let tokenizer = load_tokenizer(tokenizer_dir(setup, tokenizer), &config, &device)?;
+        let video_index = config.cameras.iter().position(|c| *c == config.video_camera).unwrap_or(0);
+        let (video_h, video_w) = config.video_size();
+        let imagined_len = 4 * config.latent_frames() * video_h * video_w * 3;
+        let period_ns = (1e9 / setup.control_hz) as u64;
+        let stride_ns = config.video.frame_stride as u64 * period_ns;
+        let (imagined_out, reality) = match tokenizer.is_some() {
+            true => (
+                Some(bus.slice_publisher(topic::POLICY_IMAGINATION, imagined_len)?),
+                Some(Reality::new(bus, imagined_len, &config, period_ns, stride_ns)?),
+            ),
+            false => (None, None),
+        };
+        let inference = Inference::spawn(policy, tokenizer)?;
+        let lockstep = setup.sim.as_ref().is_some_and(|s| !s.realtime);
+        let scheduler = ChunkScheduler::new(
+            SchedulerSettings {
+                lockstep,
+                sim: sim_status.is_some(),
+                episode_steps: EPISODE_STEPS,
+                control_hz: setup.control_hz,
+                chunk: config.chunk,
+                execution: spec.execution(),
+                imagine_hz: spec.imagine_hz,
+                prefetch_actions: spec.prefetch_actions,
+            },
+            now_ns(),
+        );
+        tracing::info!(
+            "policy {} ({}, chunk {}, {} camera(s) at {}×{}) on {:?}; {}",
+            dir.display(),
+            config.preset,
+            config.chunk,
+            config.cameras.len(),
+            config.image_height,
+            config.image_width,
+            device,
+            scheduler.execution().describe()
+        );
+        Ok(Self {
+            lockstep,
+            period_ns,
+            stride_ns,
+            frames: vec![None; cameras.len()],
+            frame_times: vec![0; cameras.len()],
+            cameras,
+            video_index,
+            arms,
+            mode_in,
+            sim_status,
+            chunks_out,
+            imagined_out,
+            reality,
+            inference,
+            scheduler,
+            ticker: Ticker::new(setup.control_hz),
+            wake: bus.wake_listener()?,
+            latency_ms: Vec::new(),
+            rng: StdRng::seed_from_u64(now_ns()),
+            shown_rng: StdRng::seed_from_u64(now_ns() ^ 0x5eed),
+            config,
+        })
+    }
+
+    /// Until the next tick: the control period, or against a lockstep sim its next step.
+    fn wait(&mut self) -> u64 {
+        if self.lockstep {
+            self.wake.wait(Duration::from_nanos(self.period_ns));
+            now_ns()
+        } else {
+            self.ticker.wait()
+        }
+    }
+
+    fn step(&mut self, now: u64) -> anyhow::Result<()> {
+        while let Some(m) = self.mode_in.try_recv()? {
+            self.scheduler.set_mode(m.mode);
+        }
+        // Read before the states: the sim publishes a step's states, then its status.
+        self.read_sim_status()?;
+        let sim_step = self.scheduler.sim_step();
+        self.read_cameras(sim_step)?;
+        for a in &mut self.arms {
+            if let Some(s) = a.states.latest()? {
+                a.latest = Some(s);
+            }
+        }
+        while let Ok(done) = self.inference.answers.try_recv() {
+            match done? {
+                Done::Inferred(answer) => self.answered(answer)?,
+                Done::Reconstructed { id, frames } => {
+                    if let Some(r) = self.reality.as_mut() {
+                        r.reconstructed(id, &frames)?;
+                    }
+                }
+            }
+        }
+
+        let observed = self.frames.iter().all(|f| f.is_some()) && self.arms.iter().all(|a| a.latest.is_some());
+        let tick = self.scheduler.tick(now, observed);
+        if let Some(plan) = tick.ask {
+            let watch_t = if self.lockstep { sim_step * self.period_ns } else { self.frame_times[self.video_index] };
+            let ticket = Ticket { plan, observation_ns: now_ns(), watch_t };
+            let noise = if plan.execute { &mut self.rng } else { &mut self.shown_rng };
+            let decoding = self.imagined_out.is_some();
+            let request = observe(&self.config, &self.frames, &self.arms, decoding, self.video_index, noise, ticket);
+            self.inference.jobs.send(Job::Infer(request)).context("the inference thread ended")?;
+        }
+        if let Some(action) = tick.command {
+            let mut offset = 0;
+            for a in &mut self.arms {
+                let mut cmd = ArmCommand::position_target(&action[offset..offset + a.joints]);
+                cmd.header.timestamp_ns = now;
+                a.commands.publish(cmd)?;
+                offset += a.joints;
+            }
+        }
+        Ok(())
+    }
+
+    /// A new episode starts the policy afresh (and, in lockstep, its noise from the episode's seed).
+    fn read_sim_status(&mut self) -> anyhow::Result<()> {
+        let Some(sub) = self.sim_status.as_mut() else { return Ok(()) };
+        while let Some(st) = sub.try_recv()? {
+            if let Some(new) = self.scheduler.sim_status(st.episode, st.seed, st.step) {
+                if let Some(r) = self.reality.as_mut() {
+                    r.clear();
+                }
+                if self.lockstep {
+                    self.rng = StdRng::seed_from_u64(u64::from(new.seed));
+                }
+                tracing::debug!("episode {} (seed {}): policy starts afresh", new.episode, new.seed);
+            }
+        }
+        Ok(())
+    }
+
+    /// Each camera's latest frame at the policy's size; the video camera's also to reality.
+    fn read_cameras(&mut self, sim_step: u64) -> anyhow::Result<()> {
+        let (h, w) = (self.config.image_height, self.config.image_width);
+        for (i, cam) in self.cameras.iter_mut().enumerate() {
+            let Some(sample) = cam.latest()? else { continue };
+            let header = sample.header();
+            if header.format != PixelFormat::Rgb8 {
+                bail!("the policy needs RGB frames; a camera sends {:?}", header.format);
+            }
+            let rgb = to_policy_rgb(sample.bytes(), header, h, w);
+            if let (true, Some(r)) = (i == self.video_index, self.reality.as_mut()) {
+                let t = if self.lockstep { sim_step * self.period_ns } else { header.header.timestamp_ns };
+                r.frame(t, &to_video_size(&self.config, &rgb), &self.inference.jobs)?;
+            }
+            self.frames[i] = Some(rgb);
+            self.frame_times[i] = header.header.timestamp_ns;
+        }
+        Ok(())
+    }
+
+    /// A chunk back from the inference thread: to the scheduler, the bus and reality.
+    fn answered(&mut self, mut answer: Answer) -> anyhow::Result<()> {
+        let t = answer.ticket;
+        let verdict = self.scheduler.answered(&t.plan, answer.took, &answer.actions);
+        if verdict == Answered::Stale {
+            tracing::debug!("dropped a chunk of the last episode");
+            return Ok(());
+        }
+        if let (Some(out), Some(imagined)) = (self.imagined_out.as_mut(), answer.imagined.as_ref()) {
+            let (h, w) = self.config.video_size();
+            let refs: Vec<&[u8]> = imagined.iter().map(|f| f.as_slice()).collect();
+            publish_frames(out, &refs, t.observation_ns, self.stride_ns, h, w)?;
+            if let (Some(r), Some(observed)) = (self.reality.as_mut(), answer.observed.take()) {
+                r.imagined(t.watch_t, t.observation_ns, observed, imagined.clone(), &self.inference.jobs)?;
+            }
+        }
+        self.latency_ms.push(answer.took.as_secs_f64() * 1e3);
+        publish_chunk(&mut self.chunks_out, &answer, self.period_ns, verdict == Answered::Executed)
+    }
+
+    fn finish(mut self) {
+        self.inference.finish();
+        self.latency_ms.sort_by(f64::total_cmp);
+        tracing::info!(
+            "policy: {} chunks, inference p50 {:.0} ms, p90 {:.0} ms; ran out of actions {} time(s){}",
+            self.latency_ms.len(),
+            stats::percentile(&self.latency_ms, 0.5),
+            stats::percentile(&self.latency_ms, 0.9),
+            self.scheduler.ran_out(),
+            if self.lockstep { " (lockstep: the sim waited)" } else { "" }
+        );
+    }
+}
+
+fn load_policy(dir: &Path, spec: &PolicySpec, device: &Device) -> anyhow::Result<Policy> {
     let precision = spec
         .precision
         .as_deref()
@@ -80,12 +329,20 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
         .transpose()
         .map_err(|e: String| anyhow::anyhow!("policy.precision: {e}"))?;
     let policy =
-        Policy::load_in(&dir, &device, precision).with_context(|| format!("policy checkpoint {}", dir.display()))?;
+        Policy::load_in(dir, device, precision).with_context(|| format!("policy checkpoint {}", dir.display()))?;
     tracing::info!("policy: decoder products in {}", policy.model.precision.name());
-    let config = policy.config.clone();
+    Ok(policy)
+}
 
-    let mut cameras: Vec<SliceSubscriber<FrameHeader>> = Vec::new();
+/// The cameras the policy sees, in its order; each must be in the setup.
+fn subscribe_cameras(
+    bus: &Bus,
+    setup: &Setup,
+    config: &PolicyConfig,
+    dir: &Path,
+) -> anyhow::Result<Vec<SliceSubscriber<FrameHeader>>> {
     let known: Vec<String> = setup.cameras().into_iter().map(|c| c.name).collect();
+    let mut cameras = Vec::new();
     for name in &config.cameras {
         if !known.contains(name) {
             bail!(
@@ -96,6 +353,11 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
         }
         cameras.push(bus.slice_subscriber(&topic::camera_frame(name))?);
     }
+    Ok(cameras)
+}
+
+/// The setup's followers, whose joints together must be the policy's state and action.
+fn follower_arms(bus: &Bus, setup: &Setup, config: &PolicyConfig, dir: &Path) -> anyhow::Result<Vec<Arm>> {
     let mut arms = Vec::new();
     for f in setup.followers() {
         arms.push(Arm {
@@ -114,216 +376,23 @@ pub fn run(bus: &Bus, setup: &Setup, checkpoint: Option<&Path>, tokenizer: Optio
             config.action_dim
         );
     }
-    let mut mode_in: Subscriber<ControlMode> = bus.subscriber(topic::CONTROL_MODE)?;
-    let mut chunks_out: Publisher<ActionChunk> = bus.publisher(topic::POLICY_CHUNK)?;
-    // A sim's status says which episode the observations belong to.
-    let mut sim_status: Option<Subscriber<SimStatus>> = match setup.sim {
-        Some(_) => Some(bus.subscriber(topic::SIM_STATUS)?),
-        None => None,
-    };
-    let tokenizer = match tokenizer_dir(setup, tokenizer) {
-        Some(t) => {
-            let tok = foresight_core::tokenizer::load(&t, &device)
-                .with_context(|| format!("policy tokenizer {}", t.display()))?;
-            check_compatible(&tok, &config).map_err(|e| anyhow::anyhow!("{}: {e}", t.display()))?;
-            tracing::info!("imagined frames decoded by tokenizer {} ({})", t.display(), tok.config.preset);
-            Some(tok)
-        }
-        None => {
-            tracing::info!("no tokenizer: imagined video codes are not decoded into frames");
-            None
-        }
-    };
-    let video_index = config.cameras.iter().position(|c| *c == config.video_camera).unwrap_or(0);
-    let (video_h, video_w) = config.video_size();
-    let imagined_len = 4 * config.latent_frames() * video_h * video_w * 3;
-    let mut imagined_out: Option<SlicePublisher<ImaginedHeader>> = match tokenizer.is_some() {
-        true => Some(bus.slice_publisher(topic::POLICY_IMAGINATION, imagined_len)?),
-        false => None,
-    };
-    let period_ns = (1e9 / setup.control_hz) as u64;
-    let stride_ns = config.video.frame_stride as u64 * period_ns;
-    // What then really happened, and how the imagination compares.
-    let mut reality = match tokenizer.is_some() {
-        true => Some(Reality::new(bus, imagined_len, &config, period_ns, stride_ns)?),
-        false => None,
-    };
-
-    let inference = Inference::spawn(policy, tokenizer)?;
-    // A lockstep sim takes one step per command and waits while the policy thinks.
-    let lockstep = setup.sim.as_ref().is_some_and(|s| !s.realtime);
-    let mut scheduler = ChunkScheduler::new(
-        SchedulerSettings {
-            lockstep,
-            sim: sim_status.is_some(),
-            episode_steps: EPISODE_STEPS,
-            control_hz: setup.control_hz,
-            chunk: config.chunk,
-            execution: spec.execution(),
-            imagine_hz: spec.imagine_hz,
-            prefetch_actions: spec.prefetch_actions,
-        },
-        now_ns(),
-    );
-    tracing::info!(
-        "policy {} ({}, chunk {}, {} camera(s) at {}×{}) on {:?}; {}",
-        dir.display(),
-        config.preset,
-        config.chunk,
-        config.cameras.len(),
-        config.image_height,
-        config.image_width,
-        device,
-        scheduler.execution().describe()
-    );
-
-    let mut ticker = Ticker::new(setup.control_hz);
-    let wake = bus.wake_listener()?;
-    let mut frames: Vec<Option<Vec<u8>>> = vec![None; cameras.len()];
-    let mut frame_times: Vec<u64> = vec![0; cameras.len()];
-    let mut latency_ms: Vec<f64> = Vec::new();
-    // Noise comes from a seed: the episode's in a sim, so an evaluation replays exactly.
-    // Chunks only shown (teleop, hold) draw from their own stream: when one
-    // is asked for beside an episode's start depends on timing, and it must
-    // not shift the executed chunks' noise.
-    let mut rng = StdRng::seed_from_u64(now_ns());
-    let mut shown_rng = StdRng::seed_from_u64(now_ns() ^ 0x5eed);
-
-    while !signals::stop_requested() {
-        let now = if lockstep {
-            wake.wait(Duration::from_nanos(period_ns));
-            now_ns()
-        } else {
-            ticker.wait()
-        };
-        while let Some(m) = mode_in.try_recv()? {
-            scheduler.set_mode(m.mode);
-        }
-        // Read before the states: the sim publishes a step's states, then its status.
-        if let Some(sub) = sim_status.as_mut() {
-            while let Some(st) = sub.try_recv()? {
-                if let Some(new) = scheduler.sim_status(st.episode, st.seed, st.step) {
-                    if let Some(r) = reality.as_mut() {
-                        r.clear();
-                    }
-                    if lockstep {
-                        rng = StdRng::seed_from_u64(u64::from(new.seed));
-                    }
-                    tracing::debug!("episode {} (seed {}): policy starts afresh", new.episode, new.seed);
-                }
-            }
-        }
-        let sim_step = scheduler.sim_step();
-        for (i, (cam, slot)) in cameras.iter_mut().zip(frames.iter_mut()).enumerate() {
-            if let Some(sample) = cam.latest()? {
-                let h = sample.header();
-                if h.format != PixelFormat::Rgb8 {
-                    bail!("the policy needs RGB frames; a camera sends {:?}", h.format);
-                }
-                let rgb = to_policy_rgb(sample.bytes(), h, config.image_height, config.image_width);
-                if let (true, Some(r)) = (i == video_index, reality.as_mut()) {
-                    let t = if lockstep { sim_step * period_ns } else { h.header.timestamp_ns };
-                    r.frame(t, &to_video_size(&config, &rgb), &inference.jobs)?;
-                }
-                *slot = Some(rgb);
-                frame_times[i] = h.header.timestamp_ns;
-            }
-        }
-        for a in &mut arms {
-            if let Some(s) = a.states.latest()? {
-                a.latest = Some(s);
-            }
-        }
-        while let Ok(done) = inference.answers.try_recv() {
-            let mut answer = match done? {
-                Done::Inferred(a) => a,
-                Done::Reconstructed { id, frames } => {
-                    if let Some(r) = reality.as_mut() {
-                        r.reconstructed(id, &frames)?;
-                    }
-                    continue;
-                }
-            };
-            let t = answer.ticket;
-            let verdict = scheduler.answered(&t.plan, answer.took, &answer.actions);
-            if verdict == Answered::Stale {
-                tracing::debug!("dropped a chunk of the last episode");
-                continue;
-            }
-            if let (Some(out), Some(imagined)) = (imagined_out.as_mut(), answer.imagined.as_ref()) {
-                let refs: Vec<&[u8]> = imagined.iter().map(|f| f.as_slice()).collect();
-                publish_frames(out, &refs, t.observation_ns, stride_ns, video_h, video_w)?;
-                if let (Some(r), Some(observed)) = (reality.as_mut(), answer.observed.take()) {
-                    r.imagined(t.watch_t, t.observation_ns, observed, imagined.clone(), &inference.jobs)?;
-                }
-            }
-            latency_ms.push(answer.took.as_secs_f64() * 1e3);
-            publish_chunk(&mut chunks_out, &answer, period_ns, verdict == Answered::Executed)?;
-        }
-
-        let observed = frames.iter().all(|f| f.is_some()) && arms.iter().all(|a| a.latest.is_some());
-        let tick = scheduler.tick(now, observed);
-        if let Some(plan) = tick.ask {
-            let watch_t = if lockstep { sim_step * period_ns } else { frame_times[video_index] };
-            let ticket = Ticket { plan, observation_ns: now_ns(), watch_t };
-            let noise = if plan.execute { &mut rng } else { &mut shown_rng };
-            let request = observe(&config, &frames, &arms, imagined_out.is_some(), video_index, noise, ticket);
-            inference.jobs.send(Job::Infer(request)).context("the inference thread ended")?;
-        }
-        if let Some(action) = tick.command {
-            let mut offset = 0;
-            for a in &mut arms {
-                let mut cmd = ArmCommand::position_target(&action[offset..offset + a.joints]);
-                cmd.header.timestamp_ns = now;
-                a.commands.publish(cmd)?;
-                offset += a.joints;
-            }
-        }
-    }
-    inference.finish();
-    latency_ms.sort_by(f64::total_cmp);
-    tracing::info!(
-        "policy: {} chunks, inference p50 {:.0} ms, p90 {:.0} ms; ran out of actions {} time(s){}",
-        latency_ms.len(),
-        stats::percentile(&latency_ms, 0.5),
-        stats::percentile(&latency_ms, 0.9),
-        scheduler.ran_out(),
-        if lockstep { " (lockstep: the sim waited)" } else { "" }
-    );
-    Ok(())
+    Ok(arms)
 }
 
-/// The request for the observation now: the frames as the policy's input,
-/// the followers' positions, and the noise the sampler starts from.
-fn observe(
+fn load_tokenizer(
+    dir: Option<PathBuf>,
     config: &PolicyConfig,
-    frames: &[Option<Vec<u8>>],
-    arms: &[Arm],
-    decoding: bool,
-    video_index: usize,
-    rng: &mut StdRng,
-    ticket: Ticket,
-) -> Request {
-    let (h, w) = (config.image_height, config.image_width);
-    let mut images = Vec::with_capacity(frames.len() * 3 * h * w);
-    for f in frames.iter().flatten() {
-        shifted_chw(f, h, w, 0, 0, &mut images);
-    }
-    let qpos = arms.iter().flat_map(|a| a.latest.expect("observed").positions().to_vec()).collect();
-    let action_noise = seeded::normal(rng, config.chunk * config.action_dim, 0.0, 1.0);
-    let with_tokens = ticket.plan.imagine || policy_needs_video(config);
-    let token_noise = with_tokens.then(|| seeded::normal(rng, config.video_tokens() * config.token_dim(), 0.0, 1.0));
-    // The frame the decoded future starts from, when there is one.
-    let video_frame = match decoding && with_tokens {
-        true => frames.get(video_index).and_then(|f| f.as_ref()).map(|f| to_video_size(config, f).into_owned()),
-        false => None,
+    device: &Device,
+) -> anyhow::Result<Option<VideoTokenizer>> {
+    let Some(t) = dir else {
+        tracing::info!("no tokenizer: imagined video codes are not decoded into frames");
+        return Ok(None);
     };
-    Request { images, qpos, video_frame, action_noise, token_noise, ticket }
-}
-
-/// Full attention lets the actions see the video tokens: every chunk denoises both.
-fn policy_needs_video(c: &PolicyConfig) -> bool {
-    c.attention == AttentionMask::Full
+    let tok =
+        foresight_core::tokenizer::load(&t, device).with_context(|| format!("policy tokenizer {}", t.display()))?;
+    check_compatible(&tok, config).map_err(|e| anyhow::anyhow!("{}: {e}", t.display()))?;
+    tracing::info!("imagined frames decoded by tokenizer {} ({})", t.display(), tok.config.preset);
+    Ok(Some(tok))
 }
 
 fn publish_chunk(
@@ -348,23 +417,4 @@ fn publish_chunk(
     }
     out.publish(chunk)?;
     Ok(())
-}
-
-/// An observation-sized frame at the video tokens' size (borrowed when they are the same).
-fn to_video_size<'a>(config: &PolicyConfig, rgb: &'a [u8]) -> Cow<'a, [u8]> {
-    let (h, w) = config.video_size();
-    match (h, w) == (config.image_height, config.image_width) {
-        true => Cow::Borrowed(rgb),
-        false => Cow::Owned(resize_rgb(rgb, config.image_height, config.image_width, h, w)),
-    }
-}
-
-/// A camera frame (rows `stride` bytes apart) as packed RGB at the policy's size.
-fn to_policy_rgb(bytes: &[u8], h: &FrameHeader, to_h: usize, to_w: usize) -> Vec<u8> {
-    let (w, rows, stride) = (h.width as usize, h.height as usize, h.stride as usize);
-    let mut packed = Vec::with_capacity(w * rows * 3);
-    for y in 0..rows {
-        packed.extend_from_slice(&bytes[y * stride..y * stride + w * 3]);
-    }
-    resize_rgb(&packed, rows, w, to_h, to_w)
 }
