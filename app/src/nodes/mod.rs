@@ -12,7 +12,6 @@ pub mod policy;
 pub mod recorder;
 pub mod servo;
 mod sim;
-mod sim_rows;
 
 use std::path::PathBuf;
 
