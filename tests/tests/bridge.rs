@@ -70,8 +70,8 @@ fn events(report: &serde_json::Value) -> Vec<(f64, String, String)> {
 }
 
 // Ignored, loudly: inside `cargo test` the workstation run hangs (never
-// finishes its one lockstep episode) about one run in four, with this
-// session's binary and with the one before it alike; 21 runs of the same two
+// finishes its one lockstep episode) about one run in four, with the
+// binary of da0d129 as with later ones; 21 runs of the same two
 // setups by hand all finished in 16–26 s. Until the hang is found, run it
 // with `cargo test -p foresight-e2e --test bridge -- --ignored`.
 #[test]
