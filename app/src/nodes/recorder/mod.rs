@@ -99,7 +99,8 @@ pub fn run(bus: &Bus, setup: &Setup, opts: &Options) -> anyhow::Result<()> {
 /// What the recorder holds between ticks.
 struct RecorderNode {
     spec: DatasetSpec,
-    recorder: RecorderSpec,
+    /// How long an episode records (`[recorder] episode_s`).
+    episode_ns: u64,
     writer: Arc<Mutex<DatasetWriter>>,
     cameras: Vec<Camera>,
     arms: Vec<Arm>,
@@ -207,7 +208,7 @@ impl RecorderNode {
             status_out,
             wake,
             spec,
-            recorder: r,
+            episode_ns: (r.episode_s * 1e9) as u64,
         })
     }
 
@@ -296,7 +297,7 @@ impl RecorderNode {
                             self.wake.wait(Duration::from_millis(5));
                             poll_rows(cameras, arms, &mut self.pending)?
                         };
-                        let end_ns = since_ns + (self.recorder.episode_s * 1e9) as u64;
+                        let end_ns = since_ns + self.episode_ns;
                         record_rows(e, rows, since_ns, end_ns, cameras, arms)?
                     }
                 };
