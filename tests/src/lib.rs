@@ -155,7 +155,16 @@ pub fn wait_output(child: Child, timeout: Duration) -> Output {
         Err(_) => {
             // SAFETY: plain kill(2).
             unsafe { libc::kill(pid, libc::SIGKILL) };
-            panic!("foresight did not finish within {:?} (started {:?} ago)", timeout, start.elapsed());
+            // What it said before it hung is what tells why.
+            let said = match rx.recv_timeout(Duration::from_secs(5)) {
+                Ok(Ok(out)) => String::from_utf8_lossy(&out.stderr).into_owned(),
+                _ => "(its output could not be read)".into(),
+            };
+            panic!(
+                "foresight did not finish within {:?} (started {:?} ago); its stderr:\n{said}",
+                timeout,
+                start.elapsed()
+            );
         }
     }
 }
