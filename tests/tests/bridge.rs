@@ -12,10 +12,6 @@ struct Split {
     host: TestSetup,
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 fn split(test: &str, edit_ws: impl FnOnce(String) -> String) -> Split {
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");

@@ -185,7 +185,7 @@ fn with_camera_loss_discard_the_episode_that_lost_a_camera_is_recorded_again() {
 /// One episode recorded while the wrist camera's stream is down from 3 s to 5 s.
 fn unplug_run(test: &str, recorder: &str) -> (serde_json::Value, foresight_data::v3::Dataset, String) {
     let _serial = serial();
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = free_port();
     let wrist = format!(
         "[[camera]]\nname = \"wrist\"\ndriver = \"video\"\nsource = \"http://127.0.0.1:{port}/\"\n\
          input_format = \"mpjpeg\"\nwidth = 160\nheight = 120\nfps = 30\n"
