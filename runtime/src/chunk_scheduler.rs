@@ -189,7 +189,10 @@ impl ChunkScheduler {
             self.schedule.clear();
             (self.sent, self.last_imagine_step, self.running) = (0, None, false);
         }
-        self.sim_answered = true;
+        // The same step again (a bridge resends the last status to a peer
+        // that may have missed it; an idle step before policy mode) answers
+        // no command: only a new step does.
+        self.sim_answered |= new || u64::from(step) != self.sim_step;
         self.sim_step = u64::from(step);
         self.episode_over = step as usize > self.settings.episode_steps;
         new.then_some(NewEpisode { episode, seed })

@@ -106,6 +106,22 @@ fn a_lockstep_sim_steps_only_on_its_answer_and_waits_for_each_chunk() {
 }
 
 #[test]
+fn a_lockstep_status_seen_twice_answers_one_command_only() {
+    let mut s = policy(settings(true));
+    s.sim_status(0, 7, 0);
+    let t = s.tick(0, true).ask.unwrap();
+    s.answered(&t, Duration::ZERO, &chunk(0.0, 10));
+    assert_eq!(s.tick(0, true).command, Some(vec![0.0]));
+    // The bridge sends the step-0 status again: the sim has not stepped.
+    s.sim_status(0, 7, 0);
+    assert_eq!(s.tick(0, true), Tick::default(), "a repeated status is no answer");
+    s.sim_status(0, 7, 1);
+    assert_eq!(s.tick(0, true).command, Some(vec![1.0]));
+    s.sim_status(0, 7, 1);
+    assert_eq!(s.tick(0, true), Tick::default());
+}
+
+#[test]
 fn a_new_episode_drops_the_last_ones_chunk_and_its_answers_in_flight() {
     let mut s = policy(settings(true));
     s.sim_status(0, 1, 0);
