@@ -8,6 +8,10 @@
 //! - Imported arm commands older than `max_age_ms` (measured in this
 //!   host's clock, after the offset) are dropped; so are those that arrive
 //!   outside policy mode on the side that owns the mode.
+//! - State-like topics (mode, sim status, arm states, camera frames) send
+//!   their last sample again when the peer's subscriber appears or the link
+//!   comes back: Zenoh does not keep a sample put before anyone listened,
+//!   and a lockstep sim publishes an episode's first observation once.
 //! - Nothing is imported that lacks the access key's signature.
 
 use foresight_runtime::bus::{Bus, BusError, Publisher, SlicePublisher, SliceSubscriber, Subscriber};
@@ -75,6 +79,12 @@ pub trait Route {
     fn link_up(&mut self, _p: &mut Pump) -> Result<(), RouteError> {
         Ok(())
     }
+    /// Imports: hand the last sample to this host's subscribers that joined
+    /// since it was relayed (a node that starts after the peer's mode came
+    /// would otherwise never learn it: the mode is sent on change only).
+    fn update_connections(&self) -> Result<(), RouteError> {
+        Ok(())
+    }
 }
 
 /// How a topic's samples travel.
@@ -83,7 +93,7 @@ pub enum Carriage {
     /// Newest only.
     Latest,
     /// Every one, in order; `max_age` drops the ones that arrive too late.
-    Every { max_age: bool, resend_on_up: bool },
+    Every { max_age: bool },
 }
 
 fn zenoh_err<'t>(topic: &'t str, what: &'static str) -> impl Fn(zenoh::Error) -> RouteError + 't {
@@ -120,13 +130,59 @@ fn put(
     zpub.put(bytes).wait().map_err(zenoh_err(topic, "put"))
 }
 
+/// Whether the peer's subscriber is known here: a sample put before it is
+/// known reaches no one.
+fn matched(zpub: &zenoh::pubsub::Publisher<'static>) -> bool {
+    zpub.matching_status().wait().is_ok_and(|m| m.matching())
+}
+
+/// The last sample of a state-like topic, kept to be sent again.
+#[derive(Default)]
+struct Resend {
+    last: Option<Vec<u8>>,
+    /// A subscriber was known when `last` was put.
+    delivered: bool,
+}
+
+impl Resend {
+    /// Puts `bytes`, keeping them.
+    fn put(
+        &mut self,
+        zpub: &zenoh::pubsub::Publisher<'static>,
+        topic: &str,
+        bytes: Vec<u8>,
+        c: &mut Counters,
+    ) -> Result<(), RouteError> {
+        self.delivered = matched(zpub);
+        self.last = Some(bytes.clone());
+        put(zpub, topic, bytes, c)
+    }
+
+    /// Sends the last sample again if it was put before the peer listened
+    /// and now it does, or (`always`) in any case.
+    fn again(
+        &mut self,
+        zpub: &zenoh::pubsub::Publisher<'static>,
+        topic: &str,
+        always: bool,
+        c: &mut Counters,
+    ) -> Result<(), RouteError> {
+        let Some(bytes) = self.last.as_ref() else { return Ok(()) };
+        if !always && (self.delivered || !matched(zpub)) {
+            return Ok(());
+        }
+        self.delivered = true;
+        put(zpub, topic, bytes.clone(), c)
+    }
+}
+
 /// A fixed-size message topic off the bus onto Zenoh.
 pub struct ExportMessages<T: Message + Retime> {
     topic: String,
     sub: Subscriber<T>,
     zpub: zenoh::pubsub::Publisher<'static>,
-    resend_on_up: bool,
-    last: Option<Vec<u8>>,
+    /// State-like topics only.
+    resend: Option<Resend>,
 }
 
 impl<T: Message + Retime> Route for ExportMessages<T> {
@@ -138,19 +194,22 @@ impl<T: Message + Retime> Route for ExportMessages<T> {
         while let Some(mut m) = self.sub.try_recv()? {
             m.retime(-p.skew_ns);
             let bytes = p.key.sign(wire::encode(Body::Message, &m, &[]));
-            if self.resend_on_up {
-                self.last = Some(bytes.clone());
+            match self.resend.as_mut() {
+                Some(r) => r.put(&self.zpub, &self.topic, bytes, p.counters)?,
+                None => put(&self.zpub, &self.topic, bytes, p.counters)?,
             }
-            put(&self.zpub, &self.topic, bytes, p.counters)?;
         }
-        Ok(())
+        match self.resend.as_mut() {
+            Some(r) => r.again(&self.zpub, &self.topic, false, p.counters),
+            None => Ok(()),
+        }
     }
 
     fn link_up(&mut self, p: &mut Pump) -> Result<(), RouteError> {
-        if let Some(b) = self.last.clone() {
-            put(&self.zpub, &self.topic, b, p.counters)?;
+        match self.resend.as_mut() {
+            Some(r) => r.again(&self.zpub, &self.topic, true, p.counters),
+            None => Ok(()),
         }
-        Ok(())
     }
 }
 
@@ -165,6 +224,8 @@ pub struct ExportSlices<H: Message + Default + Retime> {
     sub: SliceSubscriber<H>,
     zpub: zenoh::pubsub::Publisher<'static>,
     encode: Encode<H>,
+    /// Camera frames only.
+    resend: Option<Resend>,
 }
 
 impl<H: Message + Default + Retime> Route for ExportSlices<H> {
@@ -174,14 +235,28 @@ impl<H: Message + Default + Retime> Route for ExportSlices<H> {
 
     fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError> {
         let Some(sample) = self.sub.latest()? else {
-            return Ok(());
+            return match self.resend.as_mut() {
+                Some(r) => r.again(&self.zpub, &self.topic, false, p.counters),
+                None => Ok(()),
+            };
         };
         let mut header = *sample.header();
         header.retime(-p.skew_ns);
         let bytes = (self.encode)(&header, sample.bytes())
             .map_err(|source| RouteError::Codec { topic: self.topic.clone(), source })?;
         drop(sample);
-        put(&self.zpub, &self.topic, p.key.sign(bytes), p.counters)
+        let bytes = p.key.sign(bytes);
+        match self.resend.as_mut() {
+            Some(r) => r.put(&self.zpub, &self.topic, bytes, p.counters),
+            None => put(&self.zpub, &self.topic, bytes, p.counters),
+        }
+    }
+
+    fn link_up(&mut self, p: &mut Pump) -> Result<(), RouteError> {
+        match self.resend.as_mut() {
+            Some(r) => r.again(&self.zpub, &self.topic, true, p.counters),
+            None => Ok(()),
+        }
     }
 }
 
@@ -254,6 +329,10 @@ impl<T: Message + Retime> Route for ImportMessages<T> {
         }
         Ok(())
     }
+
+    fn update_connections(&self) -> Result<(), RouteError> {
+        Ok(self.out.update_connections()?)
+    }
 }
 
 /// A slice topic off Zenoh onto the bus, newest only. The bus publisher is
@@ -292,6 +371,13 @@ impl<H: Message + Default + Retime> Route for ImportSlices<H> {
         out.relay_with(header, payload.len(), |b| b.copy_from_slice(&payload))?;
         Ok(())
     }
+
+    fn update_connections(&self) -> Result<(), RouteError> {
+        match self.out.as_ref() {
+            Some(out) => Ok(out.update_connections()?),
+            None => Ok(()),
+        }
+    }
 }
 
 fn decode_raw<H: Copy>(bytes: &[u8]) -> Result<(H, Vec<u8>), CodecError> {
@@ -316,10 +402,19 @@ fn carriage(topic: &str) -> Carriage {
     let parts: Vec<&str> = topic.split('/').collect();
     match parts.as_slice() {
         ["camera", _, "frame"] | ["policy", "imagination"] | ["policy", "imagination_real"] => Carriage::Latest,
-        ["arm", _, "command"] => Carriage::Every { max_age: true, resend_on_up: false },
-        ["control", "mode"] => Carriage::Every { max_age: false, resend_on_up: true },
-        _ => Carriage::Every { max_age: false, resend_on_up: false },
+        ["arm", _, "command"] => Carriage::Every { max_age: true },
+        _ => Carriage::Every { max_age: false },
     }
+}
+
+/// Whether a topic is a state, whose last sample is worth sending again to
+/// a peer that missed it (a command or a chunk is not: it was meant for then).
+fn state_like(topic: &str) -> bool {
+    let parts: Vec<&str> = topic.split('/').collect();
+    matches!(
+        parts.as_slice(),
+        ["control", "mode"] | ["sim", "status"] | ["sim", "episode"] | ["arm", _, "state"] | ["camera", _, "frame"]
+    )
 }
 
 impl RouteMaker<'_> {
@@ -333,8 +428,7 @@ impl RouteMaker<'_> {
             topic: topic.to_string(),
             sub: self.bus.subscriber(topic)?,
             zpub: publisher(self.session, self.key(topic), c)?,
-            resend_on_up: matches!(c, Carriage::Every { resend_on_up: true, .. }),
-            last: None,
+            resend: state_like(topic).then(Resend::default),
         }))
     }
 
@@ -373,6 +467,7 @@ impl RouteMaker<'_> {
                     sub: self.bus.slice_subscriber(topic)?,
                     zpub: publisher(self.session, self.key(topic), Carriage::Latest)?,
                     encode: Box::new(move |h, b| codec::encode_frame(h, b, codec, quality)),
+                    resend: Some(Resend::default()),
                 }))
             }
             ["policy", "imagination"] | ["policy", "imagination_real"] => {
@@ -381,6 +476,7 @@ impl RouteMaker<'_> {
                     sub: self.bus.slice_subscriber(topic)?,
                     zpub: publisher(self.session, self.key(topic), Carriage::Latest)?,
                     encode: Box::new(|h, b| Ok(wire::encode(Body::Raw, h, b))),
+                    resend: None,
                 }))
             }
             ["arm", _, "state"] => self.export_messages::<ArmState>(topic),

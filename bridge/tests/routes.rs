@@ -1,5 +1,6 @@
 //! Routes between a real iceoryx2 bus and Zenoh (one process): what an
-//! imported arm command must pass before it reaches the arms.
+//! imported arm command must pass before it reaches the arms, and what an
+//! exported state does for a peer that listens late.
 
 use std::time::{Duration, Instant};
 
@@ -9,7 +10,7 @@ use foresight_bridge::routes::{Counters, Pump, RouteMaker};
 use foresight_bridge::wire::{self, Body};
 use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::now_ns;
-use foresight_runtime::msg::ArmCommand;
+use foresight_runtime::msg::{ArmCommand, ControlMode, Mode, SimStatus};
 use foresight_runtime::setup::FrameCodec;
 use zenoh::Wait;
 
@@ -75,4 +76,109 @@ fn an_imported_command_reaches_the_arm_only_fresh_signed_and_in_policy_mode() {
     assert_eq!(counters.rejected, 1);
     assert!(counters.last_rejection.as_deref().unwrap().contains("different access key"));
     assert!(arm.try_recv().unwrap().is_none(), "nothing else reached the arm");
+}
+
+#[test]
+fn a_state_put_before_the_peer_listened_is_sent_again_once_it_does_and_a_command_is_not() {
+    let name = format!("br{}-late", std::process::id() % 100_000);
+    let bus = Bus::open(&name, "test").unwrap();
+    let mut c = zenoh::Config::default();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let session = zenoh::open(c).wait().unwrap();
+    let maker =
+        RouteMaker { bus: &bus, session: &session, prefix: "foresight/late", codec: FrameCodec::Raw, jpeg_quality: 85 };
+    let mut routes = [maker.export(topic::SIM_STATUS).unwrap(), maker.export(&topic::arm_command("left")).unwrap()];
+    let mut status_out = bus.publisher::<SimStatus>(topic::SIM_STATUS).unwrap();
+    let mut command_out = bus.publisher::<ArmCommand>(&topic::arm_command("left")).unwrap();
+    let key = AccessKey::new(None);
+    let link = LinkState { up: true, peer: "host".into(), ..Default::default() };
+    let mut counters = Counters::default();
+    let status = |step| SimStatus {
+        header: Default::default(),
+        episode: 0,
+        seed: 9,
+        step,
+        reward: 0,
+        max_reward: 0,
+        success: 0,
+        realtime_factor: 1.0,
+    };
+    let mut pump = |counters: &mut Counters, for_ms: u64| {
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_millis(for_ms) {
+            let mut p = Pump {
+                bus: &bus,
+                key: &key,
+                link: &link,
+                skew_ns: 0,
+                now_ns: now_ns(),
+                max_age_ns: 100_000_000,
+                commands_allowed: true,
+                counters,
+            };
+            routes.iter_mut().for_each(|r| r.pump(&mut p).unwrap());
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    };
+    // A lockstep sim's first status, and a command, while nobody listens.
+    status_out.publish(status(0)).unwrap();
+    command_out.publish(ArmCommand::position_target(&[0.5])).unwrap();
+    pump(&mut counters, 100);
+    assert_eq!(counters.sent, 2, "{counters:?}");
+
+    let statuses = session.declare_subscriber("foresight/late/sim/status").wait().unwrap();
+    let commands = session.declare_subscriber("foresight/late/arm/left/command").wait().unwrap();
+    pump(&mut counters, 300);
+    let got: Vec<SimStatus> =
+        statuses.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    assert_eq!(got.len(), 1, "sent again exactly once: {got:?}");
+    assert_eq!((got[0].episode, got[0].seed), (0, 9));
+    assert!(commands.drain().next().is_none(), "a command is meant for its time only");
+    // Delivered now: the next status goes once, as any other.
+    status_out.publish(status(1)).unwrap();
+    pump(&mut counters, 100);
+    let got: Vec<SimStatus> =
+        statuses.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    assert_eq!(got.iter().map(|s| s.step).collect::<Vec<_>>(), [1]);
+}
+
+#[test]
+fn an_imported_mode_reaches_a_node_that_subscribes_after_it_was_relayed() {
+    let name = format!("br{}-mode", std::process::id() % 100_000);
+    let bus = Bus::open(&name, "test").unwrap();
+    let mut c = zenoh::Config::default();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let session = zenoh::open(c).wait().unwrap();
+    let maker =
+        RouteMaker { bus: &bus, session: &session, prefix: "foresight/md", codec: FrameCodec::Raw, jpeg_quality: 85 };
+    let mut route = maker.import(topic::CONTROL_MODE).unwrap();
+    let zpub = session.declare_publisher("foresight/md/control/mode").wait().unwrap();
+    let key = AccessKey::new(None);
+    let link = LinkState { up: true, peer: "ws".into(), ..Default::default() };
+    let mut counters = Counters::default();
+    std::thread::sleep(Duration::from_millis(100));
+    zpub.put(key.sign(wire::encode(Body::Message, &ControlMode::new(Mode::Policy, "run started"), &[])))
+        .wait()
+        .unwrap();
+    let start = Instant::now();
+    while counters.received == 0 {
+        assert!(start.elapsed() < Duration::from_secs(5), "{counters:?}");
+        let mut p = Pump {
+            bus: &bus,
+            key: &key,
+            link: &link,
+            skew_ns: 0,
+            now_ns: now_ns(),
+            max_age_ns: 100_000_000,
+            commands_allowed: true,
+            counters: &mut counters,
+        };
+        route.pump(&mut p).unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    // The policy node starts now, after the only mode message went by.
+    let mut late = bus.subscriber::<ControlMode>(topic::CONTROL_MODE).unwrap();
+    assert!(late.try_recv().unwrap().is_none(), "nothing before the publisher connects it");
+    route.update_connections().unwrap();
+    assert_eq!(late.try_recv().unwrap().map(|m| m.mode), Some(Mode::Policy));
 }

@@ -35,8 +35,6 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
     let zenoh = session::open(setup, spec)?;
     let prefix = spec.prefix(setup);
     let timeout = Duration::from_secs_f64(spec.link_timeout_ms / 1e3);
-    let link = Link::start(&zenoh, &prefix, name, key.clone(), timeout, skew_ns)
-        .map_err(|e| anyhow::anyhow!("bridge `{name}`: cannot answer pings on {prefix}: {e}"))?;
     let maker =
         RouteMaker { bus, session: &zenoh, prefix: &prefix, codec: spec.frames, jpeg_quality: spec.jpeg_quality };
     let exports = BridgeSpec::topics(setup, &spec.export);
@@ -48,6 +46,10 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
     for t in BridgeSpec::topics(setup, &spec.import) {
         routes.push(maker.import(&t)?);
     }
+    // Pings are answered only once the routes' subscribers are declared, so
+    // a peer that sees the link up finds them (what it puts before then is lost).
+    let link = Link::start(&zenoh, &prefix, name, key.clone(), timeout, skew_ns)
+        .map_err(|e| anyhow::anyhow!("bridge `{name}`: cannot answer pings on {prefix}: {e}"))?;
     let list = |r: &[Box<dyn Route>]| r.iter().map(|r| r.topic()).collect::<Vec<_>>().join(", ");
     tracing::info!(
         "bridge `{name}` on {prefix} ({}): exports {}; imports {}",
@@ -127,6 +129,9 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
         }
         if last_status.elapsed() >= STATUS_PERIOD {
             last_status = Instant::now();
+            for r in &routes {
+                r.update_connections()?;
+            }
             status_out.publish(status(&state, &counters, spec))?;
         }
         was = state;

@@ -69,6 +69,13 @@ pub struct SlicePublisher<H: Message + Default> {
 }
 
 impl<H: Message + Default> SlicePublisher<H> {
+    /// Connects subscribers that joined since the last send and hands them
+    /// the history, as [`Publisher::update_connections`] does.
+    pub fn update_connections(&self) -> Result<(), BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.port.update_connections().map_err(|e| service_error("cannot connect on", &self.service, e))
+    }
+
     /// Loans `len` bytes of shared memory, lets `fill` write them in place
     /// and sends them with `header`.
     pub fn publish_with(&mut self, header: H, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<(), BusError> {
