@@ -181,6 +181,33 @@ fn a_wrong_access_key_is_refused_with_a_clear_line() {
 }
 
 #[test]
+fn a_remote_policy_that_never_commands_is_held_with_the_reason() {
+    let _serial = serial();
+    let s = split("bridge-mute", |t| t);
+    // The host's policy runs, but no command comes back over the link.
+    let host_setup = std::fs::read_to_string(&s.host.path).unwrap();
+    let muted = host_setup.replace("export = [\"arm/*/command\", ", "export = [");
+    assert_ne!(muted, host_setup, "the host's export list changed shape");
+    std::fs::write(&s.host.path, muted).unwrap();
+    let host = s.host.spawn(&["--duration", "60"]);
+    let report = s.ws.file("report.json");
+    let out =
+        wait_output(s.ws.spawn(&["--duration", "16", "--report", report.to_str().unwrap()]), Duration::from_secs(90));
+    stop(&host);
+    let host_out = wait_output(host, Duration::from_secs(30));
+    let ev = events(&read_json(&report));
+    let quiet = ev
+        .iter()
+        .find(|(_, w, _)| w == "remote policy quiet")
+        .unwrap_or_else(|| panic!("{ev:?}\n{}\nhost:\n{}", stderr(&out), stderr(&host_out)));
+    // The first command's timeout is 10 s from when policy mode met the link up.
+    assert!(quiet.0 > 9.9 && quiet.0 < 13.0, "{quiet:?}");
+    assert!(quiet.2.contains("the remote policy sent no command for 1"), "{quiet:?}");
+    let hold = ev.iter().find(|(t, w, _)| w == "mode hold" && *t >= quiet.0).unwrap_or_else(|| panic!("{ev:?}"));
+    assert!(hold.2.contains("link `to-policy-host` up"), "{hold:?}");
+}
+
+#[test]
 fn a_remote_policy_that_hangs_is_held_with_the_reason() {
     let _serial = serial();
     let s = split("bridge-hang", |t| t);

@@ -17,7 +17,18 @@ pub struct LinkWatch {
     round_trips_us: LatencySamples,
     /// A command arrived since policy mode began: from now on, silence means a hung policy.
     heard: bool,
+    /// Policy mode with the link up and no command yet: since when (status
+    /// time, ns). Only on the link the setup's remote policy is behind.
+    unheard_since_ns: Option<u64>,
+    behind_policy: bool,
     quiet_timeout_ms: f64,
+}
+
+/// How long a remote policy may take for its first command after policy
+/// mode began (its first inference may warm up), as a multiple of the quiet
+/// timeout and at least 10 s.
+fn first_command_timeout_ms(quiet_timeout_ms: f64) -> f64 {
+    (5.0 * quiet_timeout_ms).max(10_000.0)
 }
 
 /// What changed on a link since the last poll.
@@ -25,15 +36,18 @@ enum News {
     Up(BridgeStatus),
     Down(BridgeStatus),
     Refused(BridgeStatus),
-    /// Policy mode, link up, and no command for `quiet_timeout_ms`.
-    Quiet(BridgeStatus),
+    /// Policy mode, link up, and no command for `quiet_timeout_ms` (or none
+    /// at all since policy mode began, for the first command's timeout): for how long, ms.
+    Quiet(BridgeStatus, f64),
 }
 
 impl LinkWatch {
-    pub fn new(bus: &Bus, name: &str, quiet_timeout_ms: f64) -> anyhow::Result<Self> {
+    pub fn new(bus: &Bus, name: &str, quiet_timeout_ms: f64, behind_policy: bool) -> anyhow::Result<Self> {
         Ok(LinkWatch {
             name: name.to_string(),
             heard: false,
+            unheard_since_ns: None,
+            behind_policy,
             quiet_timeout_ms,
             statuses: bus.subscriber(&topic::bridge_status(name))?,
             downs: 0,
@@ -49,7 +63,17 @@ impl LinkWatch {
             self.heard = policy_mode && (self.heard || s.quiet_ms < 200);
             if self.heard && s.up != 0 && f64::from(s.quiet_ms) > self.quiet_timeout_ms {
                 self.heard = false;
-                news.push(News::Quiet(s));
+                news.push(News::Quiet(s, f64::from(s.quiet_ms)));
+            }
+            // A policy that never sends its first command would leave a lockstep sim waiting in silence.
+            let waiting = self.behind_policy && policy_mode && s.up != 0 && !self.heard;
+            self.unheard_since_ns = waiting.then(|| self.unheard_since_ns.unwrap_or(s.header.timestamp_ns));
+            if let Some(since) = self.unheard_since_ns {
+                let ms = s.header.timestamp_ns.saturating_sub(since) as f64 / 1e6;
+                if ms > first_command_timeout_ms(self.quiet_timeout_ms) {
+                    self.unheard_since_ns = None;
+                    news.push(News::Quiet(s, ms));
+                }
             }
             let up = s.up != 0;
             if up && s.rtt_us > 0 {
@@ -130,8 +154,8 @@ impl Console {
                             self.set_mode(Mode::Hold, &format!("link `{name}` lost: {}", s.why()))?;
                         }
                     }
-                    News::Quiet(s) => {
-                        let why = format!("the remote policy sent no command for {:.1} s", f64::from(s.quiet_ms) / 1e3);
+                    News::Quiet(s, ms) => {
+                        let why = format!("the remote policy sent no command for {:.1} s", ms / 1e3);
                         self.event(s.header.timestamp_ns, "remote policy quiet", &name, &why);
                         if self.mode == Mode::Policy && !self.serving {
                             self.set_mode(Mode::Hold, &format!("{why} (link `{name}` up)"))?;

@@ -260,7 +260,10 @@ impl Console {
         let links = setup
             .bridge
             .iter()
-            .map(|b| links::LinkWatch::new(&bus, b.name.get_ref(), b.quiet_timeout_ms))
+            .map(|b| {
+                let behind_policy = setup.policy.as_ref().and_then(|p| p.remote.as_deref()) == Some(b.name.get_ref());
+                links::LinkWatch::new(&bus, b.name.get_ref(), b.quiet_timeout_ms, behind_policy)
+            })
             .collect::<Result<_, _>>()?;
         let settle_until_ns = opts.start_ns + (setup.checks.settle_s * 1e9) as u64;
         let wake = bus.wake_listener()?;
