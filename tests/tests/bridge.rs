@@ -65,13 +65,7 @@ fn events(report: &serde_json::Value) -> Vec<(f64, String, String)> {
         .collect()
 }
 
-// Ignored, loudly: inside `cargo test` the workstation run hangs (never
-// finishes its one lockstep episode) about one run in four, with the
-// binary of da0d129 as with later ones; 21 runs of the same two
-// setups by hand all finished in 16–26 s. Until the hang is found, run it
-// with `cargo test -p foresight-e2e --test bridge -- --ignored`.
 #[test]
-#[ignore = "hangs about one run in four under cargo test; see the comment above"]
 fn the_remote_policy_drives_the_sim_as_the_local_one_does() {
     let _serial = serial();
     // Raw frames: the policy host sees exactly the pixels a local policy sees.
