@@ -35,9 +35,11 @@ use crate::signals;
 mod inference;
 mod observation;
 mod reality;
+mod step_sync;
 use inference::{Answer, Done, Inference, Job, Ticket};
 use observation::{observe, to_policy_rgb, to_video_size};
 use reality::{publish_frames, Reality};
+use step_sync::StepSync;
 
 /// `given` (`foresight run --policy DIR`), else the setup's `[policy] checkpoint`.
 fn checkpoint_dir(setup: &Setup, given: Option<&Path>) -> anyhow::Result<PathBuf> {
@@ -96,6 +98,8 @@ struct PolicyNode {
     mode_in: Subscriber<ControlMode>,
     /// A sim's status says which episode the observations belong to.
     sim_status: Option<Subscriber<SimStatus>>,
+    /// Against a lockstep sim: a chunk is asked on the step's own frames and states.
+    step_sync: StepSync,
     chunks_out: Publisher<ActionChunk>,
     /// Decoded imagined frames, when there is a tokenizer.
     imagined_out: Option<SlicePublisher<ImaginedHeader>>,
@@ -145,6 +149,10 @@ impl PolicyNode {
         };
         let inference = Inference::spawn(policy, tokenizer)?;
         let lockstep = setup.sim.as_ref().is_some_and(|s| !s.realtime);
+        // Each step stamped on every input: the sim renders every step, and the policy sees its camera only.
+        let stamps_every_step = setup.sim.as_ref().and_then(|s| s.camera.as_ref()).is_some_and(|c| {
+            c.every == 1 && config.cameras.iter().all(|name| name.as_str() == c.name.get_ref().as_str())
+        });
         let scheduler = ChunkScheduler::new(
             SchedulerSettings {
                 lockstep,
@@ -180,6 +188,7 @@ impl PolicyNode {
             arms,
             mode_in,
             sim_status,
+            step_sync: StepSync::new(lockstep && stamps_every_step),
             chunks_out,
             imagined_out,
             reality,
@@ -228,7 +237,15 @@ impl PolicyNode {
             }
         }
 
-        let observed = self.frames.iter().all(|f| f.is_some()) && self.arms.iter().all(|a| a.latest.is_some());
+        let observed = self.frames.iter().all(|f| f.is_some())
+            && self.arms.iter().all(|a| a.latest.is_some())
+            && self.step_sync.ready(
+                self.frame_times
+                    .iter()
+                    .copied()
+                    .chain(self.arms.iter().flat_map(|a| a.latest.map(|s| s.header.timestamp_ns))),
+                std::time::Instant::now(),
+            );
         let tick = self.scheduler.tick(now, observed);
         if let Some(plan) = tick.ask {
             let watch_t = if self.lockstep { sim_step * self.period_ns } else { self.frame_times[self.video_index] };
@@ -254,6 +271,7 @@ impl PolicyNode {
     fn read_sim_status(&mut self) -> anyhow::Result<()> {
         let Some(sub) = self.sim_status.as_mut() else { return Ok(()) };
         while let Some(st) = sub.try_recv()? {
+            self.step_sync.status(st.header.timestamp_ns);
             if let Some(new) = self.scheduler.sim_status(st.episode, st.seed, st.step) {
                 if let Some(r) = self.reality.as_mut() {
                     r.clear();
@@ -316,7 +334,11 @@ impl PolicyNode {
             stats::percentile(&self.latency_ms, 0.5),
             stats::percentile(&self.latency_ms, 0.9),
             self.scheduler.ran_out(),
-            if self.lockstep { " (lockstep: the sim waited)" } else { "" }
+            match (self.lockstep, self.step_sync.late) {
+                (false, _) => String::new(),
+                (true, 0) => " (lockstep: the sim waited)".into(),
+                (true, n) => format!(" (lockstep: the sim waited; {n} step(s) asked on without their frame)"),
+            }
         );
     }
 }
