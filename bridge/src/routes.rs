@@ -3,7 +3,8 @@
 //!
 //! - Frames and imagined frames: newest only. The exporter reads the latest
 //!   sample, Zenoh drops instead of queueing under congestion, and the
-//!   importer keeps one sample.
+//!   importer keeps one sample. A lockstep world's camera frames are the
+//!   exception: reliable, as messages are.
 //! - Everything else: every message, in order, reliably (Zenoh blocks).
 //! - Imported arm commands older than `max_age_ms` (measured in this
 //!   host's clock, after the offset) are dropped; so are those that arrive
@@ -395,6 +396,11 @@ pub struct RouteMaker<'a> {
     pub prefix: &'a str,
     pub codec: FrameCodec,
     pub jpeg_quality: u8,
+    /// The world is a lockstep sim: camera frames travel like messages
+    /// (reliable, in order with the status). The sim waits for the policy
+    /// at every step, so no queue can build, and a frame dropped there
+    /// would leave the policy a step behind.
+    pub lockstep: bool,
 }
 
 /// What a topic carries, by its name.
@@ -462,10 +468,14 @@ impl RouteMaker<'_> {
         match parts.as_slice() {
             ["camera", _, "frame"] => {
                 let (codec, quality) = (self.codec, self.jpeg_quality);
+                let carriage = match self.lockstep {
+                    true => Carriage::Every { max_age: false },
+                    false => Carriage::Latest,
+                };
                 Ok(Box::new(ExportSlices::<FrameHeader> {
                     topic: topic.to_string(),
                     sub: self.bus.slice_subscriber(topic)?,
-                    zpub: publisher(self.session, self.key(topic), Carriage::Latest)?,
+                    zpub: publisher(self.session, self.key(topic), carriage)?,
                     encode: Box::new(move |h, b| codec::encode_frame(h, b, codec, quality)),
                     resend: Some(Resend::default()),
                 }))

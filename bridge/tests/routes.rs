@@ -21,8 +21,14 @@ fn an_imported_command_reaches_the_arm_only_fresh_signed_and_in_policy_mode() {
     let mut c = zenoh::Config::default();
     c.insert_json5("scouting/multicast/enabled", "false").unwrap();
     let session = zenoh::open(c).wait().unwrap();
-    let maker =
-        RouteMaker { bus: &bus, session: &session, prefix: "foresight/rt", codec: FrameCodec::Jpeg, jpeg_quality: 85 };
+    let maker = RouteMaker {
+        bus: &bus,
+        session: &session,
+        prefix: "foresight/rt",
+        codec: FrameCodec::Jpeg,
+        jpeg_quality: 85,
+        lockstep: false,
+    };
     let mut route = maker.import(&topic::arm_command("left")).unwrap();
     let mut arm = bus.subscriber::<ArmCommand>(&topic::arm_command("left")).unwrap();
     let zpub = session.declare_publisher("foresight/rt/arm/left/command").wait().unwrap();
@@ -85,8 +91,14 @@ fn a_state_put_before_the_peer_listened_is_sent_again_once_it_does_and_a_command
     let mut c = zenoh::Config::default();
     c.insert_json5("scouting/multicast/enabled", "false").unwrap();
     let session = zenoh::open(c).wait().unwrap();
-    let maker =
-        RouteMaker { bus: &bus, session: &session, prefix: "foresight/late", codec: FrameCodec::Raw, jpeg_quality: 85 };
+    let maker = RouteMaker {
+        bus: &bus,
+        session: &session,
+        prefix: "foresight/late",
+        codec: FrameCodec::Raw,
+        jpeg_quality: 85,
+        lockstep: false,
+    };
     let mut routes = [maker.export(topic::SIM_STATUS).unwrap(), maker.export(&topic::arm_command("left")).unwrap()];
     let mut status_out = bus.publisher::<SimStatus>(topic::SIM_STATUS).unwrap();
     let mut command_out = bus.publisher::<ArmCommand>(&topic::arm_command("left")).unwrap();
@@ -149,8 +161,14 @@ fn an_imported_mode_reaches_a_node_that_subscribes_after_it_was_relayed() {
     let mut c = zenoh::Config::default();
     c.insert_json5("scouting/multicast/enabled", "false").unwrap();
     let session = zenoh::open(c).wait().unwrap();
-    let maker =
-        RouteMaker { bus: &bus, session: &session, prefix: "foresight/md", codec: FrameCodec::Raw, jpeg_quality: 85 };
+    let maker = RouteMaker {
+        bus: &bus,
+        session: &session,
+        prefix: "foresight/md",
+        codec: FrameCodec::Raw,
+        jpeg_quality: 85,
+        lockstep: false,
+    };
     let mut route = maker.import(topic::CONTROL_MODE).unwrap();
     let zpub = session.declare_publisher("foresight/md/control/mode").wait().unwrap();
     let key = AccessKey::new(None);

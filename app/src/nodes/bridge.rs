@@ -35,8 +35,14 @@ pub fn run(bus: &Bus, setup: &Setup, spec: &BridgeSpec) -> anyhow::Result<()> {
     let zenoh = session::open(setup, spec)?;
     let prefix = spec.prefix(setup);
     let timeout = Duration::from_secs_f64(spec.link_timeout_ms / 1e3);
-    let maker =
-        RouteMaker { bus, session: &zenoh, prefix: &prefix, codec: spec.frames, jpeg_quality: spec.jpeg_quality };
+    let maker = RouteMaker {
+        bus,
+        session: &zenoh,
+        prefix: &prefix,
+        codec: spec.frames,
+        jpeg_quality: spec.jpeg_quality,
+        lockstep: setup.sim.as_ref().is_some_and(|s| !s.realtime),
+    };
     let exports = BridgeSpec::topics(setup, &spec.export);
     let mut routes: Vec<Box<dyn Route>> = Vec::new();
     for t in &exports {
