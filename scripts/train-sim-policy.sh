@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The recipe of the shipped simulated transfer-cube policy, end to end and
-# resumable (run it again after a stop: each stage continues where it was):
+# The recipe of the shipped simulated policies (transfer cube; insertion
+# with TASK=insertion), end to end and resumable (run it again after a
+# stop: each stage continues where it was):
 #
 #   1. record   EPISODES scripted demonstrations with the recorder (LeRobotDataset v3)
 #   2. tokenizer  train the video tokenizer on all of them (whole frames)
@@ -10,7 +11,8 @@
 #   5. ship     score the best on SHIP_EPISODES held-out seeds and copy it,
 #               with its tokenizer, into assets/ (not in the default STAGES)
 #
-# Everything goes under $WORK (default /var/cache/foresight/sim-policy), outside
+# Everything goes under $WORK (default /var/cache/foresight/sim-policy, or
+# sim-insertion for TASK=insertion), outside
 # the repository; progress is in $WORK/progress.tsv. Run it under `nice`:
 #
 #   nice scripts/train-sim-policy.sh              # the recipe
@@ -18,6 +20,7 @@
 #   STAGES="record tokenizer" scripts/train-sim-policy.sh
 #   STAGES=ship scripts/train-sim-policy.sh       # then commit assets/
 #   FROM_SHIPPED=1 nice scripts/train-sim-policy.sh  # $WORK lost: go on from assets/
+#   TASK=insertion nice scripts/train-sim-policy.sh  # the same recipe on insertion
 #
 # FROM_SHIPPED=1 starts an empty $WORK from what was shipped: the shipped
 # tokenizer is copied (its optimiser state is not shipped, so it is not
@@ -26,7 +29,14 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-WORK=${WORK:-/var/cache/foresight/sim-policy}
+# The task: its 320×240 setup (recording and evaluation) and the name its
+# policy and tokenizer ship under in assets/.
+TASK=${TASK:-transfer-cube}
+case "$TASK" in
+  transfer-cube) SETUP=assets/setups/sim-transfer-cube-small.toml NAME=sim-cube WORK=${WORK:-/var/cache/foresight/sim-policy} ;;
+  insertion) SETUP=assets/setups/sim-insertion-small.toml NAME=sim-insertion WORK=${WORK:-/var/cache/foresight/sim-insertion} ;;
+  *) echo "TASK=$TASK: transfer-cube or insertion" >&2; exit 2 ;;
+esac
 EPISODES=${EPISODES:-50}
 POLICY_CONFIG=${POLICY_CONFIG:-assets/policy/recipes/sim-cube.json}
 TOKENIZER_CONFIG=${TOKENIZER_CONFIG:-assets/tokenizer/recipes/sim-cube.json}
@@ -62,8 +72,7 @@ if want record; then
   if [ "$have" -lt "$EPISODES" ]; then
     # A partial recording would repeat seeds when appended to: start again.
     rm -rf "$data"
-    sed -e 's/^crf = .*/crf = 18/' -e 's/^name = "sim-transfer-cube-small"/name = "sim-policy-recording"/' \
-      assets/setups/sim-transfer-cube-small.toml >"$WORK/record-setup.toml"
+    sed -e 's/^crf = .*/crf = 18/' -e "0,/^name = /s/^name = .*/name = \"$NAME-recording\"/" "$SETUP" >"$WORK/record-setup.toml"
     log record "$EPISODES episodes"
     # The run's own checks (stalls, tracking) can fail on a loaded machine
     # without harm to the data; the dataset is verified next either way.
@@ -86,7 +95,7 @@ if want tokenizer; then
   if [ -n "${FROM_SHIPPED:-}" ]; then
     if [ ! -d "$tok" ]; then
       mkdir -p "$tok"
-      cp assets/tokenizer/sim-cube/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tok/"
+      cp assets/tokenizer/$NAME/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tok/"
       log tokenizer "copied the shipped one (step $(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])"))"
     fi
   else
@@ -129,9 +138,9 @@ print(f\"{t['success_rate']:.3f} {sum(r) / len(r):.3f}\")" 2>/dev/null || echo "
 if want policy; then
   if [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ] && [ ! -d "$best" ]; then
     # The shipped checkpoint is the best so far, scored as a round is.
-    "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy assets/policy/sim-cube \
+    "$bin" eval --setup "$SETUP" --policy "assets/policy/$NAME" \
       --episodes "$EVAL_EPISODES" --imagine-hz 0 --report "$WORK/$RUN-eval-shipped.json" >/dev/null 2>&1 || true
-    rm -rf "$best.tmp" && cp -rL assets/policy/sim-cube "$best.tmp" && rm -rf "$best.tmp/tokenizer"
+    rm -rf "$best.tmp" && cp -rL "assets/policy/$NAME" "$best.tmp" && rm -rf "$best.tmp/tokenizer"
     score_of "$WORK/$RUN-eval-shipped.json" >"$best.tmp/score" && mv "$best.tmp" "$best"
     log "$RUN" "shipped checkpoint: success, mean max reward: $(cat "$best/score")"
   fi
@@ -141,9 +150,9 @@ if want policy; then
     step=$(python3 -c "import json; print(json.load(open('$ckpt/training.json'))['step'])" 2>/dev/null || echo 0)
     init=()
     if [ "$step" -eq 0 ] && [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ]; then
-      init=(--init assets/policy/sim-cube)
-      step=$(python3 -c "import json; print(json.load(open('assets/policy/sim-cube/training.json'))['step'])")
-      log "$RUN" "warm start from assets/policy/sim-cube at step $step"
+      init=(--init "assets/policy/$NAME")
+      step=$(python3 -c "import json; print(json.load(open('assets/policy/$NAME/training.json'))['step'])")
+      log "$RUN" "warm start from assets/policy/$NAME at step $step"
     fi
     [ "$step" -ge "$POLICY_STEPS" ] && break
     # The next multiple of EVAL_EVERY: a run resumed from a checkpoint between
@@ -160,7 +169,7 @@ if want policy; then
       RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
     fi
     [ -z "${ABLATION:-}" ] && ln -sfn "$tok" "$ckpt/tokenizer"
-    "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ckpt" --episodes "$EVAL_EPISODES" \
+    "$bin" eval --setup "$SETUP" --policy "$ckpt" --episodes "$EVAL_EPISODES" \
       --imagine-hz 0 --report "$WORK/$RUN-eval-$next.json" >/dev/null 2>&1 || true
     score=$(score_of "$WORK/$RUN-eval-$next.json")
     best_score=$(cat "$best/score" 2>/dev/null || echo "-1 -1")
@@ -179,13 +188,13 @@ if want ship; then
   seed=200000
   ablation_best=$WORK/policy-no-video-best
   if [ -d "$ablation_best" ]; then
-    "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$ablation_best" --episodes "$SHIP_EPISODES" \
+    "$bin" eval --setup "$SETUP" --policy "$ablation_best" --episodes "$SHIP_EPISODES" \
       --seed "$seed" --imagine-hz 0 --report "$WORK/policy-no-video-ship-eval.json" >/dev/null
     log ship "no video prediction: $(python3 -c "import json; print(json.load(open('$WORK/policy-no-video-ship-eval.json'))['task']['success_rate'])")"
   fi
   [ -n "${ABLATION:-}" ] && exit 0
-  dest=assets/policy/sim-cube
-  tdest=assets/tokenizer/sim-cube
+  dest=assets/policy/$NAME
+  tdest=assets/tokenizer/$NAME
   # The READMEs beside the artefacts are written by hand: they stay.
   for d in "$dest" "$tdest"; do
     mkdir -p "$d"
@@ -194,8 +203,8 @@ if want ship; then
   cp "$best"/{config.json,model.safetensors,stats.json,training.json,training_data.json} "$dest/"
   cp "$tok"/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tdest/"
   cp "$WORK/tokenizer-eval.json" "$tdest/eval.json"
-  ln -sfn ../../tokenizer/sim-cube "$dest/tokenizer"
-  "$bin" eval --setup assets/setups/sim-transfer-cube-small.toml --policy "$dest" --episodes "$SHIP_EPISODES" \
+  ln -sfn "../../tokenizer/$NAME" "$dest/tokenizer"
+  "$bin" eval --setup "$SETUP" --policy "$dest" --episodes "$SHIP_EPISODES" \
     --seed "$seed" --report "$dest/eval.json" >/dev/null
   log ship "$dest: $(python3 -c "import json; print(json.load(open('$dest/eval.json'))['task']['success_rate'])")"
 fi
