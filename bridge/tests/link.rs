@@ -6,20 +6,8 @@ use foresight_bridge::auth::AccessKey;
 use foresight_bridge::link::{Link, LinkState};
 use zenoh::Wait;
 
-/// A port free now and below Linux's ephemeral range (32768 and up), so
-/// no test's outgoing connection can take it before its listener binds;
-/// each call tries another port.
 fn free_port() -> u16 {
-    use std::sync::atomic::{AtomicU32, Ordering};
-    static NEXT: AtomicU32 = AtomicU32::new(0);
-    let base = std::process::id().wrapping_mul(2_654_435_761);
-    loop {
-        let n = NEXT.fetch_add(1, Ordering::Relaxed);
-        let port = 20_000 + (base.wrapping_add(n.wrapping_mul(7_919)) % 12_000) as u16;
-        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
-            return port;
-        }
-    }
+    foresight_runtime::local_port::free_local_port().unwrap()
 }
 
 fn session(listen: Option<u16>, connect: Option<u16>) -> zenoh::Session {

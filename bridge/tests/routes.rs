@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use foresight_bridge::auth::AccessKey;
 use foresight_bridge::link::LinkState;
-use foresight_bridge::routes::{Counters, Pump, RouteMaker};
+use foresight_bridge::routes::{Counters, Pump, Route, RouteMaker};
 use foresight_bridge::wire::{self, Body};
 use foresight_runtime::bus::{topic, Bus};
 use foresight_runtime::clock::now_ns;
@@ -14,21 +14,46 @@ use foresight_runtime::msg::{ArmCommand, ControlMode, Mode, SimStatus};
 use foresight_runtime::setup::FrameCodec;
 use zenoh::Wait;
 
-#[test]
-fn an_imported_command_reaches_the_arm_only_fresh_signed_and_in_policy_mode() {
-    let name = format!("br{}-cmd", std::process::id() % 100_000);
-    let bus = Bus::open(&name, "test").unwrap();
+/// A bus of the test's own and a Zenoh session that finds no one by scouting.
+fn bus_and_session(test: &str) -> (Bus, zenoh::Session) {
+    let bus = Bus::open(&format!("br{}-{test}", std::process::id() % 100_000), "test").unwrap();
     let mut c = zenoh::Config::default();
     c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    let session = zenoh::open(c).wait().unwrap();
-    let maker = RouteMaker {
-        bus: &bus,
-        session: &session,
-        prefix: "foresight/rt",
-        codec: FrameCodec::Jpeg,
-        jpeg_quality: 85,
-        lockstep: false,
+    (bus, zenoh::open(c).wait().unwrap())
+}
+
+fn route_maker<'a>(bus: &'a Bus, session: &'a zenoh::Session, prefix: &'a str) -> RouteMaker<'a> {
+    RouteMaker { bus, session, prefix, codec: FrameCodec::Raw, jpeg_quality: 85, lockstep: false }
+}
+
+/// One pass over `routes`, this side in policy mode or not (`allowed`).
+fn pump_once(
+    routes: &mut [Box<dyn Route>],
+    bus: &Bus,
+    key: &AccessKey,
+    link: &LinkState,
+    allowed: bool,
+    counters: &mut Counters,
+) {
+    let mut p = Pump {
+        bus,
+        key,
+        link,
+        skew_ns: 0,
+        now_ns: now_ns(),
+        max_age_ns: 100_000_000,
+        commands_allowed: allowed,
+        counters,
     };
+    for r in routes.iter_mut() {
+        r.pump(&mut p).unwrap();
+    }
+}
+
+#[test]
+fn an_imported_command_reaches_the_arm_only_fresh_signed_and_in_policy_mode() {
+    let (bus, session) = bus_and_session("cmd");
+    let maker = route_maker(&bus, &session, "foresight/rt");
     let mut route = maker.import(&topic::arm_command("left")).unwrap();
     let mut arm = bus.subscriber::<ArmCommand>(&topic::arm_command("left")).unwrap();
     let zpub = session.declare_publisher("foresight/rt/arm/left/command").wait().unwrap();
@@ -45,17 +70,7 @@ fn an_imported_command_reaches_the_arm_only_fresh_signed_and_in_policy_mode() {
         let start = Instant::now();
         while !seen(counters) {
             assert!(start.elapsed() < Duration::from_secs(5), "{counters:?}");
-            let mut p = Pump {
-                bus: &bus,
-                key: &key,
-                link: &link,
-                skew_ns: 0,
-                now_ns: now_ns(),
-                max_age_ns: 100_000_000,
-                commands_allowed: allowed,
-                counters,
-            };
-            route.pump(&mut p).unwrap();
+            pump_once(std::slice::from_mut(&mut route), &bus, &key, &link, allowed, counters);
             std::thread::sleep(Duration::from_millis(2));
         }
     };
@@ -86,19 +101,8 @@ fn an_imported_command_reaches_the_arm_only_fresh_signed_and_in_policy_mode() {
 
 #[test]
 fn a_state_put_before_the_peer_listened_is_sent_again_once_it_does_and_a_command_is_not() {
-    let name = format!("br{}-late", std::process::id() % 100_000);
-    let bus = Bus::open(&name, "test").unwrap();
-    let mut c = zenoh::Config::default();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    let session = zenoh::open(c).wait().unwrap();
-    let maker = RouteMaker {
-        bus: &bus,
-        session: &session,
-        prefix: "foresight/late",
-        codec: FrameCodec::Raw,
-        jpeg_quality: 85,
-        lockstep: false,
-    };
+    let (bus, session) = bus_and_session("late");
+    let maker = route_maker(&bus, &session, "foresight/late");
     let mut routes = [maker.export(topic::SIM_STATUS).unwrap(), maker.export(&topic::arm_command("left")).unwrap()];
     let mut status_out = bus.publisher::<SimStatus>(topic::SIM_STATUS).unwrap();
     let mut command_out = bus.publisher::<ArmCommand>(&topic::arm_command("left")).unwrap();
@@ -118,17 +122,7 @@ fn a_state_put_before_the_peer_listened_is_sent_again_once_it_does_and_a_command
     let mut pump = |counters: &mut Counters, for_ms: u64| {
         let start = Instant::now();
         while start.elapsed() < Duration::from_millis(for_ms) {
-            let mut p = Pump {
-                bus: &bus,
-                key: &key,
-                link: &link,
-                skew_ns: 0,
-                now_ns: now_ns(),
-                max_age_ns: 100_000_000,
-                commands_allowed: true,
-                counters,
-            };
-            routes.iter_mut().for_each(|r| r.pump(&mut p).unwrap());
+            pump_once(&mut routes, &bus, &key, &link, true, counters);
             std::thread::sleep(Duration::from_millis(2));
         }
     };
@@ -156,19 +150,8 @@ fn a_state_put_before_the_peer_listened_is_sent_again_once_it_does_and_a_command
 
 #[test]
 fn an_imported_mode_reaches_a_node_that_subscribes_after_it_was_relayed() {
-    let name = format!("br{}-mode", std::process::id() % 100_000);
-    let bus = Bus::open(&name, "test").unwrap();
-    let mut c = zenoh::Config::default();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    let session = zenoh::open(c).wait().unwrap();
-    let maker = RouteMaker {
-        bus: &bus,
-        session: &session,
-        prefix: "foresight/md",
-        codec: FrameCodec::Raw,
-        jpeg_quality: 85,
-        lockstep: false,
-    };
+    let (bus, session) = bus_and_session("mode");
+    let maker = route_maker(&bus, &session, "foresight/md");
     let mut route = maker.import(topic::CONTROL_MODE).unwrap();
     let zpub = session.declare_publisher("foresight/md/control/mode").wait().unwrap();
     let key = AccessKey::new(None);
@@ -181,17 +164,7 @@ fn an_imported_mode_reaches_a_node_that_subscribes_after_it_was_relayed() {
     let start = Instant::now();
     while counters.received == 0 {
         assert!(start.elapsed() < Duration::from_secs(5), "{counters:?}");
-        let mut p = Pump {
-            bus: &bus,
-            key: &key,
-            link: &link,
-            skew_ns: 0,
-            now_ns: now_ns(),
-            max_age_ns: 100_000_000,
-            commands_allowed: true,
-            counters: &mut counters,
-        };
-        route.pump(&mut p).unwrap();
+        pump_once(std::slice::from_mut(&mut route), &bus, &key, &link, true, &mut counters);
         std::thread::sleep(Duration::from_millis(2));
     }
     // The policy node starts now, after the only mode message went by.

@@ -14,6 +14,7 @@ pub mod clock;
 pub mod episode_phases;
 pub mod execution;
 pub mod kinematics;
+pub mod local_port;
 pub mod msg;
 pub mod operator;
 #[cfg(feature = "python")]

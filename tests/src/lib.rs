@@ -33,21 +33,9 @@ pub fn serial() -> MutexGuard<'static, ()> {
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// A localhost TCP port free now, below the kernel's ephemeral range
-/// (32768 and up on Linux), so no outgoing connection of another test can
-/// take it between this call and the listener's bind; each call in a
-/// process tries another port.
+/// A localhost port to listen on that no other test's connection can take.
 pub fn free_port() -> u16 {
-    use std::sync::atomic::{AtomicU32, Ordering};
-    static NEXT: AtomicU32 = AtomicU32::new(0);
-    let base = std::process::id().wrapping_mul(2_654_435_761);
-    loop {
-        let n = NEXT.fetch_add(1, Ordering::Relaxed);
-        let port = 20_000 + (base.wrapping_add(n.wrapping_mul(7_919)) % 12_000) as u16;
-        if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
-            return port;
-        }
-    }
+    foresight_runtime::local_port::free_local_port().expect("a free localhost port")
 }
 
 /// A scratch directory for one test, emptied first.

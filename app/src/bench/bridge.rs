@@ -261,7 +261,7 @@ fn observation_to_chunk(a: &zenoh::Session, b: &zenoh::Session, n: usize, key: &
 }
 
 pub fn run(json: bool, seconds: f64) -> Result<()> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").context("a free port")?.local_addr()?.port();
+    let port = foresight_runtime::local_port::free_local_port().context("a free localhost port")?;
     let a = session(Some(port), None)?;
     let b = session(None, Some(port))?;
     let key = AccessKey::new(Some("bench-key"));
