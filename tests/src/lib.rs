@@ -149,6 +149,12 @@ pub fn processes_matching(f: impl Fn(&str) -> bool) -> Vec<(i32, String)> {
 
 /// Waits for `child` at most `timeout`, then kills it and panics.
 pub fn wait_output(child: Child, timeout: Duration) -> Output {
+    try_wait_output(child, timeout).unwrap_or_else(|why| panic!("{why}"))
+}
+
+/// Waits for `child` at most `timeout`; past it, kills it and says how
+/// long it ran and what it wrote to stderr before it hung.
+pub fn try_wait_output(child: Child, timeout: Duration) -> Result<Output, String> {
     let pid = child.id() as i32;
     let start = Instant::now();
     let (tx, rx) = std::sync::mpsc::channel();
@@ -156,20 +162,19 @@ pub fn wait_output(child: Child, timeout: Duration) -> Output {
         let _ = tx.send(child.wait_with_output());
     });
     match rx.recv_timeout(timeout) {
-        Ok(out) => out.unwrap(),
+        Ok(out) => Ok(out.unwrap()),
         Err(_) => {
             // SAFETY: plain kill(2).
             unsafe { libc::kill(pid, libc::SIGKILL) };
-            // What it said before it hung is what tells why.
             let said = match rx.recv_timeout(Duration::from_secs(5)) {
                 Ok(Ok(out)) => String::from_utf8_lossy(&out.stderr).into_owned(),
                 _ => "(its output could not be read)".into(),
             };
-            panic!(
+            Err(format!(
                 "foresight did not finish within {:?} (started {:?} ago); its stderr:\n{said}",
                 timeout,
                 start.elapsed()
-            );
+            ))
         }
     }
 }

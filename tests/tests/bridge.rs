@@ -49,6 +49,18 @@ fn stop(child: &Child) {
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
 }
 
+/// The workstation's run, then the host's (stopped once the workstation
+/// is done); a workstation that hangs panics with both sides' stderr.
+fn finish(ws: Child, host: Child, timeout: Duration) -> (std::process::Output, std::process::Output) {
+    let ws_out = try_wait_output(ws, timeout);
+    stop(&host);
+    let host_out = wait_output(host, Duration::from_secs(30));
+    match ws_out {
+        Ok(out) => (out, host_out),
+        Err(why) => panic!("{why}\nthe host's stderr:\n{}", stderr(&host_out)),
+    }
+}
+
 fn stderr(out: &std::process::Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
@@ -81,12 +93,11 @@ fn the_remote_policy_drives_the_sim_as_the_local_one_does() {
     let host_report = s.host.file("report.json");
     let host = s.host.spawn(&["--duration", "150", "--report", host_report.to_str().unwrap()]);
     let ws_report = s.ws.file("report.json");
-    let out = wait_output(
+    let (out, host_out) = finish(
         s.ws.spawn(&["--episodes", "1", "--report", ws_report.to_str().unwrap()]),
+        host,
         Duration::from_secs(150),
     );
-    stop(&host);
-    let host_out = wait_output(host, Duration::from_secs(30));
     assert!(out.status.success(), "{}\nhost:\n{}", stderr(&out), stderr(&host_out));
 
     let (ws, loc, far) = (read_json(&ws_report), read_json(&local_report), read_json(&host_report));
@@ -122,9 +133,7 @@ fn a_lost_link_holds_the_followers_until_the_operator_resumes() {
     // SAFETY: plain kill(2): the policy host's bridge dies; its launcher restarts it.
     unsafe { libc::kill(bridge, libc::SIGKILL) };
     let cut_s = started.elapsed().as_secs_f64();
-    let out = wait_output(ws, Duration::from_secs(150));
-    stop(&host);
-    let host_out = wait_output(host, Duration::from_secs(30));
+    let (out, host_out) = finish(ws, host, Duration::from_secs(150));
     let r = read_json(&ws_report);
     let ev = events(&r);
     let find = |what: &str, after: f64| ev.iter().find(|(t, w, _)| w == what && *t >= after).cloned();
@@ -157,12 +166,11 @@ fn a_wrong_access_key_is_refused_with_a_clear_line() {
     let _serial = serial();
     let s = split("bridge-key", |t| t);
     let host = s.host.spawn_env(&["--duration", "60"], &[("FORESIGHT_BRIDGE_KEY", "the-lab-key")]);
-    let out = wait_output(
+    let (out, host_out) = finish(
         s.ws.spawn_env(&["--duration", "30"], &[("FORESIGHT_BRIDGE_KEY", "a-guess")]),
+        host,
         Duration::from_secs(60),
     );
-    stop(&host);
-    let host_out = wait_output(host, Duration::from_secs(30));
     let log = stderr(&out);
     assert!(!out.status.success(), "{log}");
     assert!(
@@ -185,10 +193,8 @@ fn a_remote_policy_that_never_commands_is_held_with_the_reason() {
     std::fs::write(&s.host.path, muted).unwrap();
     let host = s.host.spawn(&["--duration", "60"]);
     let report = s.ws.file("report.json");
-    let out =
-        wait_output(s.ws.spawn(&["--duration", "16", "--report", report.to_str().unwrap()]), Duration::from_secs(90));
-    stop(&host);
-    let host_out = wait_output(host, Duration::from_secs(30));
+    let (out, host_out) =
+        finish(s.ws.spawn(&["--duration", "16", "--report", report.to_str().unwrap()]), host, Duration::from_secs(90));
     let ev = events(&read_json(&report));
     let quiet = ev
         .iter()
@@ -214,9 +220,7 @@ fn a_remote_policy_that_hangs_is_held_with_the_reason() {
     std::thread::sleep(Duration::from_secs(4));
     // SAFETY: as above.
     unsafe { libc::kill(policy, libc::SIGCONT) };
-    let out = wait_output(ws, Duration::from_secs(150));
-    stop(&host);
-    let host_out = wait_output(host, Duration::from_secs(30));
+    let (out, host_out) = finish(ws, host, Duration::from_secs(150));
     assert!(out.status.success(), "{}\nhost:\n{}", stderr(&out), stderr(&host_out));
     let r = read_json(&ws_report);
     let ev = events(&r);
