@@ -337,7 +337,7 @@ impl PolicyNode {
             match (self.lockstep, self.step_sync.late) {
                 (false, _) => String::new(),
                 (true, 0) => " (lockstep: the sim waited)".into(),
-                (true, n) => format!(" (lockstep: the sim waited; {n} step(s) asked on without their frame)"),
+                (true, n) => format!(" (lockstep: the sim waited; {n} step(s) whose frame or states came late)"),
             }
         );
     }

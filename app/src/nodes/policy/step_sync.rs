@@ -24,7 +24,7 @@ pub struct StepSync {
     on: bool,
     status_ns: u64,
     waiting_since: Option<Instant>,
-    /// Steps asked on without their inputs, and whether this one is counted.
+    /// Steps whose inputs had not come after [`GRACE`], and whether this one is counted.
     pub late: u64,
     counted: bool,
 }
