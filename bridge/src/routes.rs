@@ -21,6 +21,7 @@ use foresight_runtime::msg::{
     SimStatus,
 };
 use foresight_runtime::setup::FrameCodec;
+use zenoh::bytes::ZBytes;
 use zenoh::handlers::{FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::Sample;
@@ -120,97 +121,91 @@ fn publisher(
         .map_err(zenoh_err(&topic, "declare a publisher"))
 }
 
-fn put(
-    zpub: &zenoh::pubsub::Publisher<'static>,
-    topic: &str,
-    bytes: Vec<u8>,
-    c: &mut Counters,
-) -> Result<(), RouteError> {
-    c.sent += 1;
-    c.bytes_out += bytes.len() as u64;
-    zpub.put(bytes).wait().map_err(zenoh_err(topic, "put"))
+/// Where an export puts its samples: the topic's Zenoh publisher and, for
+/// a state-like topic, its last sample, kept to be sent again.
+struct Outlet {
+    topic: String,
+    zpub: zenoh::pubsub::Publisher<'static>,
+    /// State-like topics only.
+    kept: Option<Kept>,
 }
 
-/// Whether the peer's subscriber is known here: a sample put before it is
-/// known reaches no one.
-fn matched(zpub: &zenoh::pubsub::Publisher<'static>) -> bool {
-    zpub.matching_status().wait().is_ok_and(|m| m.matching())
-}
-
-/// The last sample of a state-like topic, kept to be sent again.
 #[derive(Default)]
-struct Resend {
-    last: Option<Vec<u8>>,
-    /// A subscriber was known when `last` was put.
-    delivered: bool,
+struct Kept {
+    /// Shared with what was put, not copied.
+    last: Option<ZBytes>,
+    /// A subscriber of the peer's has been known here. Until then a sample
+    /// reaches no one; after, losing it is losing the link, and the link's
+    /// coming back sends the last sample again.
+    peer_seen: bool,
 }
 
-impl Resend {
-    /// Puts `bytes`, keeping them.
-    fn put(
-        &mut self,
-        zpub: &zenoh::pubsub::Publisher<'static>,
-        topic: &str,
-        bytes: Vec<u8>,
-        c: &mut Counters,
-    ) -> Result<(), RouteError> {
-        self.delivered = matched(zpub);
-        self.last = Some(bytes.clone());
-        put(zpub, topic, bytes, c)
+impl Outlet {
+    fn new(topic: &str, zpub: zenoh::pubsub::Publisher<'static>, state_like: bool) -> Self {
+        Outlet { topic: topic.to_string(), zpub, kept: state_like.then(Kept::default) }
     }
 
-    /// Sends the last sample again if it was put before the peer listened
-    /// and now it does, or (`always`) in any case.
-    fn again(
-        &mut self,
-        zpub: &zenoh::pubsub::Publisher<'static>,
-        topic: &str,
-        always: bool,
-        c: &mut Counters,
-    ) -> Result<(), RouteError> {
-        let Some(bytes) = self.last.as_ref() else { return Ok(()) };
-        if !always && (self.delivered || !matched(zpub)) {
+    /// Whether the peer's subscriber is known here.
+    fn matched(&self) -> bool {
+        self.zpub.matching_status().wait().is_ok_and(|m| m.matching())
+    }
+
+    fn put(&mut self, bytes: Vec<u8>, c: &mut Counters) -> Result<(), RouteError> {
+        let bytes = ZBytes::from(bytes);
+        // Asked only until the peer is first seen: not on every sample.
+        let seen_now = self.kept.as_ref().is_some_and(|k| !k.peer_seen) && self.matched();
+        if let Some(k) = self.kept.as_mut() {
+            k.peer_seen |= seen_now;
+            k.last = Some(bytes.clone());
+        }
+        self.send(bytes, c)
+    }
+
+    /// The last sample again if it was put before the peer listened and now
+    /// it does, or (`always`: the link came back) in any case.
+    fn again(&mut self, always: bool, c: &mut Counters) -> Result<(), RouteError> {
+        let Some(k) = self.kept.as_ref() else { return Ok(()) };
+        let Some(bytes) = k.last.clone() else { return Ok(()) };
+        if !always && k.peer_seen {
             return Ok(());
         }
-        self.delivered = true;
-        put(zpub, topic, bytes.clone(), c)
+        let matched = self.matched();
+        if !always && !matched {
+            return Ok(());
+        }
+        // Not yet matched when the link came back: sent again once it is.
+        self.kept.as_mut().expect("checked").peer_seen = matched;
+        self.send(bytes, c)
+    }
+
+    fn send(&self, bytes: ZBytes, c: &mut Counters) -> Result<(), RouteError> {
+        c.sent += 1;
+        c.bytes_out += bytes.len() as u64;
+        self.zpub.put(bytes).wait().map_err(zenoh_err(&self.topic, "put"))
     }
 }
 
 /// A fixed-size message topic off the bus onto Zenoh.
 pub struct ExportMessages<T: Message + Retime> {
-    topic: String,
     sub: Subscriber<T>,
-    zpub: zenoh::pubsub::Publisher<'static>,
-    /// State-like topics only.
-    resend: Option<Resend>,
+    out: Outlet,
 }
 
 impl<T: Message + Retime> Route for ExportMessages<T> {
     fn topic(&self) -> &str {
-        &self.topic
+        &self.out.topic
     }
 
     fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError> {
         while let Some(mut m) = self.sub.try_recv()? {
             m.retime(-p.skew_ns);
-            let bytes = p.key.sign(wire::encode(Body::Message, &m, &[]));
-            match self.resend.as_mut() {
-                Some(r) => r.put(&self.zpub, &self.topic, bytes, p.counters)?,
-                None => put(&self.zpub, &self.topic, bytes, p.counters)?,
-            }
+            self.out.put(p.key.sign(wire::encode(Body::Message, &m, &[])), p.counters)?;
         }
-        match self.resend.as_mut() {
-            Some(r) => r.again(&self.zpub, &self.topic, false, p.counters),
-            None => Ok(()),
-        }
+        self.out.again(false, p.counters)
     }
 
     fn link_up(&mut self, p: &mut Pump) -> Result<(), RouteError> {
-        match self.resend.as_mut() {
-            Some(r) => r.again(&self.zpub, &self.topic, true, p.counters),
-            None => Ok(()),
-        }
+        self.out.again(true, p.counters)
     }
 }
 
@@ -221,43 +216,30 @@ type Decode<H> = fn(&[u8]) -> Result<(H, Vec<u8>), CodecError>;
 
 /// A slice topic (frames) off the bus onto Zenoh, newest only.
 pub struct ExportSlices<H: Message + Default + Retime> {
-    topic: String,
     sub: SliceSubscriber<H>,
-    zpub: zenoh::pubsub::Publisher<'static>,
+    out: Outlet,
     encode: Encode<H>,
-    /// Camera frames only.
-    resend: Option<Resend>,
 }
 
 impl<H: Message + Default + Retime> Route for ExportSlices<H> {
     fn topic(&self) -> &str {
-        &self.topic
+        &self.out.topic
     }
 
     fn pump(&mut self, p: &mut Pump) -> Result<(), RouteError> {
         let Some(sample) = self.sub.latest()? else {
-            return match self.resend.as_mut() {
-                Some(r) => r.again(&self.zpub, &self.topic, false, p.counters),
-                None => Ok(()),
-            };
+            return self.out.again(false, p.counters);
         };
         let mut header = *sample.header();
         header.retime(-p.skew_ns);
         let bytes = (self.encode)(&header, sample.bytes())
-            .map_err(|source| RouteError::Codec { topic: self.topic.clone(), source })?;
+            .map_err(|source| RouteError::Codec { topic: self.out.topic.clone(), source })?;
         drop(sample);
-        let bytes = p.key.sign(bytes);
-        match self.resend.as_mut() {
-            Some(r) => r.put(&self.zpub, &self.topic, bytes, p.counters),
-            None => put(&self.zpub, &self.topic, bytes, p.counters),
-        }
+        self.out.put(p.key.sign(bytes), p.counters)
     }
 
     fn link_up(&mut self, p: &mut Pump) -> Result<(), RouteError> {
-        match self.resend.as_mut() {
-            Some(r) => r.again(&self.zpub, &self.topic, true, p.counters),
-            None => Ok(()),
-        }
+        self.out.again(true, p.counters)
     }
 }
 
@@ -431,10 +413,8 @@ impl RouteMaker<'_> {
     fn export_messages<T: Message + Retime>(&self, topic: &str) -> Result<Box<dyn Route>, RouteError> {
         let c = carriage(topic);
         Ok(Box::new(ExportMessages::<T> {
-            topic: topic.to_string(),
             sub: self.bus.subscriber(topic)?,
-            zpub: publisher(self.session, self.key(topic), c)?,
-            resend: state_like(topic).then(Resend::default),
+            out: Outlet::new(topic, publisher(self.session, self.key(topic), c)?, state_like(topic)),
         }))
     }
 
@@ -473,20 +453,16 @@ impl RouteMaker<'_> {
                     false => Carriage::Latest,
                 };
                 Ok(Box::new(ExportSlices::<FrameHeader> {
-                    topic: topic.to_string(),
                     sub: self.bus.slice_subscriber(topic)?,
-                    zpub: publisher(self.session, self.key(topic), carriage)?,
+                    out: Outlet::new(topic, publisher(self.session, self.key(topic), carriage)?, state_like(topic)),
                     encode: Box::new(move |h, b| codec::encode_frame(h, b, codec, quality)),
-                    resend: Some(Resend::default()),
                 }))
             }
             ["policy", "imagination"] | ["policy", "imagination_real"] => {
                 Ok(Box::new(ExportSlices::<ImaginedHeader> {
-                    topic: topic.to_string(),
                     sub: self.bus.slice_subscriber(topic)?,
-                    zpub: publisher(self.session, self.key(topic), Carriage::Latest)?,
+                    out: Outlet::new(topic, publisher(self.session, self.key(topic), Carriage::Latest)?, false),
                     encode: Box::new(|h, b| Ok(wire::encode(Body::Raw, h, b))),
-                    resend: None,
                 }))
             }
             ["arm", _, "state"] => self.export_messages::<ArmState>(topic),
