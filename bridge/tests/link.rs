@@ -6,11 +6,16 @@ use foresight_bridge::auth::AccessKey;
 use foresight_bridge::link::{Link, LinkState};
 use zenoh::Wait;
 
-fn free_port() -> u16 {
-    foresight_runtime::local_port::free_local_port().unwrap()
+/// A session listening on a free localhost port, and that port.
+fn listener() -> (zenoh::Session, u16) {
+    foresight_runtime::local_port::on_free_local_port(|port| try_session(Some(port), None)).unwrap()
 }
 
 fn session(listen: Option<u16>, connect: Option<u16>) -> zenoh::Session {
+    try_session(listen, connect).unwrap()
+}
+
+fn try_session(listen: Option<u16>, connect: Option<u16>) -> zenoh::Result<zenoh::Session> {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
     c.insert_json5("scouting/multicast/enabled", "false").unwrap();
@@ -20,7 +25,7 @@ fn session(listen: Option<u16>, connect: Option<u16>) -> zenoh::Session {
     if let Some(p) = connect {
         c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{p}\"]")).unwrap();
     }
-    zenoh::open(c).wait().unwrap()
+    zenoh::open(c).wait()
 }
 
 fn wait_for(link: &Link, what: impl Fn(&LinkState) -> bool) -> LinkState {
@@ -37,8 +42,8 @@ fn wait_for(link: &Link, what: impl Fn(&LinkState) -> bool) -> LinkState {
 
 #[test]
 fn a_peer_with_the_key_is_up_and_its_clock_offset_is_measured() {
-    let port = free_port();
-    let (a, b) = (session(Some(port), None), session(None, Some(port)));
+    let (a, port) = listener();
+    let b = session(None, Some(port));
     let key = || AccessKey::new(Some("lab-key"));
     let skew = 5_000_000_000i64;
     let timeout = Duration::from_millis(500);
@@ -62,8 +67,8 @@ fn a_peer_with_the_key_is_up_and_its_clock_offset_is_measured() {
 
 #[test]
 fn a_peer_with_another_key_is_refused_by_reason() {
-    let port = free_port();
-    let (a, b) = (session(Some(port), None), session(None, Some(port)));
+    let (a, port) = listener();
+    let b = session(None, Some(port));
     let timeout = Duration::from_millis(300);
     let _host = Link::start(&a, "foresight/t2", "host", AccessKey::new(Some("right")), timeout, 0).unwrap();
     let ws = Link::start(&b, "foresight/t2", "ws", AccessKey::new(Some("wrong")), timeout, 0).unwrap();
@@ -144,10 +149,13 @@ fn a_mutual_tls_link_comes_up_and_a_stranger_cannot_join() {
         std::fs::create_dir_all(d).unwrap();
         certificates(d, ca);
     }
-    let endpoint = format!("tls/localhost:{}", free_port());
-    let host = tls_setup(&ours, "host", &endpoint, true);
+    let (a, port) = foresight_runtime::local_port::on_free_local_port(|port| {
+        let host = tls_setup(&ours, "host", &format!("tls/localhost:{port}"), true);
+        foresight_bridge::session::open(&host, &host.bridge[0])
+    })
+    .unwrap();
+    let endpoint = format!("tls/localhost:{port}");
     let ws = tls_setup(&ours, "ws", &endpoint, false);
-    let a = foresight_bridge::session::open(&host, &host.bridge[0]).unwrap();
     let b = foresight_bridge::session::open(&ws, &ws.bridge[0]).unwrap();
     let key = || AccessKey::new(Some("k"));
     let timeout = Duration::from_millis(500);
@@ -176,8 +184,7 @@ fn client(connect: u16) -> zenoh::Session {
 #[test]
 fn one_mesh_serves_several_workstations_each_under_its_own_prefix() {
     // Everyone meets at one listening peer; the key prefixes keep the pairs apart.
-    let port = free_port();
-    let hub = session(Some(port), None);
+    let (hub, port) = listener();
     let (other, ws_b) = (session(None, Some(port)), client(port));
     let key = || AccessKey::new(Some("k"));
     let t = Duration::from_millis(500);
@@ -195,8 +202,8 @@ fn one_mesh_serves_several_workstations_each_under_its_own_prefix() {
 
 #[test]
 fn two_peers_answering_for_one_world_are_refused() {
-    let port = free_port();
-    let (a, b, c) = (session(Some(port), None), session(None, Some(port)), session(None, Some(port)));
+    let (a, port) = listener();
+    let (b, c) = (session(None, Some(port)), session(None, Some(port)));
     let key = || AccessKey::new(None);
     let t = Duration::from_millis(400);
     let _one = Link::start(&a, "foresight/w", "host-1", key(), t, 0).unwrap();
@@ -208,8 +215,8 @@ fn two_peers_answering_for_one_world_are_refused() {
 
 #[test]
 fn a_peer_that_closes_says_so_and_the_link_is_down_at_once() {
-    let port = free_port();
-    let (a, b) = (session(Some(port), None), session(None, Some(port)));
+    let (a, port) = listener();
+    let b = session(None, Some(port));
     let key = || AccessKey::new(Some("k"));
     // A long timeout: only the goodbye can bring the link down this fast.
     let t = Duration::from_secs(5);

@@ -13,7 +13,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use foresight_bridge::auth::AccessKey;
 use foresight_bridge::codec;
 use foresight_bridge::wire::{self, Body};
@@ -261,8 +261,8 @@ fn observation_to_chunk(a: &zenoh::Session, b: &zenoh::Session, n: usize, key: &
 }
 
 pub fn run(json: bool, seconds: f64) -> Result<()> {
-    let port = foresight_runtime::local_port::free_local_port().context("a free localhost port")?;
-    let a = session(Some(port), None)?;
+    let (a, port) = foresight_runtime::local_port::on_free_local_port(|port| session(Some(port), None))
+        .map_err(|e| anyhow::anyhow!("the listening bridge on localhost: {e}"))?;
     let b = session(None, Some(port))?;
     let key = AccessKey::new(Some("bench-key"));
     std::thread::sleep(Duration::from_millis(500));
