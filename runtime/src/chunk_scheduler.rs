@@ -172,6 +172,14 @@ impl ChunkScheduler {
             self.schedule.clear();
             self.running = false;
         }
+        // A lockstep sim entering policy mode waits for a command at the
+        // step it is at, whatever became of the commands before: one may
+        // have been lost with a link, or answered by a hold's step, or sent
+        // on a status that overtook the hold and dropped as outside policy
+        // mode. Waiting for a new step then would wait for ever.
+        if mode == Mode::Policy && self.mode != Mode::Policy && self.episode.is_some() {
+            self.sim_answered = true;
+        }
         self.mode = mode;
     }
 

@@ -122,6 +122,35 @@ fn a_lockstep_status_seen_twice_answers_one_command_only() {
 }
 
 #[test]
+fn a_lockstep_policy_resumed_after_a_hold_commands_at_the_step_the_sim_waits_at() {
+    let mut s = policy(settings(true));
+    s.sim_status(0, 7, 0);
+    let t = s.tick(0, true).ask.unwrap();
+    s.answered(&t, Duration::ZERO, &chunk(0.0, 10));
+    assert_eq!(s.tick(0, true).command, Some(vec![0.0]));
+    // The link drops: the hold's own command steps the sim, and its status
+    // overtakes the hold on the way to a remote policy, which answers it
+    // with a command the workstation drops (it is in hold by then).
+    s.sim_status(0, 7, 1);
+    assert_eq!(s.tick(0, true).command, Some(vec![1.0]));
+    s.set_mode(Mode::Hold);
+    // Idle steps in hold do not count: the same step, again and again.
+    for _ in 0..3 {
+        s.sim_status(0, 7, 1);
+        assert_eq!(s.tick(0, true).command, None);
+    }
+    // The operator resumes: the sim waits at step 1, so the policy asks and commands there.
+    s.set_mode(Mode::Policy);
+    let t = s.tick(0, true).ask.expect("asked at once");
+    assert_eq!(t.step, 2, "the policy's own step count goes on");
+    s.answered(&t, Duration::ZERO, &chunk(20.0, 10));
+    assert_eq!(s.tick(0, true).command, Some(vec![20.0]));
+    assert_eq!(s.tick(0, true), Tick::default(), "then one command per new step again");
+    s.sim_status(0, 7, 2);
+    assert_eq!(s.tick(0, true).command, Some(vec![21.0]));
+}
+
+#[test]
 fn a_new_episode_drops_the_last_ones_chunk_and_its_answers_in_flight() {
     let mut s = policy(settings(true));
     s.sim_status(0, 1, 0);
