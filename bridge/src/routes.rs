@@ -411,10 +411,15 @@ impl RouteMaker<'_> {
     }
 
     fn export_messages<T: Message + Retime>(&self, topic: &str) -> Result<Box<dyn Route>, RouteError> {
-        let c = carriage(topic);
+        let (c, state) = (carriage(topic), state_like(topic));
+        // A state's last sample is worth sending on start; a command or a chunk is not.
+        let sub = match state {
+            true => self.bus.subscriber(topic)?,
+            false => self.bus.subscriber_from_now(topic)?,
+        };
         Ok(Box::new(ExportMessages::<T> {
-            sub: self.bus.subscriber(topic)?,
-            out: Outlet::new(topic, publisher(self.session, self.key(topic), c)?, state_like(topic)),
+            sub,
+            out: Outlet::new(topic, publisher(self.session, self.key(topic), c)?, state),
         }))
     }
 

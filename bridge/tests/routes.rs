@@ -173,3 +173,40 @@ fn an_imported_mode_reaches_a_node_that_subscribes_after_it_was_relayed() {
     route.update_connections().unwrap();
     assert_eq!(late.try_recv().unwrap().map(|m| m.mode), Some(Mode::Policy));
 }
+
+#[test]
+fn a_bridge_started_after_the_policy_sent_a_command_does_not_send_it_but_does_send_the_last_state() {
+    let (bus, session) = bus_and_session("restart");
+    // The policy and the sim went on while the bridge was down (killed, restarting).
+    let mut command_out = bus.publisher::<ArmCommand>(&topic::arm_command("left")).unwrap();
+    let mut mode_out = bus.publisher::<ControlMode>(topic::CONTROL_MODE).unwrap();
+    command_out.publish(ArmCommand::position_target(&[0.5])).unwrap();
+    mode_out.publish(ControlMode::new(Mode::Hold, "link lost")).unwrap();
+    let commands = session.declare_subscriber("foresight/restart/arm/left/command").wait().unwrap();
+    let modes = session.declare_subscriber("foresight/restart/control/mode").wait().unwrap();
+    let maker = route_maker(&bus, &session, "foresight/restart");
+    let mut routes = [maker.export(&topic::arm_command("left")).unwrap(), maker.export(topic::CONTROL_MODE).unwrap()];
+    let (key, mut counters) = (AccessKey::new(None), Counters::default());
+    let link = LinkState { up: true, peer: "ws".into(), ..Default::default() };
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(300) {
+        // As the console and the policy node do: late subscribers get the history, if they asked for it.
+        mode_out.update_connections().unwrap();
+        command_out.update_connections().unwrap();
+        pump_once(&mut routes, &bus, &key, &link, true, &mut counters);
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let got: Vec<ControlMode> = modes.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    assert!(!got.is_empty() && got.iter().all(|m| m.mode == Mode::Hold), "the last mode goes: {got:?}");
+    assert!(commands.drain().next().is_none(), "the command before the start stays behind");
+    // A command sent now goes, once.
+    command_out.publish(ArmCommand::position_target(&[0.7])).unwrap();
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(200) {
+        pump_once(&mut routes, &bus, &key, &link, true, &mut counters);
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let got: Vec<ArmCommand> =
+        commands.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    assert_eq!(got.iter().map(|c| c.position[0]).collect::<Vec<_>>(), [0.7]);
+}

@@ -270,12 +270,23 @@ impl Bus {
     /// A subscriber of fixed-size messages on `topic`; it gets the last
     /// message sent before it joined, if any.
     pub fn subscriber<T: Message>(&self, topic: &str) -> Result<Subscriber<T>, BusError> {
+        self.message_subscriber(topic, Qos::MESSAGES.history)
+    }
+
+    /// A subscriber of what is sent from now on only: for a relay of
+    /// commands, which were meant for their time (a restarted bridge must
+    /// not send the last one again).
+    pub fn subscriber_from_now<T: Message>(&self, topic: &str) -> Result<Subscriber<T>, BusError> {
+        self.message_subscriber(topic, 0)
+    }
+
+    fn message_subscriber<T: Message>(&self, topic: &str, history: usize) -> Result<Subscriber<T>, BusError> {
         let (full, sn) = self.name(topic)?;
         let service =
             message_service::<T>(&self.node, &sn).map_err(|e| service_error("cannot open service", &full, e))?;
         let port = service
             .subscriber_builder()
-            .history_request(Qos::MESSAGES.history)
+            .history_request(history)
             .create()
             .map_err(|e| service_error("cannot create subscriber", &full, e))?;
         Ok(Subscriber { port, stats: StreamStats::new(&full) })
