@@ -8,6 +8,8 @@
 #   3. tokens   cache the video tokens at their size (video.frame_size)
 #   4. policy   train in rounds of EVAL_EVERY steps; after each round evaluate
 #               in the sim (lockstep, held-out seeds) and keep the best
+#   4b. video   (not in the default STAGES) the action-only run goes on with
+#               video prediction
 #   5. ship     score the best on SHIP_EPISODES held-out seeds and copy it,
 #               with its tokenizer, into assets/ (not in the default STAGES)
 #
@@ -21,6 +23,13 @@
 #   STAGES=ship scripts/train-sim-policy.sh       # then commit assets/
 #   FROM_SHIPPED=1 nice scripts/train-sim-policy.sh  # $WORK lost: go on from assets/
 #   TASK=insertion nice scripts/train-sim-policy.sh  # the same recipe on insertion
+#
+# What assets/policy/sim-cube ships: the actions first, then video (4b):
+#
+#   ABLATION=1 nice scripts/train-sim-policy.sh   # record, tokenizer, 8,000 steps of actions
+#   STAGES="tokens video" nice scripts/train-sim-policy.sh
+#   STAGES=video VIDEO_WEIGHT=0 nice scripts/train-sim-policy.sh  # its ablation
+#   STAGES=ship scripts/train-sim-policy.sh
 #
 # FROM_SHIPPED=1 starts an empty $WORK from what was shipped: the shipped
 # tokenizer is copied (its optimiser state is not shipped, so it is not
@@ -135,6 +144,65 @@ t = json.load(open('$1'))['task']
 r = [e['max_reward'] for e in t['results']]
 print(f\"{t['success_rate']:.3f} {sum(r) / len(r):.3f}\")" 2>/dev/null || echo "0 0"
 }
+# Scores checkpoint $2, trained to step $3, as a round of run $1, and keeps
+# it as $4 if it beats the best so far. A loaded machine can fail a run's
+# own checks (a stall) and still score every episode; no report at all (the
+# setup's world held by another run of it, say) stops the script, and the
+# round waits for the next start ($WORK/$1-eval-$3.pending).
+score_round() {
+  local run=$1 ckpt=$2 step=$3 best=$4 score best_score
+  local report=$WORK/$run-eval-$step.json
+  rm -f "$report"
+  "$bin" eval --setup "$SETUP" --policy "$ckpt" --episodes "$EVAL_EPISODES" \
+    --imagine-hz 0 --report "$report" >"$WORK/$run-eval-$step.log" 2>&1 || true
+  if [ ! -f "$report" ]; then
+    tail -5 "$WORK/$run-eval-$step.log" >&2
+    echo "$run: step $step's evaluation wrote no report (its log: $WORK/$run-eval-$step.log); the next start scores it" >&2
+    exit 1
+  fi
+  score=$(score_of "$report")
+  best_score=$(cat "$best/score" 2>/dev/null || echo "-1 -1")
+  log "$run" "step $step success, mean max reward: $score (best $best_score)"
+  if python3 -c "import sys; sys.exit(0 if tuple(map(float, '$score'.split())) > tuple(map(float, '$best_score'.split())) else 1)"; then
+    rm -rf "$best.tmp" && cp -rL "$ckpt" "$best.tmp" && echo "$score" >"$best.tmp/score"
+    rm -rf "$best" && mv "$best.tmp" "$best"
+  fi
+  rm -f "$WORK/$run-eval-$step.pending"
+}
+
+# Rounds of training on checkpoint $2 up to step $3, one evaluation every
+# $4 steps, the best round kept in $5; $1 names the run in progress.tsv.
+# The rest goes to `train`: the token cache, when the run predicts video.
+train_rounds() {
+  local run=$1 ckpt=$2 total=$3 every=$4 best=$5
+  shift 5
+  while :; do
+    local step next init=()
+    step=$(python3 -c "import json; print(json.load(open('$ckpt/training.json'))['step'])" 2>/dev/null || echo 0)
+    [ -f "$WORK/$run-eval-$step.pending" ] && score_round "$run" "$ckpt" "$step" "$best"
+    if [ "$step" -eq 0 ] && [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ]; then
+      init=(--init "assets/policy/$NAME")
+      step=$(python3 -c "import json; print(json.load(open('assets/policy/$NAME/training.json'))['step'])")
+      log "$run" "warm start from assets/policy/$NAME at step $step"
+    fi
+    [ "$step" -ge "$total" ] && break
+    # The next multiple of $every: a run resumed from a checkpoint between
+    # rounds (saved every checkpoint_every steps) keeps its rounds where they were.
+    next=$(((step / every + 1) * every))
+    [ "$next" -gt "$total" ] && next=$total
+    # One learning-rate schedule over all $total steps; each round stops at the next evaluation.
+    if [ ${#init[@]} -gt 0 ]; then
+      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" "${init[@]}" --out "$ckpt" --steps "$total" --until "$next" "$@"
+    elif [ "$step" -eq 0 ]; then
+      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$total" --until "$next" "$@"
+    else
+      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$total" --until "$next" "$@"
+    fi
+    [ $# -gt 0 ] && ln -sfn "$tok" "$ckpt/tokenizer"
+    touch "$WORK/$run-eval-$next.pending"
+    score_round "$run" "$ckpt" "$next" "$best"
+  done
+}
 if want policy; then
   if [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ] && [ ! -d "$best" ]; then
     # The shipped checkpoint is the best so far, scored as a round is.
@@ -146,47 +214,59 @@ if want policy; then
   fi
   token_args=(--tokens "$tokens")
   [ -n "${ABLATION:-}" ] && token_args=()
-  while :; do
-    step=$(python3 -c "import json; print(json.load(open('$ckpt/training.json'))['step'])" 2>/dev/null || echo 0)
-    init=()
-    if [ "$step" -eq 0 ] && [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ]; then
-      init=(--init "assets/policy/$NAME")
-      step=$(python3 -c "import json; print(json.load(open('assets/policy/$NAME/training.json'))['step'])")
-      log "$RUN" "warm start from assets/policy/$NAME at step $step"
+  train_rounds "$RUN" "$ckpt" "$POLICY_STEPS" "$EVAL_EVERY" "$best" "${token_args[@]}"
+fi
+
+# 4b. Video prediction last (STAGES=video, after ABLATION=1's policy stage,
+#     which trains the actions alone): its last checkpoint trains on for
+#     VIDEO_STEPS more steps with the video-token loss at VIDEO_WEIGHT. One
+#     cosine schedule spans both parts and AdamW's moments carry over, so
+#     the second part runs at the schedule's tail (2e-5 falling to 0). The
+#     checkpoint's statistics were taken without tokens: the tokens are
+#     learnt as the tokenizer gives them (FSQ levels in [-1, 0.75]), at
+#     training and inference alike. VIDEO_WEIGHT=0 is the ablation: the same
+#     steps without video. What assets/policy/sim-cube ships (README there).
+VIDEO_STEPS=${VIDEO_STEPS:-2000}
+VIDEO_WEIGHT=${VIDEO_WEIGHT:-0.2}
+VIDEO_EVAL_EVERY=${VIDEO_EVAL_EVERY:-1000}
+late_run=policy-video-last
+python3 -c "import sys; sys.exit(0 if float('$VIDEO_WEIGHT') > 0 else 1)" || late_run=policy-no-video-last
+if want video; then
+  from=$WORK/policy-no-video
+  late=$WORK/$late_run
+  total=$((POLICY_STEPS + VIDEO_STEPS))
+  if [ ! -d "$late" ]; then
+    step=$(python3 -c "import json; print(json.load(open('$from/training.json'))['step'])" 2>/dev/null || echo 0)
+    if [ "$step" -lt "$POLICY_STEPS" ]; then
+      echo "$from is at step $step of $POLICY_STEPS: run ABLATION=1 scripts/train-sim-policy.sh first" >&2
+      exit 1
     fi
-    [ "$step" -ge "$POLICY_STEPS" ] && break
-    # The next multiple of EVAL_EVERY: a run resumed from a checkpoint between
-    # rounds (saved every checkpoint_every steps) keeps its rounds where they were.
-    next=$(((step / EVAL_EVERY + 1) * EVAL_EVERY))
-    [ "$next" -gt "$POLICY_STEPS" ] && next=$POLICY_STEPS
-    # One learning-rate schedule over all POLICY_STEPS; each round stops at the next evaluation.
-    if [ ${#init[@]} -gt 0 ]; then
-      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" "${init[@]}" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
-    elif [ "$step" -eq 0 ]; then
-      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" --config "$POLICY_CONFIG" --out "$ckpt" --steps "$POLICY_STEPS" --until "$next" \
-        "${token_args[@]}"
-    else
-      RAYON_NUM_THREADS=$TRAIN_THREADS "$bin" train --dataset "$data" --out "$ckpt" --resume --steps "$POLICY_STEPS" --until "$next" "${token_args[@]}"
-    fi
-    [ -z "${ABLATION:-}" ] && ln -sfn "$tok" "$ckpt/tokenizer"
-    "$bin" eval --setup "$SETUP" --policy "$ckpt" --episodes "$EVAL_EPISODES" \
-      --imagine-hz 0 --report "$WORK/$RUN-eval-$next.json" >/dev/null 2>&1 || true
-    score=$(score_of "$WORK/$RUN-eval-$next.json")
-    best_score=$(cat "$best/score" 2>/dev/null || echo "-1 -1")
-    log "$RUN" "step $next success, mean max reward: $score (best $best_score)"
-    if python3 -c "import sys; sys.exit(0 if tuple(map(float, '$score'.split())) > tuple(map(float, '$best_score'.split())) else 1)"; then
-      rm -rf "$best.tmp" && cp -rL "$ckpt" "$best.tmp" && echo "$score" >"$best.tmp/score"
-      rm -rf "$best" && mv "$best.tmp" "$best"
-    fi
-  done
+    rm -rf "$late.tmp" && cp -r "$from" "$late.tmp"
+    python3 - "$late.tmp/config.json" "$VIDEO_WEIGHT" "$total" <<'PY'
+import json, sys
+path, weight, total = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+c = json.load(open(path))
+c["train"]["token_loss_weight"] = weight
+c["train"]["steps"] = total
+json.dump(c, open(path, "w"), indent=2)
+PY
+    mv "$late.tmp" "$late"
+    log "$late_run" "from $from at step $step, token loss weight $VIDEO_WEIGHT, to step $total"
+  fi
+  late_args=(--tokens "$tokens")
+  [ "$late_run" = policy-no-video-last ] && late_args=()
+  train_rounds "$late_run" "$late" "$total" "$VIDEO_EVAL_EVERY" "$late-best" "${late_args[@]}"
 fi
 
 # 5. Ship: the best checkpoint scored on fresh seeds (after the ones rounds
-#    chose it on), with its tokenizer, into assets/. The ablation is scored
-#    the same way but not shipped.
+#    chose it on), with its tokenizer, into assets/: the video-last run's
+#    when there is one, else the policy stage's. The ablation (of the same
+#    recipe) is scored the same way but not shipped.
 if want ship; then
   seed=200000
+  [ -d "$WORK/policy-video-last-best" ] && best=$WORK/policy-video-last-best
   ablation_best=$WORK/policy-no-video-best
+  [ -d "$WORK/policy-no-video-last-best" ] && ablation_best=$WORK/policy-no-video-last-best
   if [ -d "$ablation_best" ]; then
     "$bin" eval --setup "$SETUP" --policy "$ablation_best" --episodes "$SHIP_EPISODES" \
       --seed "$seed" --imagine-hz 0 --report "$WORK/policy-no-video-ship-eval.json" >/dev/null
