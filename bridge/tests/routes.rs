@@ -50,6 +50,29 @@ fn pump_once(
     }
 }
 
+/// Passes over `routes` for `ms`, this side in policy mode, as a bridge's loop makes them.
+fn pump_for(
+    ms: u64,
+    routes: &mut [Box<dyn Route>],
+    bus: &Bus,
+    key: &AccessKey,
+    link: &LinkState,
+    counters: &mut Counters,
+) {
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(ms) {
+        pump_once(routes, bus, key, link, true, counters);
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// The messages a Zenoh subscriber has received so far.
+fn received<T: foresight_runtime::msg::Message>(
+    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+) -> Vec<T> {
+    sub.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect()
+}
+
 #[test]
 fn an_imported_command_reaches_the_arm_only_fresh_signed_and_in_policy_mode() {
     let (bus, session) = bus_and_session("cmd");
@@ -119,32 +142,23 @@ fn a_state_put_before_the_peer_listened_is_sent_again_once_it_does_and_a_command
         success: 0,
         realtime_factor: 1.0,
     };
-    let mut pump = |counters: &mut Counters, for_ms: u64| {
-        let start = Instant::now();
-        while start.elapsed() < Duration::from_millis(for_ms) {
-            pump_once(&mut routes, &bus, &key, &link, true, counters);
-            std::thread::sleep(Duration::from_millis(2));
-        }
-    };
     // A lockstep sim's first status, and a command, while nobody listens.
     status_out.publish(status(0)).unwrap();
     command_out.publish(ArmCommand::position_target(&[0.5])).unwrap();
-    pump(&mut counters, 100);
+    pump_for(100, &mut routes, &bus, &key, &link, &mut counters);
     assert_eq!(counters.sent, 2, "{counters:?}");
 
     let statuses = session.declare_subscriber("foresight/late/sim/status").wait().unwrap();
     let commands = session.declare_subscriber("foresight/late/arm/left/command").wait().unwrap();
-    pump(&mut counters, 300);
-    let got: Vec<SimStatus> =
-        statuses.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    pump_for(300, &mut routes, &bus, &key, &link, &mut counters);
+    let got: Vec<SimStatus> = received(&statuses);
     assert_eq!(got.len(), 1, "sent again exactly once: {got:?}");
     assert_eq!((got[0].episode, got[0].seed), (0, 9));
     assert!(commands.drain().next().is_none(), "a command is meant for its time only");
     // Delivered now: the next status goes once, as any other.
     status_out.publish(status(1)).unwrap();
-    pump(&mut counters, 100);
-    let got: Vec<SimStatus> =
-        statuses.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    pump_for(100, &mut routes, &bus, &key, &link, &mut counters);
+    let got: Vec<SimStatus> = received(&statuses);
     assert_eq!(got.iter().map(|s| s.step).collect::<Vec<_>>(), [1]);
 }
 
@@ -188,25 +202,16 @@ fn a_bridge_started_after_the_policy_sent_a_command_does_not_send_it_but_does_se
     let mut routes = [maker.export(&topic::arm_command("left")).unwrap(), maker.export(topic::CONTROL_MODE).unwrap()];
     let (key, mut counters) = (AccessKey::new(None), Counters::default());
     let link = LinkState { up: true, peer: "ws".into(), ..Default::default() };
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_millis(300) {
-        // As the console and the policy node do: late subscribers get the history, if they asked for it.
-        mode_out.update_connections().unwrap();
-        command_out.update_connections().unwrap();
-        pump_once(&mut routes, &bus, &key, &link, true, &mut counters);
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    let got: Vec<ControlMode> = modes.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    // As the console and the policy node do: late subscribers get the history, if they asked for it.
+    mode_out.update_connections().unwrap();
+    command_out.update_connections().unwrap();
+    pump_for(300, &mut routes, &bus, &key, &link, &mut counters);
+    let got: Vec<ControlMode> = received(&modes);
     assert!(!got.is_empty() && got.iter().all(|m| m.mode == Mode::Hold), "the last mode goes: {got:?}");
     assert!(commands.drain().next().is_none(), "the command before the start stays behind");
     // A command sent now goes, once.
     command_out.publish(ArmCommand::position_target(&[0.7])).unwrap();
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_millis(200) {
-        pump_once(&mut routes, &bus, &key, &link, true, &mut counters);
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    let got: Vec<ArmCommand> =
-        commands.drain().map(|s| wire::decode_message(&s.payload().to_bytes()).unwrap()).collect();
+    pump_for(200, &mut routes, &bus, &key, &link, &mut counters);
+    let got: Vec<ArmCommand> = received(&commands);
     assert_eq!(got.iter().map(|c| c.position[0]).collect::<Vec<_>>(), [0.7]);
 }
