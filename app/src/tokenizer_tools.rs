@@ -392,10 +392,12 @@ fn eval(
     let tok = tok_checkpoint::load(checkpoint, &dev)?;
     foresight_data::video::preload()?;
     let source = open_dataset(dataset)?;
-    let held: Option<HeldOut> = std::fs::read_to_string(checkpoint.join(HELD_OUT))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .filter(|h: &HeldOut| Path::new(&h.dataset).canonicalize().ok() == dataset.canonicalize().ok());
+    let trained: Option<HeldOut> =
+        std::fs::read_to_string(checkpoint.join(HELD_OUT)).ok().and_then(|t| serde_json::from_str(&t).ok());
+    // The size it was trained at is the tokenizer's, whatever the dataset;
+    // the held-out episodes and camera only name episodes of its own.
+    let trained_size = trained.as_ref().and_then(|h| h.frame_size);
+    let held = trained.filter(|h| Path::new(&h.dataset).canonicalize().ok() == dataset.canonicalize().ok());
     let indices: Vec<usize> = match (episodes, &held) {
         (Some(list), _) => list
             .split(',')
@@ -415,7 +417,7 @@ fn eval(
         if i >= source.episodes() {
             bail!("{}: no episode {i} (it has {})", dataset.display(), source.episodes());
         }
-        let size = frame_size.or(held.as_ref().and_then(|h| h.frame_size));
+        let size = frame_size.or(trained_size);
         eps.push(load_frames(source.as_ref(), i, &camera, size)?);
     }
     Ok(evaluate(&tok, &eps, 9, 5, max_clips, &dev)?)
