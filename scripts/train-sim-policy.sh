@@ -93,38 +93,56 @@ if want record; then
 fi
 
 # 2. The tokenizer, on every episode's whole frames at the size of the
-#    policy's video tokens (video.frame_size, else its observation's size).
-tok=$WORK/tokenizer
+#    policy's video tokens (video.frame_size, else its observation's size):
+#    TOKENIZER_STEPS with moving pixels weighted 11×, then (TUNE_STEPS > 0)
+#    fine-tuned with them weighted 31×, which is what keeps the cube.
+TOKENIZER_TUNE_STEPS=${TOKENIZER_TUNE_STEPS:-6000}
+TOKENIZER_TUNE_MOVING_WEIGHT=${TOKENIZER_TUNE_MOVING_WEIGHT:-30}
+base_tok=$WORK/tokenizer
+tok=$base_tok
+tokens=$WORK/tokens
+if [ "$TOKENIZER_TUNE_STEPS" -gt 0 ]; then
+  tok=$WORK/tokenizer-tuned
+  tokens=$WORK/tokens-tuned
+fi
 size=$(python3 -c "
 import json
 c = json.load(open('$POLICY_CONFIG'))
 h, w = c['video'].get('frame_size') or (c['image_height'], c['image_width'])
 print(f'{h}x{w}')")
+step_of() { python3 -c "import json; print(json.load(open('$1/training.json'))['step'])" 2>/dev/null || echo 0; }
+# tokenizer_train DIR STEPS MOVING_WEIGHT [--init FROM]: to STEPS, resumed when DIR has a checkpoint.
+tokenizer_train() {
+  local dir=$1 steps=$2 weight=$3
+  shift 3
+  local from=()
+  if [ -f "$dir/training.json" ]; then from=(--resume); else from=("$@"); fi
+  if [ "$(step_of "$dir")" -lt "$steps" ]; then
+    log "$(basename "$dir")" "from step $(step_of "$dir") to $steps, moving pixels weighted $((weight + 1))×"
+    # Whole frames at the policy's size, clips of 9.
+    "$bin" tokenizer train --dataset "$data" --config "$TOKENIZER_CONFIG" --out "$dir" --steps "$steps" \
+      --frame-size "$size" --crop "$size" --batch-size 2 --lr "$TOKENIZER_LR" --moving-weight "$weight" \
+      --held-out 1 --checkpoint-every 250 "${from[@]}"
+  fi
+}
 if want tokenizer; then
   if [ -n "${FROM_SHIPPED:-}" ]; then
     if [ ! -d "$tok" ]; then
       mkdir -p "$tok"
       cp assets/tokenizer/$NAME/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tok/"
-      log tokenizer "copied the shipped one (step $(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])"))"
+      log tokenizer "copied the shipped one (step $(step_of "$tok"))"
     fi
   else
-    resume=()
-    [ -f "$tok/training.json" ] && resume=(--resume)
-    done_steps=$(python3 -c "import json; print(json.load(open('$tok/training.json'))['step'])" 2>/dev/null || echo 0)
-    if [ "$done_steps" -lt "$TOKENIZER_STEPS" ]; then
-      log tokenizer "from step $done_steps to $TOKENIZER_STEPS"
-      # Whole frames at the policy's size, clips of 9, moving pixels weighted 11×.
-      "$bin" tokenizer train --dataset "$data" --config "$TOKENIZER_CONFIG" --out "$tok" --steps "$TOKENIZER_STEPS" \
-        --frame-size "$size" --crop "$size" --batch-size 2 --lr 2e-3 --moving-weight 10 \
-        --held-out 1 --checkpoint-every 250 "${resume[@]}"
+    TOKENIZER_LR=2e-3 tokenizer_train "$base_tok" "$TOKENIZER_STEPS" 10
+    if [ "$tok" != "$base_tok" ]; then
+      TOKENIZER_LR=1e-3 tokenizer_train "$tok" "$TOKENIZER_TUNE_STEPS" "$TOKENIZER_TUNE_MOVING_WEIGHT" --init "$base_tok"
     fi
   fi
   "$bin" tokenizer eval --checkpoint "$tok" --dataset "$data" --json | tee "$WORK/tokenizer-eval.json"
   log tokenizer done "$(cat "$WORK/tokenizer-eval.json")"
 fi
 
-# 3. The policy's video-token targets.
-tokens=$WORK/tokens
+# 3. The policy's video-token targets (of the tokenizer above).
 if want tokens && [ -z "${ABLATION:-}" ] && [ ! -f "$tokens/.done" ]; then
   log tokens encoding
   "$bin" tokenizer encode --checkpoint "$tok" --dataset "$data" --policy "$POLICY_CONFIG" --out "$tokens"
