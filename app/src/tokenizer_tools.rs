@@ -105,7 +105,7 @@ pub enum TokenizerCommand {
         /// A dataset: writes `episode_NNNNNN.safetensors` per episode into --out.
         #[arg(long, conflicts_with = "clip")]
         dataset: Option<PathBuf>,
-        /// A video file: writes `codes` and `indices` into the --out file.
+        /// A video file: writes `codes` and `indices` into the --out file (its frames resized to the size the tokenizer was trained at).
         #[arg(long)]
         clip: Option<PathBuf>,
         #[arg(long)]
@@ -143,6 +143,11 @@ struct HeldOut {
 
 const HELD_OUT: &str = "held_out.json";
 
+/// What a checkpoint's training held out, if it says (`held_out.json`).
+fn read_held_out(checkpoint: &Path) -> Option<HeldOut> {
+    std::fs::read_to_string(checkpoint.join(HELD_OUT)).ok().and_then(|t| serde_json::from_str(&t).ok())
+}
+
 pub fn run(cmd: TokenizerCommand) -> anyhow::Result<()> {
     match cmd {
         TokenizerCommand::Train(args) => train(&args),
@@ -164,7 +169,10 @@ pub fn run(cmd: TokenizerCommand) -> anyhow::Result<()> {
             let tok = tok_checkpoint::load(&checkpoint, &device())?;
             match (dataset, clip) {
                 (Some(d), None) => encode_dataset(&tok, &d, &out, &read_policy_config(&policy)?),
-                (None, Some(c)) => encode_clip(&tok, &c, &out, frames),
+                (None, Some(c)) => {
+                    let size = read_held_out(&checkpoint).and_then(|h| h.frame_size);
+                    encode_clip(&tok, &c, &out, frames, size)
+                }
                 _ => bail!("give --dataset DIR or --clip VIDEO"),
             }
         }
@@ -392,8 +400,7 @@ fn eval(
     let tok = tok_checkpoint::load(checkpoint, &dev)?;
     foresight_data::video::preload()?;
     let source = open_dataset(dataset)?;
-    let trained: Option<HeldOut> =
-        std::fs::read_to_string(checkpoint.join(HELD_OUT)).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let trained = read_held_out(checkpoint);
     // The size it was trained at is the tokenizer's, whatever the dataset;
     // the held-out episodes and camera only name episodes of its own.
     let trained_size = trained.as_ref().and_then(|h| h.frame_size);
@@ -478,7 +485,15 @@ fn encode_dataset(tok: &VideoTokenizer, dataset: &Path, out: &Path, policy: &Pol
     Ok(())
 }
 
-fn encode_clip(tok: &VideoTokenizer, clip: &Path, out: &Path, frames: Option<usize>) -> anyhow::Result<()> {
+/// One clip's codes, its frames resized first to `size` (the size the
+/// tokenizer was trained at) when given.
+fn encode_clip(
+    tok: &VideoTokenizer,
+    clip: &Path,
+    out: &Path,
+    frames: Option<usize>,
+    size: Option<(usize, usize)>,
+) -> anyhow::Result<()> {
     let dev = device();
     foresight_data::video::preload()?;
     let (decoded, _) = foresight_data::video::decode(clip, 0.0, f64::INFINITY)?;
@@ -490,10 +505,12 @@ fn encode_clip(tok: &VideoTokenizer, clip: &Path, out: &Path, frames: Option<usi
     if decoded.is_empty() || n > decoded.len() || c.latent_frames(n).is_none() {
         bail!("{}: has {} frames; the tokenizer takes 1 + {t}·k of them", clip.display(), decoded.len());
     }
-    let (h, w) = (probe.height as usize, probe.width as usize);
+    let (vh, vw) = (probe.height as usize, probe.width as usize);
+    let (h, w) = size.unwrap_or((vh, vw));
     let s = c.spatial_compression;
     let (ch, cw) = (h / s * s, w / s * s);
-    let cropped: Vec<Vec<u8>> = decoded[..n].iter().map(|f| crop_rgb(f, w, ch, cw)).collect();
+    let cropped: Vec<Vec<u8>> =
+        decoded[..n].iter().map(|f| crop_rgb(&resize_rgb(f, vh, vw, h, w), w, ch, cw)).collect();
     let refs: Vec<&[u8]> = cropped.iter().map(|f| f.as_slice()).collect();
     let codes = tok.encode(&frames_to_tensor(&refs, ch, cw, &dev)?)?.squeeze(0)?;
     let flat = codes.permute((0, 2, 3, 1))?.flatten_all()?.to_vec1::<f32>()?;
