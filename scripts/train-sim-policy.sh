@@ -293,10 +293,10 @@ if want ship; then
   [ -n "${ABLATION:-}" ] && exit 0
   dest=assets/policy/$NAME
   tdest=assets/tokenizer/$NAME
-  # The READMEs beside the artefacts are written by hand: they stay.
+  # The READMEs beside the artefacts (and their pictures) are made by hand: they stay.
   for d in "$dest" "$tdest"; do
     mkdir -p "$d"
-    find "$d" -mindepth 1 -maxdepth 1 ! -name README.md -exec rm -rf {} +
+    find "$d" -mindepth 1 -maxdepth 1 ! -name README.md ! -name '*.png' -exec rm -rf {} +
   done
   cp "$best"/{config.json,model.safetensors,stats.json,training.json,training_data.json} "$dest/"
   cp "$tok"/{config.json,model.safetensors,held_out.json,train_options.json,training.json} "$tdest/"
