@@ -322,3 +322,50 @@ fn a_dataset_replay_shows_imagined_beside_real_frames() {
         assert!(entities.keys().any(|k| k.contains(e)), "{e} missing: {entities:?}");
     }
 }
+
+/// The default run's tokenizer (`assets/tokenizer/sim-cube`, the one its
+/// policy imagines through) on an episode it never saw: one scripted
+/// transfer-cube demonstration recorded here on seed 300000 (its training
+/// demonstrations are seeds 0–49) at the recipe's quality (CRF 18), scored
+/// at its own 120×160. The bar is the issue's: moving-pixel PSNR ≥ 22 dB,
+/// most of the cube's red pixels red again. Measured: 24.5–24.6 dB (the mean
+/// frame 12.4), 96 % of the cube kept; the tokenizer before it, 19.6 dB and 0 %.
+const SIM_CUBE_MOVING_BAR_DB: f64 = 22.0;
+const SIM_CUBE_KEPT_BAR: f64 = 0.5;
+
+#[test]
+fn the_default_runs_tokenizer_keeps_the_cube_on_a_fresh_episode() {
+    let _serial = serial();
+    let setup = TestSetup::from_asset("sim-transfer-cube-small.toml", "tokenizer-fresh", |t| {
+        t.replace("seed = 0", "seed = 300000").replace("crf = 28", "crf = 18")
+    });
+    let (data, report) = (setup.file("data"), setup.file("r.json"));
+    let out = wait_output(
+        setup.spawn(&["--record", data.to_str().unwrap(), "--episodes", "1", "--report", report.to_str().unwrap()]),
+        Duration::from_secs(240),
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = run_ok(&[
+        "tokenizer",
+        "eval",
+        "--checkpoint",
+        "assets/tokenizer/sim-cube",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--episodes",
+        "0",
+        "--json",
+    ]);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("eval prints one JSON object");
+    eprintln!("sim-cube tokenizer on seed 300000: {r}");
+    assert_eq!(r["frames"], 81, "9 clips of 9 frames at stride 5 from the 401-frame episode: {r}");
+    // About 21 red pixels per frame at 120×160, 84 at the recording's 240×320:
+    // `eval` scores at the size the tokenizer was trained at, on any dataset.
+    let cube = r["cube_pixels_per_frame"].as_f64().unwrap();
+    assert!(cube > 10.0 && cube < 40.0, "the cube at 120×160: {r}");
+    let moving = r["moving_psnr_db"].as_f64().unwrap();
+    assert!(moving >= SIM_CUBE_MOVING_BAR_DB, "moving pixels {moving:.2} dB: {r}");
+    assert!(moving > r["baseline_moving_psnr_db"].as_f64().unwrap() + 5.0, "{r}");
+    assert!(r["cube_kept"].as_f64().unwrap() > SIM_CUBE_KEPT_BAR, "{r}");
+    assert!(r["psnr_db"].as_f64().unwrap() > r["baseline_psnr_db"].as_f64().unwrap(), "{r}");
+}
