@@ -95,7 +95,7 @@ fi
 # 2. The tokenizer, on every episode's whole frames at the size of the
 #    policy's video tokens (video.frame_size, else its observation's size):
 #    TOKENIZER_STEPS with moving pixels weighted 11×, then (TUNE_STEPS > 0)
-#    fine-tuned with them weighted 31×, which is what keeps the cube.
+#    fine-tuned with them weighted 31×, after which it keeps the cube.
 TOKENIZER_TUNE_STEPS=${TOKENIZER_TUNE_STEPS:-6000}
 TOKENIZER_TUNE_MOVING_WEIGHT=${TOKENIZER_TUNE_MOVING_WEIGHT:-30}
 base_tok=$WORK/tokenizer
