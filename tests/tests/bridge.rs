@@ -211,12 +211,12 @@ fn a_remote_policy_that_never_commands_is_held_with_the_reason() {
 fn a_remote_policy_that_hangs_is_held_with_the_reason() {
     let _serial = serial();
     let s = split("bridge-hang", |t| t);
-    let (host, ws, started, ws_report) = one_episode_with_control(&s, "11 policy\n", &[]);
+    let (host, ws, _, ws_report) = one_episode_with_control(&s, "11 policy\n", &[]);
     std::thread::sleep(Duration::from_secs(5));
     let policy = s.host.node_pid("policy").expect("the host's policy runs");
     // SAFETY: plain kill(2): the policy stops answering, its process and the link stay.
     unsafe { libc::kill(policy, libc::SIGSTOP) };
-    let stopped_s = started.elapsed().as_secs_f64();
+    let stopped_ns = foresight_runtime::clock::now_ns();
     std::thread::sleep(Duration::from_secs(4));
     // SAFETY: as above.
     unsafe { libc::kill(policy, libc::SIGCONT) };
@@ -230,8 +230,11 @@ fn a_remote_policy_that_hangs_is_held_with_the_reason() {
         hold.2.contains("the remote policy sent no command") && hold.2.contains("link `to-policy-host` up"),
         "{hold:?}"
     );
-    // Quiet for the timeout (2 s), seen at the next status (0.1 s).
-    assert!(quiet.0 > stopped_s + 1.9 && quiet.0 < stopped_s + 3.0, "{quiet:?}, stopped at {stopped_s:.1} s");
+    // Quiet for the timeout (2 s) since the last command, seen at the next
+    // status (0.1 s). The stop on the report's clock (its start is after
+    // the spawn); the last command may be a chunk's inference before it.
+    let stopped_s = (stopped_ns - r["start_monotonic_ns"].as_u64().unwrap()) as f64 / 1e9;
+    assert!(quiet.0 > stopped_s + 1.5 && quiet.0 < stopped_s + 3.0, "{quiet:?}, stopped at {stopped_s:.2} s");
     assert!(!ev.iter().any(|(_, w, _)| w == "link down"), "the link itself stayed up: {ev:?}");
     let resumed = ev.iter().find(|(t, w, _)| w == "mode policy" && *t > hold.0).unwrap_or_else(|| panic!("{ev:?}"));
     assert!(resumed.0 >= 10.9, "only the operator resumes: {resumed:?}");
