@@ -73,6 +73,8 @@ if [ ! -x "$bin" ]; then
 fi
 log() { printf '%s\t%s\n' "$(date -u +%FT%TZ)" "$*" | tee -a "$WORK/progress.tsv"; }
 want() { [[ " $STAGES " == *" $1 "* ]]; }
+# The step a checkpoint directory was saved at (0 when it has none).
+step_of() { python3 -c "import json; print(json.load(open('$1/training.json'))['step'])" 2>/dev/null || echo 0; }
 
 # 1. Demonstrations: the scripted operator, seeds 0 … EPISODES-1, 240×320.
 data=$WORK/data
@@ -110,18 +112,17 @@ import json
 c = json.load(open('$POLICY_CONFIG'))
 h, w = c['video'].get('frame_size') or (c['image_height'], c['image_width'])
 print(f'{h}x{w}')")
-step_of() { python3 -c "import json; print(json.load(open('$1/training.json'))['step'])" 2>/dev/null || echo 0; }
-# tokenizer_train DIR STEPS MOVING_WEIGHT [--init FROM]: to STEPS, resumed when DIR has a checkpoint.
+# tokenizer_train DIR STEPS LR MOVING_WEIGHT [--init FROM]: to STEPS, resumed when DIR has a checkpoint.
 tokenizer_train() {
-  local dir=$1 steps=$2 weight=$3
-  shift 3
+  local dir=$1 steps=$2 lr=$3 weight=$4
+  shift 4
   local from=()
   if [ -f "$dir/training.json" ]; then from=(--resume); else from=("$@"); fi
   if [ "$(step_of "$dir")" -lt "$steps" ]; then
     log "$(basename "$dir")" "from step $(step_of "$dir") to $steps, moving pixels weighted $((weight + 1))×"
     # Whole frames at the policy's size, clips of 9.
     "$bin" tokenizer train --dataset "$data" --config "$TOKENIZER_CONFIG" --out "$dir" --steps "$steps" \
-      --frame-size "$size" --crop "$size" --batch-size 2 --lr "$TOKENIZER_LR" --moving-weight "$weight" \
+      --frame-size "$size" --crop "$size" --batch-size 2 --lr "$lr" --moving-weight "$weight" \
       --held-out 1 --checkpoint-every 250 "${from[@]}"
   fi
 }
@@ -133,9 +134,9 @@ if want tokenizer; then
       log tokenizer "copied the shipped one (step $(step_of "$tok"))"
     fi
   else
-    TOKENIZER_LR=2e-3 tokenizer_train "$base_tok" "$TOKENIZER_STEPS" 10
+    tokenizer_train "$base_tok" "$TOKENIZER_STEPS" 2e-3 10
     if [ "$tok" != "$base_tok" ]; then
-      TOKENIZER_LR=1e-3 tokenizer_train "$tok" "$TOKENIZER_TUNE_STEPS" "$TOKENIZER_TUNE_MOVING_WEIGHT" --init "$base_tok"
+      tokenizer_train "$tok" "$TOKENIZER_TUNE_STEPS" 1e-3 "$TOKENIZER_TUNE_MOVING_WEIGHT" --init "$base_tok"
     fi
   fi
   "$bin" tokenizer eval --checkpoint "$tok" --dataset "$data" --json | tee "$WORK/tokenizer-eval.json"
@@ -196,7 +197,7 @@ train_rounds() {
   shift 5
   while :; do
     local step next init=()
-    step=$(python3 -c "import json; print(json.load(open('$ckpt/training.json'))['step'])" 2>/dev/null || echo 0)
+    step=$(step_of "$ckpt")
     [ -f "$WORK/$run-eval-$step.pending" ] && score_round "$run" "$ckpt" "$step" "$best"
     if [ "$step" -eq 0 ] && [ -n "${FROM_SHIPPED:-}" ] && [ -z "${ABLATION:-}" ]; then
       init=(--init "assets/policy/$NAME")
@@ -254,7 +255,7 @@ if want video; then
   late=$WORK/$late_run
   total=$((POLICY_STEPS + VIDEO_STEPS))
   if [ ! -d "$late" ]; then
-    step=$(python3 -c "import json; print(json.load(open('$from/training.json'))['step'])" 2>/dev/null || echo 0)
+    step=$(step_of "$from")
     if [ "$step" -lt "$POLICY_STEPS" ]; then
       echo "$from is at step $step of $POLICY_STEPS: run ABLATION=1 scripts/train-sim-policy.sh first" >&2
       exit 1
