@@ -49,11 +49,13 @@ def main():
     a.add_argument("--scale", type=int, default=2)
     a.add_argument("--out", required=True)
     args = a.parse_args()
+    def run(*command):
+        subprocess.run([args.foresight, "tokenizer", *command], check=True)
+
     decoded = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, tok in enumerate(args.tokenizer):
             codes, video = Path(tmp, f"{i}.safetensors"), Path(tmp, f"{i}.mp4")
-            run = lambda *c: subprocess.run([args.foresight, "tokenizer", *c], check=True)
             run("encode", "--checkpoint", tok, "--clip", args.clip, "--frames", "201", "--out", str(codes))
             run("decode", "--checkpoint", tok, "--codes", str(codes), "--out", str(video))
             decoded.append(frames(video))

@@ -25,8 +25,9 @@ fn run_ok(args: &[&str]) -> std::process::Output {
     out
 }
 
-fn eval_json(checkpoint: &str, extra: &[&str]) -> serde_json::Value {
-    let mut args = vec!["tokenizer", "eval", "--checkpoint", checkpoint, "--dataset", DATASET, "--json"];
+/// `tokenizer eval --json` of `checkpoint` on `dataset`.
+fn eval_json(checkpoint: &str, dataset: &str, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["tokenizer", "eval", "--checkpoint", checkpoint, "--dataset", dataset, "--json"];
     args.extend_from_slice(extra);
     let out = run_ok(&args);
     serde_json::from_slice(&out.stdout).expect("eval prints one JSON object")
@@ -38,7 +39,7 @@ fn psnr_of(r: &serde_json::Value) -> f64 {
 
 #[test]
 fn shipped_tokenizer_reconstructs_held_out_sim_frames() {
-    let r = eval_json(TOKENIZER, &["--max-clips", "4"]);
+    let r = eval_json(TOKENIZER, DATASET, &["--max-clips", "4"]);
     let keys: Vec<&str> = r.as_object().unwrap().keys().map(|k| k.as_str()).collect();
     assert_eq!(
         keys,
@@ -153,7 +154,7 @@ fn tokenizer_trains_and_feeds_the_policy_which_imagines_frames() {
     for f in ["model.safetensors", "config.json", "training.json", "optimizer.safetensors", "eval.json"] {
         assert!(tok.join(f).exists(), "{f} missing");
     }
-    let r = eval_json(tok_s, &["--max-clips", "1"]);
+    let r = eval_json(tok_s, DATASET, &["--max-clips", "1"]);
     assert_eq!(r["frames"], 9);
     run_ok(&[
         "tokenizer",
@@ -345,18 +346,7 @@ fn the_default_runs_tokenizer_keeps_the_cube_on_a_fresh_episode() {
         Duration::from_secs(240),
     );
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let out = run_ok(&[
-        "tokenizer",
-        "eval",
-        "--checkpoint",
-        "assets/tokenizer/sim-cube",
-        "--dataset",
-        data.to_str().unwrap(),
-        "--episodes",
-        "0",
-        "--json",
-    ]);
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("eval prints one JSON object");
+    let r = eval_json("assets/tokenizer/sim-cube", data.to_str().unwrap(), &["--episodes", "0"]);
     eprintln!("sim-cube tokenizer on seed 300000: {r}");
     assert_eq!(r["frames"], 81, "9 clips of 9 frames at stride 5 from the 401-frame episode: {r}");
     // About 21 red pixels per frame at 120×160, 84 at the recording's 240×320:
