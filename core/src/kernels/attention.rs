@@ -134,7 +134,7 @@ fn exp_rows(scores: &mut [f32], len: usize, inverse_sums: &mut [f32]) {
 /// is kept in f64, so a row's weights do not depend on how many masked keys
 /// follow (`predict` and `imagine` agree on the actions).
 #[inline(always)]
-fn exp_shifted(row: &mut [f32]) -> f32 {
+pub(super) fn exp_shifted(row: &mut [f32]) -> f32 {
     const LANES: usize = 8;
     let mut max = [f32::NEG_INFINITY; LANES];
     let mut chunks = row.chunks_exact(LANES);
@@ -190,7 +190,7 @@ fn exp_nonpositive(x: f32) -> f32 {
 }
 
 /// `Σ aᵢ·bᵢ` in independent lanes, so that it vectorises.
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let rest: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();

@@ -3,55 +3,45 @@
 //! ops compute a result. Layers call the functions here and never ask.
 //!
 //! A fused kernel runs where its inputs are f32 on the CPU (with a BLAS
-//! library, for the ones that multiply) and no gradient is wanted: the
-//! gradient-free kernels have no backward pass, and in training the inputs
-//! track their op graph ([`Tensor::track_op`]), so the composed ops run
-//! there, with their gradients. The measurements behind each kernel are in
-//! its module's docs.
+//! library, for the ones that multiply). The inference kernels (attention,
+//! the packed products, the residual norm) have no backward pass, so they
+//! run only where no input tracks its op graph ([`Tensor::track_op`]); the
+//! norms, the softmax, dropout, the convolution and the products have
+//! backward passes of their own and run in training too. Elsewhere candle's
+//! composed ops run, with their gradients. The measurements behind each
+//! kernel are in its module's docs.
 
 pub mod attention;
+mod attention_train;
 pub mod blas;
 pub mod conv;
+mod dropout;
 mod frame_norm;
 mod layer_norm;
+mod softmax;
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 
 pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, Precision, RowBias};
 pub use conv::conv2d;
+pub use dropout::dropout;
 pub use frame_norm::{frame_norm, group_norm};
 pub use layer_norm::{layer_norm, residual_layer_norm};
+pub use softmax::softmax_last_dim;
 
 /// Whether no gradient flows through any of `ts`.
 pub(crate) fn gradient_free(ts: &[&Tensor]) -> bool {
     ts.iter().all(|t| !t.track_op())
 }
 
-/// Softmax over the last dimension: candle's fused op where no gradient is
-/// wanted, its composed one (which has a backward pass) where one is.
-pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if gradient_free(&[x]) {
-        candle_nn::ops::softmax_last_dim(x)
-    } else {
-        candle_nn::ops::softmax(x, D::Minus1)
-    }
-}
-
-/// Dropout with probability `p` (none at `p = 0`).
-pub fn dropout(x: &Tensor, p: f64) -> Result<Tensor> {
-    if p > 0.0 {
-        candle_nn::ops::dropout(x, p as f32)
-    } else {
-        Ok(x.clone())
-    }
-}
-
 /// Multi-head attention: `softmax(q·kᵀ / √d_head + mask) · v` per head, with
 /// `dropout` on the weights. `q` `[B, Lq, d]`; `k`, `v` `[B, Lk, d]`;
 /// `extra`: keys and values `[B|1, E, d]` that follow `k` and `v`; `mask`
 /// additive, `[B|1, 1, Lq, Lk + E]` or `[Lq, Lk + E]`. Returns `[B, Lq, d]`,
-/// the heads side by side. One pass per head ([`attention::attention`])
-/// where no gradient and no dropout are wanted; candle's ops otherwise.
+/// the heads side by side. One pass per head where no gradient and no
+/// dropout are wanted ([`attention::attention`]); one pass per head forward
+/// and one backward in training (`attention_train`); candle's ops without
+/// a BLAS library.
 pub fn attention(
     q: &Tensor,
     k: &Tensor,
@@ -80,6 +70,9 @@ pub fn attention(
             (cat(k, ek)?, cat(v, ev)?)
         }
     };
+    if attention::available(q) {
+        return attention_train::attention(q, &k, &v, heads, mask, dropout_p);
+    }
     let (b, l, d) = q.dims3()?;
     let split = |x: &Tensor| {
         let (b, l, d) = x.dims3()?;

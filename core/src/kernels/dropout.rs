@@ -1,0 +1,119 @@
+//! Dropout as one pass forward and one backward. The mask is never stored:
+//! it is a hash of the op's seed and each element's index, so the backward
+//! pass makes it again. candle's dropout draws a float per element, compares,
+//! converts and multiplies (four tensors and passes) and keeps the mask for
+//! the backward pass.
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Dropout with probability `p` (none at `p = 0`): ours for f32 on the CPU,
+/// candle's elsewhere.
+pub fn dropout(x: &Tensor, p: f64) -> Result<Tensor> {
+    if p <= 0.0 {
+        return Ok(x.clone());
+    }
+    if !(0.0..1.0).contains(&p) {
+        candle_core::bail!("dropout probability has to be in [0, 1), got {p}");
+    }
+    if !(x.device().is_cpu() && x.dtype() == DType::F32) {
+        return candle_nn::ops::dropout(x, p as f32);
+    }
+    x.contiguous()?.apply_op1(Dropout::new(p))
+}
+
+/// Seeds: a random start for the process, then one more per op.
+fn next_seed() -> u64 {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    static START: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    let start = *START.get_or_init(rand::random);
+    start.wrapping_add(NEXT.fetch_add(1, Ordering::Relaxed).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// A dropout mask: which elements are kept, and the scale of the kept ones.
+#[derive(Debug, Clone)]
+pub(super) struct Dropout {
+    pub(super) seed: u64,
+    /// An element is kept where its 32-bit hash is at least this.
+    pub(super) threshold: u32,
+    pub(super) scale: f32,
+}
+
+impl Dropout {
+    /// Probability `p`, and a seed of its own.
+    pub(super) fn new(p: f64) -> Self {
+        Self { seed: next_seed(), threshold: (p * 4_294_967_296.0) as u32, scale: (1.0 / (1.0 - p)) as f32 }
+    }
+
+    /// `out[i] = x[i] · scale` where element `i` is kept, else 0.
+    fn apply(&self, x: &[f32]) -> Vec<f32> {
+        const CHUNK: usize = 1 << 14;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).enumerate().for_each(|(c, (o, x))| {
+            let first = (c * CHUNK) as u64;
+            for (i, (o, &v)) in o.iter_mut().zip(x).enumerate() {
+                let keep = hash(self.seed, first + i as u64) >= self.threshold;
+                *o = if keep { v * self.scale } else { 0.0 };
+            }
+        });
+        out
+    }
+}
+
+/// SplitMix64's finaliser of `seed + index`, its high 32 bits.
+#[inline(always)]
+pub(super) fn hash(seed: u64, index: u64) -> u32 {
+    let mut z = seed.wrapping_add(index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ((z ^ (z >> 31)) >> 32) as u32
+}
+
+impl CustomOp1 for Dropout {
+    fn name(&self) -> &'static str {
+        "dropout"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("dropout: input not contiguous") };
+        Ok((CpuStorage::F32(self.apply(&s.as_slice::<f32>()?[start..end])), Shape::from(l.dims())))
+    }
+
+    /// The same mask, on the gradient.
+    fn bwd(&self, _x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(self)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn dropout_drops_a_share_scales_the_rest_and_its_gradient_uses_the_same_mask() {
+        let dev = Device::Cpu;
+        let n = 100_000;
+        let x = Var::from_tensor(&(Tensor::rand(0.5f32, 1.5f32, n, &dev).unwrap())).unwrap();
+        let y = dropout(x.as_tensor(), 0.1).unwrap();
+        let (xs, ys) = (x.as_tensor().to_vec1::<f32>().unwrap(), y.to_vec1::<f32>().unwrap());
+        let dropped = ys.iter().filter(|&&v| v == 0.0).count();
+        // 10 % of 100,000: 10,000 ± 95 (one standard deviation).
+        assert!((9_500..10_500).contains(&dropped), "{dropped} of {n} dropped");
+        for (a, b) in xs.iter().zip(&ys) {
+            assert!(*b == 0.0 || (b - a / 0.9).abs() < 1e-6, "kept {a} became {b}");
+        }
+        // d(Σ y·probe)/dx = probe · mask · scale: zero exactly where y was dropped.
+        let probe = Tensor::rand(1f32, 2f32, n, &dev).unwrap();
+        let grads = (&y * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let dx = grads.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        for ((d, p), b) in dx.iter().zip(probe.to_vec1::<f32>().unwrap()).zip(&ys) {
+            let expect = if *b == 0.0 { 0.0 } else { p / 0.9 };
+            assert!((d - expect).abs() < 1e-5, "gradient {d}, expected {expect}");
+        }
+        // Another call draws another mask.
+        let again = dropout(x.as_tensor(), 0.1).unwrap().to_vec1::<f32>().unwrap();
+        assert!(again.iter().zip(&ys).any(|(a, b)| (*a == 0.0) != (*b == 0.0)));
+    }
+}
