@@ -1,7 +1,7 @@
 //! GroupNorm as one op forward and one backward: with one group over each
 //! frame of `[B, T, C, H, W]` on its own (the tokenizer's `CausalNormalize`,
 //! optionally followed by SiLU), or with G groups over `[B, C, H, W]` (the
-//! policy backbone's, trained from scratch). Composed of tensor ops, the
+//! policy backbone's, trained from scratch, optionally followed by ReLU). Composed of tensor ops, the
 //! pair makes about eight passes over the activations forward and twenty
 //! backward, each with its own allocation; fused, whole-frame tokenizer
 //! training runs a fifth faster.
@@ -14,17 +14,19 @@ use super::blas::OutPtr;
 const EPS: f64 = 1e-6;
 
 /// GroupNorm of `x` `[B, C, H, W]` with `groups` groups, eps `eps`, then the
-/// per-channel `weight` and `bias`. The fused op (with its gradient) for f32
-/// on the CPU; candle-nn's elsewhere.
-pub fn group_norm(x: &Tensor, groups: usize, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+/// per-channel `weight` and `bias`, then ReLU when `relu`. The fused op
+/// (with its gradient) for f32 on the CPU; candle-nn's elsewhere.
+pub fn group_norm(x: &Tensor, groups: usize, weight: &Tensor, bias: &Tensor, eps: f64, relu: bool) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
     let on_cpu = [x, weight, bias].iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
     if !on_cpu || groups == 0 || !c.is_multiple_of(groups) || weight.dims() != [c] || bias.dims() != [c] {
         let gn = candle_nn::GroupNorm::new(weight.clone(), bias.clone(), c, groups, eps)?;
-        return candle_core::Module::forward(&gn, x);
+        let y = candle_core::Module::forward(&gn, x)?;
+        return if relu { y.relu() } else { Ok(y) };
     }
     let rows = x.contiguous()?.reshape((b * groups, c / groups, h * w))?;
-    let y = rows.apply_op3(&weight.contiguous()?, &bias.contiguous()?, FusedNorm { silu: false, eps })?;
+    let activation = if relu { Activation::Relu } else { Activation::None };
+    let y = rows.apply_op3(&weight.contiguous()?, &bias.contiguous()?, FusedNorm { activation, eps })?;
     y.reshape((b, c, h, w))
 }
 
@@ -39,7 +41,8 @@ pub fn frame_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, silu: bool) -> Res
         return if silu { y.silu() } else { Ok(y) };
     }
     let rows = x.contiguous()?.reshape((b * t, c, h * w))?;
-    let y = rows.apply_op3(&weight.contiguous()?, &bias.contiguous()?, FusedNorm { silu, eps: EPS })?;
+    let activation = if silu { Activation::Silu } else { Activation::None };
+    let y = rows.apply_op3(&weight.contiguous()?, &bias.contiguous()?, FusedNorm { activation, eps: EPS })?;
     y.reshape((b, t, c, h, w))
 }
 
@@ -118,8 +121,39 @@ fn sigmoid(a: f32) -> f32 {
     1.0 / (1.0 + (-a).exp())
 }
 
+/// What follows the norm's affine.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Activation {
+    None,
+    Relu,
+    Silu,
+}
+
+impl Activation {
+    fn apply(self, a: f32) -> f32 {
+        match self {
+            Activation::None => a,
+            Activation::Relu => a.max(0.0),
+            Activation::Silu => a * sigmoid(a),
+        }
+    }
+
+    /// `dL/da` from `dL/dy` at pre-activation `a`.
+    fn grad(self, g: f32, a: f32) -> f32 {
+        match self {
+            Activation::None => g,
+            Activation::Relu if a > 0.0 => g,
+            Activation::Relu => 0.0,
+            Activation::Silu => {
+                let s = sigmoid(a);
+                g * s * (1.0 + a * (1.0 - s))
+            }
+        }
+    }
+}
+
 struct FusedNorm {
-    silu: bool,
+    activation: Activation,
     eps: f64,
 }
 
@@ -159,8 +193,7 @@ impl CustomOp3 for FusedNorm {
             let (mean, inv) = stats[row];
             let (scale, shift) = (inv * gamma[a], beta[a] - mean * inv * gamma[a]);
             for (y, &v) in y.iter_mut().zip(x.channel(row, ch)) {
-                let a = v * scale + shift;
-                *y = if self.silu { a * sigmoid(a) } else { a };
+                *y = self.activation.apply(v * scale + shift);
             }
         });
         Ok((CpuStorage::F32(out), Shape::from(l1.dims())))
@@ -176,7 +209,7 @@ impl CustomOp3 for FusedNorm {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (r, c, n) = x.dims3()?;
         let affine = Tensor::cat(&[weight, bias], 0)?;
-        let grad_op = FusedNormGrad { silu: self.silu, eps: self.eps };
+        let grad_op = FusedNormGrad { activation: self.activation, eps: self.eps };
         let all = x.apply_op3_no_bwd(&grad.contiguous()?, &affine, &grad_op)?;
         let (size, channels) = (r * c * n, weight.elem_count());
         let dx = all.narrow(0, 0, size)?.reshape((r, c, n))?;
@@ -185,26 +218,13 @@ impl CustomOp3 for FusedNorm {
 }
 
 /// The gradients of [`FusedNorm`]: with `x̂` the normalised input, `a = γ·x̂ + β`
-/// and `dy` the incoming gradient through the SiLU,
+/// and `dy` the incoming gradient through the activation,
 /// `dγ = Σ dy·x̂`, `dβ = Σ dy` and, per frame of `N` values,
 /// `dx = inv · (γ·dy − mean(γ·dy) − x̂ · mean(γ·dy·x̂))`.
 /// Returns `[dx (R·C·N), dγ (groups·C), dβ (groups·C)]` flat.
 struct FusedNormGrad {
-    silu: bool,
+    activation: Activation,
     eps: f64,
-}
-
-impl FusedNormGrad {
-    /// `dL/da` from `dL/dy` at pre-activation `a`.
-    fn through_silu(&self, g: f32, a: f32) -> f32 {
-        match self.silu {
-            true => {
-                let s = sigmoid(a);
-                g * s * (1.0 + a * (1.0 - s))
-            }
-            false => g,
-        }
-    }
 }
 
 impl CustomOp3 for FusedNormGrad {
@@ -239,7 +259,7 @@ impl CustomOp3 for FusedNormGrad {
                 let (mut dyx, mut dy) = (0f64, 0f64);
                 for (&v, &gv) in x.channel(row, ch).iter().zip(g.channel(row, ch)) {
                     let xh = (v - mean) * inv;
-                    let d = self.through_silu(gv, gamma[a] * xh + beta[a]);
+                    let d = self.activation.grad(gv, gamma[a] * xh + beta[a]);
                     dyx += (d * xh) as f64;
                     dy += d as f64;
                 }
@@ -272,7 +292,7 @@ impl CustomOp3 for FusedNormGrad {
             let out = unsafe { std::slice::from_raw_parts_mut(dx.0.add(i * n), n) };
             for ((o, &v), &gv) in out.iter_mut().zip(x.channel(row, ch)).zip(g.channel(row, ch)) {
                 let xh = (v - mean) * inv;
-                let d = self.through_silu(gv, gamma[a] * xh + beta[a]);
+                let d = self.activation.grad(gv, gamma[a] * xh + beta[a]);
                 *o = inv * (gamma[a] * d - m_dy - xh * m_dyx);
             }
         });
@@ -290,21 +310,8 @@ impl CustomOp3 for FusedNormGrad {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::max_diff;
+    use crate::testing::assert_same;
     use candle_core::{Device, Var};
-
-    /// The outputs agree, and so do the gradients of `Σ out·probe` for each of `vars`.
-    fn assert_same(ours: &Tensor, theirs: &Tensor, probe: &Tensor, vars: &[&Var], what: &str) {
-        assert!(max_diff(ours, theirs) < 1e-5, "{what}: {}", max_diff(ours, theirs));
-        let g1 = (ours * probe).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * probe).unwrap().sum_all().unwrap().backward().unwrap();
-        for v in vars {
-            let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
-            assert_eq!(a.dims(), v.dims());
-            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-            assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "{what}: {}", max_diff(a, b));
-        }
-    }
 
     #[test]
     fn fused_norm_and_its_gradients_match_the_composed_ops() {
@@ -333,11 +340,14 @@ mod tests {
         let weight = var(Tensor::randn(1f32, 0.5f32, 8, &dev).unwrap());
         let bias = var(Tensor::randn(0f32, 0.5f32, 8, &dev).unwrap());
         let probe = Tensor::randn(0f32, 1f32, (3, 8, 5, 7), &dev).unwrap();
-        for groups in [1, 2, 4] {
-            let ours = group_norm(x.as_tensor(), groups, weight.as_tensor(), bias.as_tensor(), 1e-5).unwrap();
+        for (groups, relu) in [(1, false), (2, false), (4, false), (2, true)] {
+            let ours = group_norm(x.as_tensor(), groups, weight.as_tensor(), bias.as_tensor(), 1e-5, relu).unwrap();
             let gn = candle_nn::GroupNorm::new(weight.as_tensor().clone(), bias.as_tensor().clone(), 8, groups, 1e-5);
-            let theirs = candle_core::Module::forward(&gn.unwrap(), x.as_tensor()).unwrap();
-            assert_same(&ours, &theirs, &probe, &[&x, &weight, &bias], &format!("{groups} groups"));
+            let mut theirs = candle_core::Module::forward(&gn.unwrap(), x.as_tensor()).unwrap();
+            if relu {
+                theirs = theirs.relu().unwrap();
+            }
+            assert_same(&ours, &theirs, &probe, &[&x, &weight, &bias], &format!("{groups} groups, relu {relu}"));
         }
     }
 }

@@ -11,6 +11,7 @@
 //! composed ops run, with their gradients. The measurements behind each
 //! kernel are in its module's docs.
 
+mod add_relu;
 pub mod attention;
 mod attention_train;
 pub mod blas;
@@ -18,15 +19,18 @@ pub mod conv;
 mod dropout;
 mod frame_norm;
 mod layer_norm;
+mod max_pool;
 mod softmax;
 
 use candle_core::{Result, Tensor};
 
+pub use add_relu::{add_relu, where_positive};
 pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, Precision, RowBias};
 pub use conv::conv2d;
 pub use dropout::dropout;
 pub use frame_norm::{frame_norm, group_norm};
 pub use layer_norm::{layer_norm, residual_layer_norm};
+pub use max_pool::max_pool_3x3_stride_2;
 pub use softmax::softmax_last_dim;
 
 /// Whether no gradient flows through any of `ts`.

@@ -3,9 +3,8 @@
 //! `FrozenBatchNorm2d`: statistics and affine are buffers, eps 1e-5) as in the
 //! paper, or GroupNorm for training from scratch ([`BackboneNorm`]).
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, ModuleT, Result, Shape, Tensor};
+use candle_core::{Module, ModuleT, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use rayon::prelude::*;
 
 use super::config::BackboneNorm;
 
@@ -109,9 +108,10 @@ struct GroupNorm {
     groups: usize,
 }
 
-impl Module for GroupNorm {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        crate::kernels::group_norm(x, self.groups, &self.weight, &self.bias, BN_EPS)
+impl GroupNorm {
+    /// The norm, then ReLU when `relu`, in one pass.
+    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        crate::kernels::group_norm(x, self.groups, &self.weight, &self.bias, BN_EPS, relu)
     }
 }
 
@@ -144,12 +144,8 @@ impl Conv for FoldedConv {
         let Some(gn) = &self.group_norm else {
             return crate::kernels::conv2d(x, &self.weight, self.bias.as_ref(), relu, self.padding, self.stride);
         };
-        let y = crate::kernels::conv2d(x, &self.weight, None, false, self.padding, self.stride)?.apply(gn)?;
-        if relu {
-            y.relu()
-        } else {
-            Ok(y)
-        }
+        let y = crate::kernels::conv2d(x, &self.weight, None, false, self.padding, self.stride)?;
+        gn.forward(&y, relu)
     }
 }
 
@@ -189,7 +185,7 @@ impl<C: Conv> BasicBlock<C> {
             Some(d) => d.forward(x, false)?,
             None => x.clone(),
         };
-        (y + skip)?.relu()
+        crate::kernels::add_relu(&y, &skip)
     }
 }
 
@@ -232,9 +228,9 @@ impl ResNet18 {
 }
 
 impl<C: Conv> ResNet18<C> {
-    fn body(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    fn body(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.stem.forward(x, true)?;
-        let mut x = max_pool_3x3_stride_2(&x, train)?;
+        let mut x = crate::kernels::max_pool_3x3_stride_2(&x)?;
         for layer in &self.layers {
             for block in layer {
                 x = block.forward(&x)?;
@@ -245,103 +241,24 @@ impl<C: Conv> ResNet18<C> {
 }
 
 impl ModuleT for ResNet18 {
-    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.body(x, train)
+    /// No layer of the backbone acts differently in training (no dropout,
+    /// and its norms are frozen or per-image).
+    fn forward_t(&self, x: &Tensor, _train: bool) -> Result<Tensor> {
+        self.body(x)
     }
 }
 
 impl Module for FrozenResNet18 {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.body(x, false)
-    }
-}
-
-/// ResNet's 3×3/2 max-pool with padding 1; zero padding is exact after a
-/// ReLU. candle has no gradient for overlapping pooling, so training takes
-/// the maximum of the nine strided views instead.
-fn max_pool_3x3_stride_2(x: &Tensor, train: bool) -> Result<Tensor> {
-    if !train && x.device().is_cpu() && x.dtype() == DType::F32 {
-        return x.contiguous()?.apply_op1_no_bwd(&MaxPool3x3Stride2);
-    }
-    let padded = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
-    if !train {
-        return padded.max_pool2d_with_stride(3, 2);
-    }
-    let (b, c, h, w) = x.dims4()?;
-    let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
-    // One more zero row and column so every view has 2·oh rows to pair up.
-    let padded = padded.pad_with_zeros(2, 0, 1)?.pad_with_zeros(3, 0, 1)?;
-    let mut out: Option<Tensor> = None;
-    for dy in 0..3 {
-        for dx in 0..3 {
-            let view = padded
-                .narrow(2, dy, 2 * oh)?
-                .narrow(3, dx, 2 * ow)?
-                .reshape((b, c, oh, 2, ow, 2))?
-                .narrow(3, 0, 1)?
-                .narrow(5, 0, 1)?
-                .reshape((b, c, oh, ow))?;
-            out = Some(match out {
-                Some(m) => m.maximum(&view)?,
-                None => view,
-            });
-        }
-    }
-    Ok(out.expect("nine views"))
-}
-
-/// The inference max-pool in one pass over the map: a window's cells
-/// outside the map are skipped (PyTorch's padding), with no padded copy.
-struct MaxPool3x3Stride2;
-
-impl CustomOp1 for MaxPool3x3Stride2 {
-    fn name(&self) -> &'static str {
-        "max-pool-3x3-stride-2"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = l.shape().dims4()?;
-        let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
-        let x = &s.as_slice::<f32>()?[l.start_offset()..][..b * c * h * w];
-        let mut out = vec![0f32; b * c * oh * ow];
-        out.par_chunks_mut(oh * ow).zip(x.par_chunks(h * w)).for_each(|(out, map)| {
-            for oy in 0..oh {
-                let rows = (2 * oy).saturating_sub(1)..(2 * oy + 2).min(h);
-                for ox in 0..ow {
-                    let cols = (2 * ox).saturating_sub(1)..(2 * ox + 2).min(w);
-                    let mut m = f32::NEG_INFINITY;
-                    for y in rows.clone() {
-                        m = map[y * w + cols.start..y * w + cols.end].iter().fold(m, |m, &v| m.max(v));
-                    }
-                    out[oy * ow + ox] = m;
-                }
-            }
-        });
-        Ok((CpuStorage::F32(out), Shape::from((b, c, oh, ow))))
+        self.body(x)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{DType, Device};
     use candle_nn::VarMap;
-
-    #[test]
-    fn both_max_pools_match_candles() {
-        let dev = Device::Cpu;
-        for (h, w) in [(40, 60), (7, 10), (9, 9)] {
-            let x = Tensor::rand(0f32, 1f32, (1, 2, h, w), &dev).unwrap();
-            let candles = x.pad_with_zeros(2, 1, 1).unwrap().pad_with_zeros(3, 1, 1).unwrap();
-            let candles = candles.max_pool2d_with_stride(3, 2).unwrap();
-            for train in [false, true] {
-                let ours = max_pool_3x3_stride_2(&x, train).unwrap();
-                assert_eq!(ours.dims(), candles.dims());
-                let d = (ours - &candles).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-                assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "{h}×{w}, train {train}");
-            }
-        }
-    }
 
     fn feature_std(norm: BackboneNorm) -> f32 {
         let dev = Device::Cpu;

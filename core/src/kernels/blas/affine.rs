@@ -1,7 +1,7 @@
 //! Products with a bias (and a ReLU) applied to each output tile while it is
 //! still in cache: linear layers and convolutions.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::{matmul, matrix_view, on_blas, product_grads, Operands, OutPtr, Product};
@@ -135,17 +135,54 @@ impl CustomOp3 for Affine {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let grad = match self.relu {
-            true => (grad * res.gt(0f64)?.to_dtype(DType::F32)?)?,
-            false => grad.clone(),
+            true => crate::kernels::where_positive(&grad.contiguous()?, res)?,
+            false => grad.contiguous()?,
         };
         let (grad_a, grad_b) = product_grads(a, b, &grad)?;
-        let r = grad.rank();
-        let keep = if self.along == Bias::PerRow { r - 2 } else { r - 1 };
-        let mut grad_bias = grad;
-        for dim in (0..r).rev().filter(|&d| d != keep) {
-            grad_bias = grad_bias.sum(dim)?;
-        }
-        Ok((Some(grad_a), Some(grad_b), Some(grad_bias)))
+        let grad_bias = grad.apply_op1_no_bwd(&BiasGrad(self.along))?;
+        Ok((grad_a, grad_b, Some(grad_bias)))
+    }
+}
+
+/// The bias's gradient: the output gradient `[…, m, n]` summed over all but
+/// the bias's dimension (n per column, m per row), in one pass. candle's
+/// sums over the rows were a strided reduction per dimension.
+struct BiasGrad(Bias);
+
+impl candle_core::CustomOp1 for BiasGrad {
+    fn name(&self) -> &'static str {
+        "bias-grad"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let dims = l.dims();
+        let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("bias-grad: gradient not contiguous") };
+        let (&n, &m) = (dims.last().unwrap_or(&1), dims.len().checked_sub(2).map_or(&1, |i| &dims[i]));
+        let g = &s.as_slice::<f32>()?[start..end];
+        let len = if self.0 == Bias::PerRow { m } else { n };
+        // Per task, a run of whole `n`-long rows; partial sums, then their sum.
+        let rows_per_task = (1 << 14) / n.max(1) + 1;
+        let sum = g
+            .par_chunks(rows_per_task * n.max(1))
+            .enumerate()
+            .map(|(t, chunk)| {
+                let mut acc = vec![0f32; len];
+                for (r, row) in chunk.chunks_exact(n.max(1)).enumerate() {
+                    match self.0 {
+                        Bias::PerColumn => acc.iter_mut().zip(row).for_each(|(a, v)| *a += v),
+                        Bias::PerRow => acc[(t * rows_per_task + r) % m] += row.iter().sum::<f32>(),
+                    }
+                }
+                acc
+            })
+            .reduce(
+                || vec![0f32; len],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+                    a
+                },
+            );
+        Ok((CpuStorage::F32(sum), Shape::from(len)))
     }
 }
 
@@ -153,7 +190,7 @@ impl CustomOp3 for Affine {
 mod tests {
     use super::*;
     use crate::testing::max_diff;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
 
     #[test]
     fn gradients_match_candles() {
@@ -185,6 +222,21 @@ mod tests {
                 assert_eq!(x.dims(), v.dims());
                 assert!(max_diff(x, y) < 1e-3, "relu {relu}");
             }
+        }
+        // A convolution's bias, one per output row of a batched product,
+        // and patches that no gradient reaches (an image's): none is made for them.
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1f32, (4, 5), &dev).unwrap()).unwrap();
+        let patches = Tensor::randn(0f32, 1f32, (3, 5, 6), &dev).unwrap();
+        let ours = with_bias(w.as_tensor(), &patches, bias.as_tensor(), Bias::PerRow, false).unwrap();
+        let row_bias = bias.as_tensor().reshape((4, 1)).unwrap();
+        let theirs = w.as_tensor().broadcast_matmul(&patches).unwrap().broadcast_add(&row_bias).unwrap();
+        assert!(max_diff(&ours, &theirs) < 1e-4);
+        let weight = Tensor::randn(0f32, 1f32, ours.dims(), &dev).unwrap();
+        let g1 = (&ours * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&theirs * &weight).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g1.get(&patches).is_none(), "a gradient for the patches");
+        for v in [&w, &bias] {
+            assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-3);
         }
         // A transposed input and a weight that is a block of a larger one.
         let x = Tensor::randn(0f32, 1f32, (7, 5), &dev).unwrap().t().unwrap();

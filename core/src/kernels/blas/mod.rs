@@ -373,21 +373,24 @@ impl CustomOp2 for Sgemm32 {
     }
 
     fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (grad_a, grad_b) = product_grads(a, b, grad)?;
-        Ok((Some(grad_a), Some(grad_b)))
+        product_grads(a, b, grad)
     }
 }
 
 /// The gradients of `a · b`; a matrix shared by a batch gets the batch's sum.
-fn product_grads(a: &Tensor, b: &Tensor, grad: &Tensor) -> Result<(Tensor, Tensor)> {
+/// None for an operand that no gradient reaches (an image's patches in the
+/// first convolution: that product was a tenth of the backbone's backward).
+fn product_grads(a: &Tensor, b: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
     let (ra, rb) = (a.rank(), b.rank());
-    let grad_a = match ra < rb {
-        true => sum_of_products(grad, &b.t()?)?,
-        false => matmul(grad, &b.t()?)?,
+    let grad_a = match (a.track_op(), ra < rb) {
+        (false, _) => None,
+        (true, true) => Some(sum_of_products(grad, &b.t()?)?),
+        (true, false) => Some(matmul(grad, &b.t()?)?),
     };
-    let grad_b = match rb < ra {
-        true => sum_of_products(&a.t()?, grad)?,
-        false => matmul(&a.t()?, grad)?,
+    let grad_b = match (b.track_op(), rb < ra) {
+        (false, _) => None,
+        (true, true) => Some(sum_of_products(&a.t()?, grad)?),
+        (true, false) => Some(matmul(&a.t()?, grad)?),
     };
     Ok((grad_a, grad_b))
 }
