@@ -98,7 +98,9 @@ impl CustomOp3 for Affine {
         let x = Operands::new(s1, l1, s2, l2)?;
         let Product { m, n, .. } = x.product;
         let bias = &s3.as_slice::<f32>()?[l3.start_offset()..];
-        let mut out = vec![0f32; x.batches * m * n];
+        // Not zeroed first: each tile's bias is written, then the product added.
+        let len = x.batches * m * n;
+        let mut out = Vec::<f32>::with_capacity(len);
         let c = OutPtr(out.as_mut_ptr());
         x.product.tiles(x.batches, rayon::current_num_threads()).par_iter().for_each(|tile| {
             let c = &c;
@@ -108,19 +110,25 @@ impl CustomOp3 for Affine {
             };
             // SAFETY: tiles cover disjoint parts of `out`; each touches only its own.
             let entry = unsafe { c.0.add(tile.batch * m * n) };
-            let row = |r: usize| unsafe { std::slice::from_raw_parts_mut(entry.add(r * n + cols.start), cols.len()) };
             for r in rows.clone() {
+                // SAFETY: within the tile; raw writes, as the entries are not yet initialised.
+                let start = unsafe { entry.add(r * n + cols.start) };
                 match self.along {
-                    Bias::PerColumn => row(r).copy_from_slice(&bias[cols.clone()]),
-                    Bias::PerRow => row(r).fill(bias[r]),
+                    Bias::PerColumn => unsafe {
+                        std::ptr::copy_nonoverlapping(bias[cols.clone()].as_ptr(), start, cols.len())
+                    },
+                    Bias::PerRow => (0..cols.len()).for_each(|j| unsafe { start.add(j).write(bias[r]) }),
                 }
             }
+            let row = |r: usize| unsafe { std::slice::from_raw_parts_mut(entry.add(r * n + cols.start), cols.len()) };
             // SAFETY: as above; `beta = 1` adds the product to the bias.
             unsafe { x.run(tile, tile.batch, entry, 1.0) }
             if self.relu {
                 rows.for_each(|r| row(r).iter_mut().for_each(|y| *y = y.max(0.0)));
             }
         });
+        // SAFETY: the tiles cover the output, and each wrote all of its part.
+        unsafe { out.set_len(len) };
         let mut shape = x.batch_dims;
         shape.extend([m, n]);
         Ok((CpuStorage::F32(out), Shape::from(shape)))
@@ -156,7 +164,9 @@ impl candle_core::CustomOp1 for BiasGrad {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let dims = l.dims();
-        let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("bias-grad: gradient not contiguous") };
+        let Some((start, end)) = l.contiguous_offsets() else {
+            candle_core::bail!("bias-grad: gradient not contiguous")
+        };
         let (&n, &m) = (dims.last().unwrap_or(&1), dims.len().checked_sub(2).map_or(&1, |i| &dims[i]));
         let g = &s.as_slice::<f32>()?[start..end];
         let len = if self.0 == Bias::PerRow { m } else { n };

@@ -89,7 +89,13 @@ fn open() -> Option<Library> {
                 path.clone()
             } else {
                 let get: unsafe extern "C" fn() -> *const c_char = std::mem::transmute(core);
-                format!("OpenBLAS ({})", CStr::from_ptr(get()).to_string_lossy())
+                let core = CStr::from_ptr(get()).to_string_lossy();
+                // A pinned core may be older than the CPU (some machines pin
+                // `Haswell` for reproducible sums): the report says so.
+                match std::env::var("OPENBLAS_CORETYPE") {
+                    Ok(pinned) if !pinned.is_empty() => format!("OpenBLAS ({core}, pinned by OPENBLAS_CORETYPE)"),
+                    _ => format!("OpenBLAS ({core})"),
+                }
             };
             return Some(Library { sgemm: std::mem::transmute::<*mut c_void, Sgemm>(sgemm), name });
         }
@@ -359,14 +365,25 @@ impl CustomOp2 for Sgemm32 {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = Operands::new(s1, l1, s2, l2)?;
         let Product { m, n, .. } = x.product;
-        let mut out = vec![0f32; x.batches * m * n];
+        // Not zeroed first: with `beta = 0` sgemm writes every entry of its
+        // tile without reading it, and the tiles cover the output (the
+        // zeroing was 1 % of a training step).
+        let len = x.batches * m * n;
+        if x.product.k == 0 {
+            let mut shape = x.batch_dims;
+            shape.extend([m, n]);
+            return Ok((CpuStorage::F32(vec![0f32; len]), Shape::from(shape)));
+        }
+        let mut out = Vec::<f32>::with_capacity(len);
         let tiles = x.product.tiles(x.batches, rayon::current_num_threads());
         let c = OutPtr(out.as_mut_ptr());
         tiles.par_iter().for_each(|tile| {
             let c = &c;
-            // SAFETY: tiles write disjoint parts of `out`.
+            // SAFETY: tiles write disjoint parts of `out`'s allocation.
             unsafe { x.run(tile, tile.batch, c.0.add(tile.batch * m * n), 0.0) }
         });
+        // SAFETY: every entry was written above.
+        unsafe { out.set_len(len) };
         let mut shape = x.batch_dims;
         shape.extend([m, n]);
         Ok((CpuStorage::F32(out), Shape::from(shape)))
