@@ -16,7 +16,9 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 /// A contiguous operand's values.
 fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("add-relu: an operand is not contiguous") };
+    let Some((start, end)) = l.contiguous_offsets() else {
+        candle_core::bail!("add-relu: an operand is not contiguous")
+    };
     Ok(&s.as_slice::<f32>()?[start..end])
 }
 

@@ -21,7 +21,12 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, mask: Option<
     let (b, lq, d) = q.dims3()?;
     let (bk, lk, dk) = k.dims3()?;
     if v.dims3()? != (bk, lk, dk) || bk != b || dk != d || lk == 0 || heads == 0 || d % heads != 0 {
-        candle_core::bail!("attention: q {:?}, k {:?}, v {:?} with {heads} heads do not fit", q.dims(), k.dims(), v.dims());
+        candle_core::bail!(
+            "attention: q {:?}, k {:?}, v {:?} with {heads} heads do not fit",
+            q.dims(),
+            k.dims(),
+            v.dims()
+        );
     }
     let mask = match mask {
         None => None,
@@ -59,7 +64,9 @@ struct Dims {
 
 /// A contiguous f32 operand's values.
 fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("attention: an operand is not contiguous") };
+    let Some((start, end)) = l.contiguous_offsets() else {
+        candle_core::bail!("attention: an operand is not contiguous")
+    };
     Ok(&s.as_slice::<f32>()?[start..end])
 }
 
@@ -95,7 +102,15 @@ impl TrainedAttention {
 
     /// Task `(i, h)`'s weights into `weights` (`Lq × Lk`): the softmax of
     /// its scores, and with dropout, `kept` as the weights after the mask.
-    fn weights(&self, dims: Dims, task: usize, qk: (&[f32], &[f32]), mask: Option<(&[f32], bool)>, weights: &mut [f32], kept: &mut [f32]) {
+    fn weights(
+        &self,
+        dims: Dims,
+        task: usize,
+        qk: (&[f32], &[f32]),
+        mask: Option<(&[f32], bool)>,
+        weights: &mut [f32],
+        kept: &mut [f32],
+    ) {
         let Dims { lq, lk, d, dh, .. } = dims;
         let (i, h) = (task / self.heads, task % self.heads);
         let sgemm = blas::sgemm().expect("checked by the caller");
@@ -153,7 +168,15 @@ impl CustomOp3 for TrainedAttention {
                     // SAFETY: each task writes only its own head's columns of item `i`.
                     unsafe {
                         let out_h = o.0.add(i * lq * d + h * dims.dh);
-                        product(sgemm, (lq, dims.dh, lk), 1.0, (p.as_ptr(), lk, false), (v_h, d, false), 0.0, (out_h, d));
+                        product(
+                            sgemm,
+                            (lq, dims.dh, lk),
+                            1.0,
+                            (p.as_ptr(), lk, false),
+                            (v_h, d, false),
+                            0.0,
+                            (out_h, d),
+                        );
                     }
                 },
             );
@@ -241,7 +264,15 @@ impl CustomOp3 for AttentionGrad {
                         let g_h = g[qo..].as_ptr();
                         product(sgemm, (lk, dh, lq), 1.0, (pd.as_ptr(), lk, true), (g_h, d, false), 0.0, (dv, d));
                         let dp_ptr = dp.as_mut_ptr();
-                        product(sgemm, (lq, lk, dh), 1.0, (g_h, d, false), (v[ko..].as_ptr(), d, true), 0.0, (dp_ptr, lk));
+                        product(
+                            sgemm,
+                            (lq, lk, dh),
+                            1.0,
+                            (g_h, d, false),
+                            (v[ko..].as_ptr(), d, true),
+                            0.0,
+                            (dp_ptr, lk),
+                        );
                         if let Some(drop) = dropout {
                             let first = (task * lq * lk) as u64;
                             for (j, x) in dp.iter_mut().enumerate() {
@@ -255,7 +286,15 @@ impl CustomOp3 for AttentionGrad {
                             ds.iter_mut().zip(p).for_each(|(x, &p)| *x = p * (*x - dot));
                         }
                         let ds = dp.as_ptr();
-                        product(sgemm, (lq, dh, lk), scale, (ds, lk, false), (k[ko..].as_ptr(), d, false), 0.0, (dq, d));
+                        product(
+                            sgemm,
+                            (lq, dh, lk),
+                            scale,
+                            (ds, lk, false),
+                            (k[ko..].as_ptr(), d, false),
+                            0.0,
+                            (dq, d),
+                        );
                         product(sgemm, (lk, dh, lq), scale, (ds, lk, true), (q[qo..].as_ptr(), d, false), 0.0, (dk, d));
                     }
                 },
@@ -299,7 +338,8 @@ mod tests {
     fn trained_attention_and_its_gradients_match_the_composed_ops() {
         require_blas();
         let dev = Device::Cpu;
-        let var = |shape: (usize, usize, usize)| Var::from_tensor(&Tensor::randn(0f32, 1f32, shape, &dev).unwrap()).unwrap();
+        let var =
+            |shape: (usize, usize, usize)| Var::from_tensor(&Tensor::randn(0f32, 1f32, shape, &dev).unwrap()).unwrap();
         let (q, k, v) = (var((2, 7, 12)), var((2, 9, 12)), var((2, 9, 12)));
         let causal: Vec<f32> = (0..7 * 9).map(|i| if i % 9 > i / 9 + 2 { f32::NEG_INFINITY } else { 0.0 }).collect();
         let causal = Tensor::from_vec(causal, (7, 9), &dev).unwrap();
@@ -316,7 +356,8 @@ mod tests {
     fn with_dropout_the_gradients_are_those_of_the_same_kept_weights() {
         require_blas();
         let dev = Device::Cpu;
-        let var = |shape: (usize, usize, usize)| Var::from_tensor(&Tensor::randn(0f32, 1f32, shape, &dev).unwrap()).unwrap();
+        let var =
+            |shape: (usize, usize, usize)| Var::from_tensor(&Tensor::randn(0f32, 1f32, shape, &dev).unwrap()).unwrap();
         let (q, k, v) = (var((2, 6, 8)), var((2, 5, 8)), var((2, 5, 8)));
         // One seed for every call: the same weights are dropped each time.
         let op = || TrainedAttention { heads: 2, mask: None, dropout: Some(Dropout { seed: 7, ..Dropout::new(0.3) }) };

@@ -153,7 +153,8 @@ impl CustomOp3 for RowNorm {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, gamma, beta) = (values(s1, l1, "layer-norm")?, values(s2, l2, "layer-norm")?, values(s3, l3, "layer-norm")?);
+        let (x, gamma, beta) =
+            (values(s1, l1, "layer-norm")?, values(s2, l2, "layer-norm")?, values(s3, l3, "layer-norm")?);
         let d = gamma.len();
         let chunk = rows_per_task(d) * d;
         let mut out = vec![0f32; x.len()];
@@ -275,6 +276,12 @@ mod tests {
         // A strided input (a transposed view) is normalised along its own last dimension.
         let t = x.as_tensor().transpose(0, 1).unwrap();
         let theirs = candle_nn::ops::layer_norm_slow(&t, w, b, 1e-5).unwrap();
-        assert_same(&layer_norm(&t, w, b).unwrap(), &theirs, &probe.transpose(0, 1).unwrap(), &[&x, &weight], "strided");
+        assert_same(
+            &layer_norm(&t, w, b).unwrap(),
+            &theirs,
+            &probe.transpose(0, 1).unwrap(),
+            &[&x, &weight],
+            "strided",
+        );
     }
 }

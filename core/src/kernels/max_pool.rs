@@ -54,7 +54,9 @@ fn sizes(l: &Layout) -> Result<(usize, usize, usize, usize, usize)> {
 
 /// A contiguous operand's values.
 fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("max-pool: an operand is not contiguous") };
+    let Some((start, end)) = l.contiguous_offsets() else {
+        candle_core::bail!("max-pool: an operand is not contiguous")
+    };
     Ok(&s.as_slice::<f32>()?[start..end])
 }
 

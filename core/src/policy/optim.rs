@@ -53,7 +53,12 @@ impl AdamW {
                 let g = g.contiguous()?;
                 self.m[i].inplace_op2(&g, &Moment { beta: BETA1 as f32, squared: false })?;
                 self.v[i].inplace_op2(&g, &Moment { beta: BETA2 as f32, squared: true })?;
-                let update = Update { lr: self.lr as f32, decay: (1.0 - self.lr * self.weight_decay) as f32, c1: c1 as f32, c2: c2 as f32 };
+                let update = Update {
+                    lr: self.lr as f32,
+                    decay: (1.0 - self.lr * self.weight_decay) as f32,
+                    c1: c1 as f32,
+                    c2: c2 as f32,
+                };
                 p.as_tensor().inplace_op3(&self.m[i], &self.v[i], &update)?;
                 continue;
             }
@@ -156,7 +161,15 @@ impl InplaceOp3 for Update {
         "adamw-update"
     }
 
-    fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout, m: &CpuStorage, ml: &Layout, v: &CpuStorage, vl: &Layout) -> Result<()> {
+    fn cpu_fwd(
+        &self,
+        dst: &mut CpuStorage,
+        dst_l: &Layout,
+        m: &CpuStorage,
+        ml: &Layout,
+        v: &CpuStorage,
+        vl: &Layout,
+    ) -> Result<()> {
         let (p, m, v) = (values_mut(dst, dst_l)?, values(m, ml)?, values(v, vl)?);
         let Update { lr, decay, c1, c2 } = *self;
         p.par_chunks_mut(CHUNK).zip(m.par_chunks(CHUNK).zip(v.par_chunks(CHUNK))).for_each(|(p, (m, v))| {
@@ -221,12 +234,14 @@ mod tests {
         // the composed ops run, and is compared after each step.
         let dev = Device::Cpu;
         let start = Tensor::randn(0f32, 1f32, (3, 70), &dev).unwrap();
-        let (ours, theirs) = (Var::from_tensor(&start).unwrap(), Var::from_tensor(&start.to_dtype(DType::F64).unwrap()).unwrap());
+        let (ours, theirs) =
+            (Var::from_tensor(&start).unwrap(), Var::from_tensor(&start.to_dtype(DType::F64).unwrap()).unwrap());
         let mut fast = AdamW::new(vec![("w".into(), ours.clone())], 0.05, 0.01).unwrap();
         let mut slow = AdamW::new(vec![("w".into(), theirs.clone())], 0.05, 0.01).unwrap();
         let target = Tensor::randn(0f32, 1f32, (3, 70), &dev).unwrap();
         for step in 0..5 {
-            let loss = |x: &Tensor| (x - target.to_dtype(x.dtype()).unwrap()).unwrap().sqr().unwrap().sum_all().unwrap();
+            let loss =
+                |x: &Tensor| (x - target.to_dtype(x.dtype()).unwrap()).unwrap().sqr().unwrap().sum_all().unwrap();
             fast.step(&loss(ours.as_tensor()).backward().unwrap()).unwrap();
             slow.step(&loss(theirs.as_tensor()).backward().unwrap()).unwrap();
             let d = crate::testing::max_diff(ours.as_tensor(), &theirs.as_tensor().to_dtype(DType::F32).unwrap());
@@ -236,6 +251,9 @@ mod tests {
         let state = fast.state();
         assert_eq!(crate::testing::max_diff(&state["m.w"], &fast.m[0]), 0.0);
         fast.step(&(ours.as_tensor().sum_all().unwrap()).backward().unwrap()).unwrap();
-        assert!(crate::testing::max_diff(&state["m.w"], &fast.m[0]) > 0.0, "the saved moment changed with the optimiser's");
+        assert!(
+            crate::testing::max_diff(&state["m.w"], &fast.m[0]) > 0.0,
+            "the saved moment changed with the optimiser's"
+        );
     }
 }
