@@ -1,6 +1,6 @@
 //! Helpers the unit tests share.
 
-use candle_core::{Tensor, Var};
+use candle_core::{Tensor, Var, D};
 
 /// The largest absolute difference between two tensors of one shape.
 pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -19,4 +19,22 @@ pub fn assert_same(ours: &Tensor, theirs: &Tensor, probe: &Tensor, vars: &[&Var]
         let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
         assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "{what}: {}", max_diff(a, b));
     }
+}
+
+/// Multi-head attention from candle's ops, the way the transformer composed
+/// it before the fused kernels: split the heads, scale, mask, softmax,
+/// weighted values. `q` `[B, Lq, d]`, `k` and `v` `[B, Lk, d]`.
+pub fn composed_attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, mask: Option<&Tensor>) -> Tensor {
+    let split = |x: &Tensor| {
+        let (b, l, d) = x.dims3().unwrap();
+        x.reshape((b, l, heads, d / heads)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap()
+    };
+    let (b, l, d) = q.dims3().unwrap();
+    let scale = 1.0 / ((d / heads) as f64).sqrt();
+    let mut s = (split(q) * scale).unwrap().matmul(&split(k).t().unwrap().contiguous().unwrap()).unwrap();
+    if let Some(m) = mask {
+        s = s.broadcast_add(m).unwrap();
+    }
+    let w = candle_nn::ops::softmax(&s, D::Minus1).unwrap();
+    w.matmul(&split(v)).unwrap().transpose(1, 2).unwrap().reshape((b, l, d)).unwrap()
 }

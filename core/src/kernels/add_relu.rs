@@ -5,6 +5,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::values;
+
 /// `relu(a + b)` for two tensors of one shape.
 pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let cpu_f32 = [a, b].iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
@@ -12,14 +14,6 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
         return (a + b)?.relu();
     }
     a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)
-}
-
-/// A contiguous operand's values.
-fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else {
-        candle_core::bail!("add-relu: an operand is not contiguous")
-    };
-    Ok(&s.as_slice::<f32>()?[start..end])
 }
 
 const CHUNK: usize = 1 << 14;
@@ -32,7 +26,7 @@ impl CustomOp2 for AddRelu {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (values(s1, l1)?, values(s2, l2)?);
+        let (a, b) = (values(s1, l1, "add-relu")?, values(s2, l2, "add-relu")?);
         let mut out = vec![0f32; a.len()];
         out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(o, (a, b))| {
             o.iter_mut().zip(a.iter().zip(b)).for_each(|(o, (a, b))| *o = (a + b).max(0.0));
@@ -65,10 +59,10 @@ impl CustomOp1 for WherePositive {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = values(s, l)?;
+        let g = values(s, l, "add-relu")?;
         let (os, ol) = self.0.storage_and_layout();
         let candle_core::Storage::Cpu(os) = &*os else { candle_core::bail!("add-relu: the output is not on the CPU") };
-        let out = values(os, ol)?;
+        let out = values(os, ol, "add-relu")?;
         let mut dx = vec![0f32; g.len()];
         dx.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK).zip(out.par_chunks(CHUNK))).for_each(|(d, (g, o))| {
             d.iter_mut().zip(g.iter().zip(o)).for_each(|(d, (g, o))| *d = if *o > 0.0 { *g } else { 0.0 });

@@ -319,24 +319,8 @@ impl CustomOp3 for FusedAttention {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::max_diff;
+    use crate::testing::{composed_attention as reference, max_diff};
     use candle_core::{DType, Device};
-
-    /// The composed path, as the transformer trains it.
-    fn reference(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, mask: Option<&Tensor>) -> Tensor {
-        let split = |x: &Tensor| {
-            let (b, l, d) = x.dims3().unwrap();
-            x.reshape((b, l, heads, d / heads)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap()
-        };
-        let (b, lq, d) = q.dims3().unwrap();
-        let scale = 1.0 / ((d / heads) as f64).sqrt();
-        let mut s = (split(q) * scale).unwrap().matmul(&split(k).t().unwrap()).unwrap();
-        if let Some(m) = mask {
-            s = s.broadcast_add(m).unwrap();
-        }
-        let w = candle_nn::ops::softmax_last_dim(&s).unwrap();
-        w.matmul(&split(v)).unwrap().transpose(1, 2).unwrap().reshape((b, lq, d)).unwrap()
-    }
 
     #[test]
     fn the_vectorised_exp_matches_the_standard_one() {

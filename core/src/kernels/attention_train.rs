@@ -13,6 +13,7 @@ use rayon::prelude::*;
 use super::attention::exp_shifted;
 use super::blas::{self, OutPtr, NO_TRANS, ROW_MAJOR, TRANS};
 use super::dropout::{hash, Dropout};
+use super::values;
 
 /// `q` `[B, Lq, d]`, `k` and `v` `[B, Lk, d]`, `mask` additive `[B|1, 1, Lq,
 /// Lk]` or `[Lq, Lk]`, dropout `p` on the weights. The caller has checked
@@ -62,14 +63,6 @@ struct Dims {
     dh: usize,
 }
 
-/// A contiguous f32 operand's values.
-fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else {
-        candle_core::bail!("attention: an operand is not contiguous")
-    };
-    Ok(&s.as_slice::<f32>()?[start..end])
-}
-
 /// Row-major `c = alpha · op(a) · op(b) + beta · c` for `(m, n, k)`, each
 /// operand a pointer, its leading dimension and whether it is transposed.
 ///
@@ -97,7 +90,7 @@ impl TrainedAttention {
         let Some((m, per_item)) = &self.mask else { return f(None) };
         let (storage, layout) = m.storage_and_layout();
         let Storage::Cpu(s) = &*storage else { candle_core::bail!("attention: the mask is not on the CPU") };
-        f(Some((values(s, layout)?, *per_item)))
+        f(Some((values(s, layout, "attention")?, *per_item)))
     }
 
     /// Task `(i, h)`'s weights into `weights` (`Lq × Lk`): the softmax of
@@ -152,7 +145,7 @@ impl CustomOp3 for TrainedAttention {
         let (b, lq, d) = l1.shape().dims3()?;
         let lk = l2.dims()[1];
         let dims = Dims { lq, lk, d, dh: d / self.heads };
-        let (q, k, v) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let (q, k, v) = (values(s1, l1, "attention")?, values(s2, l2, "attention")?, values(s3, l3, "attention")?);
         let sgemm = blas::sgemm().expect("checked by the caller");
         let mut out = vec![0f32; b * lq * d];
         let o = OutPtr(out.as_mut_ptr());
@@ -234,10 +227,10 @@ impl CustomOp3 for AttentionGrad {
         let lk = l2.dims()[1];
         let dims = Dims { lq, lk, d, dh: d / heads };
         let dh = dims.dh;
-        let (q, k, v) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let (q, k, v) = (values(s1, l1, "attention")?, values(s2, l2, "attention")?, values(s3, l3, "attention")?);
         let (gs, gl) = self.grad.storage_and_layout();
         let Storage::Cpu(gs) = &*gs else { candle_core::bail!("attention: the gradient is not on the CPU") };
-        let g = values(gs, gl)?;
+        let g = values(gs, gl, "attention")?;
         if g.len() != q.len() {
             candle_core::bail!("attention: a gradient of {} values for an output of {}", g.len(), q.len());
         }
@@ -308,24 +301,8 @@ impl CustomOp3 for AttentionGrad {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{assert_same, max_diff};
-    use candle_core::{Device, Var, D};
-
-    /// The composed path: split heads, scale, mask, softmax, weighted values.
-    fn composed(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, mask: Option<&Tensor>) -> Tensor {
-        let split = |x: &Tensor| {
-            let (b, l, d) = x.dims3().unwrap();
-            x.reshape((b, l, heads, d / heads)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap()
-        };
-        let (b, l, d) = q.dims3().unwrap();
-        let scale = 1.0 / ((d / heads) as f64).sqrt();
-        let mut s = (split(q) * scale).unwrap().matmul(&split(k).t().unwrap().contiguous().unwrap()).unwrap();
-        if let Some(m) = mask {
-            s = s.broadcast_add(m).unwrap();
-        }
-        let w = candle_nn::ops::softmax(&s, D::Minus1).unwrap();
-        w.matmul(&split(v)).unwrap().transpose(1, 2).unwrap().reshape((b, l, d)).unwrap()
-    }
+    use crate::testing::{assert_same, composed_attention as composed, max_diff};
+    use candle_core::{Device, Var};
 
     /// The op runs on OpenBLAS only; without it these tests fail and say so.
     fn require_blas() {

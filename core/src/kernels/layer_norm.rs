@@ -9,7 +9,7 @@ use rayon::prelude::*;
 
 use multiversion::multiversion;
 
-use super::gradient_free;
+use super::{gradient_free, values};
 
 /// `LayerNorm(x)` with `weight` and `bias`: candle's fused op where no
 /// gradient is wanted and `x` is contiguous, ours (with its gradient) for
@@ -99,12 +99,6 @@ fn fits_fused(x: &Tensor, weight: &Tensor, bias: &Tensor) -> bool {
     let d = weight.elem_count();
     let cpu_f32 = [x, weight, bias].iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
     cpu_f32 && d > 0 && x.rank() > 0 && x.dims()[x.rank() - 1] == d && bias.elem_count() == d
-}
-
-/// A contiguous f32 operand's values.
-fn values<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{op}: an operand is not contiguous") };
-    Ok(&s.as_slice::<f32>()?[start..end])
 }
 
 /// A row's mean and `1 / sqrt(var + eps)` (biased variance, as PyTorch).

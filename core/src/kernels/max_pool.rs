@@ -9,6 +9,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::values;
+
 /// `x` `[B, C, H, W]` → `[B, C, ⌈H/2⌉, ⌈W/2⌉]`.
 pub fn max_pool_3x3_stride_2(x: &Tensor) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == DType::F32 {
@@ -52,14 +54,6 @@ fn sizes(l: &Layout) -> Result<(usize, usize, usize, usize, usize)> {
     Ok((b * c, h, w, (h - 1) / 2 + 1, (w - 1) / 2 + 1))
 }
 
-/// A contiguous operand's values.
-fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else {
-        candle_core::bail!("max-pool: an operand is not contiguous")
-    };
-    Ok(&s.as_slice::<f32>()?[start..end])
-}
-
 /// The index in `map` (`h × w`) of the first maximum of output cell `(oy, ox)`'s window, and the maximum.
 #[inline(always)]
 fn window_max(map: &[f32], (h, w): (usize, usize), (oy, ox): (usize, usize)) -> (usize, f32) {
@@ -85,7 +79,7 @@ impl CustomOp1 for MaxPool {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (maps, h, w, oh, ow) = sizes(l)?;
-        let x = values(s, l)?;
+        let x = values(s, l, "max-pool")?;
         let mut out = vec![0f32; maps * oh * ow];
         out.par_chunks_mut(oh * ow).zip(x.par_chunks(h * w)).for_each(|(out, map)| {
             for oy in 0..oh {
@@ -113,7 +107,7 @@ impl CustomOp2 for MaxPoolGrad {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (maps, h, w, oh, ow) = sizes(l1)?;
-        let (x, g) = (values(s1, l1)?, values(s2, l2)?);
+        let (x, g) = (values(s1, l1, "max-pool")?, values(s2, l2, "max-pool")?);
         if g.len() != maps * oh * ow {
             candle_core::bail!("max-pool: a gradient of {} values for {maps} maps of {oh}×{ow}", g.len());
         }

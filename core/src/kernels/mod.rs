@@ -22,7 +22,7 @@ mod layer_norm;
 mod max_pool;
 mod softmax;
 
-use candle_core::{Result, Tensor};
+use candle_core::{CpuStorage, Layout, Result, Tensor};
 
 pub use add_relu::{add_relu, where_positive};
 pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, Precision, RowBias};
@@ -32,6 +32,13 @@ pub use frame_norm::{frame_norm, group_norm};
 pub use layer_norm::{layer_norm, residual_layer_norm};
 pub use max_pool::max_pool_3x3_stride_2;
 pub use softmax::softmax_last_dim;
+
+/// A contiguous f32 operand's values, for the ops' CPU passes; `op` names
+/// the op in the error.
+pub(crate) fn values<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{op}: an operand is not contiguous") };
+    Ok(&s.as_slice::<f32>()?[start..end])
+}
 
 /// Whether no gradient flows through any of `ts`.
 pub(crate) fn gradient_free(ts: &[&Tensor]) -> bool {

@@ -10,6 +10,8 @@ use std::collections::HashMap;
 use candle_core::{backprop::GradStore, CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Result, Tensor, Var};
 use rayon::prelude::*;
 
+use crate::kernels::values;
+
 pub struct AdamW {
     params: Vec<(String, Var)>,
     m: Vec<Tensor>,
@@ -107,13 +109,7 @@ fn in_place(ts: &[&Tensor]) -> bool {
     ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous() && t.dims() == ts[0].dims())
 }
 
-/// A contiguous operand's values.
-fn values<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("adamw: an operand is not contiguous") };
-    Ok(&s.as_slice::<f32>()?[start..end])
-}
-
-/// The same for the tensor written in place.
+/// A contiguous f32 tensor's values, to write in place.
 fn values_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> Result<&'a mut [f32]> {
     let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("adamw: a tensor is not contiguous") };
     match s {
@@ -136,7 +132,7 @@ impl InplaceOp2 for Moment {
     }
 
     fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout, g: &CpuStorage, gl: &Layout) -> Result<()> {
-        let (m, g) = (values_mut(dst, dst_l)?, values(g, gl)?);
+        let (m, g) = (values_mut(dst, dst_l)?, values(g, gl, "adamw")?);
         let (beta, squared) = (self.beta, self.squared);
         m.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)).for_each(|(m, g)| {
             for (m, &g) in m.iter_mut().zip(g) {
@@ -170,7 +166,7 @@ impl InplaceOp3 for Update {
         v: &CpuStorage,
         vl: &Layout,
     ) -> Result<()> {
-        let (p, m, v) = (values_mut(dst, dst_l)?, values(m, ml)?, values(v, vl)?);
+        let (p, m, v) = (values_mut(dst, dst_l)?, values(m, ml, "adamw")?, values(v, vl, "adamw")?);
         let Update { lr, decay, c1, c2 } = *self;
         p.par_chunks_mut(CHUNK).zip(m.par_chunks(CHUNK).zip(v.par_chunks(CHUNK))).for_each(|(p, (m, v))| {
             for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
