@@ -246,6 +246,25 @@ fn tiny_overfits_one_fixed_batch() {
     assert!(last <= 0.1 * initial, "loss {initial} → {last}: less than a 90% reduction");
 }
 
+#[test]
+fn the_same_seed_trains_the_same_weights() {
+    // Dropout's masks, the diffusion noise and the batches all follow from the seed.
+    let mut c = tiny_without_tokens();
+    c.train.batch_size = 4;
+    c.dropout = 0.1;
+    let losses = |seed| {
+        let (mut trainer, episodes) = trainer_on_synthetic_episodes(c.clone(), seed);
+        let mut step = || {
+            let batch = trainer.sample_batch(&episodes).unwrap();
+            trainer.train_step(&batch).unwrap().loss
+        };
+        (0..3).map(|_| step()).collect::<Vec<f32>>()
+    };
+    let first = losses(3);
+    assert_eq!(first, losses(3), "two runs from one seed");
+    assert_ne!(first, losses(4), "another seed, another run");
+}
+
 /// From scratch, frozen BatchNorm is the identity; GroupNorm's affine trains
 /// under the same names, and no running statistics are saved.
 #[test]
@@ -448,7 +467,7 @@ fn a_batch_split_over_threads_has_the_whole_batchs_loss_and_gradients() {
     // No dropout, so both ways compute the same function of the weights.
     let (whole, l1, _) = trainer.loss(&batch, false).unwrap();
     let grads = whole.backward().unwrap();
-    let split = Replicas::new(2).unwrap().step(&batch, |part| trainer.loss(part, false)).unwrap();
+    let split = Replicas::new(2).unwrap().step(&batch, 0, |part| trainer.loss(part, false)).unwrap();
     let scalar = |t: &Tensor| t.to_scalar::<f32>().unwrap();
     assert!((scalar(&split.loss) - scalar(&whole)).abs() < 1e-5, "{} vs {}", scalar(&split.loss), scalar(&whole));
     assert!((split.action_l1 - l1).abs() < 1e-5);

@@ -2,10 +2,12 @@
 //! it is a hash of the op's seed and each element's index, so the backward
 //! pass makes it again. candle's dropout draws a float per element, compares,
 //! converts and multiplies (four tensors and passes) and keeps the mask for
-//! the backward pass.
+//! the backward pass. Within [`with_dropout_seed`] the seeds follow from the
+//! one given, so a training step draws the same masks each time it runs.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Dropout with probability `p` (none at `p = 0`): ours for f32 on the CPU,
@@ -23,12 +25,38 @@ pub fn dropout(x: &Tensor, p: f64) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Dropout::new(p))
 }
 
-/// Seeds: a random start for the process, then one more per op.
+const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
+
+thread_local! {
+    /// This thread's next dropout seed, inside [`with_dropout_seed`].
+    static STREAM: Cell<Option<u64>> = const { Cell::new(None) };
+}
+
+/// Runs `f` with the dropout ops it makes on this thread seeded from
+/// `seed`, in the order they are made: the same seed and the same ops give
+/// the same masks. (Outside it each op's seed follows a random start.)
+pub fn with_dropout_seed<T>(seed: u64, f: impl FnOnce() -> T) -> T {
+    struct Restore(Option<u64>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            STREAM.set(self.0);
+        }
+    }
+    let _restore = Restore(STREAM.replace(Some(seed)));
+    f()
+}
+
+/// Seeds: this thread's stream inside [`with_dropout_seed`]; else a random
+/// start for the process, then one more per op.
 fn next_seed() -> u64 {
+    if let Some(state) = STREAM.get() {
+        STREAM.set(Some(state.wrapping_add(GOLDEN)));
+        return mix(state);
+    }
     static NEXT: AtomicU64 = AtomicU64::new(0);
     static START: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
     let start = *START.get_or_init(rand::random);
-    start.wrapping_add(NEXT.fetch_add(1, Ordering::Relaxed).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    start.wrapping_add(NEXT.fetch_add(1, Ordering::Relaxed).wrapping_mul(GOLDEN))
 }
 
 /// A dropout mask: which elements are kept, and the scale of the kept ones.
@@ -64,10 +92,15 @@ impl Dropout {
 /// SplitMix64's finaliser of `seed + index`, its high 32 bits.
 #[inline(always)]
 pub(super) fn hash(seed: u64, index: u64) -> u32 {
-    let mut z = seed.wrapping_add(index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    (mix(seed.wrapping_add(index.wrapping_mul(GOLDEN))) >> 32) as u32
+}
+
+/// SplitMix64's finaliser.
+#[inline(always)]
+fn mix(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    ((z ^ (z >> 31)) >> 32) as u32
+    z ^ (z >> 31)
 }
 
 impl CustomOp1 for Dropout {
@@ -115,5 +148,23 @@ mod tests {
         // Another call draws another mask.
         let again = dropout(x.as_tensor(), 0.1).unwrap().to_vec1::<f32>().unwrap();
         assert!(again.iter().zip(&ys).any(|(a, b)| (*a == 0.0) != (*b == 0.0)));
+    }
+
+    #[test]
+    fn a_seeded_run_draws_the_same_masks_again() {
+        let x = Tensor::rand(0.5f32, 1.5f32, 4096, &Device::Cpu).unwrap();
+        let masks = |seed| {
+            with_dropout_seed(seed, || {
+                // Two ops in one run: each its own mask, the same ones next time.
+                let a = dropout(&x, 0.3).unwrap().to_vec1::<f32>().unwrap();
+                let b = dropout(&x, 0.3).unwrap().to_vec1::<f32>().unwrap();
+                assert_ne!(a, b, "two ops, one mask");
+                (a, b)
+            })
+        };
+        assert_eq!(masks(11), masks(11));
+        assert_ne!(masks(11), masks(12));
+        // Outside a seeded run the masks are fresh again.
+        assert_ne!(dropout(&x, 0.3).unwrap().to_vec1::<f32>().unwrap(), masks(11).0);
     }
 }

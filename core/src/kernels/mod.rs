@@ -27,7 +27,7 @@ use candle_core::{CpuStorage, Layout, Result, Tensor};
 pub use add_relu::{add_relu, where_positive};
 pub use blas::{backend, linear, linear_relu, matmul, with_bias, Bias, PackedWeight, Precision, RowBias};
 pub use conv::conv2d;
-pub use dropout::dropout;
+pub use dropout::{dropout, with_dropout_seed};
 pub use frame_norm::{frame_norm, group_norm};
 pub use layer_norm::{layer_norm, residual_layer_norm};
 pub use max_pool::max_pool_3x3_stride_2;

@@ -13,7 +13,9 @@
 //! a one-thread rayon pool of its own, so the kernels' own `rayon` loops
 //! stay on that thread; candle's own thread pool should be one thread
 //! (`CANDLE_NUM_THREADS=1`, see [`single_threaded_candle`]), or the parts
-//! take turns on its lock.
+//! take turns on its lock. Each part's dropout masks follow from the step's
+//! seed and the part's index, so a step is the same however its threads
+//! are scheduled.
 
 use std::ops::Range;
 
@@ -21,6 +23,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor};
 
 use super::train::Batch;
+use crate::kernels::with_dropout_seed;
 
 /// One thread per part.
 pub struct Replicas {
@@ -60,8 +63,9 @@ impl Replicas {
     }
 
     /// `loss(part)` and its backward pass for each part of `batch`, in
-    /// parallel; the summed loss, L1, MSE and gradients.
-    pub fn step<F>(&self, batch: &Batch, loss: F) -> Result<PartResult>
+    /// parallel, dropout seeded from `seed`; the summed loss, L1, MSE and
+    /// gradients.
+    pub fn step<F>(&self, batch: &Batch, seed: u64, loss: F) -> Result<PartResult>
     where
         F: Fn(&Batch) -> Result<(Tensor, f32, f32)> + Sync,
     {
@@ -72,9 +76,11 @@ impl Replicas {
             let handles: Vec<_> = parts
                 .iter()
                 .zip(&self.pools)
-                .map(|(range, pool)| {
+                .enumerate()
+                .map(|(i, (range, pool))| {
                     let range = range.clone();
-                    s.spawn(move || pool.install(|| part_step(batch, range, n, loss)))
+                    let seed = part_seed(seed, i);
+                    s.spawn(move || pool.install(|| with_dropout_seed(seed, || part_step(batch, range, n, loss))))
                 })
                 .collect();
             handles.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect()
@@ -90,6 +96,11 @@ impl Replicas {
         }
         Ok(total)
     }
+}
+
+/// Part `i`'s dropout seed in a step seeded `seed`.
+fn part_seed(seed: u64, i: usize) -> u64 {
+    seed ^ (i as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03)
 }
 
 fn part_step<F>(batch: &Batch, range: Range<usize>, n: usize, loss: &F) -> Result<PartResult>

@@ -22,6 +22,8 @@ use super::optim::{learning_rate, AdamW};
 use super::preprocess::shifted_chw;
 use super::replicas::Replicas;
 use super::stats::NormStats;
+use crate::kernels::with_dropout_seed;
+use crate::seeded::normal;
 
 /// One episode in memory, images already at the policy's resolution.
 #[derive(Debug, Clone, Default)]
@@ -252,7 +254,11 @@ impl Trainer {
             (
                 Some(Tensor::from_vec(tokens, (b, v, c.token_dim()), &dev)?),
                 Some(Tensor::from_vec(token_valid, (b, v, 1), &dev)?),
-                Some(Tensor::randn(0f32, 1f32, (b, v, c.token_dim()), &dev)?),
+                Some(Tensor::from_vec(
+                    normal(&mut self.rng, b * v * c.token_dim(), 0.0, 1.0),
+                    (b, v, c.token_dim()),
+                    &dev,
+                )?),
             )
         } else {
             (None, None, None)
@@ -265,7 +271,12 @@ impl Trainer {
             tokens,
             token_valid,
             steps,
-            action_noise: Tensor::randn(0f32, 1f32, (b, c.chunk, c.action_dim), &dev)?,
+            // From the trainer's generator, as the sampling is: a run is the same from one seed.
+            action_noise: Tensor::from_vec(
+                normal(&mut self.rng, b * c.chunk * c.action_dim, 0.0, 1.0),
+                (b, c.chunk, c.action_dim),
+                &dev,
+            )?,
             token_noise,
         })
     }
@@ -303,13 +314,16 @@ impl Trainer {
         let lr = learning_rate(t.lr, self.step, t.warmup_steps, total_steps);
         self.main.lr = lr;
         self.backbone.lr = learning_rate(t.lr_backbone, self.step, t.warmup_steps, total_steps);
+        // Dropout's masks follow from the training seed and the step, so a
+        // run (and one resumed from its checkpoint) is the same every time.
+        let seed = self.seed ^ (self.step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
         let (loss, l1, mse, grads) = match &self.replicas {
             Some(replicas) if batch.len() > 1 => {
-                let r = replicas.step(batch, |part| self.loss(part, true))?;
+                let r = replicas.step(batch, seed, |part| self.loss(part, true))?;
                 (r.loss, r.action_l1, r.token_mse, r.grads)
             }
             _ => {
-                let (loss, l1, mse) = self.loss(batch, true)?;
+                let (loss, l1, mse) = with_dropout_seed(seed, || self.loss(batch, true))?;
                 let grads = loss.backward()?;
                 (loss, l1, mse, grads)
             }
