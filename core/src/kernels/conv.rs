@@ -12,6 +12,7 @@ use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Storage, 
 use rayon::prelude::*;
 
 use crate::kernels::blas::{self, Bias, OutPtr};
+use crate::kernels::values;
 
 /// `x` `[B, C, H, W]` convolved with `w` `[C_out, C, k, k]` (zero padding,
 /// square kernel and stride), plus `bias` `[C_out]`, then ReLU when `relu`:
@@ -80,8 +81,8 @@ fn banded(
     let (Storage::Cpu(xs), Storage::Cpu(ks)) = (&*xs, &*ks) else {
         candle_core::bail!("conv2d: the input is not on the CPU");
     };
-    let image = contiguous(xs, xl, "conv2d")?;
-    let weights = contiguous(ks, kl, "conv2d")?;
+    let image = values(xs, xl, "conv2d")?;
+    let weights = values(ks, kl, "conv2d")?;
     let rows_per_band = (BAND_VALUES / ckk / ow).clamp(1, oh.div_ceil(rayon::current_num_threads()).max(1));
     let bands: Vec<(usize, std::ops::Range<usize>)> = (0..b)
         .flat_map(|i| (0..oh).step_by(rows_per_band).map(move |y0| (i, y0..(y0 + rows_per_band).min(oh))))
@@ -219,7 +220,7 @@ impl CustomOp1 for Patches {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(storage, layout, "im2col")?;
+        let x = values(storage, layout, "im2col")?;
         let b = layout.dims()[0];
         let (oh, ow) = self.output()?;
         let (kk, plane) = (self.k * self.k, self.h * self.w);
@@ -234,13 +235,6 @@ impl CustomOp1 for Patches {
     }
 }
 
-fn contiguous<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("{op}: input must be contiguous");
-    };
-    Ok(&storage.as_slice::<f32>()?[start..end])
-}
-
 /// col2im, im2col's adjoint: every patch value added back to its pixel.
 struct Scatter(Patches);
 
@@ -251,7 +245,7 @@ impl CustomOp1 for Scatter {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = &self.0;
-        let patches = contiguous(storage, layout, "col2im")?;
+        let patches = values(storage, layout, "col2im")?;
         let b = layout.dims()[0];
         let (oh, ow) = g.output()?;
         let (kk, plane) = (g.k * g.k, g.h * g.w);

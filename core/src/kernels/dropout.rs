@@ -109,8 +109,7 @@ impl CustomOp1 for Dropout {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("dropout: input not contiguous") };
-        Ok((CpuStorage::F32(self.apply(&s.as_slice::<f32>()?[start..end])), Shape::from(l.dims())))
+        Ok((CpuStorage::F32(self.apply(super::values(s, l, "dropout")?)), Shape::from(l.dims())))
     }
 
     /// The same mask, on the gradient.

@@ -1,15 +1,16 @@
 //! GroupNorm as one op forward and one backward: with one group over each
 //! frame of `[B, T, C, H, W]` on its own (the tokenizer's `CausalNormalize`,
 //! optionally followed by SiLU), or with G groups over `[B, C, H, W]` (the
-//! policy backbone's, trained from scratch, optionally followed by ReLU). Composed of tensor ops, the
-//! pair makes about eight passes over the activations forward and twenty
-//! backward, each with its own allocation; fused, whole-frame tokenizer
-//! training runs a fifth faster.
+//! policy backbone's, trained from scratch, optionally followed by ReLU).
+//! Composed of tensor ops, the pair makes about eight passes over the
+//! activations forward and twenty backward, each with its own allocation;
+//! fused, whole-frame tokenizer training runs a fifth faster.
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::blas::OutPtr;
+use super::values;
 
 const EPS: f64 = 1e-6;
 
@@ -71,8 +72,7 @@ struct Rows<'a> {
 impl<'a> Rows<'a> {
     fn of(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<Self> {
         let &[r, c, n] = l.dims() else { candle_core::bail!("{op}: input {:?} is not [frames, C, H·W]", l.dims()) };
-        let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{op}: input not contiguous") };
-        Ok(Self { x: &s.as_slice::<f32>()?[start..end], r, c, n })
+        Ok(Self { x: values(s, l, op)?, r, c, n })
     }
 
     /// Frame `row`'s values, channel `ch`.

@@ -8,7 +8,7 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 
 use super::attention::exp_shifted;
-use super::gradient_free;
+use super::{gradient_free, values};
 
 /// Softmax over the last dimension: candle's fused op where no gradient is
 /// wanted, ours (with its gradient) for f32 on the CPU, candle's composed
@@ -25,9 +25,8 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 
 /// A contiguous operand's values and its row length.
 fn rows<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<(&'a [f32], usize)> {
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{op}: an operand is not contiguous") };
     let len = *l.dims().last().unwrap_or(&1);
-    Ok((&s.as_slice::<f32>()?[start..end], len.max(1)))
+    Ok((values(s, l, op)?, len.max(1)))
 }
 
 /// Rows per parallel task.

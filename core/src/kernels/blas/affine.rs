@@ -164,11 +164,8 @@ impl candle_core::CustomOp1 for BiasGrad {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let dims = l.dims();
-        let Some((start, end)) = l.contiguous_offsets() else {
-            candle_core::bail!("bias-grad: gradient not contiguous")
-        };
         let (&n, &m) = (dims.last().unwrap_or(&1), dims.len().checked_sub(2).map_or(&1, |i| &dims[i]));
-        let g = &s.as_slice::<f32>()?[start..end];
+        let g = crate::kernels::values(s, l, "bias-grad")?;
         let len = if self.0 == Bias::PerRow { m } else { n };
         // Per task, a run of whole `n`-long rows; partial sums, then their sum.
         let rows_per_task = (1 << 14) / n.max(1) + 1;
