@@ -19,6 +19,20 @@ pub fn available(x: &Tensor) -> bool {
     blas::on_blas(&[x])
 }
 
+/// An additive mask `[B|1, 1, Lq, Lk]` or `[Lq, Lk]` checked against `b`
+/// items of `lq × lk` scores: contiguous, and whether it has one block per item.
+pub(super) fn mask_blocks(m: &Tensor, b: usize, lq: usize, lk: usize) -> Result<(Tensor, bool)> {
+    let (mb, lq_m, lk_m) = match m.dims() {
+        &[mb, 1, x, y] => (mb, x, y),
+        &[x, y] => (1, x, y),
+        other => candle_core::bail!("attention: mask {other:?} is not [B|1, 1, Lq, Lk]"),
+    };
+    if (mb != 1 && mb != b) || lq_m != lq || lk_m != lk {
+        candle_core::bail!("attention: mask {:?} does not fit {b} × {lq} × {lk} scores", m.dims());
+    }
+    Ok((m.contiguous()?, mb > 1))
+}
+
 /// `q` `[B, Lq, d]`, `k` and `v` `[B, Lk, d]` (any row and batch strides),
 /// `mask` additive, `[B|1, 1, Lq, Lk + E]` or `[Lq, Lk + E]`. `extra`: keys
 /// and values `[B|1, E, d]` that follow `k` and `v` (the denoising step's
@@ -63,20 +77,7 @@ pub fn attention(
         }
     };
     let lk = lk + extra.as_ref().map_or(0, |(ek, _)| ek.dim(1).unwrap_or(0));
-    let mask = match mask {
-        None => None,
-        Some(m) => {
-            let (mb, lq_m, lk_m) = match m.dims() {
-                &[mb, 1, x, y] => (mb, x, y),
-                &[x, y] => (1, x, y),
-                other => candle_core::bail!("attention: mask {other:?} is not [B|1, 1, Lq, Lk]"),
-            };
-            if (mb != 1 && mb != b) || lq_m != lq || lk_m != lk {
-                candle_core::bail!("attention: mask {:?} does not fit {b} × {lq} × {lk} scores", m.dims());
-            }
-            Some((m.contiguous()?, mb > 1))
-        }
-    };
+    let mask = mask.map(|m| mask_blocks(m, b, lq, lk)).transpose()?;
     let op = FusedAttention { heads, mask, extra };
     rows(q)?.apply_op3_no_bwd(&rows(k)?, &rows(v)?, &op)
 }

@@ -10,9 +10,9 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use super::attention::exp_shifted;
+use super::attention::{exp_shifted, mask_blocks};
 use super::blas::{self, OutPtr, NO_TRANS, ROW_MAJOR, TRANS};
-use super::dropout::{hash, Dropout};
+use super::dropout::Dropout;
 use super::values;
 
 /// `q` `[B, Lq, d]`, `k` and `v` `[B, Lk, d]`, `mask` additive `[B|1, 1, Lq,
@@ -29,20 +29,8 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, mask: Option<
             v.dims()
         );
     }
-    let mask = match mask {
-        None => None,
-        Some(m) => {
-            let (mb, x, y) = match m.dims() {
-                &[mb, 1, x, y] => (mb, x, y),
-                &[x, y] => (1, x, y),
-                other => candle_core::bail!("attention: mask {other:?} is not [B|1, 1, Lq, Lk]"),
-            };
-            if (mb != 1 && mb != b) || x != lq || y != lk {
-                candle_core::bail!("attention: mask {:?} does not fit {b} × {lq} × {lk} scores", m.dims());
-            }
-            Some((m.contiguous()?.detach(), mb > 1))
-        }
-    };
+    // Detached: the mask is a constant of the op, not one of its inputs.
+    let mask = mask.map(|m| mask_blocks(m, b, lq, lk).map(|(m, per_item)| (m.detach(), per_item))).transpose()?;
     let op = TrainedAttention { heads, mask, dropout: (p > 0.0).then(|| Dropout::new(p)) };
     q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
 }
@@ -104,7 +92,7 @@ impl TrainedAttention {
         weights: &mut [f32],
         kept: &mut [f32],
     ) {
-        let Dims { lq, lk, d, dh, .. } = dims;
+        let Dims { lq, lk, d, dh } = dims;
         let (i, h) = (task / self.heads, task % self.heads);
         let sgemm = blas::sgemm().expect("checked by the caller");
         let scale = 1.0 / (dh as f32).sqrt();
@@ -122,7 +110,7 @@ impl TrainedAttention {
         if let Some(drop) = &self.dropout {
             let first = (task * lq * lk) as u64;
             for (j, (o, &w)) in kept.iter_mut().zip(weights.iter()).enumerate() {
-                *o = if hash(drop.seed, first + j as u64) >= drop.threshold { w * drop.scale } else { 0.0 };
+                *o = drop.scaled(first + j as u64, w);
             }
         }
     }
@@ -269,8 +257,7 @@ impl CustomOp3 for AttentionGrad {
                         if let Some(drop) = dropout {
                             let first = (task * lq * lk) as u64;
                             for (j, x) in dp.iter_mut().enumerate() {
-                                let keep = hash(drop.seed, first + j as u64) >= drop.threshold;
-                                *x = if keep { *x * drop.scale } else { 0.0 };
+                                *x = drop.scaled(first + j as u64, *x);
                             }
                         }
                         // dS, in place of dP.

@@ -74,6 +74,17 @@ impl Dropout {
         Self { seed: next_seed(), threshold: (p * 4_294_967_296.0) as u32, scale: (1.0 / (1.0 - p)) as f32 }
     }
 
+    /// `v` as element `index` of the op's input becomes: `v · scale` where
+    /// the mask keeps it, else 0.
+    #[inline(always)]
+    pub(super) fn scaled(&self, index: u64, v: f32) -> f32 {
+        if hash(self.seed, index) >= self.threshold {
+            v * self.scale
+        } else {
+            0.0
+        }
+    }
+
     /// `out[i] = x[i] · scale` where element `i` is kept, else 0.
     fn apply(&self, x: &[f32]) -> Vec<f32> {
         const CHUNK: usize = 1 << 14;
@@ -81,8 +92,7 @@ impl Dropout {
         out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).enumerate().for_each(|(c, (o, x))| {
             let first = (c * CHUNK) as u64;
             for (i, (o, &v)) in o.iter_mut().zip(x).enumerate() {
-                let keep = hash(self.seed, first + i as u64) >= self.threshold;
-                *o = if keep { v * self.scale } else { 0.0 };
+                *o = self.scaled(first + i as u64, v);
             }
         });
         out
@@ -91,7 +101,7 @@ impl Dropout {
 
 /// SplitMix64's finaliser of `seed + index`, its high 32 bits.
 #[inline(always)]
-pub(super) fn hash(seed: u64, index: u64) -> u32 {
+fn hash(seed: u64, index: u64) -> u32 {
     (mix(seed.wrapping_add(index.wrapping_mul(GOLDEN))) >> 32) as u32
 }
 
