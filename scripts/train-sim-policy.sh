@@ -23,6 +23,7 @@
 #   STAGES=ship scripts/train-sim-policy.sh       # then commit assets/
 #   FROM_SHIPPED=1 nice scripts/train-sim-policy.sh  # $WORK lost: go on from assets/
 #   TASK=insertion nice scripts/train-sim-policy.sh  # the same recipe on insertion
+#   TOKENIZER_INIT=assets/tokenizer/sim-cube …     # the tokenizer fine-tuned from that one
 #
 # What assets/policy/sim-cube ships: the actions first, then video (4b):
 #
@@ -134,9 +135,14 @@ if want tokenizer; then
       log tokenizer "copied the shipped one (step $(step_of "$tok"))"
     fi
   else
-    tokenizer_train "$base_tok" "$TOKENIZER_STEPS" 2e-3 10
+    # TOKENIZER_INIT=DIR: no first part; the fine-tune starts from DIR (the
+    # transfer-cube tokenizer for insertion: the same table, arms and camera).
+    init_tok=${TOKENIZER_INIT:-$base_tok}
+    if [ -z "${TOKENIZER_INIT:-}" ]; then
+      tokenizer_train "$base_tok" "$TOKENIZER_STEPS" 2e-3 10
+    fi
     if [ "$tok" != "$base_tok" ]; then
-      tokenizer_train "$tok" "$TOKENIZER_TUNE_STEPS" 1e-3 "$TOKENIZER_TUNE_MOVING_WEIGHT" --init "$base_tok"
+      tokenizer_train "$tok" "$TOKENIZER_TUNE_STEPS" 1e-3 "$TOKENIZER_TUNE_MOVING_WEIGHT" --init "$init_tok"
     fi
   fi
   "$bin" tokenizer eval --checkpoint "$tok" --dataset "$data" --json | tee "$WORK/tokenizer-eval.json"
