@@ -28,8 +28,21 @@ fn teleop(t: String) -> String {
 /// and the `.rrd` carry what the window shows of it.
 #[test]
 fn the_default_run_is_the_shipped_policy_driving() {
+    shipped_policy_drives("sim-transfer-cube.toml", "sim-default", "sim-cube");
+}
+
+/// The insertion setup runs its own shipped policy the same way.
+#[test]
+fn the_insertion_setup_is_its_shipped_policy_driving() {
+    shipped_policy_drives("sim-insertion.toml", "sim-insertion-policy", "sim-insertion");
+}
+
+/// One episode of `asset` as shipped: policy `policy` (under assets/policy)
+/// executes whole chunks from the first step, imagines, and has its
+/// imagination scored; the `.rrd` carries the paths and the frames.
+fn shipped_policy_drives(asset: &str, test: &str, policy: &str) {
     let _serial = serial();
-    let setup = TestSetup::from_asset("sim-transfer-cube.toml", "sim-default", |t| t);
+    let setup = TestSetup::from_asset(asset, test, |t| t);
     let (report, rrd) = (setup.file("r.json"), setup.file("r.rrd"));
     let child = setup.spawn(&["--episodes", "1", "--report", report.to_str().unwrap(), "--rrd", rrd.to_str().unwrap()]);
     let out = wait_output(child, Duration::from_secs(300));
@@ -40,7 +53,7 @@ fn the_default_run_is_the_shipped_policy_driving() {
     assert_eq!(r["task"]["results"][0]["steps"], 401, "{:#}", r["task"]);
     // Whole chunks, executed open loop over the episode's 400 commanded steps.
     let p = &r["policy"];
-    let chunk = read_json(&root().join("assets/policy/sim-cube/config.json"))["chunk"].as_u64().unwrap();
+    let chunk = read_json(&root().join("assets/policy").join(policy).join("config.json"))["chunk"].as_u64().unwrap();
     assert!(p["executed_chunks"].as_u64().unwrap() >= 400 / chunk, "{p:#}");
     assert!(p["imagined"].as_u64().unwrap() >= 2, "{p:#}");
     let im = &r["imagination"];
@@ -101,8 +114,9 @@ fn a_scripted_transfer_succeeds_through_teleop() {
 fn a_scripted_insertion_succeeds_through_teleop() {
     let _serial = serial();
     let setup = TestSetup::from_asset("sim-insertion.toml", "sim-insertion", |t| {
-        // No pictures needed here: rendering is the sim's main cost.
-        t.replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
+        // No pictures needed here (rendering is the sim's main cost), so no
+        // policy either, which needs them.
+        without_policy(t).replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
     });
     let report = setup.file("r.json");
     let out =
