@@ -116,7 +116,8 @@ fn a_scripted_insertion_succeeds_through_teleop() {
     let setup = TestSetup::from_asset("sim-insertion.toml", "sim-insertion", |t| {
         // No pictures needed here (rendering is the sim's main cost), so no
         // policy either, which needs them.
-        without_policy(t).replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
+        without_policy(t)
+            .replace("camera = { name = \"top\", width = 640, height = 480, shadows = false, every = 1 }\n", "")
     });
     let report = setup.file("r.json");
     let out =
