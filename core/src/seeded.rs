@@ -44,6 +44,12 @@ impl Seeded {
     }
 }
 
+/// A tensor of `shape` drawn from N(0, 1) by `rng` (see [`normal`]).
+pub fn standard_normal(rng: &mut StdRng, shape: impl Into<Shape>, device: &Device) -> Result<Tensor> {
+    let shape = shape.into();
+    Tensor::from_vec(normal(rng, shape.elem_count(), 0.0, 1.0), shape, device)
+}
+
 /// `n` draws from N(mean, stdev²) (Box–Muller), for seeded noise as well as weights.
 pub fn normal(rng: &mut StdRng, n: usize, mean: f64, stdev: f64) -> Vec<f32> {
     let mut out = Vec::with_capacity(n + 1);

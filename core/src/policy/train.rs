@@ -23,7 +23,7 @@ use super::preprocess::shifted_chw;
 use super::replicas::Replicas;
 use super::stats::NormStats;
 use crate::kernels::with_dropout_seed;
-use crate::seeded::normal;
+use crate::seeded::standard_normal;
 
 /// One episode in memory, images already at the policy's resolution.
 #[derive(Debug, Clone, Default)]
@@ -254,11 +254,7 @@ impl Trainer {
             (
                 Some(Tensor::from_vec(tokens, (b, v, c.token_dim()), &dev)?),
                 Some(Tensor::from_vec(token_valid, (b, v, 1), &dev)?),
-                Some(Tensor::from_vec(
-                    normal(&mut self.rng, b * v * c.token_dim(), 0.0, 1.0),
-                    (b, v, c.token_dim()),
-                    &dev,
-                )?),
+                Some(standard_normal(&mut self.rng, (b, v, c.token_dim()), &dev)?),
             )
         } else {
             (None, None, None)
@@ -272,11 +268,7 @@ impl Trainer {
             token_valid,
             steps,
             // From the trainer's generator, as the sampling is: a run is the same from one seed.
-            action_noise: Tensor::from_vec(
-                normal(&mut self.rng, b * c.chunk * c.action_dim, 0.0, 1.0),
-                (b, c.chunk, c.action_dim),
-                &dev,
-            )?,
+            action_noise: standard_normal(&mut self.rng, (b, c.chunk, c.action_dim), &dev)?,
             token_noise,
         })
     }
