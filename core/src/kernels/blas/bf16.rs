@@ -16,7 +16,9 @@ use candle_core::Result;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::packed::for_each_panel;
+use super::aligned::Aligned;
+use super::dispatch::Isa;
+use super::packed::{for_each_tile, Tiling};
 
 /// The number format of the packed products at inference.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -36,7 +38,7 @@ impl Precision {
     pub fn runs_here(self) -> bool {
         match self {
             Self::F32 => true,
-            Self::Bf16 => avx512_bf16(),
+            Self::Bf16 => cpu_has() && Isa::allowed() == Isa::Avx512,
         }
     }
 
@@ -82,7 +84,7 @@ fn to_bf16(x: f32) -> u16 {
 }
 
 /// Whether this CPU has AVX-512 with its BF16 dot product.
-fn avx512_bf16() -> bool {
+pub(super) fn cpu_has() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16")
@@ -94,10 +96,10 @@ fn avx512_bf16() -> bool {
 }
 
 /// A `[out, inner]` weight (row-major f32) as bfloat16 panels.
-pub(super) fn pack_weight(w: &[f32], out: usize, inner: usize) -> Vec<u16> {
+pub(super) fn pack_weight(w: &[f32], out: usize, inner: usize) -> Aligned<u16> {
     let pairs = inner.div_ceil(2);
-    let mut panels = vec![0u16; out.div_ceil(PANEL) * pairs * PANEL * 2];
-    for (p, panel) in panels.chunks_exact_mut(pairs * PANEL * 2).enumerate() {
+    let mut panels = Aligned::zeros(out.div_ceil(PANEL) * pairs * PANEL * 2);
+    for (p, panel) in panels.as_mut_slice().chunks_exact_mut(pairs * PANEL * 2).enumerate() {
         for j in 0..PANEL.min(out - p * PANEL) {
             let row = &w[(p * PANEL + j) * inner..][..inner];
             for (k, &x) in row.iter().enumerate() {
@@ -136,31 +138,24 @@ pub(super) fn accumulate(
     out: &mut [f32],
     relu: bool,
 ) -> Result<()> {
-    if !avx512_bf16() {
+    if !cpu_has() {
         candle_core::bail!("bf16 product: this CPU has no AVX512-BF16");
     }
     let pairs = k.div_ceil(2);
     let blocks = pack_rows(x, m, k);
-    for_each_panel(out, m, n, PANEL, relu, |p, cols, c| {
-        let panel = &panels[p * pairs * PANEL * 2..][..pairs * PANEL * 2];
-        for p0 in (0..pairs).step_by(PAIR_RUN) {
-            let run = PAIR_RUN.min(pairs - p0);
-            for (b, block) in blocks.chunks_exact(pairs * ROWS).enumerate() {
-                let rows = ROWS.min(m - b * ROWS);
-                // SAFETY: the CPU has AVX512-BF16 (checked above); `c` is
-                // this panel's first column, which only this task writes,
-                // and the tile's `rows` × `cols` lie inside `out`.
-                unsafe {
-                    avx512::tile_product(
-                        &block[p0 * ROWS..][..run * ROWS],
-                        &panel[p0 * PANEL * 2..][..run * PANEL * 2],
-                        c.add(b * ROWS * n),
-                        n,
-                        rows,
-                        cols,
-                    );
-                }
-            }
+    let tiling = Tiling { width: PANEL, rows: ROWS, run: PAIR_RUN };
+    for_each_tile(out, m, n, pairs, tiling, relu, |t| {
+        // SAFETY: the CPU has AVX512-BF16 (checked above); the tile at
+        // `t.c` lies inside `out`, and only this task writes it.
+        unsafe {
+            avx512::tile_product(
+                &blocks[t.block * pairs * ROWS + t.k0 * ROWS..][..t.run * ROWS],
+                &panels[t.panel * pairs * PANEL * 2 + t.k0 * PANEL * 2..][..t.run * PANEL * 2],
+                t.c,
+                n,
+                t.rows,
+                t.cols,
+            )
         }
     });
     Ok(())
@@ -228,7 +223,7 @@ mod tests {
 
     #[test]
     fn equals_the_product_of_the_rounded_operands() {
-        if !avx512_bf16() {
+        if !cpu_has() {
             // Said aloud: `PackedWeight` falls back to f32 here, which
             // `packed::tests` checks instead.
             eprintln!("SKIPPED: this CPU has no AVX512-BF16");
@@ -245,7 +240,7 @@ mod tests {
             let w: Vec<f32> = (0..n * k).map(|_| next()).collect();
             let bias: Vec<f32> = (0..n).map(|_| next()).collect();
             let mut out: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
-            accumulate(&pack_weight(&w, n, k), &x, m, k, n, &mut out, false).unwrap();
+            accumulate(pack_weight(&w, n, k).as_slice(), &x, m, k, n, &mut out, false).unwrap();
             for i in 0..m {
                 for j in 0..n {
                     let want: f64 =
@@ -255,7 +250,7 @@ mod tests {
                 }
             }
             let mut relu = vec![0f32; m * n];
-            accumulate(&pack_weight(&w, n, k), &x, m, k, n, &mut relu, true).unwrap();
+            accumulate(pack_weight(&w, n, k).as_slice(), &x, m, k, n, &mut relu, true).unwrap();
             assert!(relu.iter().all(|&v| v >= 0.0), "{m}x{k}x{n}: ReLU");
         }
     }
@@ -266,6 +261,7 @@ mod tests {
         assert_eq!("f32".parse::<Precision>(), Ok(Precision::F32));
         assert!("int4".parse::<Precision>().unwrap_err().contains("f32 or bf16"));
         assert_eq!(Precision::F32.effective(), Precision::F32);
-        assert_eq!(Precision::Bf16.effective() == Precision::Bf16, avx512_bf16());
+        let here = cpu_has() && Isa::allowed() == Isa::Avx512;
+        assert_eq!(Precision::Bf16.effective() == Precision::Bf16, here);
     }
 }

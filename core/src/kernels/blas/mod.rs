@@ -17,10 +17,14 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 mod affine;
+mod aligned;
 mod bf16;
+mod dispatch;
 mod packed;
+mod wide;
 pub use affine::{linear, linear_relu, with_bias, Bias};
 pub use bf16::Precision;
+pub use dispatch::{f32_kernel, Isa};
 pub use packed::{PackedWeight, RowBias};
 
 pub(crate) const ROW_MAJOR: c_int = 101;
@@ -47,6 +51,8 @@ pub(crate) type Sgemm = unsafe extern "C" fn(
 struct Library {
     sgemm: Sgemm,
     name: String,
+    /// OpenBLAS's kernel set (`openblas_get_corename`), where it says.
+    core: Option<String>,
 }
 
 fn library() -> Option<&'static Library> {
@@ -84,20 +90,21 @@ fn open() -> Option<Library> {
                 let set: unsafe extern "C" fn(c_int) = std::mem::transmute(set_threads);
                 set(1);
             }
-            let core = symbol(c"openblas_get_corename");
-            let name = if core.is_null() {
-                path.clone()
-            } else {
-                let get: unsafe extern "C" fn() -> *const c_char = std::mem::transmute(core);
-                let core = CStr::from_ptr(get()).to_string_lossy();
+            let corename = symbol(c"openblas_get_corename");
+            let core = (!corename.is_null()).then(|| {
+                let get: unsafe extern "C" fn() -> *const c_char = std::mem::transmute(corename);
+                CStr::from_ptr(get()).to_string_lossy().into_owned()
+            });
+            let name = match (&core, std::env::var("OPENBLAS_CORETYPE")) {
+                (None, _) => path.clone(),
                 // A pinned core may be older than the CPU (some machines pin
                 // `Haswell` for reproducible sums): the report says so.
-                match std::env::var("OPENBLAS_CORETYPE") {
-                    Ok(pinned) if !pinned.is_empty() => format!("OpenBLAS ({core}, pinned by OPENBLAS_CORETYPE)"),
-                    _ => format!("OpenBLAS ({core})"),
+                (Some(core), Ok(pinned)) if !pinned.is_empty() => {
+                    format!("OpenBLAS ({core}, pinned by OPENBLAS_CORETYPE)")
                 }
+                (Some(core), _) => format!("OpenBLAS ({core})"),
             };
-            return Some(Library { sgemm: std::mem::transmute::<*mut c_void, Sgemm>(sgemm), name });
+            return Some(Library { sgemm: std::mem::transmute::<*mut c_void, Sgemm>(sgemm), name, core });
         }
     }
     None
@@ -112,6 +119,25 @@ pub(crate) fn sgemm() -> Option<Sgemm> {
 /// what every kernel here needs.
 pub(crate) fn on_blas(ts: &[&Tensor]) -> bool {
     library().is_some() && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+}
+
+/// Whether the open library multiplies with AVX-512 kernels (OpenBLAS's
+/// `SkylakeX`, `Cooperlake`, `SapphireRapids`), which [`dispatch`] prefers
+/// to the packed f32 tiles.
+fn library_runs_avx512() -> bool {
+    const AVX512_CORES: [&str; 3] = ["skylakex", "cooperlake", "sapphirerapids"];
+    library()
+        .and_then(|lib| lib.core.as_deref())
+        .is_some_and(|core| AVX512_CORES.contains(&core.to_lowercase().as_str()))
+}
+
+/// What computes the policy's f32 decoder products here, for reports.
+pub fn f32_kernel_name() -> String {
+    match dispatch::f32_kernel() {
+        Isa::Off => backend(),
+        Isa::Avx2 => dispatch::AVX2_F32.into(),
+        Isa::Avx512 => dispatch::AVX512_F32.into(),
+    }
 }
 
 /// What computes the CPU matrix products, for reports and benchmarks.

@@ -1,5 +1,5 @@
 //! `x · wᵀ + bias` with `w` packed once, for inference on x86-64 CPUs with
-//! AVX2 and FMA.
+//! AVX2 and FMA (this file's tile) or AVX-512 ([`super::wide`]).
 //!
 //! OpenBLAS packs the weight again in every call before it multiplies. At
 //! the policy's 100 query rows that packing is a tenth of a denoising step,
@@ -15,8 +15,10 @@ use std::sync::Arc;
 use candle_core::{DType, Result, Storage, Tensor};
 use rayon::prelude::*;
 
+use super::aligned::Aligned;
 use super::bf16::{self, Precision};
-use super::OutPtr;
+use super::dispatch::{self, Isa};
+use super::{wide, OutPtr};
 
 /// Output columns per panel (two 8-lane registers).
 const PANEL: usize = 16;
@@ -26,8 +28,8 @@ const ROWS: usize = 6;
 /// all row blocks pass over it.
 const K_RUN: usize = 512;
 
-/// A `[out, in]` weight as 16-column f32 panels, or as the bfloat16
-/// panels of [`bf16`].
+/// A `[out, in]` weight as 16-column f32 panels, the 32-column ones of
+/// [`wide`], or the bfloat16 panels of [`bf16`].
 #[derive(Debug, Clone)]
 pub struct PackedWeight {
     panels: Panels,
@@ -37,8 +39,9 @@ pub struct PackedWeight {
 
 #[derive(Debug, Clone)]
 enum Panels {
-    F32(Arc<Vec<f32>>),
-    Bf16(Arc<Vec<u16>>),
+    F32(Arc<Aligned<f32>>),
+    F32Wide(Arc<Aligned<f32>>),
+    Bf16(Arc<Aligned<u16>>),
 }
 
 /// What is added to each output row.
@@ -52,41 +55,57 @@ pub enum RowBias<'a> {
 }
 
 impl PackedWeight {
-    /// `w` `[out, in]` packed, or `None` where this kernel cannot run (no
-    /// AVX2/FMA, not an f32 CPU tensor): callers keep the BLAS path then.
+    /// `w` `[out, in]` packed for this CPU's f32 kernel, or `None` where
+    /// BLAS computes its products ([`dispatch`]: no AVX2/FMA, or OpenBLAS
+    /// on AVX-512 kernels) or `w` is not an f32 CPU matrix.
     pub fn new(w: &Tensor) -> Result<Option<Self>> {
         Self::with_precision(w, Precision::F32)
     }
 
     /// `w` packed for products in `precision` where this CPU computes in it,
-    /// else in f32 ([`Precision::effective`]); `None` as for [`Self::new`].
+    /// else as for [`Self::new`] ([`Precision::effective`]).
     pub fn with_precision(w: &Tensor, precision: Precision) -> Result<Option<Self>> {
-        if !avx2_fma() || !w.device().is_cpu() || w.dtype() != DType::F32 || w.rank() != 2 {
+        match precision.effective() {
+            Precision::Bf16 => Self::with_kernel(w, Precision::Bf16, Isa::Avx512),
+            Precision::F32 => Self::with_kernel(w, Precision::F32, dispatch::f32_kernel()),
+        }
+    }
+
+    /// `w` packed for the widest kernel up to `isa` that this CPU has (any
+    /// `FORESIGHT_PACKED` aside, for benchmarks and tests), in `precision`
+    /// where that kernel computes in it (bf16: AVX-512 with AVX512-BF16),
+    /// else in f32; `None` for [`Isa::Off`] or a `w` that is not an f32 CPU matrix.
+    pub fn with_kernel(w: &Tensor, precision: Precision, isa: Isa) -> Result<Option<Self>> {
+        let isa = isa.min(Isa::detected());
+        if isa == Isa::Off || !w.device().is_cpu() || w.dtype() != DType::F32 || w.rank() != 2 {
             return Ok(None);
         }
         let (out, inner) = w.dims2()?;
         let w = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        if precision.effective() == Precision::Bf16 {
-            let panels = Panels::Bf16(Arc::new(bf16::pack_weight(&w, out, inner)));
-            return Ok(Some(Self { panels, out, inner }));
-        }
-        let mut panels = vec![0f32; out.div_ceil(PANEL) * inner * PANEL];
-        for (p, panel) in panels.chunks_exact_mut(inner * PANEL).enumerate() {
-            for j in 0..PANEL.min(out - p * PANEL) {
-                let row = &w[(p * PANEL + j) * inner..][..inner];
-                for (k, &x) in row.iter().enumerate() {
-                    panel[k * PANEL + j] = x;
-                }
+        let panels = match isa {
+            Isa::Avx512 if precision == Precision::Bf16 && bf16::cpu_has() => {
+                Panels::Bf16(Arc::new(bf16::pack_weight(&w, out, inner)))
             }
-        }
-        Ok(Some(Self { panels: Panels::F32(Arc::new(panels)), out, inner }))
+            Isa::Avx512 => Panels::F32Wide(Arc::new(pack_panels(&w, out, inner, wide::PANEL))),
+            _ => Panels::F32(Arc::new(pack_panels(&w, out, inner, PANEL))),
+        };
+        Ok(Some(Self { panels, out, inner }))
     }
 
     /// The precision its products run in.
     pub fn precision(&self) -> Precision {
         match self.panels {
-            Panels::F32(_) => Precision::F32,
+            Panels::F32(_) | Panels::F32Wide(_) => Precision::F32,
             Panels::Bf16(_) => Precision::Bf16,
+        }
+    }
+
+    /// Which kernel its products run on, for reports.
+    pub fn kernel(&self) -> &'static str {
+        match self.panels {
+            Panels::F32(_) => dispatch::AVX2_F32,
+            Panels::F32Wide(_) => dispatch::AVX512_F32,
+            Panels::Bf16(_) => dispatch::AVX512_BF16,
         }
     }
 
@@ -124,51 +143,95 @@ impl PackedWeight {
         let mut shape = x.dims().to_vec();
         shape[r - 1] = n;
         let weights = match &self.panels {
-            Panels::F32(panels) => panels,
+            Panels::F32(panels) => panels.as_slice(),
             Panels::Bf16(panels) => {
-                bf16::accumulate(panels, x_rows, m, k, n, &mut out, relu)?;
+                bf16::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?;
+                return Tensor::from_vec(out, shape, x.device());
+            }
+            Panels::F32Wide(panels) => {
+                wide::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?;
                 return Tensor::from_vec(out, shape, x.device());
             }
         };
         let blocks = pack_rows(x_rows, m, k);
-        for_each_panel(&mut out, m, n, PANEL, relu, |p, cols, c| {
-            let panel = &weights[p * k * PANEL..][..k * PANEL];
-            // SAFETY: `c` is this panel's first column of `out`'s `m` rows,
-            // `n` apart, which only this task writes.
-            unsafe { panel_product(&blocks, panel, m, k, c, n, cols) };
+        let tiling = Tiling { width: PANEL, rows: ROWS, run: K_RUN };
+        for_each_tile(&mut out, m, n, k, tiling, relu, |t| {
+            tile_product(
+                &blocks[t.block * k * ROWS + t.k0 * ROWS..][..t.run * ROWS],
+                &weights[t.panel * k * PANEL + t.k0 * PANEL..][..t.run * PANEL],
+                t.c,
+                n,
+                t.rows,
+                t.cols,
+            )
         });
         Tensor::from_vec(out, shape, x.device())
     }
 }
 
-/// `product(p, cols, c)` for each `width`-column panel `p` of the `m` × `n`
-/// row-major `out` (`c` points at the panel's first column, `cols` ≤ `width`
-/// of them), the panels split evenly over the rayon threads; then ReLU over
-/// the panel's columns when `relu`. The products of both packed kernels.
-pub(super) fn for_each_panel(
+/// How a packed kernel cuts its product: `width`-column panels of the
+/// weight, `rows`-row blocks of `x`, `run` inner steps per register tile.
+pub(super) struct Tiling {
+    pub width: usize,
+    pub rows: usize,
+    pub run: usize,
+}
+
+/// One register tile's work: inner steps `k0 .. k0 + run` of weight panel
+/// `panel` against row block `block`, added into the `rows` × `cols` of the
+/// output at `c`.
+pub(super) struct Tile {
+    pub panel: usize,
+    pub block: usize,
+    pub k0: usize,
+    pub run: usize,
+    pub rows: usize,
+    pub cols: usize,
+    pub c: *mut f32,
+}
+
+/// `tile(…)` for every tile of the `m` × `n` row-major `out` over `steps`
+/// inner steps, then ReLU when `relu`. The panels are split evenly over the
+/// rayon threads, and each thread takes one inner run at a time across all
+/// its panels and row blocks: that run of `x`'s blocks stays in L2 while
+/// every panel passes over it, and a panel's run stays in L1 while every
+/// block passes over it. (Each panel's whole inner dimension first, as
+/// before, read `x` from L3 again for every panel once `x` outgrew L2: the
+/// feed-forward's 484 × 3200 in `imagine`.) The products of all packed kernels.
+pub(super) fn for_each_tile(
     out: &mut [f32],
     m: usize,
     n: usize,
-    width: usize,
+    steps: usize,
+    t: Tiling,
     relu: bool,
-    product: impl Fn(usize, usize, *mut f32) + Sync,
+    tile: impl Fn(Tile) + Sync,
 ) {
     assert_eq!(out.len(), m * n, "packed product: output buffer");
     let c = OutPtr(out.as_mut_ptr());
-    let panels = n.div_ceil(width);
+    let panels = n.div_ceil(t.width);
     let threads = rayon::current_num_threads().min(panels).max(1);
-    (0..threads).into_par_iter().for_each(|t| {
+    (0..threads).into_par_iter().for_each(|thread| {
         let c = &c;
-        for p in panels * t / threads..panels * (t + 1) / threads {
-            let cols = width.min(n - p * width);
-            // SAFETY: panel `p`'s columns lie inside every row of `out`.
-            product(p, cols, unsafe { c.0.add(p * width) });
-            if relu {
-                for row in 0..m {
-                    // SAFETY: this task alone writes columns `p·width ..` of every row.
-                    let y = unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + p * width), cols) };
-                    y.iter_mut().for_each(|v| *v = v.max(0.0));
+        let mine = panels * thread / threads..panels * (thread + 1) / threads;
+        for k0 in (0..steps).step_by(t.run) {
+            let run = t.run.min(steps - k0);
+            for panel in mine.clone() {
+                let cols = t.width.min(n - panel * t.width);
+                for block in 0..m.div_ceil(t.rows) {
+                    let rows = t.rows.min(m - block * t.rows);
+                    // SAFETY: the tile's rows and columns lie inside `out`.
+                    let c = unsafe { c.0.add(block * t.rows * n + panel * t.width) };
+                    tile(Tile { panel, block, k0, run, rows, cols, c });
                 }
+            }
+        }
+        if relu {
+            let (first, last) = (mine.start * t.width, (mine.end * t.width).min(n));
+            for row in 0..m {
+                // SAFETY: this task alone writes columns `first .. last` of every row.
+                let y = unsafe { std::slice::from_raw_parts_mut(c.0.add(row * n + first), last - first) };
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
             }
         }
     });
@@ -178,22 +241,6 @@ fn cpu_slice(storage: &Storage, start: usize, len: usize) -> Result<&[f32]> {
     match storage {
         Storage::Cpu(s) => Ok(&s.as_slice::<f32>()?[start..][..len]),
         _ => candle_core::bail!("packed linear: an operand is not on the CPU"),
-    }
-}
-
-/// `c[i][j] += Σₖ x[i][k] · w[j][k]` for one panel (`cols` ≤ 16 columns
-/// of `c`, rows `ld` apart) and all `m` rows of `blocks`.
-///
-/// # Safety
-/// `c` must hold `m` rows of `cols` values `ld` apart, written by no one else.
-unsafe fn panel_product(blocks: &[f32], panel: &[f32], m: usize, k: usize, c: *mut f32, ld: usize, cols: usize) {
-    for k0 in (0..k).step_by(K_RUN) {
-        let run = K_RUN.min(k - k0);
-        for (b, block) in blocks.chunks_exact(k * ROWS).enumerate() {
-            let rows = ROWS.min(m - b * ROWS);
-            let tile = c.add(b * ROWS * ld);
-            tile_product(&block[k0 * ROWS..][..run * ROWS], &panel[k0 * PANEL..][..run * PANEL], tile, ld, rows, cols);
-        }
     }
 }
 
@@ -211,17 +258,19 @@ fn pack_rows(x: &[f32], m: usize, k: usize) -> Vec<f32> {
     blocks
 }
 
-/// Whether this CPU has the AVX2 and FMA the tile kernel is written in
-/// (always false off x86-64).
-fn avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+/// A `[out, inner]` weight (row-major) as `width`-column panels
+/// `[out/width][inner][width]`, the last one padded with zeros.
+pub(super) fn pack_panels(w: &[f32], out: usize, inner: usize, width: usize) -> Aligned<f32> {
+    let mut panels = Aligned::zeros(out.div_ceil(width) * inner * width);
+    for (p, panel) in panels.as_mut_slice().chunks_exact_mut(inner * width).enumerate() {
+        for j in 0..width.min(out - p * width) {
+            let row = &w[(p * width + j) * inner..][..inner];
+            for (k, &x) in row.iter().enumerate() {
+                panel[k * width + j] = x;
+            }
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    panels
 }
 
 /// `tile[i][j] += Σₖ rows[k][i] · panel[k][j]` for the first `rows` × `cols`
@@ -229,13 +278,13 @@ fn avx2_fma() -> bool {
 fn tile_product(rows_k: &[f32], panel_k: &[f32], tile: *mut f32, ld: usize, rows: usize, cols: usize) {
     debug_assert_eq!(rows_k.len() / ROWS, panel_k.len() / PANEL);
     #[cfg(target_arch = "x86_64")]
-    // SAFETY: `PackedWeight::new` only packs where the CPU has AVX2 and FMA;
+    // SAFETY: `PackedWeight::with_kernel` only packs these panels where the CPU has AVX2 and FMA;
     // the slices hold `run` steps of 6 and 16 values.
     unsafe {
         avx2::tile_product(rows_k, panel_k, tile, ld, rows, cols)
     }
     #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("PackedWeight::new packs nothing off x86-64: {:p} {ld} {rows} {cols}", tile)
+    unreachable!("PackedWeight::with_kernel packs nothing off x86-64: {:p} {ld} {rows} {cols}", tile)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -309,30 +358,38 @@ mod tests {
     fn equals_the_plain_product() {
         let dev = Device::Cpu;
         let r = |s: &[usize]| Tensor::randn(0f32, 1f32, s, &dev).unwrap();
-        let Some(_) = PackedWeight::new(&r(&[16, 4])).unwrap() else {
-            return; // no AVX2/FMA: the BLAS path runs instead.
-        };
-        // Partial panels and row blocks, several inner-dimension runs, a batch.
-        for (batch, m, k, n) in [(1, 100, 512, 48), (2, 7, 1030, 20), (1, 1, 5, 16), (3, 13, 64, 33)] {
-            let (x, w) = (r(&[batch, m, k]), r(&[n, k]));
-            let packed = PackedWeight::new(&w).unwrap().unwrap();
-            let plain = x.broadcast_matmul(&w.t().unwrap()).unwrap();
-            let tol = 1e-5 * k as f32;
-            let b = r(&[n]);
-            let got = packed.forward(&x, RowBias::Vector(&b), false).unwrap();
-            assert_eq!(got.dims(), &[batch, m, n]);
-            assert!(max_diff(&got, &plain.broadcast_add(&b).unwrap()) < tol, "{m}x{k}x{n}");
-            // A bias per position, repeating for each batch item; ReLU.
-            let per_position = r(&[m, n]);
-            let got = packed.forward(&x, RowBias::PerPosition(&per_position), true).unwrap();
-            let want = plain.broadcast_add(&per_position).unwrap().relu().unwrap();
-            assert!(max_diff(&got, &want) < tol, "{m}x{k}x{n}, per position");
+        let kernels: Vec<Isa> = [Isa::Avx2, Isa::Avx512].into_iter().filter(|&i| i <= Isa::detected()).collect();
+        if kernels.is_empty() {
+            eprintln!("SKIPPED: this CPU has no AVX2/FMA, so the BLAS path runs instead");
+            return;
         }
-        let packed = PackedWeight::new(&r(&[8, 4])).unwrap().unwrap();
-        let e = packed.forward(&r(&[2, 5]), RowBias::Vector(&r(&[8])), false).unwrap_err().to_string();
-        assert!(e.contains("[2, 5]") && e.contains("[8, 4]"), "{e}");
-        assert!(packed.forward(&r(&[2, 4]), RowBias::Vector(&r(&[7])), false).is_err());
-        assert!(packed.forward(&r(&[3, 4]), RowBias::PerPosition(&r(&[2, 8])), false).is_err());
+        for isa in kernels {
+            let pack = |w: &Tensor| PackedWeight::with_kernel(w, Precision::F32, isa).unwrap().unwrap();
+            let want_kernel = if isa == Isa::Avx2 { dispatch::AVX2_F32 } else { dispatch::AVX512_F32 };
+            assert_eq!(pack(&r(&[16, 4])).kernel(), want_kernel);
+            // Partial panels and row blocks, several inner-dimension runs, a batch.
+            for (batch, m, k, n) in [(1, 100, 512, 48), (2, 7, 1030, 20), (1, 1, 5, 16), (3, 13, 64, 33)] {
+                let (x, w) = (r(&[batch, m, k]), r(&[n, k]));
+                let packed = pack(&w);
+                let plain = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+                let tol = 1e-5 * k as f32;
+                let b = r(&[n]);
+                let got = packed.forward(&x, RowBias::Vector(&b), false).unwrap();
+                assert_eq!(got.dims(), &[batch, m, n]);
+                assert!(max_diff(&got, &plain.broadcast_add(&b).unwrap()) < tol, "{isa:?} {m}x{k}x{n}");
+                // A bias per position, repeating for each batch item; ReLU.
+                let per_position = r(&[m, n]);
+                let got = packed.forward(&x, RowBias::PerPosition(&per_position), true).unwrap();
+                let want = plain.broadcast_add(&per_position).unwrap().relu().unwrap();
+                assert!(max_diff(&got, &want) < tol, "{isa:?} {m}x{k}x{n}, per position");
+            }
+            let packed = pack(&r(&[8, 4]));
+            let e = packed.forward(&r(&[2, 5]), RowBias::Vector(&r(&[8])), false).unwrap_err().to_string();
+            assert!(e.contains("[2, 5]") && e.contains("[8, 4]"), "{e}");
+            assert!(packed.forward(&r(&[2, 4]), RowBias::Vector(&r(&[7])), false).is_err());
+            assert!(packed.forward(&r(&[3, 4]), RowBias::PerPosition(&r(&[2, 8])), false).is_err());
+        }
+        assert!(PackedWeight::with_kernel(&r(&[8, 4]), Precision::F32, Isa::Off).unwrap().is_none());
     }
 
     #[test]
@@ -341,7 +398,9 @@ mod tests {
         let r = |s: &[usize]| Tensor::randn(0f32, 1f32, s, &dev).unwrap();
         let (x, w, b) = (r(&[2, 30, 300]), r(&[40, 300]), r(&[40]));
         let Some(packed) = PackedWeight::with_precision(&w, Precision::Bf16).unwrap() else {
-            return; // no AVX2/FMA: the BLAS path runs instead.
+            // Said aloud: no bf16 here, and BLAS computes f32 products.
+            eprintln!("SKIPPED: this CPU has no AVX512-BF16 and its f32 products go through BLAS");
+            return;
         };
         assert_eq!(packed.precision(), Precision::Bf16.effective());
         let got = packed.forward(&x, RowBias::Vector(&b), true).unwrap();

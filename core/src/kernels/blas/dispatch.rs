@@ -1,0 +1,90 @@
+//! Which kernel computes the packed products (the decoder's `x · wᵀ + b`)
+//! on this CPU, chosen at run time by what `foresight bench products`
+//! measured (figures in `docs/performance.md`):
+//!
+//! - **AVX2 only**: the 6 × 16 tile of `packed`. On an AMD EPYC Zen 3 it
+//!   reached 160–175 GFLOPS at predict's 100 rows against 137–152 for
+//!   OpenBLAS's `Zen` kernels, which pack the weight again in every call.
+//! - **AVX-512, with OpenBLAS on its AVX-512 kernels** (`SkylakeX`,
+//!   `Cooperlake`, `SapphireRapids`): OpenBLAS. The 12 × 32 tile of `wide`
+//!   ties it at 100 rows and trails it by about a tenth at imagine's 484;
+//!   the AVX2 tile reached 0.55–0.65× of it (AMD EPYC Zen 5).
+//! - **AVX-512 otherwise** (OpenBLAS pinned to older kernels by
+//!   `OPENBLAS_CORETYPE`, a build that does not know the CPU, no BLAS):
+//!   the 12 × 32 tile, 1.4–1.9× OpenBLAS's `Haswell` kernels there.
+//! - **bf16** (asked for per checkpoint): the bf16 tile wherever the CPU
+//!   has AVX512-BF16; no BLAS on this system multiplies in bfloat16.
+//!
+//! `FORESIGHT_PACKED` = `avx512`, `avx2` or `off` (BLAS) forces a kernel,
+//! to compare them in one build or to run as a CPU without AVX-512 would.
+
+use std::sync::OnceLock;
+
+/// The packed kernels' names in reports.
+pub(super) const AVX2_F32: &str = "f32 6x16 AVX2";
+pub(super) const AVX512_F32: &str = "f32 12x32 AVX-512";
+pub(super) const AVX512_BF16: &str = "bf16 12x32 AVX512-BF16";
+
+/// The instruction set of a packed kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Isa {
+    /// None: the products go through BLAS.
+    Off,
+    /// AVX2 and FMA: the 6 × 16 tile.
+    Avx2,
+    /// AVX-512F: the 12 × 32 f32 tile, and with AVX512-BF16 the bf16 one.
+    Avx512,
+}
+
+impl Isa {
+    /// What this CPU has (always [`Isa::Off`] off x86-64).
+    pub fn detected() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::is_x86_feature_detected as has;
+            if !(has!("avx2") && has!("fma")) {
+                Isa::Off
+            } else if has!("avx512f") {
+                Isa::Avx512
+            } else {
+                Isa::Avx2
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            Isa::Off
+        }
+    }
+
+    /// The widest kernel the products may use here: [`Isa::detected`], or
+    /// less where `FORESIGHT_PACKED` forces less.
+    pub fn allowed() -> Self {
+        forced().map_or(Self::detected(), |isa| isa.min(Self::detected()))
+    }
+}
+
+/// The kernel f32 products use here ([`Isa::Off`]: BLAS), by the rules above.
+pub fn f32_kernel() -> Isa {
+    if let Some(isa) = forced() {
+        return isa.min(Isa::detected());
+    }
+    match Isa::detected() {
+        Isa::Avx512 if super::library_runs_avx512() => Isa::Off,
+        isa => isa,
+    }
+}
+
+/// What `FORESIGHT_PACKED` forces, read once.
+fn forced() -> Option<Isa> {
+    static FORCED: OnceLock<Option<Isa>> = OnceLock::new();
+    *FORCED.get_or_init(|| match std::env::var("FORESIGHT_PACKED").as_deref() {
+        Err(_) | Ok("" | "auto") => None,
+        Ok("avx512") => Some(Isa::Avx512),
+        Ok("avx2") => Some(Isa::Avx2),
+        Ok("off" | "0") => Some(Isa::Off),
+        Ok(other) => {
+            tracing::warn!("FORESIGHT_PACKED={other} is not auto, avx512, avx2 or off; ignored");
+            None
+        }
+    })
+}
