@@ -188,6 +188,20 @@ enum BenchCommand {
         #[arg(long)]
         precision: Option<Precision>,
     },
+    /// GFLOPS of the decoder's products at a policy's shapes on each kernel
+    /// this CPU has (BLAS sgemm, packed AVX2, AVX-512 and bf16 tiles).
+    Products {
+        #[arg(long, default_value = "aloha")]
+        preset: String,
+        /// A policy configuration (a recipe, a checkpoint's config.json) instead of --preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+        /// Timed runs per kernel and shape.
+        #[arg(long, default_value_t = 7)]
+        runs: usize,
+    },
     /// Video tokenizer: encode/decode latency of 9 frames at 480×640 and
     /// 240×320, training steps per second.
     Tokenizer {
@@ -337,6 +351,10 @@ fn main() -> ExitCode {
                     train_batch,
                 };
                 bench::policy::run(&o).map(|()| ExitCode::SUCCESS)
+            }
+            BenchCommand::Products { preset, config, json, runs } => {
+                let o = bench::products::ProductsBenchOptions { preset, config, json, runs };
+                bench::products::run(&o).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Tokenizer { config, checkpoint, json, runs, train_steps } => {
                 let o = bench::tokenizer::TokenizerBenchOptions { config, checkpoint, json, runs, train_steps };

@@ -6,6 +6,7 @@ pub mod bus;
 pub mod camera;
 pub mod control;
 pub mod policy;
+pub mod products;
 pub mod record;
 pub mod servo;
 pub mod sim;

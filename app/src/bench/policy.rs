@@ -104,6 +104,21 @@ fn train_rate(c: &PolicyConfig, steps: usize, dev: &Device) -> anyhow::Result<f6
     Ok(steps as f64 / t.elapsed().as_secs_f64())
 }
 
+/// The configuration at `path` (a recipe, a checkpoint's config.json), or
+/// else the preset named `preset`.
+pub(crate) fn config(preset: &str, path: Option<&Path>) -> anyhow::Result<PolicyConfig> {
+    match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+            let c: PolicyConfig = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+            c.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            Ok(c)
+        }
+        None => PolicyConfig::preset(preset)
+            .ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {})", PolicyConfig::PRESETS.join(", "))),
+    }
+}
+
 pub struct PolicyBenchOptions {
     pub preset: String,
     /// A policy configuration (a recipe, a checkpoint's config.json) instead of the preset.
@@ -123,17 +138,7 @@ pub struct PolicyBenchOptions {
 
 pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
     let dev = crate::nodes::policy::device();
-    let c = match &o.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-            let c: PolicyConfig = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-            c.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            c
-        }
-        None => PolicyConfig::preset(&o.preset).ok_or_else(|| {
-            anyhow::anyhow!("unknown preset `{}` (known: {})", o.preset, PolicyConfig::PRESETS.join(", "))
-        })?,
-    };
+    let c = config(&o.preset, o.config.as_deref())?;
     let weights = random_weights(&c, &dev)?;
     let p = policy(&c, &weights, Precision::F32, &dev)?;
     let obs = observation(&c, &dev)?;
@@ -179,6 +184,7 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         "device": format!("{dev:?}"),
         "threads": candle_core::utils::get_num_threads(),
         "matmul": foresight_core::kernels::blas::backend(),
+        "decoder_products": foresight_core::kernels::blas::f32_kernel_name(),
         "encode_ms": encode,
         "predict_ms": predict,
         "imagine_ms": imagine,
@@ -208,10 +214,11 @@ pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
         });
         if !o.json {
             eprintln!(
-                "\n{} ({} threads); Foresight: {}; PyTorch {}: {}",
+                "\n{} ({} threads); Foresight: {}, decoder products on {}; PyTorch {}: {}",
                 out["cpu"].as_str().unwrap_or("?"),
                 threads,
                 foresight_core::kernels::blas::backend(),
+                foresight_core::kernels::blas::f32_kernel_name(),
                 torch["torch"].as_str().unwrap_or("?"),
                 torch["build"]
             );
