@@ -1,8 +1,9 @@
 //! `foresight bench products`: GFLOPS of the decoder's products
 //! `x · wᵀ + bias` at a policy's shapes, on every kernel this CPU can run
-//! them on: the BLAS library's `sgemm`, and the packed AVX2, AVX-512 and
-//! bfloat16 tiles (`foresight_core::kernels::blas`). This is what chooses
-//! which kernel `predict` uses on a CPU.
+//! them on: the BLAS library's `sgemm` and the packed AVX2, AVX-512 and
+//! bfloat16 tiles (`foresight_core::kernels::blas::PackedWeight`, each as
+//! the decoder calls it). This is what chose which kernel `predict` uses
+//! on which CPU.
 
 use std::path::PathBuf;
 
@@ -21,12 +22,6 @@ pub struct ProductsBenchOptions {
     pub runs: usize,
 }
 
-/// One way of computing `x · wᵀ + b`.
-enum Kernel {
-    Blas,
-    Packed(PackedWeight),
-}
-
 pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
     let c = config(&o.preset, o.config.as_deref())?;
     let dev = Device::Cpu;
@@ -41,24 +36,22 @@ pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
             let x = Tensor::randn(0f32, 1f32, (rows, inner), &dev)?;
             let w = (Tensor::randn(0f32, 1f32, (out, inner), &dev)? / (inner as f64).sqrt())?;
             let b = Tensor::randn(0f32, 1f32, out, &dev)?;
-            let mut kernels = vec![(blas::backend(), Kernel::Blas)];
-            for (isa, precision) in
-                [(Isa::Avx2, Precision::F32), (Isa::Avx512, Precision::F32), (Isa::Avx512, Precision::Bf16)]
-            {
+            // Each kernel this CPU has, once (asked for a tile it lacks,
+            // `with_kernel` gives a narrower one).
+            let mut kernels: Vec<(String, PackedWeight)> = Vec::new();
+            let asked = [Isa::Off, Isa::Avx2, Isa::Avx512].map(|isa| (isa, Precision::F32));
+            for (isa, precision) in asked.into_iter().chain([(Isa::Avx512, Precision::Bf16)]) {
                 if let Some(p) = PackedWeight::with_kernel(&w, precision, isa)? {
-                    if !kernels.iter().any(|(name, _)| name == p.kernel()) {
-                        kernels.push((p.kernel().to_string(), Kernel::Packed(p)));
+                    if !kernels.iter().any(|(name, _)| *name == p.kernel()) {
+                        kernels.push((p.kernel(), p));
                     }
                 }
             }
             let flops = 2.0 * (rows * inner * out) as f64;
             let reps = ((2e9 / flops) as usize).max(1);
-            let product = |kernel: &Kernel| -> anyhow::Result<()> {
+            let product = |kernel: &PackedWeight| -> anyhow::Result<()> {
                 for _ in 0..reps {
-                    match kernel {
-                        Kernel::Blas => drop(blas::linear(&x, &w, Some(&b))?),
-                        Kernel::Packed(p) => drop(p.forward(&x, RowBias::Vector(&b), false)?),
-                    }
+                    drop(kernel.forward(&x, RowBias::Vector(&b), false)?);
                 }
                 Ok(())
             };

@@ -18,6 +18,7 @@ use rayon::prelude::*;
 
 mod affine;
 mod aligned;
+mod avx2;
 mod bf16;
 mod dispatch;
 mod packed;

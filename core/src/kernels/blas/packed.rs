@@ -1,14 +1,7 @@
-//! `x · wᵀ + bias` with `w` packed once, for inference on x86-64 CPUs with
-//! AVX2 and FMA (this file's tile) or AVX-512 ([`super::wide`]).
-//!
-//! OpenBLAS packs the weight again in every call before it multiplies. At
-//! the policy's 100 query rows that packing is a tenth of a denoising step,
-//! and it is the same work each time, since the weights do not change. Here
-//! the weight is laid out once as 16-column panels (`[out/16][in][16]`),
-//! the rows of `x` as 6-row blocks per call, and a 6 × 16 register tile
-//! accumulates over runs of [`K_RUN`] of the inner dimension. On the 2-core
-//! reference machine this reaches 160–175 GFLOPS at 100 rows, against
-//! OpenBLAS's 137–152 on the same products.
+//! `x · wᵀ + bias` for inference with the weight `w` prepared once: packed
+//! as panels for one of this project's register-tile kernels ([`avx2`],
+//! [`wide`], [`bf16`]), or kept for BLAS, whichever [`dispatch`] picks for
+//! this CPU. Callers (the frozen transformer layers) do not ask which.
 
 use std::sync::Arc;
 
@@ -18,18 +11,9 @@ use rayon::prelude::*;
 use super::aligned::Aligned;
 use super::bf16::{self, Precision};
 use super::dispatch::{self, Isa};
-use super::{wide, OutPtr};
+use super::{avx2, wide, OutPtr, NO_TRANS, ROW_MAJOR, TRANS};
 
-/// Output columns per panel (two 8-lane registers).
-const PANEL: usize = 16;
-/// Rows of `x` per register tile.
-const ROWS: usize = 6;
-/// Inner-dimension run per tile: a panel's run (32 KiB) stays in L1 while
-/// all row blocks pass over it.
-const K_RUN: usize = 512;
-
-/// A `[out, in]` weight as 16-column f32 panels, the 32-column ones of
-/// [`wide`], or the bfloat16 panels of [`bf16`].
+/// A `[out, in]` weight, ready for products with it.
 #[derive(Debug, Clone)]
 pub struct PackedWeight {
     panels: Panels,
@@ -39,9 +23,14 @@ pub struct PackedWeight {
 
 #[derive(Debug, Clone)]
 enum Panels {
+    /// 16-column f32 panels for the AVX2 tile.
     F32(Arc<Aligned<f32>>),
+    /// 32-column f32 panels for the AVX-512 tile.
     F32Wide(Arc<Aligned<f32>>),
+    /// bfloat16 pair panels for the AVX512-BF16 tile.
     Bf16(Arc<Aligned<u16>>),
+    /// The weight as it is (row-major), for BLAS's `sgemm`.
+    Blas(Arc<Vec<f32>>),
 }
 
 /// What is added to each output row.
@@ -55,14 +44,14 @@ pub enum RowBias<'a> {
 }
 
 impl PackedWeight {
-    /// `w` `[out, in]` packed for this CPU's f32 kernel, or `None` where
-    /// BLAS computes its products ([`dispatch`]: no AVX2/FMA, or OpenBLAS
-    /// on AVX-512 kernels) or `w` is not an f32 CPU matrix.
+    /// `w` `[out, in]` ready for this CPU's f32 kernel ([`dispatch`]), or
+    /// `None` where no kernel here can run (no AVX2/FMA and no BLAS, or `w`
+    /// not an f32 CPU matrix): callers keep candle's path then.
     pub fn new(w: &Tensor) -> Result<Option<Self>> {
         Self::with_precision(w, Precision::F32)
     }
 
-    /// `w` packed for products in `precision` where this CPU computes in it,
+    /// `w` ready for products in `precision` where this CPU computes in it,
     /// else as for [`Self::new`] ([`Precision::effective`]).
     pub fn with_precision(w: &Tensor, precision: Precision) -> Result<Option<Self>> {
         match precision.effective() {
@@ -71,13 +60,15 @@ impl PackedWeight {
         }
     }
 
-    /// `w` packed for the widest kernel up to `isa` that this CPU has (any
+    /// `w` packed for the widest tile up to `isa` that this CPU has (any
     /// `FORESIGHT_PACKED` aside, for benchmarks and tests), in `precision`
-    /// where that kernel computes in it (bf16: AVX-512 with AVX512-BF16),
-    /// else in f32; `None` for [`Isa::Off`] or a `w` that is not an f32 CPU matrix.
+    /// where that tile computes in it (bf16: AVX-512 with AVX512-BF16), else
+    /// in f32; [`Isa::Off`] (or no tile here) keeps it for BLAS. `None` for a
+    /// `w` that is not an f32 CPU matrix, or no tile and no BLAS.
     pub fn with_kernel(w: &Tensor, precision: Precision, isa: Isa) -> Result<Option<Self>> {
         let isa = isa.min(Isa::detected());
-        if isa == Isa::Off || !w.device().is_cpu() || w.dtype() != DType::F32 || w.rank() != 2 {
+        let blas = super::sgemm().is_some();
+        if (isa == Isa::Off && !blas) || !w.device().is_cpu() || w.dtype() != DType::F32 || w.rank() != 2 {
             return Ok(None);
         }
         let (out, inner) = w.dims2()?;
@@ -87,7 +78,8 @@ impl PackedWeight {
                 Panels::Bf16(Arc::new(bf16::pack_weight(&w, out, inner)))
             }
             Isa::Avx512 => Panels::F32Wide(Arc::new(pack_panels(&w, out, inner, wide::PANEL))),
-            _ => Panels::F32(Arc::new(pack_panels(&w, out, inner, PANEL))),
+            Isa::Avx2 => Panels::F32(Arc::new(pack_panels(&w, out, inner, avx2::PANEL))),
+            Isa::Off => Panels::Blas(Arc::new(w)),
         };
         Ok(Some(Self { panels, out, inner }))
     }
@@ -95,17 +87,18 @@ impl PackedWeight {
     /// The precision its products run in.
     pub fn precision(&self) -> Precision {
         match self.panels {
-            Panels::F32(_) | Panels::F32Wide(_) => Precision::F32,
+            Panels::F32(_) | Panels::F32Wide(_) | Panels::Blas(_) => Precision::F32,
             Panels::Bf16(_) => Precision::Bf16,
         }
     }
 
     /// Which kernel its products run on, for reports.
-    pub fn kernel(&self) -> &'static str {
+    pub fn kernel(&self) -> String {
         match self.panels {
-            Panels::F32(_) => dispatch::AVX2_F32,
-            Panels::F32Wide(_) => dispatch::AVX512_F32,
-            Panels::Bf16(_) => dispatch::AVX512_BF16,
+            Panels::F32(_) => dispatch::AVX2_F32.into(),
+            Panels::F32Wide(_) => dispatch::AVX512_F32.into(),
+            Panels::Bf16(_) => dispatch::AVX512_BF16.into(),
+            Panels::Blas(_) => super::backend(),
         }
     }
 
@@ -142,29 +135,12 @@ impl PackedWeight {
         (0..m).for_each(|row| out.extend_from_slice(&bias[(row % period) * n..][..n]));
         let mut shape = x.dims().to_vec();
         shape[r - 1] = n;
-        let weights = match &self.panels {
-            Panels::F32(panels) => panels.as_slice(),
-            Panels::Bf16(panels) => {
-                bf16::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?;
-                return Tensor::from_vec(out, shape, x.device());
-            }
-            Panels::F32Wide(panels) => {
-                wide::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?;
-                return Tensor::from_vec(out, shape, x.device());
-            }
-        };
-        let blocks = pack_rows(x_rows, m, k);
-        let tiling = Tiling { width: PANEL, rows: ROWS, run: K_RUN };
-        for_each_tile(&mut out, m, n, k, tiling, relu, |t| {
-            tile_product(
-                &blocks[t.block * k * ROWS + t.k0 * ROWS..][..t.run * ROWS],
-                &weights[t.panel * k * PANEL + t.k0 * PANEL..][..t.run * PANEL],
-                t.c,
-                n,
-                t.rows,
-                t.cols,
-            )
-        });
+        match &self.panels {
+            Panels::F32(panels) => avx2::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?,
+            Panels::F32Wide(panels) => wide::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?,
+            Panels::Bf16(panels) => bf16::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?,
+            Panels::Blas(w) => blas_accumulate(w, x_rows, m, k, n, &mut out, relu)?,
+        }
         Tensor::from_vec(out, shape, x.device())
     }
 }
@@ -237,27 +213,6 @@ pub(super) fn for_each_tile(
     });
 }
 
-fn cpu_slice(storage: &Storage, start: usize, len: usize) -> Result<&[f32]> {
-    match storage {
-        Storage::Cpu(s) => Ok(&s.as_slice::<f32>()?[start..][..len]),
-        _ => candle_core::bail!("packed linear: an operand is not on the CPU"),
-    }
-}
-
-/// Rows of `x` `[m, k]` as 6-row blocks `[m/6][k][6]`, the last one padded with zeros.
-fn pack_rows(x: &[f32], m: usize, k: usize) -> Vec<f32> {
-    let mut blocks = vec![0f32; m.div_ceil(ROWS) * k * ROWS];
-    blocks.par_chunks_mut(k * ROWS).enumerate().for_each(|(b, block)| {
-        for i in 0..ROWS.min(m - b * ROWS) {
-            let row = &x[(b * ROWS + i) * k..][..k];
-            for (kk, &v) in row.iter().enumerate() {
-                block[kk * ROWS + i] = v;
-            }
-        }
-    });
-    blocks
-}
-
 /// A `[out, inner]` weight (row-major) as `width`-column panels
 /// `[out/width][inner][width]`, the last one padded with zeros.
 pub(super) fn pack_panels(w: &[f32], out: usize, inner: usize, width: usize) -> Aligned<f32> {
@@ -273,78 +228,46 @@ pub(super) fn pack_panels(w: &[f32], out: usize, inner: usize, width: usize) -> 
     panels
 }
 
-/// `tile[i][j] += Σₖ rows[k][i] · panel[k][j]` for the first `rows` × `cols`
-/// of a 6 × 16 tile whose rows are `ld` apart.
-fn tile_product(rows_k: &[f32], panel_k: &[f32], tile: *mut f32, ld: usize, rows: usize, cols: usize) {
-    debug_assert_eq!(rows_k.len() / ROWS, panel_k.len() / PANEL);
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: `PackedWeight::with_kernel` only packs these panels where the CPU has AVX2 and FMA;
-    // the slices hold `run` steps of 6 and 16 values.
-    unsafe {
-        avx2::tile_product(rows_k, panel_k, tile, ld, rows, cols)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    unreachable!("PackedWeight::with_kernel packs nothing off x86-64: {:p} {ld} {rows} {cols}", tile)
+/// `out[i][j] += Σₖ x[i][k] · w[j][k]` through BLAS's `sgemm` (`beta = 1`),
+/// the columns split evenly over the rayon threads in runs of 16; then
+/// ReLU when `relu`.
+fn blas_accumulate(w: &[f32], x: &[f32], m: usize, k: usize, n: usize, out: &mut [f32], relu: bool) -> Result<()> {
+    let Some(sgemm) = super::sgemm() else {
+        candle_core::bail!("packed linear: no BLAS library is open");
+    };
+    let threads = rayon::current_num_threads().max(1);
+    let width = n.div_ceil(threads).next_multiple_of(16).max(16);
+    let tiling = Tiling { width, rows: m.max(1), run: k.max(1) };
+    for_each_tile(out, m, n, k, tiling, relu, |t| {
+        let (cols, first) = (t.cols as i32, t.panel * width);
+        // SAFETY: `w` holds `n` rows of `k`, `x` `m` rows of `k`, and the
+        // tile at `t.c` is `m` rows of `cols` columns `n` apart in `out`.
+        unsafe {
+            sgemm(
+                ROW_MAJOR,
+                NO_TRANS,
+                TRANS,
+                m as i32,
+                cols,
+                k as i32,
+                1.0,
+                x.as_ptr(),
+                k as i32,
+                w[first * k..].as_ptr(),
+                k as i32,
+                1.0,
+                t.c,
+                n as i32,
+            )
+        }
+    });
+    Ok(())
 }
 
-#[cfg(target_arch = "x86_64")]
-mod avx2 {
-    use std::arch::x86_64::*;
-
-    use super::{PANEL, ROWS};
-
-    /// One inner-dimension step: 6 broadcasts against two 8-lane loads.
-    macro_rules! step {
-        ($acc:ident, $a:ident, $b:ident) => {
-            let b0 = _mm256_loadu_ps($b);
-            let b1 = _mm256_loadu_ps($b.add(8));
-            for i in 0..ROWS {
-                let x = _mm256_broadcast_ss(&*$a.add(i));
-                $acc[2 * i] = _mm256_fmadd_ps(x, b0, $acc[2 * i]);
-                $acc[2 * i + 1] = _mm256_fmadd_ps(x, b1, $acc[2 * i + 1]);
-            }
-            $a = $a.add(ROWS);
-            $b = $b.add(PANEL);
-        };
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn tile_product(
-        rows_k: &[f32],
-        panel_k: &[f32],
-        tile: *mut f32,
-        ld: usize,
-        rows: usize,
-        cols: usize,
-    ) {
-        let steps = rows_k.len() / ROWS;
-        let mut acc = [_mm256_setzero_ps(); 2 * ROWS];
-        let (mut a, mut b) = (rows_k.as_ptr(), panel_k.as_ptr());
-        for _ in 0..steps / 4 {
-            step!(acc, a, b);
-            step!(acc, a, b);
-            step!(acc, a, b);
-            step!(acc, a, b);
-        }
-        for _ in 0..steps % 4 {
-            step!(acc, a, b);
-        }
-        if cols == PANEL {
-            for i in 0..rows {
-                let c = tile.add(i * ld);
-                _mm256_storeu_ps(c, _mm256_add_ps(_mm256_loadu_ps(c), acc[2 * i]));
-                _mm256_storeu_ps(c.add(8), _mm256_add_ps(_mm256_loadu_ps(c.add(8)), acc[2 * i + 1]));
-            }
-        } else {
-            let mut sums = [0f32; PANEL];
-            for i in 0..rows {
-                _mm256_storeu_ps(sums.as_mut_ptr(), acc[2 * i]);
-                _mm256_storeu_ps(sums.as_mut_ptr().add(8), acc[2 * i + 1]);
-                for (j, s) in sums.iter().take(cols).enumerate() {
-                    *tile.add(i * ld + j) += s;
-                }
-            }
-        }
+fn cpu_slice(storage: &Storage, start: usize, len: usize) -> Result<&[f32]> {
+    match storage {
+        Storage::Cpu(s) => Ok(&s.as_slice::<f32>()?[start..][..len]),
+        _ => candle_core::bail!("packed linear: an operand is not on the CPU"),
     }
 }
 
@@ -358,14 +281,22 @@ mod tests {
     fn equals_the_plain_product() {
         let dev = Device::Cpu;
         let r = |s: &[usize]| Tensor::randn(0f32, 1f32, s, &dev).unwrap();
-        let kernels: Vec<Isa> = [Isa::Avx2, Isa::Avx512].into_iter().filter(|&i| i <= Isa::detected()).collect();
+        let blas = crate::kernels::blas::sgemm().is_some();
+        let kernels: Vec<Isa> = [Isa::Off, Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|&i| i <= Isa::detected() && (i != Isa::Off || blas))
+            .collect();
         if kernels.is_empty() {
-            eprintln!("SKIPPED: this CPU has no AVX2/FMA, so the BLAS path runs instead");
+            eprintln!("SKIPPED: this CPU has no AVX2/FMA and no BLAS is open, so candle's path runs instead");
             return;
         }
         for isa in kernels {
             let pack = |w: &Tensor| PackedWeight::with_kernel(w, Precision::F32, isa).unwrap().unwrap();
-            let want_kernel = if isa == Isa::Avx2 { dispatch::AVX2_F32 } else { dispatch::AVX512_F32 };
+            let want_kernel = match isa {
+                Isa::Off => crate::kernels::blas::backend(),
+                Isa::Avx2 => dispatch::AVX2_F32.into(),
+                Isa::Avx512 => dispatch::AVX512_F32.into(),
+            };
             assert_eq!(pack(&r(&[16, 4])).kernel(), want_kernel);
             // Partial panels and row blocks, several inner-dimension runs, a batch.
             for (batch, m, k, n) in [(1, 100, 512, 48), (2, 7, 1030, 20), (1, 1, 5, 16), (3, 13, 64, 33)] {
@@ -389,7 +320,8 @@ mod tests {
             assert!(packed.forward(&r(&[2, 4]), RowBias::Vector(&r(&[7])), false).is_err());
             assert!(packed.forward(&r(&[3, 4]), RowBias::PerPosition(&r(&[2, 8])), false).is_err());
         }
-        assert!(PackedWeight::with_kernel(&r(&[8, 4]), Precision::F32, Isa::Off).unwrap().is_none());
+        let off = PackedWeight::with_kernel(&r(&[8, 4]), Precision::F32, Isa::Off).unwrap();
+        assert_eq!(off.is_some(), blas, "BLAS keeps the weight where a library is open");
     }
 
     #[test]
