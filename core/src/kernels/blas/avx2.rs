@@ -10,11 +10,8 @@
 //! EPYC Zen 3 (AVX2) this reached 160–175 GFLOPS at 100 rows, against
 //! OpenBLAS's 137–152 on the same products.
 
-use candle_core::Result;
-use rayon::prelude::*;
-
 use super::dispatch::Isa;
-use super::packed::{for_each_tile, Tiling};
+use super::packed::{F32Tile, Tiling};
 
 /// Output columns per panel (two 8-lane registers).
 pub(super) const PANEL: usize = 16;
@@ -24,52 +21,9 @@ const ROWS: usize = 6;
 /// all row blocks pass over it.
 const K_RUN: usize = 512;
 
-/// `out[i][j] += Σₖ x[i][k] · w[j][k]` over `m` rows of `n` columns, with
-/// `panels` packed `PANEL` columns wide; then ReLU when `relu`.
-pub(super) fn accumulate(
-    panels: &[f32],
-    x: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    out: &mut [f32],
-    relu: bool,
-) -> Result<()> {
-    if Isa::detected() < Isa::Avx2 {
-        candle_core::bail!("AVX2 product: this CPU has no AVX2 and FMA");
-    }
-    let blocks = pack_rows(x, m, k);
-    let tiling = Tiling { width: PANEL, rows: ROWS, run: K_RUN };
-    for_each_tile(out, m, n, k, tiling, relu, |t| {
-        // SAFETY: the CPU has AVX2 and FMA (checked above); the tile at
-        // `t.c` lies inside `out`, and only this task writes it.
-        unsafe {
-            fma::tile_product(
-                &blocks[t.block * k * ROWS + t.k0 * ROWS..][..t.run * ROWS],
-                &panels[t.panel * k * PANEL + t.k0 * PANEL..][..t.run * PANEL],
-                t.c,
-                n,
-                t.rows,
-                t.cols,
-            )
-        }
-    });
-    Ok(())
-}
-
-/// Rows of `x` `[m, k]` as 6-row blocks `[m/6][k][6]`, the last one padded with zeros.
-fn pack_rows(x: &[f32], m: usize, k: usize) -> Vec<f32> {
-    let mut blocks = vec![0f32; m.div_ceil(ROWS) * k * ROWS];
-    blocks.par_chunks_mut(k * ROWS).enumerate().for_each(|(b, block)| {
-        for i in 0..ROWS.min(m - b * ROWS) {
-            let row = &x[(b * ROWS + i) * k..][..k];
-            for (kk, &v) in row.iter().enumerate() {
-                block[kk * ROWS + i] = v;
-            }
-        }
-    });
-    blocks
-}
+/// The kernel, for [`super::packed`].
+pub(super) const TILE: F32Tile =
+    F32Tile { isa: Isa::Avx2, tiling: Tiling { width: PANEL, rows: ROWS, run: K_RUN }, tile: fma::tile_product };
 
 #[cfg(target_arch = "x86_64")]
 mod fma {

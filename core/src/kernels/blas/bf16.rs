@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use super::aligned::Aligned;
 use super::dispatch::Isa;
-use super::packed::{for_each_tile, Tiling};
+use super::packed::{multiply, Operands, Tiling};
 
 /// The number format of the packed products at inference.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -143,21 +143,10 @@ pub(super) fn accumulate(
     }
     let pairs = k.div_ceil(2);
     let blocks = pack_rows(x, m, k);
+    let operands = Operands { blocks: &blocks, panels, per_step: PANEL * 2, steps: pairs };
     let tiling = Tiling { width: PANEL, rows: ROWS, run: PAIR_RUN };
-    for_each_tile(out, m, n, pairs, tiling, relu, |t| {
-        // SAFETY: the CPU has AVX512-BF16 (checked above); the tile at
-        // `t.c` lies inside `out`, and only this task writes it.
-        unsafe {
-            avx512::tile_product(
-                &blocks[t.block * pairs * ROWS + t.k0 * ROWS..][..t.run * ROWS],
-                &panels[t.panel * pairs * PANEL * 2 + t.k0 * PANEL * 2..][..t.run * PANEL * 2],
-                t.c,
-                n,
-                t.rows,
-                t.cols,
-            )
-        }
-    });
+    // SAFETY: the CPU has AVX512-BF16 (checked above).
+    unsafe { multiply(operands, tiling, m, n, out, relu, avx512::tile_product) };
     Ok(())
 }
 
@@ -193,16 +182,7 @@ mod avx512 {
             a = a.add(ROWS);
             b = b.add(PANEL * 2);
         }
-        let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
-        let (m0, m1) = (lanes(cols), lanes(cols.saturating_sub(16)));
-        for (i, acc) in acc.chunks_exact(2).take(rows).enumerate() {
-            let c = tile.add(i * ld);
-            _mm512_mask_storeu_ps(c, m0, _mm512_add_ps(_mm512_maskz_loadu_ps(m0, c), acc[0]));
-            if m1 != 0 {
-                let c = c.add(16);
-                _mm512_mask_storeu_ps(c, m1, _mm512_add_ps(_mm512_maskz_loadu_ps(m1, c), acc[1]));
-            }
-        }
+        super::super::wide::avx512::add_into(&acc, tile, ld, rows, cols);
     }
 }
 

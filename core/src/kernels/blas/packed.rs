@@ -136,8 +136,8 @@ impl PackedWeight {
         let mut shape = x.dims().to_vec();
         shape[r - 1] = n;
         match &self.panels {
-            Panels::F32(panels) => avx2::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?,
-            Panels::F32Wide(panels) => wide::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?,
+            Panels::F32(panels) => avx2::TILE.accumulate(panels.as_slice(), x_rows, k, n, &mut out, relu)?,
+            Panels::F32Wide(panels) => wide::TILE.accumulate(panels.as_slice(), x_rows, k, n, &mut out, relu)?,
             Panels::Bf16(panels) => bf16::accumulate(panels.as_slice(), x_rows, m, k, n, &mut out, relu)?,
             Panels::Blas(w) => blas_accumulate(w, x_rows, m, k, n, &mut out, relu)?,
         }
@@ -145,8 +145,97 @@ impl PackedWeight {
     }
 }
 
+/// A packed product's operands as its register tile reads them: `blocks`,
+/// the rows of `x` in blocks of [`Tiling::rows`], that many values per inner
+/// step; `panels`, the weight's [`Tiling::width`]-column panels, `per_step`
+/// values per inner step; `steps` inner steps in all.
+pub(super) struct Operands<'a, A, B> {
+    pub blocks: &'a [A],
+    pub panels: &'a [B],
+    pub per_step: usize,
+    pub steps: usize,
+}
+
+/// A register tile: `tile(rows, panel, c, ld, rows, cols)` adds the
+/// products of one run of a row block and a panel into the `rows` × `cols`
+/// at `c`, whose rows are `ld` apart.
+pub(super) type TileProduct<A, B> = unsafe fn(&[A], &[B], *mut f32, usize, usize, usize);
+
+/// `out[i][j] += Σₖ x[i][k] · w[j][k]` over `m` rows of `n` columns by
+/// `tile`, then ReLU when `relu`: the products of the packed kernels.
+///
+/// # Safety
+/// This CPU must have the instructions `tile` is compiled for.
+pub(super) unsafe fn multiply<A: Sync, B: Sync>(
+    x: Operands<A, B>,
+    t: Tiling,
+    m: usize,
+    n: usize,
+    out: &mut [f32],
+    relu: bool,
+    tile: TileProduct<A, B>,
+) {
+    let (rows, per_step, steps) = (t.rows, x.per_step, x.steps);
+    for_each_tile(out, m, n, steps, t, relu, |t| {
+        let block = &x.blocks[(t.block * steps + t.k0) * rows..][..t.run * rows];
+        let panel = &x.panels[(t.panel * steps + t.k0) * per_step..][..t.run * per_step];
+        // SAFETY: the caller vouches for the CPU; the tile at `t.c` lies
+        // inside `out`, and only this task writes it.
+        unsafe { tile(block, panel, t.c, n, t.rows, t.cols) }
+    });
+}
+
+/// An f32 register-tile kernel: the instructions it needs, how it cuts a
+/// product, and its tile.
+pub(super) struct F32Tile {
+    pub isa: Isa,
+    pub tiling: Tiling,
+    pub tile: TileProduct<f32, f32>,
+}
+
+impl F32Tile {
+    /// `out[i][j] += Σₖ x[i][k] · w[j][k]` over the rows of `out` (`n`
+    /// columns each), with `panels` packed `tiling.width` columns wide;
+    /// then ReLU when `relu`.
+    pub(super) fn accumulate(
+        &self,
+        panels: &[f32],
+        x: &[f32],
+        k: usize,
+        n: usize,
+        out: &mut [f32],
+        relu: bool,
+    ) -> Result<()> {
+        if Isa::detected() < self.isa {
+            candle_core::bail!("packed product: this CPU lacks the {:?} its kernel is written in", self.isa);
+        }
+        let m = out.len() / n.max(1);
+        let blocks = pack_rows(x, m, k, self.tiling.rows);
+        let operands = Operands { blocks: &blocks, panels, per_step: self.tiling.width, steps: k };
+        // SAFETY: the CPU has the tile's instructions (checked above).
+        unsafe { multiply(operands, self.tiling, m, n, out, relu, self.tile) };
+        Ok(())
+    }
+}
+
+/// Rows of `x` `[m, k]` as `rows`-row blocks `[m/rows][k][rows]`, the last
+/// one padded with zeros.
+pub(super) fn pack_rows(x: &[f32], m: usize, k: usize, rows: usize) -> Vec<f32> {
+    let mut blocks = vec![0f32; m.div_ceil(rows) * k * rows];
+    blocks.par_chunks_mut((k * rows).max(1)).enumerate().for_each(|(b, block)| {
+        for i in 0..rows.min(m - b * rows) {
+            let row = &x[(b * rows + i) * k..][..k];
+            for (kk, &v) in row.iter().enumerate() {
+                block[kk * rows + i] = v;
+            }
+        }
+    });
+    blocks
+}
+
 /// How a packed kernel cuts its product: `width`-column panels of the
 /// weight, `rows`-row blocks of `x`, `run` inner steps per register tile.
+#[derive(Debug, Clone, Copy)]
 pub(super) struct Tiling {
     pub width: usize,
     pub rows: usize,

@@ -1,7 +1,7 @@
 //! `x · wᵀ + bias` in f32 with AVX-512F, for inference on CPUs that have it
 //! (Intel Skylake-SP and later, AMD Zen 4 and later).
 //!
-//! The same scheme as the AVX2 kernel of [`super::packed`], twice as wide:
+//! The same scheme as the AVX2 kernel of [`super::avx2`], twice as wide:
 //! the weight laid out once as 32-column panels (`[out/32][in][32]`), the
 //! rows of `x` per call as 12-row blocks, and a 12 × 32 tile of 24 of the
 //! 32 vector registers accumulating over runs of [`K_RUN`] of the inner
@@ -9,11 +9,8 @@
 //! can multiply; [`super::dispatch`] says where this one runs instead of
 //! OpenBLAS, from what `foresight bench products` measured.
 
-use candle_core::Result;
-use rayon::prelude::*;
-
 use super::dispatch::Isa;
-use super::packed::{for_each_tile, Tiling};
+use super::packed::{F32Tile, Tiling};
 
 /// Output columns per panel (two 16-lane registers).
 pub(super) const PANEL: usize = 32;
@@ -23,56 +20,12 @@ const ROWS: usize = 12;
 /// all row blocks pass over it.
 const K_RUN: usize = 256;
 
-/// Rows of `x` `[m, k]` as 12-row blocks `[m/12][k][12]`, the last one
-/// padded with zeros.
-fn pack_rows(x: &[f32], m: usize, k: usize) -> Vec<f32> {
-    let mut blocks = vec![0f32; m.div_ceil(ROWS) * k * ROWS];
-    blocks.par_chunks_mut(k * ROWS).enumerate().for_each(|(b, block)| {
-        for i in 0..ROWS.min(m - b * ROWS) {
-            let row = &x[(b * ROWS + i) * k..][..k];
-            for (kk, &v) in row.iter().enumerate() {
-                block[kk * ROWS + i] = v;
-            }
-        }
-    });
-    blocks
-}
-
-/// `out[i][j] += Σₖ x[i][k] · w[j][k]` over `m` rows of `n` columns, with
-/// `panels` packed `PANEL` columns wide; then ReLU when `relu`.
-pub(super) fn accumulate(
-    panels: &[f32],
-    x: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    out: &mut [f32],
-    relu: bool,
-) -> Result<()> {
-    if Isa::detected() < Isa::Avx512 {
-        candle_core::bail!("AVX-512 product: this CPU has no AVX-512F");
-    }
-    let blocks = pack_rows(x, m, k);
-    let tiling = Tiling { width: PANEL, rows: ROWS, run: K_RUN };
-    for_each_tile(out, m, n, k, tiling, relu, |t| {
-        // SAFETY: the CPU has AVX-512F (checked above); the tile at `t.c`
-        // lies inside `out`, and only this task writes it.
-        unsafe {
-            avx512::tile_product(
-                &blocks[t.block * k * ROWS + t.k0 * ROWS..][..t.run * ROWS],
-                &panels[t.panel * k * PANEL + t.k0 * PANEL..][..t.run * PANEL],
-                t.c,
-                n,
-                t.rows,
-                t.cols,
-            )
-        }
-    });
-    Ok(())
-}
+/// The kernel, for [`super::packed`].
+pub(super) const TILE: F32Tile =
+    F32Tile { isa: Isa::Avx512, tiling: Tiling { width: PANEL, rows: ROWS, run: K_RUN }, tile: avx512::tile_product };
 
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
+pub(super) mod avx512 {
     use std::arch::x86_64::*;
 
     use super::{PANEL, ROWS};
@@ -114,6 +67,21 @@ mod avx512 {
         for _ in 0..steps % 2 {
             step!(acc, a, b);
         }
+        add_into(&acc, tile, ld, rows, cols);
+    }
+
+    /// `tile[i][j] += acc` for the first `rows` × `cols` of a 12 × 32 tile
+    /// of sums (two registers a row) whose rows are `ld` apart; shared with
+    /// the bf16 tile, whose sums are f32 too.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    pub(in crate::kernels::blas) unsafe fn add_into(
+        acc: &[__m512; 2 * ROWS],
+        tile: *mut f32,
+        ld: usize,
+        rows: usize,
+        cols: usize,
+    ) {
         let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
         let (m0, m1) = (lanes(cols), lanes(cols.saturating_sub(16)));
         for (i, acc) in acc.chunks_exact(2).take(rows).enumerate() {
@@ -158,7 +126,7 @@ mod tests {
             let w: Vec<f32> = (0..n * k).map(|_| next()).collect();
             let bias: Vec<f32> = (0..n).map(|_| next()).collect();
             let mut out: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
-            accumulate(pack_panels(&w, n, k, PANEL).as_slice(), &x, m, k, n, &mut out, false).unwrap();
+            TILE.accumulate(pack_panels(&w, n, k, PANEL).as_slice(), &x, k, n, &mut out, false).unwrap();
             for i in 0..m {
                 for j in 0..n {
                     let want: f64 =
@@ -169,7 +137,7 @@ mod tests {
             }
             // The same sums in the same order, then ReLU.
             let mut relu: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
-            accumulate(pack_panels(&w, n, k, PANEL).as_slice(), &x, m, k, n, &mut relu, true).unwrap();
+            TILE.accumulate(pack_panels(&w, n, k, PANEL).as_slice(), &x, k, n, &mut relu, true).unwrap();
             assert!(relu.iter().zip(&out).all(|(r, o)| *r == o.max(0.0)), "{m}x{k}x{n}: ReLU");
         }
     }
