@@ -13,12 +13,11 @@
 //! operands up to summation order.
 
 use candle_core::Result;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::aligned::Aligned;
 use super::dispatch::Isa;
-use super::packed::{multiply, Operands, Tiling};
+use super::packed::{for_each_block, multiply, Operands, Tiling};
 
 /// The number format of the packed products at inference.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -115,7 +114,7 @@ pub(super) fn pack_weight(w: &[f32], out: usize, inner: usize) -> Aligned<u16> {
 fn pack_rows(x: &[f32], m: usize, k: usize) -> Vec<u32> {
     let pairs = k.div_ceil(2);
     let mut blocks = vec![0u32; m.div_ceil(ROWS) * pairs * ROWS];
-    blocks.par_chunks_mut(pairs * ROWS).enumerate().for_each(|(b, block)| {
+    for_each_block(&mut blocks, pairs * ROWS, m * k, |(b, block)| {
         for i in 0..ROWS.min(m - b * ROWS) {
             let row = &x[(b * ROWS + i) * k..][..k];
             for (p, pair) in row.chunks(2).enumerate() {

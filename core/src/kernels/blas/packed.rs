@@ -218,18 +218,37 @@ impl F32Tile {
     }
 }
 
+/// `fill((b, block))` for each `len`-long block of `blocks`, over the rayon
+/// threads once `x` has `values` values or more. Below that one thread
+/// copies: at the shipped policy's 50 × 128 inputs, waking the other thread
+/// cost more than the copy, and the f32 tiles ran at half OpenBLAS's speed
+/// (25-39 against 45-60 GFLOPS; 58-67 against 60-65 copying on one thread).
+pub(super) fn for_each_block<T: Send>(
+    blocks: &mut [T],
+    len: usize,
+    values: usize,
+    fill: impl Fn((usize, &mut [T])) + Sync + Send,
+) {
+    if values < 1 << 16 {
+        blocks.chunks_mut(len.max(1)).enumerate().for_each(fill);
+    } else {
+        blocks.par_chunks_mut(len.max(1)).enumerate().for_each(fill);
+    }
+}
+
 /// Rows of `x` `[m, k]` as `rows`-row blocks `[m/rows][k][rows]`, the last
 /// one padded with zeros.
 pub(super) fn pack_rows(x: &[f32], m: usize, k: usize, rows: usize) -> Vec<f32> {
     let mut blocks = vec![0f32; m.div_ceil(rows) * k * rows];
-    blocks.par_chunks_mut((k * rows).max(1)).enumerate().for_each(|(b, block)| {
+    let pack = |(b, block): (usize, &mut [f32])| {
         for i in 0..rows.min(m - b * rows) {
             let row = &x[(b * rows + i) * k..][..k];
             for (kk, &v) in row.iter().enumerate() {
                 block[kk * rows + i] = v;
             }
         }
-    });
+    };
+    for_each_block(&mut blocks, k * rows, m * k, pack);
     blocks
 }
 
