@@ -229,3 +229,21 @@ fn act_hdf5_episodes_train_and_bad_cameras_are_named() {
     let e = stderr(&out);
     assert!(e.contains("no camera `wrist`") && e.contains("top"), "{e}");
 }
+
+#[test]
+fn bench_products_measures_every_kernel_it_names() {
+    let out =
+        Command::new(bin()).args(["bench", "products", "--preset", "tiny", "--runs", "1", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let kernel = report["f32_kernel"].as_str().unwrap();
+    let shapes = report["shapes"].as_array().unwrap();
+    // predict's and imagine's rows, three layer shapes each.
+    assert_eq!(shapes.len(), 6, "{report}");
+    for shape in shapes {
+        let gflops = shape["gflops"].as_object().unwrap();
+        assert!(gflops.values().all(|g| g.as_f64().unwrap() > 0.0), "{shape}");
+        // The kernel the decoder uses here is among those measured.
+        assert!(gflops.contains_key(kernel), "{kernel} not in {shape}");
+    }
+}

@@ -17,7 +17,8 @@ pub struct ProductsBenchOptions {
     pub preset: String,
     pub config: Option<PathBuf>,
     pub json: bool,
-    /// Timed runs per kernel and shape (each about 2 GFLOP of products),
+    /// Timed runs per kernel and shape (each about 2 GFLOP of products, at
+    /// most 10,000 calls),
     /// the kernels taking turns; the median is reported.
     pub runs: usize,
 }
@@ -48,7 +49,8 @@ pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
                 }
             }
             let flops = 2.0 * (rows * inner * out) as f64;
-            let reps = ((2e9 / flops) as usize).max(1);
+            // About 2 GFLOP a run, and at most 10,000 calls where the products are tiny.
+            let reps = ((2e9 / flops) as usize).clamp(1, 10_000);
             let product = |kernel: &PackedWeight| -> anyhow::Result<()> {
                 for _ in 0..reps {
                     drop(kernel.forward(&x, RowBias::Vector(&b), false)?);

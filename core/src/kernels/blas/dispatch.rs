@@ -65,12 +65,16 @@ impl Isa {
 
 /// The kernel f32 products use here ([`Isa::Off`]: BLAS), by the rules above.
 pub fn f32_kernel() -> Isa {
-    if let Some(isa) = forced() {
-        return isa.min(Isa::detected());
-    }
-    match Isa::detected() {
-        Isa::Avx512 if super::library_runs_avx512() => Isa::Off,
-        isa => isa,
+    choose(Isa::detected(), forced(), super::library_runs_avx512())
+}
+
+/// The rules above: on a CPU with `detected`, a kernel `forced` or none,
+/// with BLAS on its AVX-512 kernels or not.
+fn choose(detected: Isa, forced: Option<Isa>, blas_avx512: bool) -> Isa {
+    match (forced, detected) {
+        (Some(isa), _) => isa.min(detected),
+        (None, Isa::Avx512) if blas_avx512 => Isa::Off,
+        (None, isa) => isa,
     }
 }
 
@@ -87,4 +91,26 @@ fn forced() -> Option<Isa> {
             None
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_rules() {
+        use Isa::*;
+        // AVX2 only: the AVX2 tile, whatever BLAS runs.
+        assert_eq!(choose(Avx2, None, false), Avx2);
+        // AVX-512: OpenBLAS where it runs AVX-512 kernels, else the wide tile.
+        assert_eq!(choose(Avx512, None, true), Off);
+        assert_eq!(choose(Avx512, None, false), Avx512);
+        // Neither: BLAS (or candle's products).
+        assert_eq!(choose(Off, None, false), Off);
+        // FORESIGHT_PACKED forces, but never past what the CPU has.
+        assert_eq!(choose(Avx512, Some(Avx2), true), Avx2);
+        assert_eq!(choose(Avx512, Some(Avx512), true), Avx512);
+        assert_eq!(choose(Avx2, Some(Avx512), false), Avx2);
+        assert_eq!(choose(Avx512, Some(Off), false), Off);
+    }
 }

@@ -274,6 +274,13 @@ pub(super) struct Tile {
     pub c: *mut f32,
 }
 
+/// Products of fewer multiply-adds (inner steps × outputs) run on one
+/// thread. At the shipped policy's 50 × 128 → 128 (0.8 M) the AVX-512 tile
+/// ran at 81 GFLOPS on two threads and 138 on one: waking the other thread
+/// cost more than its half of the work. From 50 × 128 → 512 (3.3 M) two
+/// threads win (215 against 164).
+const SPLIT_PRODUCT: usize = 1 << 20;
+
 /// `tile(…)` for every tile of the `m` × `n` row-major `out` over `steps`
 /// inner steps, then ReLU when `relu`. The panels are split evenly over the
 /// rayon threads, and each thread takes one inner run at a time across all
@@ -294,7 +301,10 @@ pub(super) fn for_each_tile(
     assert_eq!(out.len(), m * n, "packed product: output buffer");
     let c = OutPtr(out.as_mut_ptr());
     let panels = n.div_ceil(t.width);
-    let threads = rayon::current_num_threads().min(panels).max(1);
+    let threads = match m * n * steps < SPLIT_PRODUCT {
+        true => 1,
+        false => rayon::current_num_threads().min(panels).max(1),
+    };
     (0..threads).into_par_iter().for_each(|thread| {
         let c = &c;
         let mine = panels * thread / threads..panels * (thread + 1) / threads;
