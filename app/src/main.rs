@@ -163,11 +163,8 @@ enum BenchCommand {
     },
     /// Policy latency (predict, imagine, the encoder re-run per step) and training rate.
     Policy {
-        #[arg(long, default_value = "aloha")]
-        preset: String,
-        /// A policy configuration (a recipe, a checkpoint's config.json) instead of --preset.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        model: bench::policy::ConfigChoice,
         #[arg(long)]
         json: bool,
         /// Timed runs of predict (imagine: half, re-run encoder: a third).
@@ -191,11 +188,8 @@ enum BenchCommand {
     /// GFLOPS of the decoder's products at a policy's shapes on each kernel
     /// this CPU has (BLAS sgemm, packed AVX2, AVX-512 and bf16 tiles).
     Products {
-        #[arg(long, default_value = "aloha")]
-        preset: String,
-        /// A policy configuration (a recipe, a checkpoint's config.json) instead of --preset.
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        model: bench::policy::ConfigChoice,
         #[arg(long)]
         json: bool,
         /// Timed runs per kernel and shape.
@@ -330,19 +324,9 @@ fn main() -> ExitCode {
             BenchCommand::Record { json, seconds, cameras, preset } => {
                 bench::record::run(json, seconds, cameras, &preset).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::Policy {
-                preset,
-                config,
-                json,
-                runs,
-                train_steps,
-                train_batch,
-                compare_pytorch,
-                precision,
-            } => {
+            BenchCommand::Policy { model, json, runs, train_steps, train_batch, compare_pytorch, precision } => {
                 let o = bench::policy::PolicyBenchOptions {
-                    preset,
-                    config,
+                    model,
                     compare_pytorch,
                     precision,
                     json,
@@ -352,8 +336,8 @@ fn main() -> ExitCode {
                 };
                 bench::policy::run(&o).map(|()| ExitCode::SUCCESS)
             }
-            BenchCommand::Products { preset, config, json, runs } => {
-                let o = bench::products::ProductsBenchOptions { preset, config, json, runs };
+            BenchCommand::Products { model, json, runs } => {
+                let o = bench::products::ProductsBenchOptions { model, json, runs };
                 bench::products::run(&o).map(|()| ExitCode::SUCCESS)
             }
             BenchCommand::Tokenizer { config, checkpoint, json, runs, train_steps } => {

@@ -104,25 +104,35 @@ fn train_rate(c: &PolicyConfig, steps: usize, dev: &Device) -> anyhow::Result<f6
     Ok(steps as f64 / t.elapsed().as_secs_f64())
 }
 
-/// The configuration at `path` (a recipe, a checkpoint's config.json), or
-/// else the preset named `preset`.
-pub(crate) fn config(preset: &str, path: Option<&Path>) -> anyhow::Result<PolicyConfig> {
-    match path {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
-            let c: PolicyConfig = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-            c.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            Ok(c)
+/// Which policy configuration a benchmark measures.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ConfigChoice {
+    #[arg(long, default_value = "aloha")]
+    pub preset: String,
+    /// A policy configuration (a recipe, a checkpoint's config.json) instead of --preset.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+impl ConfigChoice {
+    /// The configuration file when one is named, else the preset.
+    pub fn load(&self) -> anyhow::Result<PolicyConfig> {
+        match &self.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+                let c: PolicyConfig = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+                c.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                Ok(c)
+            }
+            None => PolicyConfig::preset(&self.preset).ok_or_else(|| {
+                anyhow::anyhow!("unknown preset `{}` (known: {})", self.preset, PolicyConfig::PRESETS.join(", "))
+            }),
         }
-        None => PolicyConfig::preset(preset)
-            .ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (known: {})", PolicyConfig::PRESETS.join(", "))),
     }
 }
 
 pub struct PolicyBenchOptions {
-    pub preset: String,
-    /// A policy configuration (a recipe, a checkpoint's config.json) instead of the preset.
-    pub config: Option<PathBuf>,
+    pub model: ConfigChoice,
     /// A Python with torch and torchvision: time `core/scripts/bench_pytorch.py` too.
     pub compare_pytorch: Option<PathBuf>,
     /// Also time predict, imported predict and imagine with the decoder's
@@ -138,7 +148,7 @@ pub struct PolicyBenchOptions {
 
 pub fn run(o: &PolicyBenchOptions) -> anyhow::Result<()> {
     let dev = crate::nodes::policy::device();
-    let c = config(&o.preset, o.config.as_deref())?;
+    let c = o.model.load()?;
     let weights = random_weights(&c, &dev)?;
     let p = policy(&c, &weights, Precision::F32, &dev)?;
     let obs = observation(&c, &dev)?;

@@ -5,26 +5,22 @@
 //! the decoder calls it). This is what chose which kernel `predict` uses
 //! on which CPU.
 
-use std::path::PathBuf;
-
 use candle_core::{Device, Tensor};
 use foresight_core::kernels::blas::{self, Isa, PackedWeight, Precision, RowBias};
 use serde_json::json;
 
-use super::policy::{config, cpu_model};
+use super::policy::{cpu_model, ConfigChoice};
 
 pub struct ProductsBenchOptions {
-    pub preset: String,
-    pub config: Option<PathBuf>,
+    pub model: ConfigChoice,
     pub json: bool,
     /// Timed runs per kernel and shape (each about 2 GFLOP of products, at
-    /// most 10,000 calls),
-    /// the kernels taking turns; the median is reported.
+    /// most 10,000 calls), the kernels taking turns; the median is reported.
     pub runs: usize,
 }
 
 pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
-    let c = config(&o.preset, o.config.as_deref())?;
+    let c = o.model.load()?;
     let dev = Device::Cpu;
     let (d, ff) = (c.hidden_dim, c.feedforward_dim);
     // predict's action queries, and imagine's with the video queries.
