@@ -2,6 +2,16 @@
 
 use candle_core::{Tensor, Var, D};
 
+/// Draws in [-1, 1) from a linear congruential generator started at
+/// `seed`: plain f32 inputs, the same every run, for kernels checked
+/// against sums in f64.
+pub fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
+    move || {
+        seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+}
+
 /// The largest absolute difference between two tensors of one shape.
 pub fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()

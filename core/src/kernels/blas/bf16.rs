@@ -208,11 +208,7 @@ mod tests {
             eprintln!("SKIPPED: this CPU has no AVX512-BF16");
             return;
         }
-        let mut seed = 1u64;
-        let mut next = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        };
+        let mut next = crate::testing::uniform(1);
         // Partial panels and blocks, odd inner sizes, several pair runs.
         for (m, k, n) in [(100, 512, 48), (7, 1031, 20), (1, 5, 16), (13, 64, 33), (50, 128, 128), (12, 1, 1)] {
             let x: Vec<f32> = (0..m * k).map(|_| next()).collect();

@@ -281,6 +281,15 @@ pub(super) struct Tile {
 /// threads win (215 against 164).
 const SPLIT_PRODUCT: usize = 1 << 20;
 
+/// The threads a product of `work` multiply-adds is split over.
+fn threads_for(work: usize) -> usize {
+    if work < SPLIT_PRODUCT {
+        1
+    } else {
+        rayon::current_num_threads()
+    }
+}
+
 /// `tile(…)` for every tile of the `m` × `n` row-major `out` over `steps`
 /// inner steps, then ReLU when `relu`. The panels are split evenly over the
 /// rayon threads, and each thread takes one inner run at a time across all
@@ -301,10 +310,7 @@ pub(super) fn for_each_tile(
     assert_eq!(out.len(), m * n, "packed product: output buffer");
     let c = OutPtr(out.as_mut_ptr());
     let panels = n.div_ceil(t.width);
-    let threads = match m * n * steps < SPLIT_PRODUCT {
-        true => 1,
-        false => rayon::current_num_threads().min(panels).max(1),
-    };
+    let threads = threads_for(m * n * steps).min(panels).max(1);
     (0..threads).into_par_iter().for_each(|thread| {
         let c = &c;
         let mine = panels * thread / threads..panels * (thread + 1) / threads;
@@ -353,7 +359,8 @@ fn blas_accumulate(w: &[f32], x: &[f32], m: usize, k: usize, n: usize, out: &mut
     let Some(sgemm) = super::sgemm() else {
         candle_core::bail!("packed linear: no BLAS library is open");
     };
-    let threads = rayon::current_num_threads().max(1);
+    // One column run per thread (one `sgemm` call each).
+    let threads = threads_for(m * n * k).max(1);
     let width = n.div_ceil(threads).next_multiple_of(16).max(16);
     let tiling = Tiling { width, rows: m.max(1), run: k.max(1) };
     for_each_tile(out, m, n, k, tiling, relu, |t| {

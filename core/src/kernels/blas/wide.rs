@@ -115,11 +115,7 @@ mod tests {
             eprintln!("SKIPPED: this CPU has no AVX-512F");
             return;
         }
-        let mut seed = 7u64;
-        let mut next = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        };
+        let mut next = crate::testing::uniform(7);
         // Partial panels and blocks, odd inner sizes, several runs.
         for (m, k, n) in [(100, 512, 48), (7, 1031, 20), (1, 5, 16), (13, 64, 33), (50, 257, 128), (12, 1, 1)] {
             let x: Vec<f32> = (0..m * k).map(|_| next()).collect();
