@@ -6,13 +6,18 @@
 //! and width need different output paddings (a stride-2 convolution of an
 //! 80×120 map). Here the patches are gathered by a native loop, their
 //! gradient scatters back (col2im, the exact adjoint), and the product goes
-//! through [`crate::kernels::blas`].
+//! through [`crate::kernels::blas`]. With BLAS, inference and training both
+//! gather the patches band by band into a buffer that stays in cache
+//! ([`forward_bands`], [`trained`]); the whole patch matrix is built only
+//! where candle's product stands in for BLAS.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
 use crate::kernels::blas::{self, Bias, OutPtr};
 use crate::kernels::values;
+
+mod trained;
 
 /// `x` `[B, C, H, W]` convolved with `w` `[C_out, C, k, k]` (zero padding,
 /// square kernel and stride), plus `bias` `[C_out]`, then ReLU when `relu`:
@@ -44,6 +49,9 @@ pub fn conv2d(
     if !tracked && blas::sgemm().is_some() {
         return banded(&x.contiguous()?, &kernel.contiguous()?, bias, relu, geometry, (b, c_out, oh, ow));
     }
+    if blas::sgemm().is_some() {
+        return trained::conv2d(&x.contiguous()?, &kernel.contiguous()?, bias, relu, geometry);
+    }
     let patches = x.contiguous()?.apply_op1(geometry)?;
     let y = match bias {
         Some(bias) => blas::with_bias(&kernel, &patches, bias, Bias::PerRow, relu)?,
@@ -53,14 +61,11 @@ pub fn conv2d(
     y.reshape((b, c_out, oh, ow))
 }
 
-/// Patch values per band at inference: about 4 MB, so that a band's
-/// patches are still in cache when its product reads them.
+/// Patch values per band: about 4 MB, so that a band's patches are still in
+/// cache when its product reads them.
 const BAND_VALUES: usize = 1 << 20;
 
-/// The convolution where no gradient is needed, band by band of output
-/// rows: each band's patches are gathered into a buffer of its task and
-/// multiplied at once, instead of a patch matrix nine images large written
-/// to memory and read back (44 MB for the backbone's first layer at 480×640).
+/// The convolution where no gradient is needed, through [`forward_bands`].
 fn banded(
     x: &Tensor,
     kernel: &Tensor,
@@ -69,8 +74,6 @@ fn banded(
     g: Patches,
     (b, c_out, oh, ow): (usize, usize, usize, usize),
 ) -> Result<Tensor> {
-    let sgemm = blas::sgemm().expect("checked by the caller");
-    let ckk = g.c * g.k * g.k;
     let bias = match bias {
         Some(t) if t.dims() == [c_out] => Some(t.to_vec1::<f32>()?),
         Some(t) => candle_core::bail!("conv2d: bias {:?} does not fit {c_out} channels", t.dims()),
@@ -83,28 +86,51 @@ fn banded(
     };
     let image = values(xs, xl, "conv2d")?;
     let weights = values(ks, kl, "conv2d")?;
-    let rows_per_band = (BAND_VALUES / ckk / ow).clamp(1, oh.div_ceil(rayon::current_num_threads()).max(1));
-    let bands: Vec<(usize, std::ops::Range<usize>)> = (0..b)
-        .flat_map(|i| (0..oh).step_by(rows_per_band).map(move |y0| (i, y0..(y0 + rows_per_band).min(oh))))
-        .collect();
+    // Bands for every thread: inference often convolves a single image.
+    let per_band = rows_per_band(&g, ow, oh, rayon::current_num_threads());
+    let out = forward_bands(image, weights, bias.as_deref(), relu, g, per_band);
+    Tensor::from_vec(out, (b, c_out, oh, ow), x.device())
+}
+
+/// Output rows per band of a `c·k·k`-row patch matrix `ow` wide: a band's
+/// patches stay under [`BAND_VALUES`], and an image has at least `spread`
+/// bands where it has the rows.
+fn rows_per_band(g: &Patches, ow: usize, oh: usize, spread: usize) -> usize {
+    let ckk = g.c * g.k * g.k;
+    (BAND_VALUES / ckk / ow).clamp(1, oh.div_ceil(spread.max(1)).max(1))
+}
+
+/// `image` `[B, C, H, W]` convolved with `weights` `[C_out, C·k·k]`, plus
+/// `bias`, then ReLU when `relu`, in bands of `per_band` output rows: each band's
+/// patches are gathered into a buffer of its task and multiplied at once,
+/// instead of a patch matrix nine images large written to memory and read
+/// back (44 MB for the backbone's first layer at 480×640).
+fn forward_bands(
+    image: &[f32],
+    weights: &[f32],
+    bias: Option<&[f32]>,
+    relu: bool,
+    g: Patches,
+    per_band: usize,
+) -> Vec<f32> {
+    let sgemm = blas::sgemm().expect("checked by the caller");
+    let (oh, ow) = g.output().expect("checked by the caller");
+    let ckk = g.c * g.k * g.k;
+    let (b, c_out) = (image.len() / (g.c * g.h * g.w), weights.len() / ckk);
+    let bands: Vec<(usize, std::ops::Range<usize>)> =
+        (0..b).flat_map(|i| (0..oh).step_by(per_band).map(move |y0| (i, y0..(y0 + per_band).min(oh)))).collect();
     let plane = oh * ow;
     let mut out = vec![0f32; b * c_out * plane];
     let c = OutPtr(out.as_mut_ptr());
     bands.par_iter().for_each_init(Vec::new, |patches, (i, rows)| {
         let c = &c;
         let pixels = rows.len() * ow;
-        patches.clear();
-        patches.resize(ckk * pixels, 0.0);
-        let channel = g.h * g.w;
-        let item = &image[i * g.c * channel..][..g.c * channel];
-        for (src, dst) in item.chunks_exact(channel).zip(patches.chunks_exact_mut(g.k * g.k * pixels)) {
-            g.gather(src, rows.clone(), dst);
-        }
+        g.gather_band(&image[i * g.c * g.h * g.w..][..g.c * g.h * g.w], rows.clone(), patches);
         // SAFETY: this band's columns of item `i`'s output rows are written
         // by this task alone; the operands' extents were checked above.
         let band = unsafe { c.0.add(i * c_out * plane + rows.start * ow) };
         let row = |ch: usize| unsafe { std::slice::from_raw_parts_mut(band.add(ch * plane), pixels) };
-        if let Some(bias) = &bias {
+        if let Some(bias) = bias {
             (0..c_out).for_each(|ch| row(ch).fill(bias[ch]));
         }
         let n = |x: usize| x as i32;
@@ -130,7 +156,7 @@ fn banded(
             (0..c_out).for_each(|ch| row(ch).iter_mut().for_each(|y| *y = y.max(0.0)));
         }
     });
-    Tensor::from_vec(out, (b, c_out, oh, ow), x.device())
+    out
 }
 
 /// im2col: `[B, C, H, W]` → `[B, C·k·k, OH·OW]`, rows ordered like the
@@ -163,13 +189,8 @@ impl Patches {
     }
 
     /// Calls `f(dy·k + dx, oy, ox range, y, dx)` for every in-image run of
-    /// one channel: `patch[dy·k + dx][oy·OW + ox] ↔ image[y·W + ox·s + dx − p]`.
-    fn runs(&self, f: impl FnMut(usize, usize, std::ops::Range<usize>, usize, usize)) {
-        let (oh, _) = self.output().expect("checked when the op was built");
-        self.runs_in(0..oh, f)
-    }
-
-    /// [`Self::runs`] for the output rows `band` only.
+    /// one channel in the output rows `band`: `patch[dy·k + dx][oy·OW + ox]
+    /// ↔ image[y·W + ox·s + dx − p]`.
     fn runs_in(
         &self,
         band: std::ops::Range<usize>,
@@ -208,7 +229,42 @@ impl Patches {
             if s == 1 {
                 d.copy_from_slice(&line[first..first + d.len()]);
             } else {
-                d.iter_mut().enumerate().for_each(|(i, v)| *v = line[first + i * s]);
+                // Iterated, not indexed: no bounds check per value.
+                d.iter_mut().zip(line[first..].iter().step_by(s)).for_each(|(v, x)| *v = *x);
+            }
+        });
+    }
+}
+
+impl Patches {
+    /// All channels' patches of output rows `band` of one image (`src`
+    /// `[C, H, W]`) into `patches` `[C·k·k, band·OW]`, zeros where the
+    /// kernel overhangs the image.
+    fn gather_band(&self, src: &[f32], band: std::ops::Range<usize>, patches: &mut Vec<f32>) {
+        let (_, ow) = self.output().expect("checked when the op was built");
+        let per_channel = self.k * self.k * band.len() * ow;
+        patches.clear();
+        patches.resize(self.c * per_channel, 0.0);
+        let channel = self.h * self.w;
+        for (src, dst) in src.chunks_exact(channel).zip(patches.chunks_exact_mut(per_channel)) {
+            self.gather(src, band.clone(), dst);
+        }
+    }
+
+    /// [`Self::gather`]'s adjoint: the patches of output rows `band` of one
+    /// channel (`src` `[k·k, band·OW]`) added back into its pixels (`dst`
+    /// `[H, W]`).
+    fn scatter(&self, src: &[f32], band: std::ops::Range<usize>, dst: &mut [f32]) {
+        let (_, ow) = self.output().expect("checked when the op was built");
+        let (s, p, y0, pixels) = (self.stride, self.padding, band.start, band.len() * ow);
+        self.runs_in(band, |row, oy, cols, y, dx| {
+            let d = &src[row * pixels + (oy - y0) * ow..][cols.clone()];
+            let line = &mut dst[y * self.w..][..self.w];
+            let first = cols.start * s + dx - p;
+            if s == 1 {
+                line[first..first + d.len()].iter_mut().zip(d).for_each(|(x, v)| *x += v);
+            } else {
+                line[first..].iter_mut().step_by(s).zip(d).for_each(|(x, v)| *x += v);
             }
         });
     }
@@ -249,18 +305,10 @@ impl CustomOp1 for Scatter {
         let b = layout.dims()[0];
         let (oh, ow) = g.output()?;
         let (kk, plane) = (g.k * g.k, g.h * g.w);
-        let (s, p) = (g.stride, g.padding);
         let mut out = vec![0f32; b * g.c * plane];
-        out.par_chunks_mut(plane).zip(patches.par_chunks(kk * oh * ow)).for_each(|(dst, src)| {
-            g.runs(|row, oy, cols, y, dx| {
-                let d = &src[row * oh * ow + oy * ow..][cols.clone()];
-                let line = &mut dst[y * g.w..][..g.w];
-                let first = cols.start * s + dx - p;
-                for (i, v) in d.iter().enumerate() {
-                    line[first + i * s] += v;
-                }
-            });
-        });
+        out.par_chunks_mut(plane)
+            .zip(patches.par_chunks(kk * oh * ow))
+            .for_each(|(dst, src)| g.scatter(src, 0..oh, dst));
         Ok((CpuStorage::F32(out), Shape::from((b, g.c, g.h, g.w))))
     }
 }
@@ -271,7 +319,7 @@ mod tests {
     use crate::testing::max_diff;
     use candle_core::{Device, Var};
 
-    const CASES: [(usize, usize, usize, usize, usize); 7] = [
+    pub(super) const CASES: [(usize, usize, usize, usize, usize); 7] = [
         (5, 8, 3, 1, 2),
         (10, 15, 3, 1, 2),
         (30, 40, 1, 0, 2),
