@@ -222,6 +222,9 @@ impl Patches {
     fn gather(&self, src: &[f32], band: std::ops::Range<usize>, dst: &mut [f32]) {
         let (_, ow) = self.output().expect("checked when the op was built");
         let (s, p, y0, pixels) = (self.stride, self.padding, band.start, band.len() * ow);
+        if s > 1 && self.k > s && !band.is_empty() {
+            return self.gather_phases(src, band, dst);
+        }
         self.runs_in(band, |row, oy, cols, y, dx| {
             let d = &mut dst[row * pixels + (oy - y0) * ow..][cols.clone()];
             let line = &src[y * self.w..][..self.w];
@@ -232,6 +235,33 @@ impl Patches {
                 // Iterated, not indexed: no bounds check per value.
                 d.iter_mut().zip(line[first..].iter().step_by(s)).for_each(|(v, x)| *v = *x);
             }
+        });
+    }
+
+    /// [`Self::gather`] for a strided kernel wider than its stride (the
+    /// stem's 7×7/2, the 3×3/2 convolutions), whose runs read every input
+    /// row several times: each row of the band is split once into its `s`
+    /// phases (columns `r`, `r + s`, …), and every run is then a contiguous
+    /// copy instead of a strided one. The stem's strided runs had been 4 %
+    /// of a training step.
+    fn gather_phases(&self, src: &[f32], band: std::ops::Range<usize>, dst: &mut [f32]) {
+        let (_, ow) = self.output().expect("checked when the op was built");
+        let (s, p, w, y0, pixels) = (self.stride, self.padding, self.w, band.start, band.len() * ow);
+        // The input rows the band reads, each as `s` phases of `wr` columns.
+        let lo = (band.start * s).saturating_sub(p).min(self.h);
+        let hi = ((band.end - 1) * s + self.k).saturating_sub(p).min(self.h).max(lo);
+        let wr = w.div_ceil(s);
+        let mut phases = vec![0f32; (hi - lo) * s * wr];
+        for (line, split) in src[lo * w..hi * w].chunks_exact(w).zip(phases.chunks_exact_mut(s * wr)) {
+            for (r, phase) in split.chunks_exact_mut(wr).enumerate() {
+                phase.iter_mut().zip(line.iter().skip(r).step_by(s)).for_each(|(v, x)| *v = *x);
+            }
+        }
+        self.runs_in(band, |row, oy, cols, y, dx| {
+            let d = &mut dst[row * pixels + (oy - y0) * ow..][cols.clone()];
+            let first = cols.start * s + dx - p;
+            let phase = &phases[((y - lo) * s + first % s) * wr..][..wr];
+            d.copy_from_slice(&phase[first / s..][..d.len()]);
         });
     }
 }
