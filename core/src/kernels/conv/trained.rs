@@ -53,6 +53,16 @@ impl TrainedConv {
     }
 }
 
+/// One batch item's share of the backward pass.
+struct Item<'a> {
+    /// Its input `[C, H, W]`.
+    x: &'a [f32],
+    /// Its output's gradient `[C_out, OH·OW]`, through the ReLU.
+    grad: &'a [f32],
+    /// Its input's gradient, where wanted.
+    dx: Option<&'a mut [f32]>,
+}
+
 /// The gradients the backward pass was asked for.
 struct Grads {
     x: Option<Vec<f32>>,
@@ -76,10 +86,9 @@ impl TrainedConv {
     /// The gradients of the inputs in `want` (x, kernel, bias) given the
     /// output `y` and its gradient.
     fn backward(&self, x: &[f32], kernel: &[f32], y: &[f32], grad: &[f32], want: [bool; 3]) -> Result<Grads> {
-        let sgemm = blas::sgemm().expect("only built where BLAS is open");
         let (g, c_out) = (self.g, self.c_out);
         let (oh, ow) = g.output()?;
-        let (plane, kk, ckk, image) = (oh * ow, g.k * g.k, g.c * g.k * g.k, g.c * g.h * g.w);
+        let (plane, ckk, image) = (oh * ow, g.c * g.k * g.k, g.c * g.h * g.w);
         let b = x.len() / image;
         if grad.len() != b * c_out * plane || y.len() != grad.len() {
             candle_core::bail!("conv2d backward: a gradient of {} values for {b}×{c_out}×{oh}×{ow}", grad.len());
@@ -102,73 +111,19 @@ impl TrainedConv {
             true => dx.chunks_mut(image).map(Some).collect(),
             false => (0..b).map(|_| None).collect(),
         };
-        let per_band = self.per_band;
-        let n = |v: usize| v as i32;
         // Each task sums the kernel's gradient over its items in its own matrix.
         let dk = items
             .into_par_iter()
             .enumerate()
             .fold(
                 || (vec![0f32; if want_kernel { c_out * ckk } else { 0 }], Vec::new()),
-                |(mut dk, mut band_buf), (i, mut dx_item)| {
-                    let item_grad = &grad[i * c_out * plane..][..c_out * plane];
-                    for y0 in (0..oh).step_by(per_band) {
-                        let band = y0..(y0 + per_band).min(oh);
-                        let pixels = band.len() * ow;
-                        // This band's columns of the item's gradient, `plane` apart.
-                        let band_grad = item_grad[y0 * ow..].as_ptr();
-                        if want_kernel {
-                            g.gather_band(&x[i * image..][..image], band.clone(), &mut band_buf);
-                            // SAFETY: `band_grad` is `c_out` rows of `pixels`
-                            // values `plane` apart; the patches are `ckk` rows
-                            // of `pixels`; `dk` is `c_out × ckk`.
-                            unsafe {
-                                sgemm(
-                                    blas::ROW_MAJOR,
-                                    blas::NO_TRANS,
-                                    blas::TRANS,
-                                    n(c_out),
-                                    n(ckk),
-                                    n(pixels),
-                                    1.0,
-                                    band_grad,
-                                    n(plane),
-                                    band_buf.as_ptr(),
-                                    n(pixels),
-                                    1.0,
-                                    dk.as_mut_ptr(),
-                                    n(ckk),
-                                );
-                            }
-                        }
-                        if let Some(dx_item) = dx_item.as_deref_mut() {
-                            // Written whole by sgemm (`beta = 0`).
-                            band_buf.resize(ckk * pixels, 0.0);
-                            // SAFETY: as above; the patch gradient is `ckk` rows of `pixels`.
-                            unsafe {
-                                sgemm(
-                                    blas::ROW_MAJOR,
-                                    blas::TRANS,
-                                    blas::NO_TRANS,
-                                    n(ckk),
-                                    n(pixels),
-                                    n(c_out),
-                                    1.0,
-                                    kernel.as_ptr(),
-                                    n(ckk),
-                                    band_grad,
-                                    n(plane),
-                                    0.0,
-                                    band_buf.as_mut_ptr(),
-                                    n(pixels),
-                                );
-                            }
-                            let channels = band_buf[..ckk * pixels].chunks_exact(kk * pixels);
-                            for (src, dst) in channels.zip(dx_item.chunks_exact_mut(g.h * g.w)) {
-                                g.scatter(src, band.clone(), dst);
-                            }
-                        }
-                    }
+                |(mut dk, mut band_buf), (i, dx_item)| {
+                    let item = Item {
+                        x: &x[i * image..][..image],
+                        grad: &grad[i * c_out * plane..][..c_out * plane],
+                        dx: dx_item,
+                    };
+                    self.item_backward(kernel, item, &mut dk, &mut band_buf);
                     (dk, band_buf)
                 },
             )
@@ -181,6 +136,76 @@ impl TrainedConv {
                 sum
             });
         Ok(Grads { x: want_x.then_some(dx), kernel: want_kernel.then_some(dk), bias })
+    }
+
+    /// One item's gradients, band by band: the kernel's added into `dk`
+    /// (empty where it is not wanted), the input's written into `item.dx`.
+    /// `band_buf` holds a band's patches or their gradient.
+    fn item_backward(&self, kernel: &[f32], item: Item, dk: &mut [f32], band_buf: &mut Vec<f32>) {
+        let sgemm = blas::sgemm().expect("only built where BLAS is open");
+        let (g, c_out) = (self.g, self.c_out);
+        let (oh, ow) = g.output().expect("checked when the op was built");
+        let (plane, kk, ckk) = (oh * ow, g.k * g.k, g.c * g.k * g.k);
+        let Item { x, grad, mut dx } = item;
+        let n = |v: usize| v as i32;
+        for y0 in (0..oh).step_by(self.per_band) {
+            let band = y0..(y0 + self.per_band).min(oh);
+            let pixels = band.len() * ow;
+            // This band's columns of the item's gradient, `plane` apart.
+            let band_grad = grad[y0 * ow..].as_ptr();
+            if !dk.is_empty() {
+                g.gather_band(x, band.clone(), band_buf);
+                // dW += dY_band · P_bandᵀ.
+                // SAFETY: `band_grad` is `c_out` rows of `pixels` values
+                // `plane` apart; the patches are `ckk` rows of `pixels`;
+                // `dk` is `c_out × ckk`.
+                unsafe {
+                    sgemm(
+                        blas::ROW_MAJOR,
+                        blas::NO_TRANS,
+                        blas::TRANS,
+                        n(c_out),
+                        n(ckk),
+                        n(pixels),
+                        1.0,
+                        band_grad,
+                        n(plane),
+                        band_buf.as_ptr(),
+                        n(pixels),
+                        1.0,
+                        dk.as_mut_ptr(),
+                        n(ckk),
+                    );
+                }
+            }
+            if let Some(dx) = dx.as_deref_mut() {
+                // dP_band = Wᵀ · dY_band, written whole by sgemm (`beta = 0`).
+                band_buf.resize(ckk * pixels, 0.0);
+                // SAFETY: as above; the patch gradient is `ckk` rows of `pixels`.
+                unsafe {
+                    sgemm(
+                        blas::ROW_MAJOR,
+                        blas::TRANS,
+                        blas::NO_TRANS,
+                        n(ckk),
+                        n(pixels),
+                        n(c_out),
+                        1.0,
+                        kernel.as_ptr(),
+                        n(ckk),
+                        band_grad,
+                        n(plane),
+                        0.0,
+                        band_buf.as_mut_ptr(),
+                        n(pixels),
+                    );
+                }
+                let channels = band_buf[..ckk * pixels].chunks_exact(kk * pixels);
+                for (src, dst) in channels.zip(dx.chunks_exact_mut(g.h * g.w)) {
+                    g.scatter(src, band.clone(), dst);
+                }
+            }
+        }
     }
 
     /// [`Self::backward`] on tensors: `args` are the op's inputs (x, kernel
