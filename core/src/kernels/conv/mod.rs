@@ -35,6 +35,9 @@ pub fn conv2d(
     if c_w != c || k != k2 {
         candle_core::bail!("conv2d: kernel {:?} does not fit input {:?}", w.dims(), x.dims());
     }
+    if let Some(t) = bias.filter(|t| t.dims() != [c_out]) {
+        candle_core::bail!("conv2d: bias {:?} does not fit {c_out} channels", t.dims());
+    }
     if !x.device().is_cpu() || x.dtype() != DType::F32 {
         let mut y = x.conv2d(w, padding, stride, 1, 1)?;
         if let Some(bias) = bias {
@@ -46,11 +49,12 @@ pub fn conv2d(
     let (oh, ow) = geometry.output()?;
     let kernel = w.reshape((c_out, c * k * k))?;
     let tracked = x.track_op() || w.track_op() || bias.is_some_and(|b| b.track_op());
-    if !tracked && blas::sgemm().is_some() {
-        return banded(&x.contiguous()?, &kernel.contiguous()?, bias, relu, geometry, (b, c_out, oh, ow));
-    }
     if blas::sgemm().is_some() {
-        return trained::conv2d(&x.contiguous()?, &kernel.contiguous()?, bias, relu, geometry);
+        let (x, kernel) = (x.contiguous()?, kernel.contiguous()?);
+        return match tracked {
+            false => banded(&x, &kernel, bias, relu, geometry, (b, c_out, oh, ow)),
+            true => trained::conv2d(&x, &kernel, bias, relu, geometry),
+        };
     }
     let patches = x.contiguous()?.apply_op1(geometry)?;
     let y = match bias {
@@ -74,11 +78,7 @@ fn banded(
     g: Patches,
     (b, c_out, oh, ow): (usize, usize, usize, usize),
 ) -> Result<Tensor> {
-    let bias = match bias {
-        Some(t) if t.dims() == [c_out] => Some(t.to_vec1::<f32>()?),
-        Some(t) => candle_core::bail!("conv2d: bias {:?} does not fit {c_out} channels", t.dims()),
-        None => None,
-    };
+    let bias = bias.map(|t| t.to_vec1::<f32>()).transpose()?;
     let (xs, xl) = x.storage_and_layout();
     let (ks, kl) = kernel.storage_and_layout();
     let (Storage::Cpu(xs), Storage::Cpu(ks)) = (&*xs, &*ks) else {
@@ -87,17 +87,9 @@ fn banded(
     let image = values(xs, xl, "conv2d")?;
     let weights = values(ks, kl, "conv2d")?;
     // Bands for every thread: inference often convolves a single image.
-    let per_band = rows_per_band(&g, ow, oh, rayon::current_num_threads());
+    let per_band = g.rows_per_band(rayon::current_num_threads());
     let out = forward_bands(image, weights, bias.as_deref(), relu, g, per_band);
     Tensor::from_vec(out, (b, c_out, oh, ow), x.device())
-}
-
-/// Output rows per band of a `c·k·k`-row patch matrix `ow` wide: a band's
-/// patches stay under [`BAND_VALUES`], and an image has at least `spread`
-/// bands where it has the rows.
-fn rows_per_band(g: &Patches, ow: usize, oh: usize, spread: usize) -> usize {
-    let ckk = g.c * g.k * g.k;
-    (BAND_VALUES / ckk / ow).clamp(1, oh.div_ceil(spread.max(1)).max(1))
 }
 
 /// `image` `[B, C, H, W]` convolved with `weights` `[C_out, C·k·k]`, plus
@@ -178,6 +170,13 @@ impl Patches {
             candle_core::bail!("conv2d: a {0}×{0} kernel does not fit a {1}×{2} input", self.k, self.h, self.w);
         }
         Ok(((hp - self.k) / self.stride + 1, (wp - self.k) / self.stride + 1))
+    }
+
+    /// Output rows per band: a band's patches stay under [`BAND_VALUES`],
+    /// and an image has at least `spread` bands where it has the rows.
+    fn rows_per_band(&self, spread: usize) -> usize {
+        let (oh, ow) = self.output().expect("checked when the op was built");
+        (BAND_VALUES / (self.c * self.k * self.k) / ow).clamp(1, oh.div_ceil(spread.max(1)).max(1))
     }
 
     /// Output columns `ox` whose input column `ox·s + d − p` lies inside the image.
@@ -377,6 +376,12 @@ mod tests {
             let var = Var::from_tensor(&x).unwrap();
             let got = conv2d(var.as_tensor(), &kernel, Some(&bias), true, p, s).unwrap();
             assert!(max_diff(&got, &want) < 1e-4, "tracked: {h}×{w} k{k} p{p} s{s}");
+            // A bias that does not fit is named, on either path.
+            let wrong = Tensor::zeros(3, DType::F32, &dev).unwrap();
+            for input in [&x, var.as_tensor()] {
+                let e = conv2d(input, &kernel, Some(&wrong), false, p, s).unwrap_err().to_string();
+                assert!(e.contains("bias [3]") && e.contains("4 channels"), "{e}");
+            }
         }
     }
 

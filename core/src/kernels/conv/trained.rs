@@ -16,20 +16,20 @@ use std::borrow::Cow;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
-use super::{forward_bands, rows_per_band, Patches};
+use super::{forward_bands, Patches};
 use crate::kernels::blas;
 use crate::kernels::values;
 
 /// `x` `[B, C, H, W]` convolved with `kernel` `[C_out, C·k·k]` (both
-/// contiguous), plus `bias` `[C_out]`, then ReLU when `relu`.
+/// contiguous), plus `bias` `[C_out]` (checked by the caller), then ReLU
+/// when `relu`.
 pub(super) fn conv2d(x: &Tensor, kernel: &Tensor, bias: Option<&Tensor>, relu: bool, g: Patches) -> Result<Tensor> {
-    let (oh, ow) = g.output()?;
     // Bands as large as `BAND_VALUES` allows, however many threads there
     // are: the same bands give the same sums, so that a batch split over
     // threads has the whole batch's gradients. (Bands cut for the threads
     // had given the parts outputs a rounding apart, and a max-pool picked
     // another pixel where two were that close.)
-    let op = TrainedConv { g, c_out: kernel.dim(0)?, relu, per_band: rows_per_band(&g, ow, oh, 1) };
+    let op = TrainedConv { g, c_out: kernel.dim(0)?, relu, per_band: g.rows_per_band(1) };
     op.apply(x, kernel, bias)
 }
 
@@ -44,10 +44,8 @@ struct TrainedConv {
 
 impl TrainedConv {
     fn apply(self, x: &Tensor, kernel: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-        let c_out = self.c_out;
         match bias {
-            Some(b) if b.dims() == [c_out] => x.apply_op3(kernel, &b.contiguous()?, self),
-            Some(b) => candle_core::bail!("conv2d: bias {:?} does not fit {c_out} channels", b.dims()),
+            Some(b) => x.apply_op3(kernel, &b.contiguous()?, self),
             None => x.apply_op2(kernel, self),
         }
     }
@@ -208,30 +206,36 @@ impl TrainedConv {
         }
     }
 
-    /// [`Self::backward`] on tensors: `args` are the op's inputs (x, kernel
-    /// and, where there is one, the bias).
-    fn grads(&self, args: &[&Tensor], y: &Tensor, grad: &Tensor) -> Result<Vec<Option<Tensor>>> {
+    /// [`Self::backward`] on tensors: the gradients of `x`, `kernel` and
+    /// `bias` (where there is one) that a gradient reaches.
+    fn grads(
+        &self,
+        x: &Tensor,
+        kernel: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<[Option<Tensor>; 3]> {
         let grad = grad.contiguous()?;
         let grads = {
-            let (xs, xl) = args[0].storage_and_layout();
-            let (ks, kl) = args[1].storage_and_layout();
+            let (xs, xl) = x.storage_and_layout();
+            let (ks, kl) = kernel.storage_and_layout();
             let (ys, yl) = y.storage_and_layout();
             let (gs, gl) = grad.storage_and_layout();
             let (Storage::Cpu(xs), Storage::Cpu(ks), Storage::Cpu(ys), Storage::Cpu(gs)) = (&*xs, &*ks, &*ys, &*gs)
             else {
                 candle_core::bail!("conv2d backward: an operand is not on the CPU");
             };
-            let want = [args[0].track_op(), args[1].track_op(), args.get(2).is_some_and(|b| b.track_op())];
+            let want = [x.track_op(), kernel.track_op(), bias.is_some_and(|b| b.track_op())];
             let op = "conv2d backward";
             self.backward(values(xs, xl, op)?, values(ks, kl, op)?, values(ys, yl, op)?, values(gs, gl, op)?, want)?
         };
-        let tensor =
-            |v: Option<Vec<f32>>, like: &Tensor| v.map(|v| Tensor::from_vec(v, like.dims(), like.device())).transpose();
-        let mut out = vec![tensor(grads.x, args[0])?, tensor(grads.kernel, args[1])?];
-        if let Some(bias) = args.get(2) {
-            out.push(tensor(grads.bias, bias)?);
-        }
-        Ok(out)
+        let tensor = |v: Option<Vec<f32>>, like: &Tensor| v.map(|v| Tensor::from_vec(v, like.dims(), like.device()));
+        Ok([
+            tensor(grads.x, x).transpose()?,
+            tensor(grads.kernel, kernel).transpose()?,
+            bias.and_then(|b| tensor(grads.bias, b)).transpose()?,
+        ])
     }
 }
 
@@ -245,8 +249,8 @@ impl CustomOp2 for TrainedConv {
     }
 
     fn bwd(&self, x: &Tensor, kernel: &Tensor, y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let mut g = self.grads(&[x, kernel], y, grad)?.into_iter();
-        Ok((g.next().flatten(), g.next().flatten()))
+        let [dx, dk, _] = self.grads(x, kernel, None, y, grad)?;
+        Ok((dx, dk))
     }
 }
 
@@ -276,8 +280,8 @@ impl CustomOp3 for TrainedConv {
         y: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let mut g = self.grads(&[x, kernel, bias], y, grad)?.into_iter();
-        Ok((g.next().flatten(), g.next().flatten(), g.next().flatten()))
+        let [dx, dk, db] = self.grads(x, kernel, Some(bias), y, grad)?;
+        Ok((dx, dk, db))
     }
 }
 
