@@ -77,6 +77,7 @@ pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
             shapes.push(json!({ "rows": rows, "inner": inner, "out": out, "layer": layer, "gflops": gflops }));
         }
     }
+    let general = general_products(&c, o)?;
     let out = json!({
         "preset": c.preset,
         "cpu": cpu_model(),
@@ -84,6 +85,8 @@ pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
         "blas": blas::backend(),
         "f32_kernel": blas::f32_kernel_name(),
         "shapes": shapes,
+        "general_kernel": blas::general_kernel_name(),
+        "general": general.iter().map(|g| g.json()).collect::<Vec<_>>(),
     });
     if o.json {
         println!("{}", serde_json::to_string(&out)?);
@@ -92,6 +95,109 @@ pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
         for (shape, layer, name, rate) in table {
             println!("{shape:>18}  {layer:<22} {name:<44} {rate:7.1} GFLOPS");
         }
+        println!("general products (training, convolutions) run on {}", out["general_kernel"]);
+        for g in &general {
+            for (name, rate) in &g.gflops {
+                println!("{:>18}  {:<22} {name:<44} {rate:7.1} GFLOPS", g.shape(), g.what);
+            }
+        }
     }
     Ok(())
+}
+
+/// One general product at a backbone convolution's band: what it computes,
+/// its operands' layout, `m × n × k`, and each kernel's GFLOPS.
+struct GeneralShape {
+    what: String,
+    trans: (bool, bool),
+    mnk: (usize, usize, usize),
+    gflops: Vec<(String, f64)>,
+}
+
+impl GeneralShape {
+    fn shape(&self) -> String {
+        let (m, n, k) = self.mnk;
+        let t = |t: bool| if t { "ᵀ" } else { "" };
+        format!("{m}{} × {k} × {n}{}", t(self.trans.0), t(self.trans.1))
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let (m, n, k) = self.mnk;
+        let gflops: serde_json::Map<_, _> =
+            self.gflops.iter().map(|(name, r)| (name.clone(), json!((r * 10.0).round() / 10.0))).collect();
+        json!({ "what": self.what, "m": m, "n": n, "k": k, "trans_a": self.trans.0, "trans_b": self.trans.1, "gflops": gflops })
+    }
+}
+
+/// The general products of training the backbone's convolutions, band by
+/// band as `kernels::conv` cuts them (about 2²⁰ patch values a band): for
+/// the stem and one 3 × 3 convolution of each stage, the forward product
+/// `W · P`, the kernel's gradient `dY · Pᵀ` and the patches' `Wᵀ · dY`.
+fn general_products(
+    c: &foresight_core::policy::PolicyConfig,
+    o: &ProductsBenchOptions,
+) -> anyhow::Result<Vec<GeneralShape>> {
+    let kernels = blas::general_products();
+    let (h, w, width) = (c.image_height, c.image_width, c.backbone_width);
+    // (name, output channels, patch rows C·k·k, output rows, output columns)
+    let mut convs = vec![("stem 7×7/2".to_string(), width, 3 * 49, h.div_ceil(2), w.div_ceil(2))];
+    for stage in 0..4 {
+        let ch = width << stage;
+        convs.push((format!("stage {} 3×3", stage + 1), ch, 9 * ch, h >> (stage + 2), w >> (stage + 2)));
+    }
+    let mut shapes = Vec::new();
+    let mut next = {
+        let mut state = 0x2545_f491_u32;
+        move || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state as f32 / u32::MAX as f32 - 0.5
+        }
+    };
+    for (conv, c_out, ckk, oh, ow) in convs {
+        if oh == 0 || ow == 0 {
+            continue;
+        }
+        let pixels = ((1usize << 20) / ckk / ow).clamp(1, oh) * ow;
+        let products = [
+            ("forward W·P", (false, false), (c_out, pixels, ckk)),
+            ("kernel grad dY·Pᵀ", (false, true), (c_out, ckk, pixels)),
+            ("patch grad Wᵀ·dY", (true, false), (ckk, pixels, c_out)),
+        ];
+        for (what, trans, (m, n, k)) in products {
+            let a: Vec<f32> = (0..m * k).map(|_| next()).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            let mut out = vec![0f32; m * n];
+            let flops = 2.0 * (m * n * k) as f64;
+            let reps = ((5e8 / flops) as usize).clamp(1, 10_000);
+            let product = |g: &blas::GeneralProduct, out: &mut [f32]| -> anyhow::Result<()> {
+                (0..reps).try_for_each(|_| g.run(trans, (m, n, k), &a, &b, 0.0, out))?;
+                Ok(())
+            };
+            let what = format!("{conv} {what}");
+            if !o.json {
+                eprintln!("{m} × {k} × {n} ({what}) …");
+            }
+            let mut seconds = vec![Vec::with_capacity(o.runs); kernels.len()];
+            kernels.iter().try_for_each(|g| product(g, &mut out))?; // warm-up
+            for _ in 0..o.runs.max(1) {
+                for (g, times) in kernels.iter().zip(&mut seconds) {
+                    let t = std::time::Instant::now();
+                    product(g, &mut out)?;
+                    times.push(t.elapsed().as_secs_f64());
+                }
+            }
+            let gflops = kernels
+                .iter()
+                .zip(seconds)
+                .map(|(g, mut times)| {
+                    times.sort_by(f64::total_cmp);
+                    (g.name.clone(), reps as f64 * flops / times[times.len() / 2] / 1e9)
+                })
+                .collect();
+            shapes.push(GeneralShape { what, trans, mnk: (m, n, k), gflops });
+        }
+    }
+    Ok(shapes)
 }

@@ -14,9 +14,14 @@
 //!   the 12 × 32 tile, 1.4–1.9× OpenBLAS's `Haswell` kernels there.
 //! - **bf16** (asked for per checkpoint): the bf16 tile wherever the CPU
 //!   has AVX512-BF16; no BLAS on this system multiplies in bfloat16.
+//! - **General products** (training's, the convolutions', attention's:
+//!   both operands new in every call): the AVX-512 tile of `general`
+//!   exactly where the rules above pick the 12 × 32 tile, the library
+//!   otherwise ([`general_kernel`]).
 //!
 //! `FORESIGHT_PACKED` = `avx512`, `avx2` or `off` (BLAS) forces a kernel,
-//! to compare them in one build or to run as a CPU without AVX-512 would.
+//! to compare them in one build or to run as a CPU without AVX-512 would;
+//! for the general products `avx2` means the library.
 
 use std::sync::OnceLock;
 
@@ -66,6 +71,19 @@ impl Isa {
 /// The kernel f32 products use here ([`Isa::Off`]: BLAS), by the rules above.
 pub fn f32_kernel() -> Isa {
     choose(Isa::detected(), forced(), super::library_runs_avx512())
+}
+
+/// The kernel the other f32 products use here ([`Isa::Off`]: BLAS): those
+/// of training, the convolutions and attention, whose operands change with
+/// every call (`general`). The AVX-512 tile where it would run the packed
+/// products, since the library runs older kernels than this CPU has; the
+/// library otherwise. No AVX2 tile: on the AMD EPYC Zen 5 the AVX2 tile
+/// only tied OpenBLAS's `Haswell` kernels with the weight packed once.
+pub(super) fn general_kernel() -> Isa {
+    match f32_kernel() {
+        Isa::Avx512 => Isa::Avx512,
+        Isa::Avx2 | Isa::Off => Isa::Off,
+    }
 }
 
 /// The rules above: on a CPU with `detected`, a kernel `forced` or none,
