@@ -186,7 +186,8 @@ enum BenchCommand {
         precision: Option<Precision>,
     },
     /// GFLOPS of the decoder's products at a policy's shapes on each kernel
-    /// this CPU has (BLAS sgemm, packed AVX2, AVX-512 and bf16 tiles).
+    /// this CPU has (BLAS sgemm, packed AVX2, AVX-512 and bf16 tiles), then
+    /// of the backbone's convolution products (BLAS, the AVX-512 tile).
     Products {
         #[command(flatten)]
         model: bench::policy::ConfigChoice,

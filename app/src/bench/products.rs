@@ -3,7 +3,9 @@
 //! them on: the BLAS library's `sgemm` and the packed AVX2, AVX-512 and
 //! bfloat16 tiles (`foresight_core::kernels::blas::PackedWeight`, each as
 //! the decoder calls it). This is what chose which kernel `predict` uses
-//! on which CPU.
+//! on which CPU. Then the general products (both operands new in every
+//! call) at the backbone's convolution bands, on one thread, through the
+//! library and the AVX-512 tile of `blas/general.rs`.
 
 use candle_core::{Device, Tensor};
 use foresight_core::kernels::blas::{self, Isa, PackedWeight, Precision, RowBias};
