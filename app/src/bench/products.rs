@@ -58,21 +58,10 @@ pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
             if !o.json {
                 eprintln!("{rows} × {inner} → {out} ({layer}) …");
             }
-            // The kernels take turns, run by run, so that a slower spell of a
-            // shared machine slows all of them alike.
-            let mut seconds = vec![Vec::with_capacity(o.runs); kernels.len()];
-            kernels.iter().try_for_each(|(_, k)| product(k))?; // warm-up
-            for _ in 0..o.runs.max(1) {
-                for ((_, kernel), times) in kernels.iter().zip(&mut seconds) {
-                    let t = std::time::Instant::now();
-                    product(kernel)?;
-                    times.push(t.elapsed().as_secs_f64());
-                }
-            }
+            let seconds = medians_in_turns(&kernels, o.runs, |(_, kernel)| product(kernel))?;
             let mut gflops = serde_json::Map::new();
-            for ((name, _), mut times) in kernels.iter().zip(seconds) {
-                times.sort_by(f64::total_cmp);
-                let rate = reps as f64 * flops / times[times.len() / 2] / 1e9;
+            for ((name, _), median) in kernels.iter().zip(seconds) {
+                let rate = reps as f64 * flops / median / 1e9;
                 gflops.insert(name.clone(), json!((rate * 10.0).round() / 10.0));
                 table.push((format!("{rows} × {inner} → {out}"), layer, name.clone(), rate));
             }
@@ -105,6 +94,32 @@ pub fn run(o: &ProductsBenchOptions) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// The median seconds of `runs` timed runs of `product` on each of
+/// `kernels`, after one warm-up each. The kernels take turns, run by run, so
+/// that a slower spell of a shared machine slows all of them alike.
+fn medians_in_turns<K>(
+    kernels: &[K],
+    runs: usize,
+    mut product: impl FnMut(&K) -> anyhow::Result<()>,
+) -> anyhow::Result<Vec<f64>> {
+    kernels.iter().try_for_each(&mut product)?;
+    let mut seconds = vec![Vec::with_capacity(runs); kernels.len()];
+    for _ in 0..runs.max(1) {
+        for (kernel, times) in kernels.iter().zip(&mut seconds) {
+            let t = std::time::Instant::now();
+            product(kernel)?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(seconds
+        .into_iter()
+        .map(|mut times| {
+            times.sort_by(f64::total_cmp);
+            times[times.len() / 2]
+        })
+        .collect())
 }
 
 /// One general product at a backbone convolution's band: what it computes,
@@ -162,41 +177,32 @@ fn general_products(
             continue;
         }
         let pixels = ((1usize << 20) / ckk / ow).clamp(1, oh) * ow;
+        // With the `beta` each is called with: the forward product adds into
+        // the bias, the kernel's gradient into the sum over bands.
         let products = [
-            ("forward W·P", (false, false), (c_out, pixels, ckk)),
-            ("kernel grad dY·Pᵀ", (false, true), (c_out, ckk, pixels)),
-            ("patch grad Wᵀ·dY", (true, false), (ckk, pixels, c_out)),
+            ("forward W·P", (false, false), (c_out, pixels, ckk), 1.0),
+            ("kernel grad dY·Pᵀ", (false, true), (c_out, ckk, pixels), 1.0),
+            ("patch grad Wᵀ·dY", (true, false), (ckk, pixels, c_out), 0.0),
         ];
-        for (what, trans, (m, n, k)) in products {
+        for (what, trans, (m, n, k), beta) in products {
             let a: Vec<f32> = (0..m * k).map(|_| next()).collect();
             let b: Vec<f32> = (0..k * n).map(|_| next()).collect();
             let mut out = vec![0f32; m * n];
             let flops = 2.0 * (m * n * k) as f64;
             let reps = ((5e8 / flops) as usize).clamp(1, 10_000);
             let product = |g: &blas::GeneralProduct, out: &mut [f32]| -> anyhow::Result<()> {
-                (0..reps).try_for_each(|_| g.run(trans, (m, n, k), &a, &b, 0.0, out))?;
+                (0..reps).try_for_each(|_| g.run(trans, (m, n, k), &a, &b, beta, out))?;
                 Ok(())
             };
             let what = format!("{conv} {what}");
             if !o.json {
                 eprintln!("{m} × {k} × {n} ({what}) …");
             }
-            let mut seconds = vec![Vec::with_capacity(o.runs); kernels.len()];
-            kernels.iter().try_for_each(|g| product(g, &mut out))?; // warm-up
-            for _ in 0..o.runs.max(1) {
-                for (g, times) in kernels.iter().zip(&mut seconds) {
-                    let t = std::time::Instant::now();
-                    product(g, &mut out)?;
-                    times.push(t.elapsed().as_secs_f64());
-                }
-            }
+            let seconds = medians_in_turns(&kernels, o.runs, |g| product(g, &mut out))?;
             let gflops = kernels
                 .iter()
                 .zip(seconds)
-                .map(|(g, mut times)| {
-                    times.sort_by(f64::total_cmp);
-                    (g.name.clone(), reps as f64 * flops / times[times.len() / 2] / 1e9)
-                })
+                .map(|(g, median)| (g.name.clone(), reps as f64 * flops / median / 1e9))
                 .collect();
             shapes.push(GeneralShape { what, trans, mnk: (m, n, k), gflops });
         }
