@@ -246,4 +246,14 @@ fn bench_products_measures_every_kernel_it_names() {
         // The kernel the decoder uses here is among those measured.
         assert!(gflops.contains_key(kernel), "{kernel} not in {shape}");
     }
+    // The convolution products: the stem's and each stage's three, on the
+    // library and (on an AVX-512 CPU) the tile; none without a library.
+    let general = report["general"].as_array().unwrap();
+    let runs_here = report["general_kernel"].as_str().unwrap();
+    assert_eq!(general.len(), if report["blas"] == "candle gemm" { 0 } else { 15 }, "{report}");
+    for product in general {
+        let gflops = product["gflops"].as_object().unwrap();
+        assert!(gflops.values().all(|g| g.as_f64().unwrap() > 0.0), "{product}");
+        assert!(gflops.keys().any(|name| runs_here.starts_with(name.as_str())), "{runs_here} not in {product}");
+    }
 }

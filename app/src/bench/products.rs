@@ -155,6 +155,10 @@ fn general_products(
     o: &ProductsBenchOptions,
 ) -> anyhow::Result<Vec<GeneralShape>> {
     let kernels = blas::general_products();
+    if kernels.is_empty() {
+        // No library: candle's products, which this bench does not time.
+        return Ok(vec![]);
+    }
     let (h, w, width) = (c.image_height, c.image_width, c.backbone_width);
     // (name, output channels, patch rows C·k·k, output rows, output columns)
     let mut convs = vec![("stem 7×7/2".to_string(), width, 3 * 49, h.div_ceil(2), w.div_ceil(2))];
