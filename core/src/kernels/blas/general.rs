@@ -30,8 +30,10 @@ const ROWS: usize = 12;
 /// block passes over it, and all blocks' runs (`m` KiB) stay in L2.
 const K_RUN: usize = 256;
 
-/// Products of fewer multiply-adds go to the library: below this, packing
-/// and the partial tiles cost more than the wider vectors save.
+/// Products of fewer multiply-adds go to the library, where the copies and
+/// partial tiles would outweigh the wider vectors. Not tuned: the smallest
+/// products `bench products` times (the `tiny` preset's, from 0.2 M) are
+/// above it.
 pub(super) const TILE_WORK: usize = 1 << 15;
 
 thread_local! {
