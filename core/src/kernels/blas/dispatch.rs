@@ -70,7 +70,10 @@ impl Isa {
 
 /// The kernel f32 products use here ([`Isa::Off`]: BLAS), by the rules above.
 pub fn f32_kernel() -> Isa {
-    choose(Isa::detected(), forced(), super::library_runs_avx512())
+    // Read once: every general product asks (through `blas::sgemm()`), and
+    // the library's kernel set is compared by name.
+    static KERNEL: OnceLock<Isa> = OnceLock::new();
+    *KERNEL.get_or_init(|| choose(Isa::detected(), forced(), super::library_runs_avx512()))
 }
 
 /// The kernel the other f32 products use here ([`Isa::Off`]: BLAS): those
