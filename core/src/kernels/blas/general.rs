@@ -20,9 +20,12 @@
 use std::cell::RefCell;
 use std::ffi::c_int;
 
+use candle_core::Result;
+
 use super::aligned::Aligned;
+use super::dispatch::{self, Isa};
 use super::wide::PANEL;
-use super::{NO_TRANS, ROW_MAJOR, TRANS};
+use super::{backend, library, Sgemm, NO_TRANS, ROW_MAJOR, TRANS};
 
 /// Rows of `op(A)` per block: the tile's.
 const ROWS: usize = 12;
@@ -101,6 +104,86 @@ pub(super) unsafe extern "C" fn sgemm(
         };
         multiply(blocks, panels, (mu, nu, ku), store, c, ldc_u);
     });
+}
+
+/// What computes the other f32 products (training's, the convolutions'),
+/// for reports: the AVX-512 tile where [`dispatch::general_kernel`] picks it.
+pub fn general_kernel_name() -> String {
+    match (dispatch::general_kernel(), library()) {
+        (Isa::Avx512, Some(lib)) => {
+            format!("{} ({} below {} multiply-adds)", dispatch::AVX512_F32, lib.name, TILE_WORK)
+        }
+        _ => backend(),
+    }
+}
+
+/// One way of computing general products, for `foresight bench products`:
+/// the library's `sgemm`, or the AVX-512 tile ([`sgemm`]).
+pub struct GeneralProduct {
+    pub name: String,
+    sgemm: Sgemm,
+}
+
+/// Every general-product kernel this CPU and library can run, whichever
+/// [`dispatch::general_kernel`] picks.
+pub fn general_products() -> Vec<GeneralProduct> {
+    let Some(library) = library() else { return vec![] };
+    let mut kernels = vec![GeneralProduct { name: library.name.clone(), sgemm: library.sgemm }];
+    if Isa::detected() >= Isa::Avx512 {
+        kernels.push(GeneralProduct { name: dispatch::AVX512_F32.into(), sgemm });
+    }
+    kernels
+}
+
+impl GeneralProduct {
+    /// `c = op(a) · op(b) + beta · c` for row-major `a` (`m × k`, stored
+    /// `k × m` when `ta`), `b` (`k × n`, or `n × k` when `tb`) and `c` (`m × n`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &self,
+        (ta, tb): (bool, bool),
+        (m, n, k): (usize, usize, usize),
+        a: &[f32],
+        b: &[f32],
+        beta: f32,
+        c: &mut [f32],
+    ) -> Result<()> {
+        if a.len() != m * k
+            || b.len() != k * n
+            || c.len() != m * n
+            || [m, n, k].iter().any(|&d| d > c_int::MAX as usize)
+        {
+            candle_core::bail!(
+                "general product {m}×{n}×{k}: operands of {}, {} and {} values do not fit",
+                a.len(),
+                b.len(),
+                c.len()
+            );
+        }
+        let trans = |t: bool| if t { TRANS } else { NO_TRANS };
+        let (lda, ldb) = (if ta { m } else { k }, if tb { k } else { n });
+        let i = |x: usize| x.max(1) as c_int;
+        // SAFETY: the lengths were checked against the sizes above.
+        unsafe {
+            (self.sgemm)(
+                ROW_MAJOR,
+                trans(ta),
+                trans(tb),
+                m as c_int,
+                n as c_int,
+                k as c_int,
+                1.0,
+                a.as_ptr(),
+                i(lda),
+                b.as_ptr(),
+                i(ldb),
+                beta,
+                c.as_mut_ptr(),
+                i(n),
+            )
+        };
+        Ok(())
+    }
 }
 
 /// `c *= beta` over `rows × cols`; zeros, not `0 · c`, for `beta = 0`.
@@ -364,7 +447,6 @@ mod avx512 {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{dispatch::Isa, Sgemm};
     use super::*;
 
     /// `op(X)[i][kk]` of a row-major `x` with leading dimension `ld`.

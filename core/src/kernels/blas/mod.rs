@@ -27,6 +27,7 @@ mod wide;
 pub use affine::{linear, linear_relu, with_bias, Bias};
 pub use bf16::Precision;
 pub use dispatch::{f32_kernel, Isa};
+pub use general::{general_kernel_name, general_products, GeneralProduct};
 pub use packed::{PackedWeight, RowBias};
 
 pub(crate) const ROW_MAJOR: c_int = 101;
@@ -150,86 +151,6 @@ pub fn f32_kernel_name() -> String {
         Isa::Off => backend(),
         Isa::Avx2 => dispatch::AVX2_F32.into(),
         Isa::Avx512 => dispatch::AVX512_F32.into(),
-    }
-}
-
-/// What computes the other f32 products (training's, the convolutions'),
-/// for reports: the AVX-512 tile where [`dispatch::general_kernel`] picks it.
-pub fn general_kernel_name() -> String {
-    match (dispatch::general_kernel(), library()) {
-        (Isa::Avx512, Some(lib)) => {
-            format!("{} ({} below {} multiply-adds)", dispatch::AVX512_F32, lib.name, general::TILE_WORK)
-        }
-        _ => backend(),
-    }
-}
-
-/// One way of computing general products, for `foresight bench products`:
-/// the library's `sgemm`, or the AVX-512 tile ([`general`]).
-pub struct GeneralProduct {
-    pub name: String,
-    sgemm: Sgemm,
-}
-
-/// Every general-product kernel this CPU and library can run, whichever
-/// [`dispatch::general_kernel`] picks.
-pub fn general_products() -> Vec<GeneralProduct> {
-    let Some(library) = library() else { return vec![] };
-    let mut kernels = vec![GeneralProduct { name: library.name.clone(), sgemm: library.sgemm }];
-    if Isa::detected() >= Isa::Avx512 {
-        kernels.push(GeneralProduct { name: dispatch::AVX512_F32.into(), sgemm: general::sgemm });
-    }
-    kernels
-}
-
-impl GeneralProduct {
-    /// `c = op(a) · op(b) + beta · c` for row-major `a` (`m × k`, stored
-    /// `k × m` when `ta`), `b` (`k × n`, or `n × k` when `tb`) and `c` (`m × n`).
-    #[allow(clippy::too_many_arguments)]
-    pub fn run(
-        &self,
-        (ta, tb): (bool, bool),
-        (m, n, k): (usize, usize, usize),
-        a: &[f32],
-        b: &[f32],
-        beta: f32,
-        c: &mut [f32],
-    ) -> Result<()> {
-        if a.len() != m * k
-            || b.len() != k * n
-            || c.len() != m * n
-            || [m, n, k].iter().any(|&d| d > c_int::MAX as usize)
-        {
-            candle_core::bail!(
-                "general product {m}×{n}×{k}: operands of {}, {} and {} values do not fit",
-                a.len(),
-                b.len(),
-                c.len()
-            );
-        }
-        let trans = |t: bool| if t { TRANS } else { NO_TRANS };
-        let (lda, ldb) = (if ta { m } else { k }, if tb { k } else { n });
-        let i = |x: usize| x.max(1) as c_int;
-        // SAFETY: the lengths were checked against the sizes above.
-        unsafe {
-            (self.sgemm)(
-                ROW_MAJOR,
-                trans(ta),
-                trans(tb),
-                m as c_int,
-                n as c_int,
-                k as c_int,
-                1.0,
-                a.as_ptr(),
-                i(lda),
-                b.as_ptr(),
-                i(ldb),
-                beta,
-                c.as_mut_ptr(),
-                i(n),
-            )
-        };
-        Ok(())
     }
 }
 
