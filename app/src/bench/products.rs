@@ -9,6 +9,7 @@
 
 use candle_core::{Device, Tensor};
 use foresight_core::kernels::blas::{self, Isa, PackedWeight, Precision, RowBias};
+use foresight_core::kernels::conv;
 use serde_json::json;
 
 use super::policy::{cpu_model, ConfigChoice};
@@ -147,7 +148,7 @@ impl GeneralShape {
 }
 
 /// The general products of training the backbone's convolutions, band by
-/// band as `kernels::conv` cuts them (about 2²⁰ patch values a band): for
+/// band as `kernels::conv` cuts them for training (`conv::rows_per_band`): for
 /// the stem and one 3 × 3 convolution of each stage, the forward product
 /// `W · P`, the kernel's gradient `dY · Pᵀ` and the patches' `Wᵀ · dY`.
 fn general_products(
@@ -167,20 +168,12 @@ fn general_products(
         convs.push((format!("stage {} 3×3", stage + 1), ch, 9 * ch, h >> (stage + 2), w >> (stage + 2)));
     }
     let mut shapes = Vec::new();
-    let mut next = {
-        let mut state = 0x2545_f491_u32;
-        move || {
-            state ^= state << 13;
-            state ^= state >> 17;
-            state ^= state << 5;
-            state as f32 / u32::MAX as f32 - 0.5
-        }
-    };
+    let values = |len: usize| Tensor::randn(0f32, 1f32, len, &Device::Cpu)?.to_vec1::<f32>();
     for (conv, c_out, ckk, oh, ow) in convs {
         if oh == 0 || ow == 0 {
             continue;
         }
-        let pixels = ((1usize << 20) / ckk / ow).clamp(1, oh) * ow;
+        let pixels = conv::rows_per_band(ckk, (oh, ow), 1) * ow;
         // With the `beta` each is called with: the forward product adds into
         // the bias, the kernel's gradient into the sum over bands.
         let products = [
@@ -189,8 +182,7 @@ fn general_products(
             ("patch grad Wᵀ·dY", (true, false), (ckk, pixels, c_out), 0.0),
         ];
         for (what, trans, (m, n, k), beta) in products {
-            let a: Vec<f32> = (0..m * k).map(|_| next()).collect();
-            let b: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            let (a, b) = (values(m * k)?, values(k * n)?);
             let mut out = vec![0f32; m * n];
             let flops = 2.0 * (m * n * k) as f64;
             let reps = ((5e8 / flops) as usize).clamp(1, 10_000);

@@ -69,6 +69,14 @@ pub fn conv2d(
 /// cache when its product reads them.
 const BAND_VALUES: usize = 1 << 20;
 
+/// Output rows per band of an `oh × ow` output whose patches have
+/// `patch_rows` (`C·k·k`) values each: a band's patches stay under
+/// [`BAND_VALUES`], and an image has at least `spread` bands where it has
+/// the rows (training passes 1). Public for `foresight bench products`.
+pub fn rows_per_band(patch_rows: usize, (oh, ow): (usize, usize), spread: usize) -> usize {
+    (BAND_VALUES / patch_rows.max(1) / ow.max(1)).clamp(1, oh.div_ceil(spread.max(1)).max(1))
+}
+
 /// The convolution where no gradient is needed, through [`forward_bands`].
 fn banded(
     x: &Tensor,
@@ -172,11 +180,10 @@ impl Patches {
         Ok(((hp - self.k) / self.stride + 1, (wp - self.k) / self.stride + 1))
     }
 
-    /// Output rows per band: a band's patches stay under [`BAND_VALUES`],
-    /// and an image has at least `spread` bands where it has the rows.
+    /// [`rows_per_band`] of this convolution.
     fn rows_per_band(&self, spread: usize) -> usize {
-        let (oh, ow) = self.output().expect("checked when the op was built");
-        (BAND_VALUES / (self.c * self.k * self.k) / ow).clamp(1, oh.div_ceil(spread.max(1)).max(1))
+        let output = self.output().expect("checked when the op was built");
+        rows_per_band(self.c * self.k * self.k, output, spread)
     }
 
     /// Output columns `ox` whose input column `ox·s + d − p` lies inside the image.
